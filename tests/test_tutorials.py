@@ -1,0 +1,32 @@
+"""Every tutorial in tutorials/ runs top to bottom as a notebook (small sizes).
+
+Tutorials are jupytext ``py:percent`` files; here each is converted to a notebook and executed
+by nbclient with ``UGVLEARN_SMALL=1`` so that it finishes in well under two minutes.
+"""
+
+import os
+import pathlib
+
+import pytest
+
+TUTORIALS = sorted((pathlib.Path(__file__).parent.parent / "tutorials").glob("[0-9]*.py"))
+
+
+def test_there_are_tutorials():
+    assert TUTORIALS, "tutorials/ holds no NN_name.py tutorial"
+
+
+@pytest.mark.parametrize("path", TUTORIALS, ids=[p.stem for p in TUTORIALS])
+def test_tutorial_runs(path, monkeypatch, tmp_path):
+    jupytext = pytest.importorskip("jupytext")
+    nbclient = pytest.importorskip("nbclient")
+    monkeypatch.setenv("UGVLEARN_SMALL", "1")
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    nb = jupytext.read(path)
+    client = nbclient.NotebookClient(nb, timeout=120, kernel_name="python3",
+                                     resources={"metadata": {"path": str(tmp_path)}})
+    client.execute()
+    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
+              if o.get("output_type") == "error"]
+    assert not errors
+    assert os.environ["UGVLEARN_SMALL"] == "1"

@@ -1,0 +1,8 @@
+"""ugvlearn: learned real-time control of a rover planner's v_max and a_max, from scratch.
+
+Modules (data flows one way): ``nn`` -> ``sac``; ``grid`` -> ``bspline`` -> ``planner``;
+``grid`` -> ``world``; ``world`` + ``planner`` -> ``env``; ``env`` + ``sac`` -> ``train`` /
+``evaluate``; ``mavlink`` (knows nothing of the world) and ``simrover`` (backed by ``world``).
+"""
+
+__version__ = "0.1.0"

@@ -1,0 +1,113 @@
+"""The occupancy grid: one small data type shared by the world, the planner and the env.
+
+Convention (used everywhere in ugvlearn):
+
+* ``occupied`` is a boolean array of shape ``(ny, nx)`` indexed ``occupied[iy, ix]``:
+  the row is the y index, the column the x index, so ``plt.imshow(grid.occupied,
+  origin="lower", extent=grid.extent)`` draws the map the right way up.
+* Cell ``(ix, iy)`` covers ``[x0 + ix*res, x0 + (ix+1)*res) x [y0 + iy*res, y0 + (iy+1)*res)``
+  where ``(x0, y0) = origin`` is the world position of the map's lower-left corner.
+* Anything off the map counts as occupied (a rover may not leave the map).
+
+The world frame is x east, y north, metres (ENU in the plane); ``ugvlearn.mavlink`` converts
+to and from NED in one place.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+
+@dataclass(frozen=True)
+class OccupancyGrid:
+    """A 2-D boolean occupancy grid with a resolution and an origin.
+
+    Attributes:
+        occupied: (ny, nx) bool, ``True`` where a cell holds an obstacle.
+        resolution: edge length of one square cell in metres (0.1 in the paper).
+        origin: (x0, y0) world position of the lower-left corner of cell (0, 0), metres.
+    """
+
+    occupied: np.ndarray
+    resolution: float = 0.1
+    origin: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self):
+        occ = np.asarray(self.occupied)
+        if occ.ndim != 2:
+            raise ValueError(f"occupied must be 2-D (ny, nx); got shape {occ.shape}")
+        if occ.dtype != np.bool_:
+            raise ValueError(f"occupied must be a bool array; got dtype {occ.dtype}")
+        if not (np.isfinite(self.resolution) and self.resolution > 0):
+            raise ValueError(f"resolution must be a positive finite number; got {self.resolution}")
+        object.__setattr__(self, "origin", (float(self.origin[0]), float(self.origin[1])))
+
+    # ----------------------------------------------------------------- geometry
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(ny, nx)."""
+        return self.occupied.shape
+
+    @property
+    def size(self) -> tuple[float, float]:
+        """(width, height) of the map in metres."""
+        ny, nx = self.occupied.shape
+        return nx * self.resolution, ny * self.resolution
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max), for ``plt.imshow(..., extent=grid.extent)``."""
+        w, h = self.size
+        x0, y0 = self.origin
+        return x0, x0 + w, y0, y0 + h
+
+    def to_cell(self, xy) -> np.ndarray:
+        """World points (..., 2) [x, y] -> integer cells (..., 2) [ix, iy] (may be off-map)."""
+        xy = np.asarray(xy, dtype=float)
+        return np.floor((xy - np.asarray(self.origin)) / self.resolution).astype(np.int64)
+
+    def to_world(self, cells) -> np.ndarray:
+        """Integer cells (..., 2) [ix, iy] -> world positions (..., 2) of the cell centres."""
+        cells = np.asarray(cells, dtype=float)
+        return np.asarray(self.origin) + (cells + 0.5) * self.resolution
+
+    def in_bounds(self, cells) -> np.ndarray:
+        """Cells (..., 2) [ix, iy] -> bool (...), True where the cell lies on the map."""
+        cells = np.asarray(cells)
+        ny, nx = self.occupied.shape
+        return (cells[..., 0] >= 0) & (cells[..., 0] < nx) & (cells[..., 1] >= 0) & (
+            cells[..., 1] < ny)
+
+    def is_occupied(self, xy) -> np.ndarray:
+        """World points (..., 2) -> bool (...): occupied, or off the map."""
+        cells = self.to_cell(xy)
+        inside = self.in_bounds(cells)
+        out = np.ones(cells.shape[:-1], dtype=bool)
+        c = cells[inside]
+        out[inside] = self.occupied[c[:, 1], c[:, 0]]
+        return out
+
+    # --------------------------------------------------------------- derived maps
+    def inflate(self, radius: float) -> OccupancyGrid:
+        """A new grid with every obstacle grown by ``radius`` metres (Euclidean).
+
+        A free cell becomes occupied when its centre lies within ``radius`` of the centre of an
+        occupied cell. ``radius <= 0`` returns an unchanged copy.
+        """
+        if radius <= 0 or not self.occupied.any():
+            return OccupancyGrid(self.occupied.copy(), self.resolution, self.origin)
+        dist = self.distance_to_obstacle()
+        return OccupancyGrid(dist <= radius + 1e-9, self.resolution, self.origin)
+
+    def distance_to_obstacle(self) -> np.ndarray:
+        """(ny, nx) float: distance in metres from each cell centre to the nearest occupied
+        cell centre (0 on obstacles; ``inf`` everywhere on a map without obstacles)."""
+        if not self.occupied.any():
+            return np.full(self.occupied.shape, np.inf)
+        return ndimage.distance_transform_edt(~self.occupied) * self.resolution
+
+    def copy(self) -> OccupancyGrid:
+        return OccupancyGrid(self.occupied.copy(), self.resolution, self.origin)
