@@ -1,0 +1,389 @@
+"""Tests of ugvlearn.nn: finite-difference gradients (float64), naive vs vectorised layers,
+Adam against a hand-computed step, state I/O and error cases."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ugvlearn import nn
+
+F64 = np.float64
+
+
+def rel_err(a, b):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return float(np.max(np.abs(a - b) / np.maximum(1e-8, np.abs(a) + np.abs(b))))
+
+
+def numeric_grad(f, x, eps=1e-4):
+    """Five-point centred differences of the scalar f() w.r.t. every entry of x (in place).
+
+    Error O(eps^4) from truncation and ~1e-16 |f| / eps from rounding, small enough for the
+    1e-6 element-wise relative tolerance even on small gradient entries.
+    """
+    g = np.zeros_like(x)
+    it = np.nditer(x, flags=["multi_index"])
+    for _ in it:
+        i = it.multi_index
+        old = x[i]
+        f_at = []
+        for h in (2 * eps, eps, -eps, -2 * eps):
+            x[i] = old + h
+            f_at.append(f())
+        x[i] = old
+        # differences first, so an entry f does not depend on gives exactly 0
+        g[i] = (8 * (f_at[1] - f_at[2]) - (f_at[0] - f_at[3])) / (12 * eps)
+    return g
+
+
+def check_module(module, make_input, forward, backward, tol=1e-6):
+    """Check d(loss)/d(input) and d(loss)/d(param) for loss = sum(w * out), w fixed random."""
+    rng = np.random.default_rng(1)
+    x = make_input()
+    out = forward(x)[0]
+    w = rng.standard_normal(out.shape)
+
+    def loss():
+        return float(np.sum(w * forward(x)[0]))
+
+    module.zero_grad()
+    y, cache = forward(x)
+    dx = backward(w, cache)
+    if dx is not None:
+        assert rel_err(dx, numeric_grad(loss, x)) <= tol
+    for k, p in module.params.items():
+        assert rel_err(module.grads[k], numeric_grad(loss, p)) <= tol, k
+
+
+# ------------------------------------------------------------------ gradient checks
+
+
+def test_linear_gradients():
+    rng = np.random.default_rng(0)
+    m = nn.Linear(5, 4, rng=rng, dtype=F64)
+    check_module(m, lambda: rng.standard_normal((3, 5)), m.forward, m.backward)
+
+
+@pytest.mark.parametrize("layer", [nn.ReLU, nn.Tanh])
+def test_activation_gradients(layer):
+    rng = np.random.default_rng(0)
+    m = layer()
+    # keep ReLU inputs away from the kink at 0, where the derivative is undefined
+    x = rng.choice([-1, 1], size=(4, 6)) * rng.uniform(0.1, 2.0, size=(4, 6))
+    check_module(m, lambda: x.copy(), m.forward, m.backward)
+
+
+@pytest.mark.parametrize("layout", ["NCHW", "NHWC"])
+@pytest.mark.parametrize("k,s", [(3, 1), (4, 2), (3, 2), (8, 4)])
+def test_conv2d_gradients(layout, k, s):
+    rng = np.random.default_rng(0)
+    m = nn.Conv2d(2, 3, k, s, rng=rng, dtype=F64, layout=layout)
+    shape = (2, 2, 11, 10) if layout == "NCHW" else (2, 11, 10, 2)
+    check_module(m, lambda: rng.standard_normal(shape), m.forward, m.backward)
+
+
+def test_gru_gradients_through_reset():
+    """BPTT over 6 steps with a non-zero h0 and a reset mid-sequence in one row."""
+    rng = np.random.default_rng(0)
+    T, B, I, H = 6, 3, 4, 5
+    m = nn.GRU(I, H, rng=rng, dtype=F64)
+    h0 = rng.standard_normal((B, H))
+    starts = np.zeros((T, B), bool)
+    starts[3, 1] = True
+    starts[0, 2] = True
+    x = rng.standard_normal((T, B, I))
+    w = rng.standard_normal((T, B, H))
+
+    def loss():
+        return float(np.sum(w * m.forward(x, h0, starts)[0]))
+
+    m.zero_grad()
+    hs, cache = m.forward(x, h0, starts)
+    dx, dh0 = m.backward(w, cache)
+    assert rel_err(dx, numeric_grad(loss, x)) <= 1e-6
+    assert rel_err(dh0, numeric_grad(loss, h0)) <= 1e-6
+    assert np.all(dh0[2] == 0)  # row 2 is reset before step 0: h0 cannot matter
+    for k, p in m.params.items():
+        assert rel_err(m.grads[k], numeric_grad(loss, p)) <= 1e-6, k
+
+
+def test_reset_cuts_the_past():
+    """After a reset, outputs do not depend on anything before it."""
+    rng = np.random.default_rng(0)
+    m = nn.GRU(3, 4, rng=rng, dtype=F64)
+    x = rng.standard_normal((5, 1, 3))
+    starts = np.zeros((5, 1), bool)
+    starts[2] = True
+    a = m.forward(x, rng.standard_normal((1, 4)), starts)[0]
+    x2 = x.copy()
+    x2[:2] += 1.0
+    b = m.forward(x2, rng.standard_normal((1, 4)), starts)[0]
+    assert not np.allclose(a[:2], b[:2])
+    np.testing.assert_array_equal(a[2:], b[2:])
+
+
+def test_recurrent_net_gradients_with_extra_input():
+    """Every parameter of a small conv-GRU critic and the gradient w.r.t. its action input."""
+    # seed chosen so that no ReLU input lies within 2*eps of its kink (finite differences
+    # across a kink are meaningless); any seed checks the same code
+    rng = np.random.default_rng(2)
+    net = nn.conv_gru_net((2, 9, 9), 1, rng=rng, extra_dim=2, channels=(3, 2), kernels=(3, 2),
+                          strides=(2, 1), fc=(6,), hidden=4, head=(5,), dtype=F64)
+    T, B = 4, 2
+    obs = rng.standard_normal((T, B, 2, 9, 9))
+    act = rng.standard_normal((T, B, 2))
+    h0 = rng.standard_normal((B, 4))
+    starts = np.zeros((T, B), bool)
+    starts[2, 0] = True
+    w = rng.standard_normal((T, B, 1))
+
+    def loss():
+        return float(np.sum(w * net.forward(obs, h0, starts, extra=act)[0]))
+
+    net.zero_grad()
+    out, h_last, cache = net.forward(obs, h0, starts, extra=act)
+    d_act = net.backward(w, cache)
+    assert rel_err(d_act, numeric_grad(loss, act)) <= 1e-6
+    for k, p in net.params.items():
+        assert rel_err(net.grads[k], numeric_grad(loss, p)) <= 1e-6, k
+    # param_grads=False: same input gradient, and no parameter gradient is touched
+    net.zero_grad()
+    d_act2 = net.backward(w, cache, param_grads=False)
+    np.testing.assert_allclose(d_act2, d_act, rtol=1e-12)
+    assert all(not g.any() for g in net.grads.values())
+
+
+def test_backward_accumulates():
+    rng = np.random.default_rng(0)
+    m = nn.Linear(3, 2, rng=rng, dtype=F64)
+    x = rng.standard_normal((4, 3))
+    y, c = m.forward(x)
+    m.zero_grad()
+    m.backward(np.ones_like(y), c)
+    once = m.grads["weight"].copy()
+    m.backward(np.ones_like(y), c)
+    np.testing.assert_allclose(m.grads["weight"], 2 * once)
+
+
+# ------------------------------------------------------------------ naive vs vectorised
+
+
+@settings(max_examples=25, deadline=None)
+@given(n=st.integers(1, 2), c=st.integers(1, 3), o=st.integers(1, 3), k=st.integers(1, 4),
+       s=st.integers(1, 3), extra_h=st.integers(0, 6), extra_w=st.integers(0, 6),
+       seed=st.integers(0, 2**16))
+def test_conv2d_matches_naive(n, c, o, k, s, extra_h, extra_w, seed):
+    rng = np.random.default_rng(seed)
+    x = rng.standard_normal((n, c, k + extra_h, k + extra_w))
+    W = rng.standard_normal((o, c, k, k))
+    b = rng.standard_normal(o)
+    y, _ = nn.conv2d_forward(x, W, b, s)
+    np.testing.assert_allclose(y, nn.conv2d_forward_naive(x, W, b, s), rtol=1e-12, atol=1e-12)
+
+
+@settings(max_examples=25, deadline=None)
+@given(T=st.integers(1, 6), B=st.integers(1, 3), I=st.integers(1, 4), H=st.integers(1, 5),
+       seed=st.integers(0, 2**16))
+def test_gru_matches_naive(T, B, I, H, seed):
+    rng = np.random.default_rng(seed)
+    m = nn.GRU(I, H, rng=rng, dtype=F64)
+    x = rng.standard_normal((T, B, I))
+    h0 = rng.standard_normal((B, H))
+    starts = rng.random((T, B)) < 0.3
+    p = m.params
+    hs, _ = m.forward(x, h0, starts)
+    ref = nn.gru_forward_naive(x, h0, starts, p["weight_ih"], p["weight_hh"], p["bias_ih"],
+                               p["bias_hh"])
+    np.testing.assert_allclose(hs, ref, rtol=1e-12, atol=1e-12)
+
+
+# ------------------------------------------------------------------ the paper's actor
+
+
+def test_paper_actor_shapes_and_size():
+    rng = np.random.default_rng(0)
+    net = nn.paper_actor(rng=rng)
+    shapes = {k: v.shape for k, v in net.params.items()}
+    assert shapes["encoder.1.weight"] == (32, 2, 8, 8)
+    assert shapes["encoder.3.weight"] == (64, 32, 4, 4)
+    assert shapes["encoder.5.weight"] == (64, 64, 3, 3)
+    assert shapes["pre.0.weight"] == (512, 3136)
+    assert shapes["pre.2.weight"] == (256, 512)
+    assert shapes["gru.weight_ih"] == (3 * 512, 256)
+    assert shapes["head.4.weight"] == (2, 128)
+    obs = rng.random((3, 2, 2, 84, 84)).astype(np.float32)
+    out, h, _ = net.forward(obs)
+    assert out.shape == (3, 2, 2) and h.shape == (2, 512)
+    assert out.dtype == np.float32 and np.all(np.abs(out) <= 1)
+
+
+def test_default_init_bounds_follow_torch():
+    rng = np.random.default_rng(0)
+    lin = nn.Linear(400, 10, rng=rng)
+    b = 1 / np.sqrt(400)
+    assert np.abs(lin.params["weight"]).max() <= b
+    assert np.abs(lin.params["weight"]).max() > 0.95 * b
+    gru = nn.GRU(7, 64, rng=rng)
+    assert np.abs(gru.params["weight_ih"]).max() <= 1 / 8
+
+
+# ------------------------------------------------------------------ Adam
+
+
+def test_adam_matches_hand_computed_steps():
+    p = {"w": np.array([1.0, -2.0])}
+    g = {"w": np.array([0.5, -1.0])}
+    opt = nn.Adam(p, g, lr=0.1)
+    opt.step()
+    # step 1: m = 0.1 g, v = 0.001 g^2; m_hat = g, v_hat = g^2 -> p -= lr * g / (|g| + eps)
+    np.testing.assert_allclose(p["w"], [1.0 - 0.1 * 0.5 / (0.5 + 1e-8),
+                                        -2.0 + 0.1 * 1.0 / (1.0 + 1e-8)], rtol=1e-12)
+    g["w"][:] = [1.0, 0.0]
+    opt.step()
+    m = 0.9 * 0.1 * 0.5 + 0.1 * 1.0
+    v = 0.999 * 0.001 * 0.25 + 0.001 * 1.0
+    expected0 = p_prev0 = 1.0 - 0.1 * 0.5 / (0.5 + 1e-8)
+    expected0 = p_prev0 - 0.1 * (m / (1 - 0.9**2)) / (np.sqrt(v / (1 - 0.999**2)) + 1e-8)
+    np.testing.assert_allclose(p["w"][0], expected0, rtol=1e-10)
+
+
+def test_adam_clips_global_norm():
+    p = {"a": np.zeros(2), "b": np.zeros(1)}
+    g = {"a": np.array([3.0, 0.0]), "b": np.array([4.0])}
+    opt = nn.Adam(p, g, lr=1.0, max_grad_norm=1.0)
+    assert opt.step() == pytest.approx(5.0)
+    # Adam's first step is lr * sign(g) whatever the scale, but its moments see clipped grads
+    np.testing.assert_allclose(opt.m["a"], [0.1 * 3 / 5, 0], rtol=1e-5)
+    np.testing.assert_allclose(opt.m["b"], [0.1 * 4 / 5], rtol=1e-5)
+
+
+def test_adam_state_round_trip():
+    rng = np.random.default_rng(0)
+    a, b = nn.Linear(3, 2, rng=rng), nn.Linear(3, 2, rng=rng)
+    b.load_state_dict(a.state_dict())
+    oa, ob = nn.Adam(a.params, a.grads), nn.Adam(b.params, b.grads)
+    for g in a.grads.values():
+        g[...] = 1.0
+    oa.step()
+    ob.load_state_dict(oa.state_dict())
+    b.load_state_dict(a.state_dict())
+    for m in (a, b):
+        for g in m.grads.values():
+            g[...] = 0.3
+    oa.step()
+    ob.step()
+    for k in a.params:
+        np.testing.assert_array_equal(a.params[k], b.params[k])
+
+
+# ------------------------------------------------------------------ state I/O and errors
+
+
+def test_save_load_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    net = nn.mlp_net(3, 2, rng=rng, fc=(4,), hidden=5)
+    path = tmp_path / "w.npz"
+    nn.save_npz(path, net.state_dict())
+    other = nn.mlp_net(3, 2, rng=np.random.default_rng(1), fc=(4,), hidden=5)
+    other.load_state_dict(nn.load_npz(path))
+    for k in net.params:
+        np.testing.assert_array_equal(net.params[k], other.params[k])
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_load_state_dict_errors_name_the_problem():
+    rng = np.random.default_rng(0)
+    net = nn.Linear(3, 2, rng=rng)
+    sd = net.state_dict()
+    del sd["bias"]
+    with pytest.raises(ValueError, match="missing keys \\['bias'\\]"):
+        net.load_state_dict(sd)
+    sd = net.state_dict()
+    sd["weight"] = np.zeros((2, 4), np.float32)
+    before = net.params["bias"].copy()
+    sd["bias"] = before + 1
+    with pytest.raises(ValueError, match="'weight' has shape \\(2, 4\\).*expects \\(2, 3\\)"):
+        net.load_state_dict(sd)
+    np.testing.assert_array_equal(net.params["bias"], before)  # nothing half-loaded
+
+
+def test_load_npz_rejects_bad_files(tmp_path):
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip file at all")
+    with pytest.raises(ValueError, match="not a readable .npz"):
+        nn.load_npz(bad)
+    good = tmp_path / "good.npz"
+    nn.save_npz(good, {"a": np.arange(1000.0)})
+    trunc = tmp_path / "trunc.npz"
+    trunc.write_bytes(good.read_bytes()[:300])
+    with pytest.raises(ValueError, match="trunc.npz"):
+        nn.load_npz(trunc)
+    with pytest.raises(ValueError, match="no such file"):
+        nn.load_npz(tmp_path / "missing.npz")
+
+
+def test_wrong_shape_and_dtype_errors():
+    rng = np.random.default_rng(0)
+    lin = nn.Linear(3, 2, rng=rng)
+    with pytest.raises(ValueError, match=r"expected shape \(\*, 3\), received \(4, 5\)"):
+        lin.forward(np.zeros((4, 5), np.float32))
+    with pytest.raises(ValueError, match="expected dtype float32, received float64"):
+        lin.forward(np.zeros((4, 3)))
+    conv = nn.Conv2d(2, 4, 3, rng=rng)
+    with pytest.raises(ValueError, match=r"expected shape \(\*, 2, \*, \*\)"):
+        conv.forward(np.zeros((1, 3, 8, 8), np.float32))
+    gru = nn.GRU(3, 4, rng=rng)
+    with pytest.raises(ValueError, match=r"h0 \(B, H\): expected shape \(2, 4\)"):
+        gru.forward(np.zeros((5, 2, 3), np.float32), np.zeros((2, 3), np.float32))
+    with pytest.raises(ValueError, match="starts"):
+        gru.forward(np.zeros((5, 2, 3), np.float32), None, np.zeros((5, 3), bool))
+    with pytest.raises(ValueError, match="too small"):
+        nn.conv_gru_net((2, 10, 10), 2, rng=rng)
+
+
+# ------------------------------------------------------------------ torch cross-check
+
+
+def test_matches_torch_autograd():
+    """Forward outputs and every gradient of the Table 3 layout equal torch's (float64)."""
+    torch = pytest.importorskip("torch")
+    rng = np.random.default_rng(0)
+    net = nn.conv_gru_net((2, 20, 20), 2, rng=rng, channels=(4, 6), kernels=(8, 3),
+                          strides=(4, 1), fc=(10,), hidden=7, head=(5,), final_tanh=True,
+                          dtype=F64)
+    p = {k: torch.tensor(v, requires_grad=True) for k, v in net.params.items()}
+    T, B = 5, 3
+    obs = rng.standard_normal((T, B, 2, 20, 20))
+    h0 = rng.standard_normal((B, 7))
+    starts = np.zeros((T, B), bool)
+    starts[2, 1] = True
+    w = rng.standard_normal((T, B, 2))
+
+    F = torch.nn.functional
+    x = torch.tensor(obs.reshape(T * B, 2, 20, 20))
+    x = F.relu(F.conv2d(x, p["encoder.1.weight"], p["encoder.1.bias"], stride=4))
+    x = F.relu(F.conv2d(x, p["encoder.3.weight"], p["encoder.3.bias"], stride=1))
+    x = F.relu(F.linear(x.flatten(1), p["pre.0.weight"], p["pre.0.bias"])).reshape(T, B, -1)
+    gru = torch.nn.GRU(10, 7).double()
+    with torch.no_grad():
+        for name in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"):
+            getattr(gru, name + "_l0").copy_(p["gru." + name])
+    h, outs = torch.tensor(h0)[None], []
+    for t in range(T):  # torch's GRU has no resets: run it step by step
+        h = h * torch.tensor(~starts[t], dtype=torch.float64)[None, :, None]
+        o, h = gru(x[t:t + 1], h)
+        outs.append(o)
+    y = F.relu(F.linear(torch.cat(outs), p["head.0.weight"], p["head.0.bias"]))
+    y = torch.tanh(F.linear(y, p["head.2.weight"], p["head.2.bias"]))
+    (y * torch.tensor(w)).sum().backward()
+    tgrads = {k: v.grad.numpy() for k, v in p.items() if not k.startswith("gru.")}
+    tgrads.update({f"gru.{n}": getattr(gru, n + "_l0").grad.numpy()
+                   for n in ("weight_ih", "weight_hh", "bias_ih", "bias_hh")})
+
+    out, _, cache = net.forward(obs, h0, starts)
+    np.testing.assert_allclose(out, y.detach().numpy(), rtol=1e-10, atol=1e-12)
+    net.zero_grad()
+    net.backward(w, cache)
+    for k in net.params:
+        np.testing.assert_allclose(net.grads[k], tgrads[k], rtol=1e-9, atol=1e-12, err_msg=k)
