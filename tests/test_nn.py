@@ -7,34 +7,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ugvlearn import nn
+from ugvlearn.gradcheck import numeric_gradient, relative_error
 
 F64 = np.float64
-
-
-def rel_err(a, b):
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    return float(np.max(np.abs(a - b) / np.maximum(1e-8, np.abs(a) + np.abs(b))))
-
-
-def numeric_grad(f, x, eps=1e-4):
-    """Five-point centred differences of the scalar f() w.r.t. every entry of x (in place).
-
-    Error O(eps^4) from truncation and ~1e-16 |f| / eps from rounding, small enough for the
-    1e-6 element-wise relative tolerance even on small gradient entries.
-    """
-    g = np.zeros_like(x)
-    it = np.nditer(x, flags=["multi_index"])
-    for _ in it:
-        i = it.multi_index
-        old = x[i]
-        f_at = []
-        for h in (2 * eps, eps, -eps, -2 * eps):
-            x[i] = old + h
-            f_at.append(f())
-        x[i] = old
-        # differences first, so an entry f does not depend on gives exactly 0
-        g[i] = (8 * (f_at[1] - f_at[2]) - (f_at[0] - f_at[3])) / (12 * eps)
-    return g
 
 
 def check_module(module, make_input, forward, backward, tol=1e-6):
@@ -51,9 +26,9 @@ def check_module(module, make_input, forward, backward, tol=1e-6):
     y, cache = forward(x)
     dx = backward(w, cache)
     if dx is not None:
-        assert rel_err(dx, numeric_grad(loss, x)) <= tol
+        assert relative_error(dx, numeric_gradient(loss, x)) <= tol
     for k, p in module.params.items():
-        assert rel_err(module.grads[k], numeric_grad(loss, p)) <= tol, k
+        assert relative_error(module.grads[k], numeric_gradient(loss, p)) <= tol, k
 
 
 # ------------------------------------------------------------------ gradient checks
@@ -65,7 +40,8 @@ def test_linear_gradients():
     check_module(m, lambda: rng.standard_normal((3, 5)), m.forward, m.backward)
 
 
-@pytest.mark.parametrize("layer", [nn.ReLU, nn.Tanh])
+@pytest.mark.parametrize("layer", [nn.ReLU, lambda: nn.ReLU(inplace=True), nn.Tanh],
+                         ids=["relu", "relu-inplace", "tanh"])
 def test_activation_gradients(layer):
     rng = np.random.default_rng(0)
     m = layer()
@@ -74,12 +50,12 @@ def test_activation_gradients(layer):
     check_module(m, lambda: x.copy(), m.forward, m.backward)
 
 
-@pytest.mark.parametrize("layout", ["NCHW", "NHWC"])
+@pytest.mark.parametrize("layout", ["NCHW", "NHWC", "NCHW->NHWC"])
 @pytest.mark.parametrize("k,s", [(3, 1), (4, 2), (3, 2), (8, 4)])
 def test_conv2d_gradients(layout, k, s):
     rng = np.random.default_rng(0)
     m = nn.Conv2d(2, 3, k, s, rng=rng, dtype=F64, layout=layout)
-    shape = (2, 2, 11, 10) if layout == "NCHW" else (2, 11, 10, 2)
+    shape = (2, 11, 10, 2) if layout == "NHWC" else (2, 2, 11, 10)
     check_module(m, lambda: rng.standard_normal(shape), m.forward, m.backward)
 
 
@@ -101,11 +77,11 @@ def test_gru_gradients_through_reset():
     m.zero_grad()
     hs, cache = m.forward(x, h0, starts)
     dx, dh0 = m.backward(w, cache)
-    assert rel_err(dx, numeric_grad(loss, x)) <= 1e-6
-    assert rel_err(dh0, numeric_grad(loss, h0)) <= 1e-6
+    assert relative_error(dx, numeric_gradient(loss, x)) <= 1e-6
+    assert relative_error(dh0, numeric_gradient(loss, h0)) <= 1e-6
     assert np.all(dh0[2] == 0)  # row 2 is reset before step 0: h0 cannot matter
     for k, p in m.params.items():
-        assert rel_err(m.grads[k], numeric_grad(loss, p)) <= 1e-6, k
+        assert relative_error(m.grads[k], numeric_gradient(loss, p)) <= 1e-6, k
 
 
 def test_reset_cuts_the_past():
@@ -144,14 +120,63 @@ def test_recurrent_net_gradients_with_extra_input():
     net.zero_grad()
     out, h_last, cache = net.forward(obs, h0, starts, extra=act)
     d_act = net.backward(w, cache)
-    assert rel_err(d_act, numeric_grad(loss, act)) <= 1e-6
+    assert relative_error(d_act, numeric_gradient(loss, act)) <= 1e-6
     for k, p in net.params.items():
-        assert rel_err(net.grads[k], numeric_grad(loss, p)) <= 1e-6, k
+        assert relative_error(net.grads[k], numeric_gradient(loss, p)) <= 1e-6, k
     # param_grads=False: same input gradient, and no parameter gradient is touched
     net.zero_grad()
     d_act2 = net.backward(w, cache, param_grads=False)
     np.testing.assert_allclose(d_act2, d_act, rtol=1e-12)
     assert all(not g.any() for g in net.grads.values())
+
+
+def test_layouts_agree():
+    """The three Conv2d layouts compute the same convolution (values and gradients)."""
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((2, 3, 12, 11))
+    dy = rng.standard_normal((2, 4, 5, 4))  # (N, O, Ho, Wo)
+    results = {}
+    for layout in nn.Conv2d.LAYOUTS:
+        m = nn.Conv2d(3, 4, 4, 2, rng=np.random.default_rng(5), dtype=F64, layout=layout)
+        xin = x.transpose(0, 2, 3, 1).copy() if layout == "NHWC" else x
+        y, c = m.forward(xin)
+        y = y if layout == "NCHW" else y.transpose(0, 3, 1, 2)
+        d = dy if layout == "NCHW" else dy.transpose(0, 2, 3, 1).copy()
+        dx = m.backward(d, c)
+        dx = dx.transpose(0, 3, 1, 2) if layout == "NHWC" else dx
+        results[layout] = (y, dx, m.grads["weight"].copy())
+    ref = results["NCHW"]
+    for layout, res in results.items():
+        for a, b in zip(res, ref):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12, err_msg=layout)
+
+
+def test_workspace_never_hands_out_live_memory():
+    """Two forward passes, then both backward passes: each cache keeps its own patches."""
+    rng = np.random.default_rng(0)
+    net = nn.conv_gru_net((2, 84, 84), 2, rng=rng, fc=(8,), hidden=0, head=())
+    a = rng.random((1, 4, 2, 84, 84)).astype(np.float32)
+    b = rng.random((1, 4, 2, 84, 84)).astype(np.float32)
+    w = np.ones((1, 4, 2), np.float32)
+    out_a, _, ca = net.forward(a)
+    out_b, _, cb = net.forward(b)
+    net.zero_grad()
+    net.backward(w, ca)
+    ga = {k: g.copy() for k, g in net.grads.items()}
+    net.zero_grad()
+    out_a2, _, ca2 = net.forward(a)
+    del ca2
+    net.backward(w, cb)
+    gb = {k: g.copy() for k, g in net.grads.items()}
+    # reference: each pass alone, from scratch
+    for obs, out, grads in ((a, out_a, ga), (b, out_b, gb)):
+        nn.WORKSPACE.clear()
+        o, _, c = net.forward(obs)
+        np.testing.assert_array_equal(o, out)
+        net.zero_grad()
+        net.backward(w, c)
+        for k in grads:
+            np.testing.assert_array_equal(net.grads[k], grads[k], err_msg=k)
 
 
 def test_backward_accumulates():
@@ -205,9 +230,9 @@ def test_paper_actor_shapes_and_size():
     rng = np.random.default_rng(0)
     net = nn.paper_actor(rng=rng)
     shapes = {k: v.shape for k, v in net.params.items()}
-    assert shapes["encoder.1.weight"] == (32, 2, 8, 8)
-    assert shapes["encoder.3.weight"] == (64, 32, 4, 4)
-    assert shapes["encoder.5.weight"] == (64, 64, 3, 3)
+    assert shapes["encoder.0.weight"] == (32, 2, 8, 8)
+    assert shapes["encoder.2.weight"] == (64, 32, 4, 4)
+    assert shapes["encoder.4.weight"] == (64, 64, 3, 3)
     assert shapes["pre.0.weight"] == (512, 3136)
     assert shapes["pre.2.weight"] == (256, 512)
     assert shapes["gru.weight_ih"] == (3 * 512, 256)
@@ -362,8 +387,8 @@ def test_matches_torch_autograd():
 
     F = torch.nn.functional
     x = torch.tensor(obs.reshape(T * B, 2, 20, 20))
-    x = F.relu(F.conv2d(x, p["encoder.1.weight"], p["encoder.1.bias"], stride=4))
-    x = F.relu(F.conv2d(x, p["encoder.3.weight"], p["encoder.3.bias"], stride=1))
+    x = F.relu(F.conv2d(x, p["encoder.0.weight"], p["encoder.0.bias"], stride=4))
+    x = F.relu(F.conv2d(x, p["encoder.2.weight"], p["encoder.2.bias"], stride=1))
     x = F.relu(F.linear(x.flatten(1), p["pre.0.weight"], p["pre.0.bias"])).reshape(T, B, -1)
     gru = torch.nn.GRU(10, 7).double()
     with torch.no_grad():

@@ -34,6 +34,7 @@ References: Cho et al. 2014 and PyTorch's ``nn.GRU`` documentation for the GRU e
 from __future__ import annotations
 
 import os
+import sys
 import tempfile
 import zipfile
 from typing import NamedTuple
@@ -63,6 +64,51 @@ def sigmoid(x: np.ndarray) -> np.ndarray:
 
 def _uniform(rng: np.random.Generator, bound: float, shape, dtype) -> np.ndarray:
     return rng.uniform(-bound, bound, size=shape).astype(dtype)
+
+
+class Workspace:
+    """Reusable memory for the big temporaries of the conv layers (patches, their gradients).
+
+    A fresh 50 MB NumPy array costs milliseconds of page faults every time it is first written;
+    reusing the same memory on the next pass avoids that. ``empty`` hands back an earlier array
+    of the same shape and dtype *only if nothing else refers to it any more* (read from
+    Python's reference count): a cache that is still alive, e.g. after two forward passes and
+    no backward yet, keeps its buffer, and a new one is allocated. Results never depend on it;
+    ``clear()`` just returns the memory.
+    """
+
+    def __init__(self):
+        self._arrays: dict[tuple, list[np.ndarray]] = {}
+
+    def empty(self, shape, dtype) -> np.ndarray:
+        """An uninitialised array of ``shape`` and ``dtype`` that no one else is using."""
+        key = (tuple(shape), np.dtype(dtype).str)
+        pool = self._arrays.setdefault(key, [])
+        for a in pool:
+            # references: the pool's list, the loop variable, getrefcount's own argument
+            if sys.getrefcount(a) <= 3:
+                return a
+        a = np.empty(shape, dtype)
+        pool.append(a)
+        return a
+
+    def zeros(self, shape, dtype) -> np.ndarray:
+        a = self.empty(shape, dtype)
+        a.fill(0)
+        return a
+
+    def clear(self) -> None:
+        self._arrays.clear()
+
+
+#: The workspace the conv functions use; small arrays (< 256 KiB) are allocated directly.
+WORKSPACE = Workspace()
+
+
+def _scratch(shape, dtype, zero=False) -> np.ndarray:
+    if np.prod(shape) * np.dtype(dtype).itemsize < 256 * 1024:
+        return np.zeros(shape, dtype) if zero else np.empty(shape, dtype)
+    return WORKSPACE.zeros(shape, dtype) if zero else WORKSPACE.empty(shape, dtype)
 
 
 # ============================================================================ Linear
@@ -136,112 +182,149 @@ def conv_output_size(size: int, kernel: int, stride: int) -> int:
 
 
 class Conv2dCache(NamedTuple):
-    cols: np.ndarray  # (N*Ho*Wo, kh*kw*C) image patches, (kh, kw, C) order
+    cols: np.ndarray  # (N*Ho*Wo, K) image patches, K = kh*kw*C
     W: np.ndarray  # (O, C, kh, kw)
-    x_shape: tuple  # (N, H, W, C)
+    x_shape: tuple  # input shape, in the input's layout
     stride: int
+    layout: str  # "NHWC" or "NCHW": the input's layout (the output is NHWC either way)
 
 
-def im2col_nhwc(x, kh, kw, stride):
-    """Image patches of an NHWC batch, one row per output pixel.
+# Patch order. From an NHWC input a patch is read in (kh, kw, C) order, from an NCHW input in
+# (C, kh, kw) order: in both cases the innermost run of the copy is contiguous in memory. The
+# weight matrix W_mat (K, O) is W's entries put in the same order.
+_PATCH_AXES = {"NHWC": (0, 1, 2, 4, 5, 3),  # windows (N, Ho, Wo, C, kh, kw) -> (.., kh, kw, C)
+               "NCHW": (0, 2, 3, 1, 4, 5)}  # windows (N, C, Ho, Wo, kh, kw) -> (.., C, kh, kw)
+_WEIGHT_AXES = {"NHWC": (2, 3, 1, 0), "NCHW": (1, 2, 3, 0)}  # W (O, C, kh, kw) -> (.., O)
+
+
+def _spatial(x_shape, layout):
+    """(N, C, H, W) of an input shape in either layout."""
+    if layout == "NHWC":
+        N, H, W, C = x_shape
+    else:
+        N, C, H, W = x_shape
+    return N, C, H, W
+
+
+def weight_matrix(W, layout="NHWC"):
+    """Conv weight (O, C, kh, kw) -> W_mat (K, O), rows in the patch order of ``layout``."""
+    return W.transpose(_WEIGHT_AXES[layout]).reshape(-1, W.shape[0])
+
+
+def im2col(x, kh, kw, stride, layout="NHWC"):
+    """Image patches, one row per output pixel.
 
     Args:
-        x: (N, H, W, C).
+        x: (N, H, W, C) if layout is "NHWC", (N, C, H, W) if "NCHW".
     Returns:
-        cols: (N*Ho*Wo, kh*kw*C), columns in (kh, kw, C) order, a fresh contiguous array.
+        cols: (N*Ho*Wo, kh*kw*C), rows in (n, p, q) order, columns in (kh, kw, C) order for
+        NHWC and (C, kh, kw) for NCHW. Built by one ``np.copyto`` from a strided
+        ``sliding_window_view`` into reusable workspace memory.
     """
-    N, H, W, C = x.shape
+    N, C, H, W = _spatial(x.shape, layout)
     Ho, Wo = conv_output_size(H, kh, stride), conv_output_size(W, kw, stride)
-    # windows: (N, H-kh+1, W-kw+1, C, kh, kw), a view; take every stride-th window
-    win = sliding_window_view(x, (kh, kw), axis=(1, 2))[:, ::stride, ::stride][:, :Ho, :Wo]
-    cols = np.empty((N, Ho, Wo, kh, kw, C), dtype=x.dtype)
-    np.copyto(cols, win.transpose(0, 1, 2, 4, 5, 3))
+    hw = (1, 2) if layout == "NHWC" else (2, 3)
+    win = sliding_window_view(x, (kh, kw), axis=hw)  # (N, H', W', C, kh, kw) or (N, C, H', W', ..)
+    if layout == "NHWC":
+        win = win[:, :(Ho - 1) * stride + 1:stride, :(Wo - 1) * stride + 1:stride]
+    else:
+        win = win[:, :, :(Ho - 1) * stride + 1:stride, :(Wo - 1) * stride + 1:stride]
+    win = win.transpose(_PATCH_AXES[layout])
+    cols = _scratch(win.shape, x.dtype)
+    np.copyto(cols, win)
     return cols.reshape(N * Ho * Wo, kh * kw * C)
 
 
-def col2im_nhwc(dcols, x_shape, kh, kw, stride):
-    """Adjoint of :func:`im2col_nhwc`: scatter-add patch gradients back onto the image.
+def col2im(dcols, x_shape, kh, kw, stride, layout="NHWC"):
+    """Adjoint of :func:`im2col`: scatter-add patch gradients back onto the image.
 
     Args:
-        dcols: (N*Ho*Wo, kh*kw*C).  x_shape: (N, H, W, C).
+        dcols: (N*Ho*Wo, kh*kw*C), same column order as :func:`im2col`.
+        x_shape: the input's shape, in ``layout``.
     Returns:
-        dx: (N, H, W, C). One strided block add per kernel offset (kh*kw adds in all).
+        dx: ``x_shape``. One strided block add per kernel offset (kh*kw adds in all).
     """
-    N, H, W, C = x_shape
+    N, C, H, W = _spatial(x_shape, layout)
     Ho, Wo = conv_output_size(H, kh, stride), conv_output_size(W, kw, stride)
-    d = dcols.reshape(N, Ho, Wo, kh, kw, C)
-    dx = np.zeros(x_shape, dtype=dcols.dtype)
+    dx = _scratch(x_shape, dcols.dtype, zero=True)
+    if layout == "NHWC":
+        d = dcols.reshape(N, Ho, Wo, kh, kw, C)
+    else:
+        d = dcols.reshape(N, Ho, Wo, C, kh, kw).transpose(0, 3, 1, 2, 4, 5)  # (N, C, Ho, Wo, ..)
     for i in range(kh):
+        rows = slice(i, i + stride * (Ho - 1) + 1, stride)
         for j in range(kw):
-            dx[:, i:i + stride * (Ho - 1) + 1:stride, j:j + stride * (Wo - 1) + 1:stride] += \
-                d[:, :, :, i, j]
+            cols = slice(j, j + stride * (Wo - 1) + 1, stride)
+            if layout == "NHWC":
+                dx[:, rows, cols] += d[:, :, :, i, j]
+            else:
+                dx[:, :, rows, cols] += d[..., i, j]
     return dx
 
 
-def conv2d_nhwc_forward(x, W, b, stride=1):
-    """Valid 2-D convolution (cross-correlation, as torch) on an NHWC batch.
+def conv2d_gemm_forward(x, W, b, stride=1, layout="NHWC"):
+    """Valid 2-D convolution (cross-correlation, as torch) as one GEMM; output NHWC.
 
     Args:
-        x: (N, H, W, C).  W: (O, C, kh, kw) torch layout.  b: (O,).  stride: int.
+        x: (N, H, W, C) ("NHWC") or (N, C, H, W) ("NCHW").  W: (O, C, kh, kw) torch layout.
+        b: (O,).  stride: int.
     Returns:
-        y: (N, Ho, Wo, O) with Ho = (H - kh) // stride + 1, cache: Conv2dCache.
+        y: (N, Ho, Wo, O), Ho = (H - kh) // stride + 1, cache: Conv2dCache.
 
-    y[n, p, q, o] = b[o] + sum_{i, j, c} x[n, p*s + i, q*s + j, c] W[o, c, i, j], computed as
-    one GEMM: cols (N*Ho*Wo, kh*kw*C) @ W_mat (kh*kw*C, O).
+    y[n, p, q, o] = b[o] + sum_{c, i, j} x[n, c, p*s + i, q*s + j] W[o, c, i, j]   (C1)
+    computed as cols (N*Ho*Wo, K) @ W_mat (K, O): the GEMM's (N*Ho*Wo, O) output already is
+    the NHWC input of the next convolution.
     """
-    N, H, Wd, C = x.shape
+    N, C, H, Wd = _spatial(x.shape, layout)
     O, _, kh, kw = W.shape
     Ho, Wo = conv_output_size(H, kh, stride), conv_output_size(Wd, kw, stride)
-    cols = im2col_nhwc(x, kh, kw, stride)
-    W_mat = W.transpose(2, 3, 1, 0).reshape(kh * kw * C, O)
-    y = cols @ W_mat
+    cols = im2col(x, kh, kw, stride, layout)
+    y = np.matmul(cols, weight_matrix(W, layout), out=_scratch((cols.shape[0], O), cols.dtype))
     y += b
-    return y.reshape(N, Ho, Wo, O), Conv2dCache(cols, W, x.shape, stride)
+    return y.reshape(N, Ho, Wo, O), Conv2dCache(cols, W, x.shape, stride, layout)
 
 
-def conv2d_nhwc_backward(dy, cache: Conv2dCache, param_grads=True, input_grad=True):
-    """Gradients of :func:`conv2d_nhwc_forward`.
+def conv2d_gemm_backward(dy, cache: Conv2dCache, param_grads=True, input_grad=True):
+    """Gradients of :func:`conv2d_gemm_forward`.
 
     Args:
         dy: (N, Ho, Wo, O).
     Returns:
-        dx: (N, H, W, C) or None, grads: {"weight": (O, C, kh, kw), "bias": (O,)}.
+        dx: the input's shape and layout (or None), grads: {"weight": (O, C, kh, kw),
+        "bias": (O,)}: dW_mat = cols^T dy, dcols = dy W_mat^T, dx = col2im(dcols).
     """
     O, C, kh, kw = cache.W.shape
     dy2 = dy.reshape(-1, O)  # (N*Ho*Wo, O)
     grads = {}
     if param_grads:
-        dW_mat = cache.cols.T @ dy2  # (kh*kw*C, O)
-        grads = {"weight": dW_mat.reshape(kh, kw, C, O).transpose(3, 2, 0, 1),
-                 "bias": dy2.sum(axis=0)}
+        dW_mat = cache.cols.T @ dy2  # (K, O)
+        inverse = np.argsort(_WEIGHT_AXES[cache.layout])
+        shape = [cache.W.shape[a] for a in _WEIGHT_AXES[cache.layout]]
+        grads = {"weight": dW_mat.reshape(shape).transpose(inverse), "bias": dy2.sum(axis=0)}
     dx = None
     if input_grad:
-        W_mat = cache.W.transpose(2, 3, 1, 0).reshape(kh * kw * C, O)
-        dx = col2im_nhwc(dy2 @ W_mat.T, cache.x_shape, kh, kw, cache.stride)
+        W_mat = weight_matrix(cache.W, cache.layout)
+        dcols = np.matmul(dy2, W_mat.T, out=_scratch(cache.cols.shape, dy2.dtype))
+        dx = col2im(dcols, cache.x_shape, kh, kw, cache.stride, cache.layout)
     return dx, grads
 
 
 def conv2d_forward(x, W, b, stride=1):
-    """Valid 2-D convolution with torch's NCHW layout.
+    """Valid 2-D convolution with torch's NCHW layout in and out.
 
     Args:
         x: (N, C, H, W).  W: (O, C, kh, kw).  b: (O,).
     Returns:
         y: (N, O, Ho, Wo), cache (for :func:`conv2d_backward`).
-
-    Converts to NHWC, runs :func:`conv2d_nhwc_forward`, converts back.
     """
-    y, cache = conv2d_nhwc_forward(np.ascontiguousarray(x.transpose(0, 2, 3, 1)), W, b, stride)
+    y, cache = conv2d_gemm_forward(x, W, b, stride, layout="NCHW")
     return np.ascontiguousarray(y.transpose(0, 3, 1, 2)), cache
 
 
 def conv2d_backward(dy, cache: Conv2dCache, param_grads=True, input_grad=True):
     """Gradients of :func:`conv2d_forward`. dy: (N, O, Ho, Wo) -> dx: (N, C, H, W), grads."""
-    dx, grads = conv2d_nhwc_backward(np.ascontiguousarray(dy.transpose(0, 2, 3, 1)), cache,
-                                     param_grads, input_grad)
-    if dx is not None:
-        dx = np.ascontiguousarray(dx.transpose(0, 3, 1, 2))
-    return dx, grads
+    return conv2d_gemm_backward(np.ascontiguousarray(dy.transpose(0, 2, 3, 1)), cache,
+                                param_grads, input_grad)
 
 
 def conv2d_forward_naive(x, W, b, stride=1):
@@ -460,15 +543,19 @@ class Linear(Module):
 class Conv2d(Module):
     """2-D convolution, padding 0, torch weight layout (out_ch, in_ch, kh, kw).
 
-    ``layout="NCHW"`` (default): x (N, C, H, W) -> y (N, O, Ho, Wo), exactly as torch.
-    ``layout="NHWC"``: x (N, H, W, C) -> y (N, Ho, Wo, O), the fast internal path; put a
-    ``ToNHWC()`` before the first such layer. Initialised as torch: U(+-1/sqrt(C*kh*kw)).
+    ``layout`` names the input and output layouts:
+      "NCHW" (default): x (N, C, H, W) -> y (N, O, Ho, Wo), exactly as torch;
+      "NHWC": x (N, H, W, C) -> y (N, Ho, Wo, O), the fast internal path;
+      "NCHW->NHWC": x (N, C, H, W) -> y (N, Ho, Wo, O), the first layer of a fast stack.
+    Initialised as torch: W, b ~ U(+-1/sqrt(C*kh*kw)).
     """
+
+    LAYOUTS = ("NCHW", "NHWC", "NCHW->NHWC")
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int, stride: int = 1,
                  *, rng: np.random.Generator, dtype=np.float32, layout: str = "NCHW"):
-        if layout not in ("NCHW", "NHWC"):
-            raise ValueError(f"layout must be 'NCHW' or 'NHWC', received {layout!r}")
+        if layout not in self.LAYOUTS:
+            raise ValueError(f"layout must be one of {self.LAYOUTS}, received {layout!r}")
         k = kernel_size
         bound = 1 / np.sqrt(in_channels * k * k)
         self.in_channels, self.out_channels, self.kernel_size, self.stride = \
@@ -480,13 +567,18 @@ class Conv2d(Module):
 
     def forward(self, x):
         c = self.in_channels
-        shape = (None, c, None, None) if self.layout == "NCHW" else (None, None, None, c)
-        _check(x, shape, self.dtype, f"Conv2d input ({self.layout})")
-        f = conv2d_forward if self.layout == "NCHW" else conv2d_nhwc_forward
-        return f(x, self.params["weight"], self.params["bias"], self.stride)
+        if self.layout == "NHWC":
+            _check(x, (None, None, None, c), self.dtype, "Conv2d input (N, H, W, C)")
+            return conv2d_gemm_forward(x, self.params["weight"], self.params["bias"],
+                                       self.stride, "NHWC")
+        _check(x, (None, c, None, None), self.dtype, "Conv2d input (N, C, H, W)")
+        if self.layout == "NCHW":
+            return conv2d_forward(x, self.params["weight"], self.params["bias"], self.stride)
+        return conv2d_gemm_forward(x, self.params["weight"], self.params["bias"], self.stride,
+                                   "NCHW")
 
     def backward(self, dy, cache, param_grads=True, input_grad=True):
-        f = conv2d_backward if self.layout == "NCHW" else conv2d_nhwc_backward
+        f = conv2d_backward if self.layout == "NCHW" else conv2d_gemm_backward
         dx, grads = f(dy, cache, param_grads, input_grad)
         self._accumulate(grads)
         return dx
@@ -507,13 +599,34 @@ class _Stateless(Module):
 
 
 class ReLU(_Stateless):
-    """y = max(x, 0), any shape."""
+    """y = max(x, 0), any shape.
+
+    ``inplace=True`` (as torch's): forward overwrites its input with y, and backward
+    overwrites the incoming dy with dx, saving two large temporaries per layer. Use it only
+    where nothing else reads those arrays (true inside ``Sequential`` after Linear or Conv2d,
+    whose caches keep their own inputs, not their outputs).
+    """
+
+    def __init__(self, inplace: bool = False):
+        super().__init__()
+        self.inplace = inplace
 
     def forward(self, x):
-        return relu_forward(x)
+        if not self.inplace:
+            return relu_forward(x)
+        np.maximum(x, 0, out=x)
+        return x, ActivationCache(x)
 
     def backward(self, dy, cache, param_grads=True, input_grad=True):
-        return relu_backward(dy, cache)[0] if input_grad else None
+        if not input_grad:
+            return None
+        if not self.inplace:
+            return relu_backward(dy, cache)[0]
+        dy *= cache.y > 0
+        return dy
+
+    def __repr__(self):
+        return f"ReLU(inplace={self.inplace})"
 
 
 class Tanh(_Stateless):
@@ -540,7 +653,10 @@ class ToNHWC(_Stateless):
     """Explicit layout change (N, C, H, W) -> (N, H, W, C), contiguous."""
 
     def forward(self, x):
-        return np.ascontiguousarray(x.transpose(0, 2, 3, 1)), None
+        N, C, H, W = x.shape
+        y = _scratch((N, H, W, C), x.dtype)
+        np.copyto(y, x.transpose(0, 2, 3, 1))
+        return y, None
 
     def backward(self, dy, cache, param_grads=True, input_grad=True):
         return np.ascontiguousarray(dy.transpose(0, 3, 1, 2)) if input_grad else None
@@ -740,14 +856,16 @@ def conv_gru_net(obs_shape=(2, 84, 84), out_dim=2, *, rng: np.random.Generator,
                  dtype=np.float32) -> RecurrentNet:
     """The paper's network family (Table 3), with every size a parameter.
 
-    obs (T, B, C, H, W) -> ToNHWC -> [Conv + ReLU] x len(channels) -> ToNCHW -> Flatten
+    obs (T, B, C, H, W) -> [Conv + ReLU] x len(channels) (NHWC inside) -> ToNCHW -> Flatten
     -> [concat extra (E)] -> [Linear + ReLU] x len(fc) -> GRU(fc[-1] -> hidden) (``hidden=0``:
     none) -> [Linear + ReLU] x len(head) -> Linear(-> out_dim) [-> Tanh].
     """
     C, H, W = obs_shape
-    conv, c_in = [ToNHWC()], C
-    for c_out, k, s in zip(channels, kernels, strides):
-        conv += [Conv2d(c_in, c_out, k, s, rng=rng, dtype=dtype, layout="NHWC"), ReLU()]
+    conv, c_in = [], C
+    for i, (c_out, k, s) in enumerate(zip(channels, kernels, strides)):
+        layout = "NCHW->NHWC" if i == 0 else "NHWC"
+        conv += [Conv2d(c_in, c_out, k, s, rng=rng, dtype=dtype, layout=layout),
+                 ReLU(inplace=True)]
         c_in, H, W = c_out, conv_output_size(H, k, s), conv_output_size(W, k, s)
         if H < 1 or W < 1:
             raise ValueError(f"observation {obs_shape} is too small for the conv stack")
@@ -766,14 +884,14 @@ def mlp_net(in_dim, out_dim, *, rng: np.random.Generator, extra_dim=0, fc=(256, 
 def _mlp_gru(n_in, fc, hidden, head, out_dim, final_tanh, rng, dtype, encoder):
     pre = []
     for n in fc:
-        pre += [Linear(n_in, n, rng=rng, dtype=dtype), ReLU()]
+        pre += [Linear(n_in, n, rng=rng, dtype=dtype), ReLU(inplace=True)]
         n_in = n
     gru = None
     if hidden:
         gru, n_in = GRU(n_in, hidden, rng=rng, dtype=dtype), hidden
     post = []
     for n in head:
-        post += [Linear(n_in, n, rng=rng, dtype=dtype), ReLU()]
+        post += [Linear(n_in, n, rng=rng, dtype=dtype), ReLU(inplace=True)]
         n_in = n
     post.append(Linear(n_in, out_dim, rng=rng, dtype=dtype))
     if final_tanh:

@@ -1,0 +1,162 @@
+"""Speed of the paper's actor network (Table 3) in ugvlearn.nn, and in torch side by side.
+
+    python benchmarks/bench_nn.py [--repeats 7] [--threads 2]
+
+Times (medians over repeats, float32, input 2x84x84):
+  act       batch 1, one step, hidden state carried (what the rover does at run time)
+  fwd 32x8  forward over 32 sequences x 8 steps
+  train BxT forward + backward to every parameter, at 32x8 and 64x8
+and, when torch is importable, the same network in torch in the same run and the ratios
+NumPy / torch. Also the peak memory (tracemalloc, NumPy allocations) of one 32x8 training step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+import tracemalloc
+
+import numpy as np
+
+from ugvlearn import nn
+
+
+def median_time(fn, repeats: int, warmup: int = 2) -> float:
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def numpy_cases(net, rng):
+    h = net.initial_state(1)
+    obs1 = rng.random((1, 1, 2, 84, 84)).astype(np.float32)
+
+    def act():
+        nonlocal h
+        _, h, _ = net.forward(obs1, h)
+
+    def make_train(B, T):
+        obs = (rng.random((T, B, 2, 84, 84)) < 0.2).astype(np.float32)
+        starts = np.zeros((T, B), bool)
+        starts[0] = True
+        dout = rng.standard_normal((T, B, 2)).astype(np.float32)
+
+        def fwd():
+            net.forward(obs, None, starts)
+
+        def train():
+            out, _, cache = net.forward(obs, None, starts)
+            net.zero_grad()
+            net.backward(dout, cache)
+
+        return fwd, train
+
+    fwd32, train32 = make_train(32, 8)
+    _, train64 = make_train(64, 8)
+    return {"act": act, "fwd 32x8": fwd32, "train 32x8": train32, "train 64x8": train64}
+
+
+def torch_cases(threads: int):
+    try:
+        import torch
+    except Exception:  # torch is optional
+        return None
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+
+    class Actor(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.enc = torch.nn.Sequential(
+                torch.nn.Conv2d(2, 32, 8, 4), torch.nn.ReLU(), torch.nn.Conv2d(32, 64, 4, 2),
+                torch.nn.ReLU(), torch.nn.Conv2d(64, 64, 3, 1), torch.nn.ReLU(),
+                torch.nn.Flatten(), torch.nn.Linear(3136, 512), torch.nn.ReLU(),
+                torch.nn.Linear(512, 256), torch.nn.ReLU())
+            self.gru = torch.nn.GRU(256, 512)
+            self.head = torch.nn.Sequential(
+                torch.nn.Linear(512, 256), torch.nn.ReLU(), torch.nn.Linear(256, 128),
+                torch.nn.ReLU(), torch.nn.Linear(128, 2), torch.nn.Tanh())
+
+        def forward(self, obs, h):  # obs (T, B, 2, 84, 84); one GRU call (no resets inside)
+            T, B = obs.shape[:2]
+            f = self.enc(obs.reshape(T * B, 2, 84, 84)).reshape(T, B, -1)
+            hs, h = self.gru(f, h)
+            return self.head(hs), h
+
+    net = Actor()
+    h = torch.zeros(1, 1, 512)
+    obs1 = torch.rand(1, 1, 2, 84, 84)
+
+    def act():
+        nonlocal h
+        with torch.no_grad():
+            _, h = net(obs1, h)
+
+    def make_train(B, T):
+        obs = (torch.rand(T, B, 2, 84, 84) < 0.2).float()
+        dout = torch.randn(T, B, 2)
+
+        def fwd():
+            with torch.no_grad():
+                net(obs, torch.zeros(1, B, 512))
+
+        def train():
+            out, _ = net(obs, torch.zeros(1, B, 512))
+            net.zero_grad()
+            out.backward(dout)
+
+        return fwd, train
+
+    fwd32, train32 = make_train(32, 8)
+    _, train64 = make_train(64, 8)
+    return {"act": act, "fwd 32x8": fwd32, "train 32x8": train32, "train 64x8": train64}
+
+
+def peak_train_memory_mb(net, rng) -> float:
+    obs = (rng.random((8, 32, 2, 84, 84)) < 0.2).astype(np.float32)
+    dout = np.ones((8, 32, 2), np.float32)
+    tracemalloc.start()
+    out, _, cache = net.forward(obs)
+    net.zero_grad()
+    net.backward(dout, cache)
+    del cache, out
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    return peak / 2**20
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (this machine: 2)")
+    args = ap.parse_args(argv)
+
+    rng = np.random.default_rng(0)
+    net = nn.paper_actor(rng=rng)
+    ours = numpy_cases(net, rng)
+    theirs = torch_cases(args.threads)
+    print(f"paper actor: {net.num_params():,} parameters, float32; medians of "
+          f"{args.repeats} runs")
+    print(f"{'case':<12} {'numpy ms':>10} {'torch ms':>10} {'ratio':>7}")
+    for name, fn in ours.items():
+        reps = args.repeats * (10 if name == "act" else 1)
+        t_np = median_time(fn, reps) * 1e3
+        if theirs is None:
+            print(f"{name:<12} {t_np:>10.2f} {'-':>10} {'-':>7}")
+        else:
+            # interleave: our run, then theirs, so both see the same machine load
+            t_th = median_time(theirs[name], reps) * 1e3
+            print(f"{name:<12} {t_np:>10.2f} {t_th:>10.2f} {t_np / t_th:>7.2f}")
+    print(f"peak memory of one 32x8 training step (numpy allocations): "
+          f"{peak_train_memory_mb(net, rng):.0f} MB")
+    if theirs is None:
+        print("torch not importable: ratios skipped (pip install torch==2.13.0)")
+
+
+if __name__ == "__main__":
+    main()
