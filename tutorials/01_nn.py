@@ -1,0 +1,247 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 01 · Neural networks by hand: Linear, Conv2d, GRU and backpropagation
+#
+# The paper's agent (Table 3) is a convolutional encoder, fully connected layers, a GRU and
+# a fully connected head. This notebook builds each piece from `ugvlearn.nn`, looks inside
+# its forward and backward passes, checks every gradient numerically, and finally assembles
+# the Table 3 actor.
+#
+# Every layer in `ugvlearn.nn` is a pair of functions:
+#
+# ```
+# y, cache = layer_forward(x, params)      # cache: a NamedTuple of what backward needs
+# dx, grads = layer_backward(dy, cache)    # dy = dL/dy  ->  dL/dx and dL/dparams
+# ```
+#
+# Set `UGVLEARN_SMALL=1` to run everything at small sizes (that is what CI does).
+
+# %%
+import os
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from ugvlearn import nn
+from ugvlearn.gradcheck import numeric_gradient, relative_error
+
+SMALL = os.environ.get("UGVLEARN_SMALL") == "1"
+rng = np.random.default_rng(0)
+
+# %% [markdown]
+# ## 1. Linear: y = x Wᵀ + b
+#
+# Shapes: x (N, in), W (out, in) — PyTorch's layout — b (out,), y (N, out).
+# With upstream gradient dy (N, out), the chain rule gives
+#
+# * dx = dy W  (N, in)
+# * dW = dyᵀ x  (out, in)
+# * db = Σₙ dy  (out,)
+
+# %%
+x = rng.standard_normal((4, 3))
+W = rng.standard_normal((2, 3))
+b = rng.standard_normal(2)
+y, cache = nn.linear_forward(x, W, b)
+dy = rng.standard_normal(y.shape)
+dx, grads = nn.linear_backward(dy, cache)
+print("y", y.shape, "dx", dx.shape, "dW", grads["weight"].shape, "db", grads["bias"].shape)
+
+# the loss L = sum(dy * y) has dL/dy = dy, so finite differences of L check every gradient
+loss = lambda: float(np.sum(dy * nn.linear_forward(x, W, b)[0]))  # noqa: E731
+for name, analytic, wrt in (("x", dx, x), ("W", grads["weight"], W), ("b", grads["bias"], b)):
+    err = relative_error(analytic, numeric_gradient(loss, wrt))
+    print(f"d/d{name}: relative error {err:.1e}")
+    assert err < 1e-8
+
+# %% [markdown]
+# ## 2. Convolution as one matrix product: im2col
+#
+# A valid convolution with kernel (kh, kw) and stride s reads one kh×kw patch of the input
+# per output pixel. `im2col` copies every patch into one row of a matrix; the convolution is
+# then a single GEMM, `cols (N·Ho·Wo, kh·kw·C) @ W_mat (kh·kw·C, O)`, whose output rows are
+# the output pixels in (n, p, q) order — i.e. already an NHWC image, the next layer's input.
+#
+# Below: a 6×6 one-channel image, a 3×3 kernel, stride 1 → 4×4 = 16 patches of 9 values.
+
+# %%
+img = np.arange(36, dtype=float).reshape(1, 1, 6, 6)  # NCHW
+cols = nn.im2col(img, 3, 3, 1, layout="NCHW")
+print("cols:", cols.shape)
+
+fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+axes[0].imshow(img[0, 0], cmap="viridis")
+axes[0].add_patch(plt.Rectangle((0.5, 0.5), 3, 3, fill=False, ec="w", lw=2))
+axes[0].set_title("input; white: the patch of output pixel (1, 1)")
+axes[1].imshow(cols, cmap="viridis", aspect="auto")
+axes[1].axhline(5, color="w", lw=2)
+axes[1].set_title("im2col: one row per output pixel")
+axes[1].set_xlabel("patch entry (kh, kw)")
+axes[1].set_ylabel("output pixel (p, q)")
+plt.tight_layout()
+plt.show()
+assert np.array_equal(cols[5], img[0, 0, 1:4, 1:4].ravel())  # row 5 = output pixel (1, 1)
+
+# %% [markdown]
+# The GEMM result equals the loop definition of the convolution
+# y[n, o, p, q] = b[o] + Σ_{c,i,j} x[n, c, p·s+i, q·s+j] W[o, c, i, j]:
+
+# %%
+x = rng.standard_normal((2, 3, 11, 9))
+Wc = rng.standard_normal((4, 3, 3, 3))
+bc = rng.standard_normal(4)
+y_fast, conv_cache = nn.conv2d_forward(x, Wc, bc, stride=2)
+y_loop = nn.conv2d_forward_naive(x, Wc, bc, stride=2)
+print("output", y_fast.shape, "max |fast - loop| =", np.abs(y_fast - y_loop).max())
+assert np.allclose(y_fast, y_loop, atol=1e-12)
+
+# %% [markdown]
+# Backward: `dW_mat = colsᵀ dy` and `dcols = dy W_matᵀ`; then `col2im` adds every patch
+# gradient back where the patch came from (overlapping patches add up). Check it:
+
+# %%
+dy = rng.standard_normal(y_fast.shape)
+dx, grads = nn.conv2d_backward(dy, conv_cache)
+loss = lambda: float(np.sum(dy * nn.conv2d_forward(x, Wc, bc, 2)[0]))  # noqa: E731
+err_x = relative_error(dx, numeric_gradient(loss, x))
+err_W = relative_error(grads["weight"], numeric_gradient(loss, Wc))
+print(f"conv: dx error {err_x:.1e}, dW error {err_W:.1e}")
+assert err_x < 1e-6 and err_W < 1e-6
+
+# %% [markdown]
+# ## 3. The GRU and backpropagation through an episode reset
+#
+# One step, gate order (r, z, n) as PyTorch:
+#
+# * (G1) r = σ(W_ir x + b_ir + W_hr h + b_hr)
+# * (G2) z = σ(W_iz x + b_iz + W_hz h + b_hz)
+# * (G3) n = tanh(W_in x + b_in + r ⊙ (W_hn h + b_hn))
+# * (G4) h' = (1 − z) ⊙ n + z ⊙ h
+#
+# Sequences are time-major, x (T, B, I). A replayed sequence may contain the start of a new
+# episode; `starts[t, b] = True` zeroes the hidden state before step t, so memory never leaks
+# from one episode into the next — and in backward no gradient flows through the reset.
+
+# %%
+T, B, I, H = 8, 1, 3, 4
+gru = nn.GRU(I, H, rng=rng, dtype=np.float64)
+xs = rng.standard_normal((T, B, I))
+h0 = rng.standard_normal((B, H))
+starts = np.zeros((T, B), bool)
+starts[4] = True  # a new episode begins at step 4
+hs, gru_cache = gru.forward(xs, h0, starts)
+
+# gradient of the last hidden state's first unit w.r.t. every input step
+dhs = np.zeros_like(hs)
+dhs[-1, 0, 0] = 1.0
+gru.zero_grad()
+dxs, dh0 = gru.backward(dhs, gru_cache)
+influence = np.abs(dxs[:, 0]).sum(axis=1)
+plt.figure(figsize=(6, 2.5))
+plt.bar(range(T), influence)
+plt.axvline(3.5, color="r", ls="--", label="episode reset")
+plt.xlabel("input step t")
+plt.ylabel("|d h_T / d x_t|")
+plt.legend()
+plt.title("BPTT: steps before the reset have no influence")
+plt.show()
+assert np.all(influence[:4] == 0) and np.all(influence[4:] > 0) and np.all(dh0 == 0)
+
+# %% [markdown]
+# The vectorised GRU equals a step-by-step transcription of (G1)–(G4), and its gradients
+# pass the finite-difference check (here with the reset moved to step 3 of 6 and h0 ≠ 0):
+
+# %%
+p = gru.params
+ref = nn.gru_forward_naive(xs, h0, starts, p["weight_ih"], p["weight_hh"], p["bias_ih"],
+                           p["bias_hh"])
+assert np.allclose(hs, ref, atol=1e-12)
+
+xs6, starts6 = xs[:6].copy(), np.zeros((6, B), bool)
+starts6[3] = True
+w = rng.standard_normal((6, B, H))
+loss = lambda: float(np.sum(w * gru.forward(xs6, h0, starts6)[0]))  # noqa: E731
+gru.zero_grad()
+_, c6 = gru.forward(xs6, h0, starts6)
+dx6, dh06 = gru.backward(w, c6)
+errors = {"x": relative_error(dx6, numeric_gradient(loss, xs6)),
+          "h0": relative_error(dh06, numeric_gradient(loss, h0))}
+errors.update({k: relative_error(gru.grads[k], numeric_gradient(loss, v))
+               for k, v in gru.params.items()})
+for k, e in errors.items():
+    print(f"GRU d/d{k:9s} relative error {e:.1e}")
+assert max(errors.values()) < 1e-6
+
+# %% [markdown]
+# ## 4. Modules, and the paper's actor (Table 3)
+#
+# The module classes wrap the pairs: each has `params` and `grads` dicts (same keys,
+# torch-style names), `forward(x) -> (y, cache)` and `backward(dy, cache)`, which
+# **accumulates** into `grads` (call `zero_grad()` first). `RecurrentNet` chains an
+# encoder, optional extra inputs, fully connected layers, a GRU and a head over (T, B)
+# sequences — exactly the shape of Table 3:
+
+# %%
+actor = nn.paper_actor(rng=rng)
+print(actor.encoder)
+print(f"{actor.num_params():,} parameters")
+Tn, Bn = (2, 2) if SMALL else (8, 4)
+obs = (rng.random((Tn, Bn, 2, 84, 84)) < 0.1).astype(np.float32)
+out, h_last, cache = actor.forward(obs)
+print("actions", out.shape, "hidden", h_last.shape)
+assert out.shape == (Tn, Bn, 2) and np.all(np.abs(out) <= 1)
+assert actor.params["pre.0.weight"].shape == (512, 3136)  # 64 * 7 * 7 features
+
+# %% [markdown]
+# One training step: forward, a loss gradient, backward, Adam. Here the "loss" pulls the
+# first action of every step towards +0.5; a few Adam steps move it there.
+
+# %%
+opt = nn.Adam(actor.params, actor.grads, lr=1e-3)
+target = 0.5
+for step in range(3 if SMALL else 20):
+    out, _, cache = actor.forward(obs)
+    loss = float(np.mean((out[..., 0] - target) ** 2))
+    dout = np.zeros_like(out)
+    dout[..., 0] = 2 * (out[..., 0] - target) / out[..., 0].size
+    actor.zero_grad()
+    actor.backward(dout, cache)
+    opt.step()
+    if step == 0:
+        first_loss = loss
+print(f"loss {first_loss:.4f} -> {loss:.4f}")
+assert loss < first_loss
+
+# %% [markdown]
+# ## Summary
+#
+# * Each layer is a forward/backward pair with a named cache; modules add parameter dicts.
+# * A convolution is im2col + one GEMM; in NHWC the GEMM output is the next layer's input.
+# * A GRU over a sequence is one GEMM for all input projections, then a loop over time;
+#   BPTT runs the loop backwards, and `starts` cuts both the memory and its gradient.
+# * Finite differences in float64 check every gradient to ~1e-8.
+#
+# ## Exercises
+#
+# 1. Show that `col2im` is the adjoint of `im2col`: ⟨im2col(x), c⟩ = ⟨x, col2im(c)⟩ for
+#    random x and c (checked below).
+# 2. Add a `Sigmoid` layer pair and check its gradient with `numeric_gradient`.
+# 3. Why does the GRU's `dh0` vanish for a row whose episode starts at step 0?
+
+# %%
+xe = rng.standard_normal((2, 7, 8, 3))  # NHWC
+ce = nn.im2col(xe, 3, 2, 2).copy()
+c_rand = rng.standard_normal(ce.shape)
+lhs = float(np.sum(ce * c_rand))
+rhs = float(np.sum(xe * nn.col2im(c_rand, xe.shape, 3, 2, 2)))
+print(f"<im2col(x), c> = {lhs:.6f}, <x, col2im(c)> = {rhs:.6f}")
+assert abs(lhs - rhs) < 1e-9 * max(1.0, abs(lhs))
