@@ -81,14 +81,42 @@ class OccupancyGrid:
         return (cells[..., 0] >= 0) & (cells[..., 0] < nx) & (cells[..., 1] >= 0) & (
             cells[..., 1] < ny)
 
+    def cell_occupied(self, cells) -> np.ndarray:
+        """Integer cells (..., 2) [ix, iy] -> bool (...): occupied, or off the map."""
+        cells = np.asarray(cells)
+        ix, iy = cells[..., 0], cells[..., 1]
+        ny, nx = self.occupied.shape
+        inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+        # look up clipped indices (no boolean compaction: this is the planner's hot path)
+        return self.occupied[np.clip(iy, 0, ny - 1), np.clip(ix, 0, nx - 1)] | ~inside
+
     def is_occupied(self, xy) -> np.ndarray:
         """World points (..., 2) -> bool (...): occupied, or off the map."""
-        cells = self.to_cell(xy)
-        inside = self.in_bounds(cells)
-        out = np.ones(cells.shape[:-1], dtype=bool)
-        c = cells[inside]
-        out[inside] = self.occupied[c[:, 1], c[:, 0]]
-        return out
+        return self.cell_occupied(self.to_cell(xy))
+
+    def segments_hit(self, points) -> np.ndarray:
+        """Polyline (M, 2) -> bool (M-1,): segment k from points[k] to points[k+1] touches an
+        occupied (or off-map) cell.
+
+        Exact for segments shorter than a cell (each then crosses at most one cell boundary per
+        axis): a segment touches the cells of its two ends and, when it moves diagonally, the one
+        of the two side cells it passes through (the axis whose boundary it crosses first).
+        """
+        p = np.asarray(points, dtype=float)
+        c = self.to_cell(p)
+        occ = self.cell_occupied(c)
+        c0, c1, p0, p1 = c[:-1], c[1:], p[:-1], p[1:]
+        hit = occ[:-1] | occ[1:]
+        diag = (c0[:, 0] != c1[:, 0]) & (c0[:, 1] != c1[:, 1])
+        if diag.any():
+            c0, c1, p0, p1 = c0[diag], c1[diag], p0[diag], p1[diag]
+            boundary = np.asarray(self.origin) + self.resolution * np.maximum(c0, c1)
+            t = (boundary - p0) / (p1 - p0)                           # (D, 2) crossing times
+            x_first = t[:, 0] < t[:, 1]
+            side = np.where(x_first[:, None], np.stack([c1[:, 0], c0[:, 1]], 1),
+                            np.stack([c0[:, 0], c1[:, 1]], 1))
+            hit[np.nonzero(diag)[0]] |= self.cell_occupied(side)
+        return hit
 
     # --------------------------------------------------------------- derived maps
     def inflate(self, radius: float) -> OccupancyGrid:

@@ -1,0 +1,201 @@
+"""Tests for ugvlearn.env: Gymnasium API, action mapping, observation cells, Eq. 6, seeding."""
+
+import numpy as np
+import pytest
+
+from ugvlearn import env as E
+from ugvlearn import world as W
+from ugvlearn.bspline import UniformBSpline
+from ugvlearn.grid import OccupancyGrid
+from ugvlearn.planner import PlanResult
+
+
+def straight_planner(state, goal, grid, v_max, a_max, previous=None, config=None):
+    """A stand-in planner that ignores obstacles: a straight line to the goal at v_max."""
+    d = np.asarray(goal) - state.p
+    dist = max(float(np.linalg.norm(d)), 1e-6)
+    u, ts = d / dist, 0.1
+    n = int(dist / (v_max * ts)) + 4
+    Q = state.p + (np.arange(n) - 1)[:, None] * (v_max * ts) * u
+    return PlanResult(UniformBSpline(Q, ts), "ok", "ok", time_s=0.0)
+
+
+def corridor_map(obstacle_at=None):
+    """20 m x 10 m map, start (2, 5) facing +x, goal (12, 5); optional cylinder (d = 0.6 m)."""
+    cfg = W.MapConfig(width=20.0, height=10.0)
+    rows = np.zeros((0, 6)) if obstacle_at is None else np.array(
+        [[W.CYLINDER, obstacle_at, 5.0, 0.6, 0.0, 0.0]])
+    return W.WorldMap(W.rasterise(rows, cfg), np.array([2.0, 5.0]), np.array([12.0, 5.0]),
+                      0.0, rows)
+
+
+def roll(env, action, options, max_steps=1000):
+    env.reset(seed=0, options=options)
+    rewards, flags = [], []
+    for _ in range(max_steps):
+        _, r, term, trunc, info = env.step(action)
+        rewards.append(r)
+        flags.append((term, trunc))
+        if term or trunc:
+            break
+    return rewards, flags, info
+
+
+# --------------------------------------------------------------------------------- API
+def test_gymnasium_check_env():
+    gym_checker = pytest.importorskip("gymnasium.utils.env_checker")
+    env = E.ParamControlEnv(E.EnvConfig(n_obstacles=60, info_timing=False))  # wall clock off
+    gym_checker.check_env(env, skip_render_check=True)
+
+
+def test_action_mapping_and_baseline():
+    c = E.EnvConfig()
+    assert E.action_to_params([-1, -1], c) == (1.0, 6.0)
+    assert E.action_to_params([1, 1], c) == (4.5, 10.0)
+    assert E.action_to_params([0, 0], c) == pytest.approx((2.75, 8.0))
+    assert E.action_to_params([5, -7], c) == (4.5, 6.0)                      # clipped
+    assert E.action_to_params(E.FixedParamPolicy()(None), c) == pytest.approx((1.5, 6.0))
+    u = E.params_to_action(3.2, 7.1, c)
+    assert E.action_to_params(u, c) == pytest.approx((3.2, 7.1), abs=1e-5)
+
+
+@pytest.mark.parametrize("bad", [[np.nan, 0.0], [0.0, np.inf], [0.0], [0.0, 0.0, 0.0],
+                                 [[0.0, 0.0]], "fast"])
+def test_bad_actions_raise(bad):
+    env = E.ParamControlEnv(replan=straight_planner)
+    env.reset(seed=1, options={"world_map": corridor_map()})
+    with pytest.raises(ValueError):
+        env.step(np.asarray(bad) if not isinstance(bad, str) else bad)
+
+
+# ------------------------------------------------------------------------- observation
+def test_observation_exact_cells():
+    c = E.EnvConfig()
+    known = np.zeros((500, 500), dtype=bool)
+    known[250, 255] = True                                # one obstacle 0.5 m east of rover
+    p = np.array([25.05, 25.05])                          # centre of map cell (250, 250)
+    obs = E.render_observation(known, 0.1, p, velocity=np.array([0.0, 2.0]),
+                               goal=np.array([40.05, 25.05]), config=c)
+    assert obs.shape == (2, 84, 84) and obs.dtype == np.float32
+    assert np.argwhere(obs[0] == 1).tolist() == [[42, 47]]
+    plus = np.argwhere(obs[1] == 1)
+    minus = np.argwhere(obs[1] == -1)
+    assert plus.tolist() == [[42, ix] for ix in range(43, 84)]   # east to the window edge
+    assert minus.tolist() == [[iy, 42] for iy in range(42, 63)]  # 2 m north = 20 cells
+    assert set(np.unique(obs[1])) == {-1.0, 0.0, 1.0}
+
+
+def test_observation_diagonal_and_edges():
+    c = E.EnvConfig()
+    known = np.zeros((500, 500), dtype=bool)
+    p = np.array([1.05, 1.05])                            # near the south-west corner
+    obs = E.render_observation(known, 0.1, p, np.zeros(2), np.array([2.05, 2.05]), c)
+    assert obs[0, :, :32].all() and obs[0, :32, :].all()  # off the map = occupied
+    assert not obs[0, 32:, 32:].any()
+    plus = {tuple(x) for x in np.argwhere(obs[1] == 1)}
+    assert {(42 + k, 42 + k) for k in range(1, 11)} <= plus   # diagonal through cell centres
+    assert all(abs(iy - ix) <= 1 for iy, ix in plus)
+    # zero velocity: the -1 "line" is the rover's own cell, drawn over the +1 line
+    assert np.argwhere(obs[1] == -1).tolist() == [[42, 42]]
+
+
+def test_observation_coarse_resolution_max_pools():
+    c = E.EnvConfig(obs_size=42, obs_resolution=0.2)
+    known = np.zeros((500, 500), dtype=bool)
+    known[251, 253] = True
+    obs = E.render_observation(known, 0.1, np.array([25.05, 25.05]), np.zeros(2),
+                               np.array([25.05, 30.05]), c)
+    assert obs.shape == (2, 42, 42)
+    assert np.argwhere(obs[0] == 1).tolist() == [[21, 22]]
+    plus = np.argwhere(obs[1] == 1)                       # north in the rover's column,
+    assert plus.tolist() == [[iy, 21] for iy in range(22, 42)]   # clipped at the edge
+
+
+# ------------------------------------------------------------------------------ reward
+def test_reward_goal():
+    env = E.ParamControlEnv(replan=straight_planner)
+    rewards, flags, info = roll(env, E.params_to_action(2.0, 6.0, env.config),
+                                {"world_map": corridor_map()})
+    assert rewards[-1] == 1.0 and flags[-1] == (True, False) and info["reached"]
+    assert all(r == -0.1 for r in rewards[:-1]) and all(f == (False, False) for f in flags[:-1])
+    assert np.linalg.norm(info["position"] - np.array([12.0, 5.0])) <= 0.5
+
+
+def test_reward_collision():
+    env = E.ParamControlEnv(replan=straight_planner)
+    rewards, flags, info = roll(env, E.params_to_action(2.0, 6.0, env.config),
+                                {"world_map": corridor_map(obstacle_at=7.0)})
+    assert rewards[-1] == -1.0 and flags[-1] == (True, False) and info["collided"]
+    assert 6.0 < info["position"][0] < 7.0
+    assert all(r == -0.1 for r in rewards[:-1])
+
+
+def test_reward_step_limit():
+    env = E.ParamControlEnv(E.EnvConfig(max_steps=3), replan=straight_planner)
+    rewards, flags, info = roll(env, E.params_to_action(1.0, 6.0, env.config),
+                                {"world_map": corridor_map()})
+    assert rewards == [-0.1, -0.1, -1.0]
+    assert flags == [(False, False), (False, False), (False, True)]
+    assert not info["reached"] and not info["collided"]
+
+
+# ------------------------------------------------------------------------ real planner
+def test_info_fields_and_timing():
+    env = E.ParamControlEnv()
+    _, info0 = env.reset(seed=2, options={"n_obstacles": 50})
+    _, _, _, _, info = env.step(E.params_to_action(1.5, 6.0, env.config))
+    for key in ("position", "velocity", "heading", "yaw_rate", "time", "v_max", "a_max",
+                "planner_status", "planner_reason", "planner_time_s"):
+        assert key in info
+    assert info["time"] == pytest.approx(env.config.control_period)
+    assert (info["v_max"], info["a_max"]) == pytest.approx((1.5, 6.0), abs=1e-6)
+    assert info["planner_status"] in ("ok", "infeasible", "failed")
+    assert info["planner_time_s"] > 0 and info["speed"] > 0
+    assert np.linalg.norm(info["position"] - info0["position"]) > 0.01
+
+
+def test_same_seed_same_episode():
+    def episode(seed):
+        env = E.ParamControlEnv()
+        obs, _ = env.reset(seed=seed, options={"n_obstacles": 150})
+        out = [obs]
+        rng = np.random.default_rng(0)
+        for _ in range(15):
+            obs, r, term, trunc, info = env.step(rng.uniform(-1, 1, 2))
+            out += [obs, np.array([r]), info["position"]]
+            if term or trunc:
+                break
+        return out, env.world.map
+
+    a, map_a = episode(11)
+    b, map_b = episode(11)
+    c, map_c = episode(12)
+    assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert np.array_equal(map_a.grid.occupied, map_b.grid.occupied)
+    assert not np.array_equal(map_a.grid.occupied, map_c.grid.occupied)
+
+
+def test_baseline_episode_reaches_goal_on_sparse_map():
+    env = E.ParamControlEnv()
+    r = E.run_episode(env, E.FixedParamPolicy(1.5, 6.0, env.config), seed=5,
+                      options={"n_obstacles": 50})
+    assert r.outcome == "goal" and 50 <= r.steps <= 150
+    assert r.trace[:, 4].max() <= 1.5 * 1.15                    # v_max respected (+PI overshoot)
+    assert r.ret == pytest.approx(1.0 - 0.1 * (r.steps - 1))
+
+
+def test_map_options_and_eval_seed():
+    env = E.ParamControlEnv()
+    seed = int(W.evaluation_seeds("test", 1)[0])
+    env.reset(options={"map_seed": seed, "n_obstacles": 80})
+    ref = W.map_from_seed(seed, 80)
+    assert np.array_equal(env.world.map.grid.occupied, ref.grid.occupied)
+    env.reset(seed=4)
+    assert env.map_seed < W.EVAL_SEED_BASE                    # drawn seeds are training seeds
+    assert env.world.map.n_obstacles == env.config.n_obstacles
+    assert isinstance(env.world.map.grid, OccupancyGrid)
+
+
+def test_control_period_must_be_whole_steps():
+    with pytest.raises(ValueError):
+        E.ParamControlEnv(E.EnvConfig(control_period=0.25), replan=straight_planner)  # 12.5 steps

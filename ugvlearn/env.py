@@ -1,0 +1,395 @@
+"""The paper's POMDP (``paper.txt`` IV-B-1, Algorithm 1 lines 8-13) as a Gymnasium-style env.
+
+One step of :class:`ParamControlEnv`:
+
+1. map the agent's tanh output ``u in [-1, 1]^2`` linearly to ``(v_max, a_max)``;
+2. replan from the rover's current state with those limits on the rover's *known* map
+   inflated by its radius (``ugvlearn.planner.replan``);
+3. drive the rover along the new trajectory for a fixed ``control_period`` (``world.World``:
+   bicycle + L1 + speed PI at 50 Hz, re-sensing, collisions against the *true* map);
+4. return the observation ``o_t = (o_map, o_path)``, the reward of Eq. 6 and the flags.
+
+Observation (float32, ``(2, S, S)``, S = 84 cells of 0.1 m by default, indexed ``[c, iy, ix]``
+like :class:`~ugvlearn.grid.OccupancyGrid`, i.e. row 0 is the *south* edge; draw with
+``imshow(obs[c], origin="lower")``). The rover is in cell ``(S // 2, S // 2)``; the window is
+world-aligned (north up):
+
+* channel 0, ``o_map``: 1 where the known map holds an obstacle (or the map ends), else 0;
+* channel 1, ``o_path``: +1 on the straight line rover -> goal (clipped to the window), -1 on the
+  line rover -> its position 1 s ahead at its current velocity (drawn second, so it wins where
+  the two cross), 0 elsewhere.
+
+Reward (Eq. 6): +1 goal reached, -1 collision, -1 step limit exceeded (``truncated``),
+-0.1 otherwise.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ugvlearn import planner as P
+from ugvlearn import world as W
+
+try:                                                   # optional: real Gymnasium spaces
+    import gymnasium as _gym
+    from gymnasium import spaces as _spaces
+except ImportError:                                    # pragma: no cover - exercised w/o gym
+    _gym, _spaces = None, None
+
+
+class _Box:
+    """Minimal stand-in for ``gymnasium.spaces.Box`` (used only without gymnasium)."""
+
+    def __init__(self, low, high, shape, dtype=np.float32, seed=None):
+        self.shape, self.dtype = tuple(shape), np.dtype(dtype)
+        self.low = np.broadcast_to(np.asarray(low, self.dtype), self.shape).copy()
+        self.high = np.broadcast_to(np.asarray(high, self.dtype), self.shape).copy()
+        self._rng = np.random.default_rng(seed)
+
+    def seed(self, seed=None):
+        self._rng = np.random.default_rng(seed)
+
+    def sample(self):
+        return self._rng.uniform(self.low, self.high).astype(self.dtype)
+
+    def contains(self, x) -> bool:
+        x = np.asarray(x)
+        return x.shape == self.shape and bool(np.all((x >= self.low) & (x <= self.high)))
+
+
+def make_box(low, high, shape, dtype=np.float32):
+    """A ``gymnasium.spaces.Box`` if gymnasium is installed, else the minimal :class:`_Box`."""
+    if _spaces is not None:
+        return _spaces.Box(low=low, high=high, shape=shape, dtype=dtype)
+    return _Box(low, high, shape, dtype)  # pragma: no cover
+
+
+_EnvBase = _gym.Env if _gym is not None else object
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Everything the POMDP adds on top of the world and the planner."""
+
+    v_max_range: tuple[float, float] = (1.0, 4.5)
+    """v_max in m/s reached at u_0 = -1 and u_0 = +1 (paper: [1.0, 4.5])."""
+    a_max_range: tuple[float, float] = (6.0, 10.0)
+    """a_max in m/s^2 reached at u_1 = -1 and u_1 = +1 (paper: [6.0, 10.0])."""
+    control_period: float = 0.3
+    """Seconds the rover drives between two actions, a multiple of ``rover.dt`` (a baseline
+    episode at 1.5 m/s over 30-35 m then takes about 80-110 steps)."""
+    max_steps: int = 300
+    """Episode step limit; exceeding it is the -1 ``truncated`` outcome of Eq. 6."""
+    obs_size: int = 84
+    """S, observation side in cells (paper: 84, from the actor's 3136 = 64*7*7 flatten)."""
+    obs_resolution: float = 0.1
+    """Metres per observation cell; an integer multiple of the map resolution (max-pooled)."""
+    heading_horizon: float = 1.0
+    """Seconds ahead for the -1 heading line of o_path (paper: 1 s)."""
+    n_obstacles: int = 250
+    """Obstacles per map when ``reset`` is not told otherwise (n_max of Eq. 7)."""
+    path_sample_dt: float = 0.05
+    """Seconds between the trajectory samples handed to the L1 tracker."""
+    map: W.MapConfig = field(default_factory=W.MapConfig)
+    """How maps are drawn."""
+    rover: W.RoverConfig = field(default_factory=W.RoverConfig)
+    """The rover's body and actuators."""
+    controller: W.ControllerConfig = field(default_factory=W.ControllerConfig)
+    """L1 guidance and speed PI."""
+    world: W.WorldConfig = field(default_factory=W.WorldConfig)
+    """Sensing range, sensor rate, goal radius."""
+    info_timing: bool = True
+    """Put the planner's wall-clock time in ``info["planner_time_s"]`` (off: None, which makes
+    ``info`` deterministic as ``gymnasium.utils.env_checker`` demands)."""
+    planner: P.PlannerConfig | None = None
+    """``planner.PlannerConfig`` passed to every replan (None: the planner's defaults)."""
+
+
+REWARD_GOAL, REWARD_COLLISION, REWARD_TIMEOUT, REWARD_STEP = 1.0, -1.0, -1.0, -0.1
+"""Eq. 6 of ``paper.txt``."""
+
+
+def action_to_params(action, config: EnvConfig) -> tuple[float, float]:
+    """Map ``u in [-1, 1]^2`` linearly to ``(v_max m/s, a_max m/s^2)``.
+
+    ``param = lo + (u + 1) / 2 * (hi - lo)``; ``u`` outside [-1, 1] is clipped. A NaN,
+    infinite or non-(2,) action raises ``ValueError``.
+    """
+    u = np.asarray(action, dtype=float)
+    if u.shape != (2,):
+        raise ValueError(f"action must have shape (2,); got {u.shape}")
+    if not np.all(np.isfinite(u)):
+        raise ValueError(f"action must be finite; got {u}")
+    u = np.clip(u, -1.0, 1.0)
+    (v0, v1), (a0, a1) = config.v_max_range, config.a_max_range
+    return float(v0 + 0.5 * (u[0] + 1) * (v1 - v0)), float(a0 + 0.5 * (u[1] + 1) * (a1 - a0))
+
+
+def params_to_action(v_max: float, a_max: float, config: EnvConfig) -> np.ndarray:
+    """Inverse of :func:`action_to_params`: (2,) float32 action for fixed limits."""
+    (v0, v1), (a0, a1) = config.v_max_range, config.a_max_range
+    u = np.array([2 * (v_max - v0) / (v1 - v0) - 1, 2 * (a_max - a0) / (a1 - a0) - 1])
+    return np.clip(u, -1.0, 1.0).astype(np.float32)
+
+
+# --------------------------------------------------------------------------- observation
+def clip_segment(q0: np.ndarray, q1: np.ndarray, size: float) -> tuple[float, float] | None:
+    """Liang-Barsky: the parameter interval [t0, t1] of ``q0 + t (q1 - q0)``, t in [0, 1],
+    that lies inside the box [0, size]^2; ``None`` if the segment misses the box."""
+    t0, t1 = 0.0, 1.0
+    d = q1 - q0
+    for k in range(2):
+        for p, q in ((-d[k], q0[k]), (d[k], size - q0[k])):
+            if p == 0.0:
+                if q < 0:
+                    return None
+                continue
+            t = q / p
+            if p < 0:
+                t0 = max(t0, t)
+            else:
+                t1 = min(t1, t)
+    return (t0, t1) if t0 <= t1 else None
+
+
+def draw_line(img: np.ndarray, q0: np.ndarray, q1: np.ndarray, value: float) -> None:
+    """Set ``img[iy, ix] = value`` on the cells under the segment q0 -> q1.
+
+    ``q0, q1``: (2,) [x, y] in *cell units* of ``img`` (S, S) (cell (ix, iy) covers
+    [ix, ix+1) x [iy, iy+1)). The segment is clipped to the image (Liang-Barsky) and sampled
+    every 1/4 cell; each sample marks the cell it falls in (a corner barely grazed by the
+    segment may be skipped).
+    """
+    s = img.shape[0]
+    span = clip_segment(q0, q1, float(s))
+    if span is None:
+        return
+    a, b = q0 + span[0] * (q1 - q0), q0 + span[1] * (q1 - q0)
+    n = int(math.ceil(4 * np.abs(b - a).max())) + 1
+    pts = np.floor(a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)).astype(np.int64)
+    pts = np.clip(pts, 0, s - 1)
+    img[pts[:, 1], pts[:, 0]] = value
+
+
+def render_observation(known: np.ndarray, map_resolution: float, p: np.ndarray,
+                       velocity: np.ndarray, goal: np.ndarray, config: EnvConfig) -> np.ndarray:
+    """The two-channel observation ``(2, S, S)`` float32 (see the module docstring).
+
+    Args:
+        known: (ny, nx) bool known map (origin (0, 0), ``map_resolution`` metres per cell).
+        p: (2,) rover position, m. velocity: (2,) m/s. goal: (2,) m.
+    """
+    s = config.obs_size
+    f = int(round(config.obs_resolution / map_resolution))
+    if f < 1 or not math.isclose(f * map_resolution, config.obs_resolution):
+        raise ValueError("obs_resolution must be an integer multiple of the map resolution")
+    n = s * f                                               # window side in map cells
+    cx, cy = (np.floor(p / map_resolution).astype(np.int64) // f) * f   # rover's block
+    x0, y0 = cx - (s // 2) * f, cy - (s // 2) * f           # window's lower-left map cell
+    win = np.ones((n, n), dtype=bool)                       # off the map counts as occupied
+    ny, nx = known.shape
+    xs, xe, ys, ye = max(x0, 0), min(x0 + n, nx), max(y0, 0), min(y0 + n, ny)
+    if xs < xe and ys < ye:
+        win[ys - y0:ye - y0, xs - x0:xe - x0] = known[ys:ye, xs:xe]
+    if f > 1:
+        win = win.reshape(s, f, s, f).any(axis=(1, 3))
+    obs = np.zeros((2, s, s), dtype=np.float32)
+    obs[0] = win
+    origin = np.array([x0, y0]) * map_resolution            # world position of the corner
+    q = (p - origin) / config.obs_resolution                # rover in observation cells
+    draw_line(obs[1], q, (goal - origin) / config.obs_resolution, 1.0)
+    ahead = p + velocity * config.heading_horizon
+    draw_line(obs[1], q, (ahead - origin) / config.obs_resolution, -1.0)
+    return obs
+
+
+# ---------------------------------------------------------------------------------- env
+def trajectory_to_path(traj, dt: float) -> W.Path:
+    """Sample a planned trajectory (``.position(t)``, ``.velocity(t)``, ``.duration``) every
+    ``dt`` seconds into a timed :class:`world.Path` (points (m, 2), speeds (m,), times (m,))."""
+    t = np.append(np.arange(0.0, traj.duration, dt), traj.duration)
+    return W.Path(traj.position(t), np.linalg.norm(traj.velocity(t), axis=1), t)
+
+
+class ParamControlEnv(_EnvBase):
+    """The POMDP of ``paper.txt`` IV-B-1: choose (v_max, a_max) every ``control_period``.
+
+    Args:
+        config: :class:`EnvConfig`.
+        replan: the planner, ``replan(state, goal, grid, v_max, a_max, previous=None,
+            config=None) -> PlanResult``; default ``ugvlearn.planner.replan``.
+
+    ``reset(seed=None, options=None)``: options may hold ``"n_obstacles"`` (int, e.g. from
+    :func:`world.curriculum_n_obstacles`), ``"map_seed"`` (int, e.g. from
+    :func:`world.evaluation_seeds`) or ``"world_map"`` (a ready :class:`world.WorldMap`).
+    Without a map seed, one is drawn from the env's generator (< 2**32: a training seed).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, config: EnvConfig | None = None, replan=None):
+        self.config = config or EnvConfig()
+        self._replan = replan or P.replan
+        c = self.config
+        n_sub = c.control_period / c.rover.dt
+        if c.control_period <= 0 or abs(n_sub - round(n_sub)) > 1e-6:
+            raise ValueError("control_period must be a positive multiple of rover.dt")
+        s = self.config.obs_size
+        self.observation_space = make_box(-1.0, 1.0, (2, s, s), np.float32)
+        self.action_space = make_box(-1.0, 1.0, (2,), np.float32)
+        if _gym is None:                                # gymnasium.Env provides np_random
+            self.np_random = np.random.default_rng()  # pragma: no cover
+        self.world: W.World | None = None
+        self.plan = None
+
+    # ------------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Start an episode on a new map. Returns ``(obs, info)``."""
+        if _gym is not None:
+            super().reset(seed=seed)                   # seeds self.np_random (Gymnasium)
+        elif seed is not None:                         # pragma: no cover
+            self.np_random = np.random.default_rng(seed)
+        if seed is not None:
+            self.action_space.seed(int(seed))
+        options = options or {}
+        if "world_map" in options:
+            wm = options["world_map"]
+            self.map_seed = None
+        else:
+            self.map_seed = int(options.get("map_seed",
+                                            self.np_random.integers(0, W.EVAL_SEED_BASE)))
+            n = int(options.get("n_obstacles", self.config.n_obstacles))
+            wm = W.map_from_seed(self.map_seed, n, self.config.map)
+        c = self.config
+        self.world = W.World(wm, c.rover, c.controller, c.world)
+        self.plan, self.steps = None, 0
+        self.v_max = self.a_max = float("nan")
+        return self._observe(), self._info()
+
+    def step(self, action):
+        """Apply ``action`` (2,) in [-1, 1]: replan, drive ``control_period``, observe.
+
+        Returns ``(obs, reward, terminated, truncated, info)`` with Eq. 6's reward.
+        """
+        if self.world is None:
+            raise RuntimeError("call reset() before step()")
+        self.v_max, self.a_max = action_to_params(action, self.config)
+        self._replan_now()
+        path = trajectory_to_path(self.plan.trajectory, self.config.path_sample_dt)
+        drive = self.world.drive(path, self.config.control_period)
+        self.steps += 1
+        self.last_drive = drive
+        terminated = drive.collided or drive.reached
+        truncated = (not terminated) and self.steps >= self.config.max_steps
+        if drive.reached:
+            reward = REWARD_GOAL
+        elif drive.collided:
+            reward = REWARD_COLLISION
+        elif truncated:
+            reward = REWARD_TIMEOUT
+        else:
+            reward = REWARD_STEP
+        info = self._info()
+        info.update(collided=drive.collided, reached=drive.reached, slid_steps=drive.slid)
+        return self._observe(), reward, terminated, truncated, info
+
+    # ------------------------------------------------------------------------ helpers
+    def _replan_now(self) -> None:
+        """Replan on the known map inflated by the rover's radius.
+
+        The start state is the rover's measured position and velocity and the *planned*
+        acceleration of the previous trajectory at the current time (zero at the first step),
+        as EGO-Planner continues its previous command: the measured acceleration lags the
+        plan, and planning from it makes every new plan start too slowly.
+        The result is always followed: on "failed" the planner returns an emergency stop
+        (braking at a_max), on "infeasible" its best trajectory or a stop."""
+        s = self.world.state
+        a = np.zeros(2)
+        if self.plan is not None:
+            a = self.plan.trajectory.acceleration(self.world.tracker.clock)
+            norm = float(np.linalg.norm(a))
+            if norm > self.a_max:
+                a = a * (self.a_max / norm)
+        state = P.PlanState(p=s.p.copy(), v=s.velocity, a=a)
+        self.plan = self._replan(state, self.world.map.goal, self.world.known.inflated_grid,
+                                 self.v_max, self.a_max, previous=self.plan,
+                                 config=self.config.planner)
+
+    def _observe(self) -> np.ndarray:
+        s = self.world.state
+        return render_observation(self.world.known.occupied, self.world.map.grid.resolution,
+                                  s.p, s.velocity, self.world.map.goal, self.config)
+
+    def _info(self) -> dict:
+        s, w = self.world.state, self.world
+        res = self.plan
+        return {
+            "position": s.p.copy(), "velocity": s.velocity, "speed": s.v, "heading": s.yaw,
+            "yaw_rate": s.yaw_rate, "time": w.time, "step": self.steps,
+            "v_max": self.v_max, "a_max": self.a_max,
+            "goal": w.map.goal.copy(), "distance_to_goal": float(np.linalg.norm(w.map.goal - s.p)),
+            "planner_status": None if res is None else res.status,
+            "planner_reason": None if res is None else res.reason,
+            "planner_time_s": None if res is None or not self.config.info_timing
+            else res.time_s,
+        }
+
+
+# ------------------------------------------------------------------------- baselines
+@dataclass(frozen=True)
+class FixedParamPolicy:
+    """A policy that always asks for the same (v_max, a_max); the paper's baseline is
+    (1.5 m/s, 6.0 m/s^2)."""
+
+    v_max: float = 1.5
+    """Fixed maximum velocity, m/s."""
+    a_max: float = 6.0
+    """Fixed maximum acceleration, m/s^2."""
+    config: EnvConfig = field(default_factory=EnvConfig)
+    """The env config whose action ranges define the mapping."""
+
+    def __call__(self, obs=None) -> np.ndarray:
+        """(2,) float32 action in [-1, 1] (``obs`` is ignored)."""
+        return params_to_action(self.v_max, self.a_max, self.config)
+
+
+@dataclass
+class EpisodeResult:
+    """Outcome of one episode.
+
+    Attributes:
+        outcome: "goal", "collision" or "timeout".
+        steps: number of env steps. time: simulated seconds.
+        ret: undiscounted return (sum of Eq. 6 rewards).
+        trace: (k, 6) ``[t, x, y, yaw, v, yaw_rate]`` at every integration step.
+        actions: (steps, 2) the (v_max, a_max) applied.
+        planner_times: (steps,) seconds spent in ``replan``.
+    """
+
+    outcome: str
+    steps: int
+    time: float
+    ret: float
+    trace: np.ndarray
+    actions: np.ndarray
+    planner_times: np.ndarray
+
+
+def run_episode(env: ParamControlEnv, policy, seed: int | None = None,
+                options: dict | None = None) -> EpisodeResult:
+    """Roll out ``policy(obs) -> action`` for one episode and collect its trace."""
+    obs, _ = env.reset(seed=seed, options=options)
+    done, ret, traces, acts, times = False, 0.0, [], [], []
+    while not done:
+        obs, r, term, trunc, info = env.step(policy(obs))
+        ret += r
+        done = term or trunc
+        traces.append(env.last_drive.trace)
+        acts.append((info["v_max"], info["a_max"]))
+        times.append(info["planner_time_s"] or 0.0)
+    outcome = "goal" if info["reached"] else "collision" if info["collided"] else "timeout"
+    return EpisodeResult(outcome, env.steps, env.world.time, ret, np.vstack(traces),
+                         np.array(acts), np.array(times))
