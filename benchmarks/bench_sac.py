@@ -6,7 +6,7 @@
     python benchmarks/bench_sac.py --only gru --steps 30000
 
 ``update`` times the paper preset (Table 3 nets, batch 32 sequences x (8 + 4 burn-in) steps of
-2x84x84 observations) and the laptop preset on random rover-like observations. ``mlp`` trains
+2x84x84 observations) and the laptop preset (2x42x42) on random rover-like observations. ``mlp`` trains
 the feed-forward agent on Pendulum (target: mean return >= -200 at 20k steps); ``gru`` the
 recurrent agent on Pendulum *without* angular velocity (target >= -500). Prints the figures;
 it writes nothing.
@@ -47,8 +47,8 @@ def fill_rover_like(agent: sac.SACAgent, steps: int, rng: np.random.Generator) -
         obs = nxt
 
 
-def bench_update(name: str, cfg: sac.SACConfig, repeats: int) -> float:
-    agent = sac.SACAgent((2, 84, 84), [1.0, 6.0], [4.5, 10.0], cfg)
+def bench_update(name: str, cfg: sac.SACConfig, repeats: int, obs_shape=(2, 84, 84)) -> float:
+    agent = sac.SACAgent(obs_shape, [1.0, 6.0], [4.5, 10.0], cfg)
     fill_rover_like(agent, 200, np.random.default_rng(0))
     agent.update()  # warm-up
     times = []
@@ -103,7 +103,7 @@ def main(argv=None) -> None:
     with blas_threads(args.threads or None):
         if "update" in parts:
             bench_update("paper", sac.paper_config(), args.repeats)
-            bench_update("laptop", sac.laptop_config(), args.repeats)
+            bench_update("laptop", sac.laptop_config(), args.repeats, sac.LAPTOP_OBS_SHAPE)
         if "mlp" in parts:
             bench_pendulum(False, args.steps or 20_000, args.seed, 2000)
         if "gru" in parts:

@@ -459,7 +459,7 @@ def test_presets():
     assert shapes[-2:] == [(4, 128), (4,)]  # mean and log-std of 2 actions, no final Tanh
     assert c1.body.gru.hidden_size == 512 and c1.head.params["0.weight"].shape == (256, 514)
     lap = sac.laptop_config()
-    a_lap, _, _ = sac.build_networks((2, 84, 84), 2, lap, np.random.default_rng(0))
+    a_lap, _, _ = sac.build_networks(sac.LAPTOP_OBS_SHAPE, 2, lap, np.random.default_rng(0))
     assert a_lap.num_params() < actor.num_params() / 4
     for cfg in (p, lap, sac.pendulum_config(), sac.pendulum_config(True)):
         assert sac.SACConfig.from_dict(json.loads(cfg.to_json())) == cfg

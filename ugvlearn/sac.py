@@ -445,6 +445,7 @@ def build_networks(obs_shape, action_dim: int, cfg: "SACConfig", rng: np.random.
     def trunk(out_dim, fc, hidden, head):
         if cfg.conv:
             return nn.conv_gru_net(tuple(obs_shape), out_dim, rng=rng, channels=cfg.channels,
+                                   kernels=cfg.kernels, strides=cfg.strides,
                                    fc=fc, hidden=hidden, head=head, dtype=dtype)
         if len(obs_shape) != 1:
             raise ValueError(f"an MLP agent needs flat observations, received {obs_shape}; "
@@ -484,7 +485,11 @@ class SACConfig:
     conv: bool = False
     """Use the paper's conv encoder (Table 3) on (C, 84, 84) observations."""
     channels: tuple = (32, 64, 64)
-    """Output channels of the three conv layers (k8 s4, k4 s2, k3 s1) when ``conv``."""
+    """Output channels of the conv layers when ``conv`` (Table 3: 32, 64, 64)."""
+    kernels: tuple = (8, 4, 3)
+    """Kernel sizes of the conv layers (Table 3: 8, 4, 3)."""
+    strides: tuple = (4, 2, 1)
+    """Strides of the conv layers (Table 3: 4, 2, 1)."""
     fc: tuple = (256, 256)
     """Widths of the fully connected layers before the GRU (all of them without a GRU)."""
     gru_hidden: int = 0
@@ -571,10 +576,18 @@ def paper_config(entropy_reading: str = "alpha0", **overrides) -> SACConfig:
     return dataclasses.replace(cfg, **overrides)
 
 
+LAPTOP_OBS_SHAPE = (2, 42, 42)
+"""The laptop preset's observation: the paper's 8.4 m x 8.4 m window at 0.2 m per cell."""
+
+
 def laptop_config(**overrides) -> SACConfig:
-    """A small recurrent conv agent for the rover on a laptop: half-width convs, one fc
-    layer, GRU 128, batch 16 x 8 steps + 4 burn-in; Table 4's rates and alpha reading 'alpha0'."""
-    cfg = SACConfig(conv=True, channels=(16, 32, 32), fc=(256,), gru_hidden=128, head=(128,),
+    """A small recurrent conv agent for the rover on a 2-core laptop, for observations of
+    ``LAPTOP_OBS_SHAPE`` (2 x 42 x 42, the paper's window at half the resolution):
+    Conv(2->8, k6 s3) -> 13x13, Conv(8->16, k4 s2) -> 5x5, Conv(16->16, k3 s1) -> 3x3,
+    fc 256, GRU 128, head 128; batch 16 sequences x (8 + 4 burn-in) steps; Table 4's learning
+    rates, tau and the 'alpha0' reading of "target entropy 0.2"."""
+    cfg = SACConfig(conv=True, channels=(8, 16, 16), kernels=(6, 4, 3), strides=(3, 2, 1),
+                    fc=(256,), gru_hidden=128, head=(128,),
                     actor_lr=1e-3, critic_lr=1e-4, alpha_lr=1e-3, tau=0.005, alpha0=0.2,
                     gamma=0.99, batch_size=16, seq_len=8, burn_in=4, buffer_size=20_000,
                     obs_dtype="int8", learning_starts=500)
@@ -832,6 +845,20 @@ class SACAgent:
         agent.updates = meta["updates"]
         agent.rng.bit_generator.state = meta["rng"]
         return agent
+
+
+class EpisodePolicy:
+    """A trained agent as ``policy(obs) -> action`` for one episode: carries the GRU state
+    from call to call (deterministic by default: tanh of the mean). Make a new one per
+    episode."""
+
+    def __init__(self, agent: "SACAgent", deterministic: bool = True):
+        self.agent, self.deterministic = agent, deterministic
+        self.hidden = agent.initial_hidden()
+
+    def __call__(self, obs) -> np.ndarray:
+        action, self.hidden = self.agent.act(obs, self.hidden, self.deterministic)
+        return action
 
 
 CHECKPOINT_FORMAT = "ugvlearn.sac/1"

@@ -1,0 +1,164 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 06 · Training the agent (Algorithm 1) and comparing it with fixed parameters
+#
+# `ugvlearn.train` runs Algorithm 1 of the paper: every episode draws a new random map whose
+# obstacle count follows the curriculum of Eq. 7, the recurrent actor picks (v_max, a_max)
+# every control period, the environment replans and drives, and SAC updates the networks
+# from replayed sequences. `ugvlearn.evaluate` then compares the trained policy with the
+# planner at fixed settings on held-out maps.
+#
+# Here we train a *tiny* agent for a few hundred steps, read its logs, evaluate it, and look
+# at the figures. `ugvlearn train` (the laptop preset, about 30 minutes) is how the shipped
+# policy was made; the last section loads it.
+
+# %%
+import os
+import tempfile
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from ugvlearn import evaluate, train
+from ugvlearn import world as W
+
+SMALL = os.environ.get("UGVLEARN_SMALL") == "1"
+workdir = tempfile.mkdtemp(prefix="ugvlearn-tutorial-")
+
+# %% [markdown]
+# ## 1. The configuration
+#
+# A run is described by one `TrainConfig`: the curriculum (Eq. 7), the SAC agent, the
+# environment. Presets give sensible values; any field can be overridden with `key=value`
+# strings, exactly as on the command line (`ugvlearn train --set total_steps=5000`).
+
+# %%
+cfg = train.make_config("tiny", [f"total_steps={150 if SMALL else 600}"])
+print("preset:", cfg.preset, "| steps:", cfg.total_steps)
+print("observation:", cfg.env.obs_size, "x", cfg.env.obs_size, "cells of",
+      cfg.env.obs_resolution, "m")
+print("agent: conv channels", cfg.sac.channels, "GRU", cfg.sac.gru_hidden,
+      "batch", cfg.sac.batch_size, "x", cfg.sac.seq_len, "steps")
+print("curriculum n_i for episodes 0, 100, 250:",
+      [W.curriculum_n_obstacles(i, cfg.curriculum) for i in (0, 100, 250)])
+assert W.curriculum_n_obstacles(1000, cfg.curriculum) == 250  # n_max
+
+# %% [markdown]
+# ## 2. Train
+#
+# `train.train(run_dir, cfg)` writes the config, a CSV row per episode and per update,
+# checkpoints, and finally `policy.npz`. The first `learning_starts` steps act uniformly at
+# random to fill the replay.
+
+# %%
+run_dir = os.path.join(workdir, "tiny-run")
+policy_path = train.train(run_dir, cfg, progress=False)
+print(sorted(os.listdir(run_dir)))
+episodes = train.read_csv(os.path.join(run_dir, "episodes.csv"))
+updates = train.read_csv(os.path.join(run_dir, "updates.csv"))
+print(f"{len(episodes['episode'])} episodes, {len(updates['update'])} updates")
+assert os.path.exists(policy_path) and episodes["step"][-1] >= cfg.total_steps
+
+# %% [markdown]
+# ## 3. Read the logs
+#
+# The per-update log has the three losses of Eq. 3-5, the temperature α and the policy's
+# entropy; the per-episode log has the outcome and the mean limits the agent chose.
+
+# %%
+fig, ax = plt.subplots(1, 3, figsize=(13, 3.2))
+ax[0].plot(updates["update"], updates["loss_q"])
+ax[0].set_title("critic loss (Eq. 3)")
+ax[1].plot(updates["update"], updates["alpha"])
+ax[1].set_title("temperature α (Eq. 5)")
+ax[2].plot(episodes["step"], episodes["mean_v_max"], "o-")
+ax[2].set_title("mean v_max per episode")
+for a in ax:
+    a.set_xlabel("update" if a is not ax[2] else "env step")
+plt.tight_layout()
+plt.show()
+assert np.all(np.isfinite(updates["loss_q"])) and np.all(updates["alpha"] > 0)
+
+# %% [markdown]
+# ## 4. Evaluate against fixed parameters
+#
+# On held-out maps (seeds that training never draws), the policy acts deterministically and
+# the planner also runs with fixed limits: the paper's baseline (1.5 m/s, 6 m/s²) and a grid.
+# The score is the success-weighted travel time: (straight distance / 4.5 m/s) / travel time
+# for a success, 0 for a failure.
+
+# %%
+ecfg = evaluate.EvalConfig(maps=2 if SMALL else 10, grid_v=(1.5, 3.0, 4.5), grid_a=(6.0,),
+                           workers=1, figure_maps=1 if SMALL else 2)
+report = evaluate.evaluate(policy_path, cfg.env, ecfg, os.path.join(run_dir, "eval"),
+                           episodes_csv=os.path.join(run_dir, "episodes.csv"),
+                           progress=False)
+print(evaluate.format_table(report))
+assert set(report["summary"]) == {"policy", "fixed 1.5,6", "fixed 3,6", "fixed 4.5,6"}
+
+# %% [markdown]
+# The figures the evaluation wrote: the trajectories (paper Fig. 7) and the speed / yaw-rate
+# profiles with the commanded limits (Fig. 8; grey where the rover passes within 1 m of an
+# obstacle).
+
+# %%
+for name in ("trajectories.png", "profiles.png"):
+    img = plt.imread(os.path.join(run_dir, "eval", name))
+    plt.figure(figsize=(12, 6))
+    plt.imshow(img)
+    plt.axis("off")
+    plt.show()
+
+# %% [markdown]
+# ## 5. The shipped policy
+#
+# A tiny agent after a few hundred steps has learned little. The policy that ships with the
+# package was trained by `ugvlearn train` (laptop preset); `ugvlearn demo` evaluates it. Its
+# full results are in `benchmarks/RESULTS.md`.
+
+# %%
+from ugvlearn import demo  # noqa: E402
+
+shipped = demo.shipped_run()
+print("shipped run:", shipped)
+if shipped is not None:
+    shipped_cfg = train.load_run_config(shipped)
+    log = train.read_csv(os.path.join(shipped, "episodes.csv"))
+    print(f"trained for {int(log['step'][-1])} steps in {log['wall_time'][-1] / 60:.1f} min")
+    plt.plot(log["step"], log["reward"], ".", alpha=0.3)
+    plt.xlabel("env step")
+    plt.ylabel("episode reward")
+    plt.show()
+
+# %% [markdown]
+# ## Summary
+#
+# * A run is a directory: config, CSV logs, atomic checkpoints, the final policy.
+# * Algorithm 1 = curriculum map (Eq. 7) → act with the recurrent actor → step → store →
+#   SAC update (Eq. 3-5) → polyak.
+# * Evaluation pairs methods on the same held-out maps, so differences come with paired
+#   confidence intervals.
+#
+# ## Exercises
+#
+# 1. Resume: interrupt a run with `stop_after_steps` and resume it; check that the logs equal
+#    an uninterrupted run's (the test suite does exactly this).
+# 2. Train with `env.control_period=0.6`: how does the number of decisions per episode change?
+# 3. Which fixed setting has the best score on your maps, and why not the fastest one?
+
+# %%
+resumed = os.path.join(workdir, "resumed")
+train.train(resumed, cfg, progress=False, stop_after_steps=cfg.sac.learning_starts + 10)
+train.train(resumed, resume=True, progress=False)
+a = train.read_csv(os.path.join(resumed, "episodes.csv"))
+assert np.array_equal(a["reward"], episodes["reward"]), "resume must equal an uninterrupted run"
+print("resumed run == uninterrupted run:", True)

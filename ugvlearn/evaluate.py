@@ -1,0 +1,286 @@
+"""The paper's comparison (``paper.txt`` V, Fig. 7-8): the learned policy against fixed
+(v_max, a_max) on held-out maps, with a table, paired confidence intervals and figures.
+
+Methods compared on the *same* maps (never seen in training, densest curriculum level):
+
+* ``policy``: the trained actor, deterministic actions (tanh of the mean);
+* ``fixed v,a``: the planner with constant limits, the paper's baseline (1.5, 6.0) among them,
+  over a grid of v_max x a_max (8 x 3 by default).
+
+Per method: success / collision / timeout rates, mean travel time and mean speed of the
+successful runs, and the success-weighted travel time score (SPL-style)::
+
+    score_j = (d_j / v_limit) / t_j  if map j was reached, else 0;   score = mean_j score_j
+
+where d_j is the straight start-goal distance and v_limit = 4.5 m/s the top of the action
+range, so 1.0 is the physical limit. Differences of two methods are *paired* over maps:
+mean_j (score_j^A - score_j^B) with a 95 % Student-t interval.
+
+Fixed-setting results do not depend on the policy; they are cached (``cache_dir``) under a
+key made of the env configuration and the map seeds, so a second evaluation only runs the
+policy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+from ugvlearn import world as W
+from ugvlearn.env import EnvConfig, FixedParamPolicy, ParamControlEnv, run_episode
+from ugvlearn.progress import progress_bar
+from ugvlearn.sac import EpisodePolicy, SACAgent
+
+
+@dataclass
+class EvalConfig:
+    """What ``ugvlearn evaluate`` compares, and on which maps."""
+
+    maps: int = 200
+    """Number of held-out maps."""
+    eval_set: str = "test"
+    """Name of the held-out map set (``world.EVAL_SETS``)."""
+    n_obstacles: int = 250
+    """Obstacles per map (the densest curriculum level)."""
+    grid_v: tuple = (1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5)
+    """v_max values of the fixed-parameter grid (m/s)."""
+    grid_a: tuple = (6.0, 8.0, 10.0)
+    """a_max values of the fixed-parameter grid (m/s^2)."""
+    baseline: tuple = (1.5, 6.0)
+    """The paper's baseline (v_max, a_max)."""
+    workers: int = 2
+    """Processes running episodes in parallel."""
+    v_limit: float = 4.5
+    """Speed defining score 1.0 (the top of the v_max range)."""
+    figure_maps: int = 3
+    """Maps whose trajectories and profiles are drawn (Fig. 7 and 8)."""
+
+
+def fixed_name(v: float, a: float) -> str:
+    return f"fixed {v:g},{a:g}"
+
+
+# ============================================================================ episodes
+
+_WORKER: dict = {}
+
+
+def _init_worker(env_config: EnvConfig, policy_path: str | None) -> None:
+    _WORKER["env"] = ParamControlEnv(env_config)
+    _WORKER["agent"] = None
+    if policy_path is not None:
+        _WORKER["agent"] = SACAgent.load(policy_path)
+
+
+def episode_metrics(result, world_map, v_limit: float) -> dict:
+    """One episode -> outcome, travel time, distance driven, mean speed, score."""
+    d = float(np.linalg.norm(world_map.goal - world_map.start))
+    xy = result.trace[:, 1:3]
+    driven = float(np.sum(np.linalg.norm(np.diff(xy, axis=0), axis=1)))
+    ok = result.outcome == "goal"
+    return {"outcome": result.outcome, "time": float(result.time), "distance": d,
+            "driven": driven, "speed": driven / max(result.time, 1e-9),
+            "score": (d / v_limit) / result.time if ok else 0.0,
+            "mean_v_max": float(np.mean(result.actions[:, 0])),
+            "mean_a_max": float(np.mean(result.actions[:, 1]))}
+
+
+def _job(args) -> dict:
+    method, seed, n_obstacles, v_limit = args
+    env = _WORKER["env"]
+    if method[0] == "fixed":
+        policy = FixedParamPolicy(method[1], method[2], env.config)
+    else:
+        policy = EpisodePolicy(_WORKER["agent"])
+    options = {"map_seed": int(seed), "n_obstacles": n_obstacles}
+    result = run_episode(env, policy, seed=int(seed) % 2**31, options=options)
+    return episode_metrics(result, env.world.map, v_limit)
+
+
+def run_method(env_config: EnvConfig, method: tuple, seeds, cfg: EvalConfig,
+               policy_path: str | None = None, progress=None) -> list[dict]:
+    """Metrics of ``method`` (("fixed", v, a) or ("policy",)) on every map seed, in order."""
+    jobs = [(method, int(s), cfg.n_obstacles, cfg.v_limit) for s in seeds]
+    if cfg.workers <= 1:
+        _init_worker(env_config, policy_path)
+        out = []
+        for j in jobs:
+            out.append(_job(j))
+            if progress is not None:
+                progress.update(1)
+        return out
+    with ProcessPoolExecutor(cfg.workers, initializer=_init_worker,
+                             initargs=(env_config, policy_path)) as pool:
+        out = []
+        for m in pool.map(_job, jobs, chunksize=max(1, len(jobs) // (4 * cfg.workers))):
+            out.append(m)
+            if progress is not None:
+                progress.update(1)
+        return out
+
+
+# ============================================================================ statistics
+
+
+def summarize(metrics: list[dict]) -> dict:
+    """Rates, means over successful runs, and the mean score of one method."""
+    outcomes = np.array([m["outcome"] for m in metrics])
+    ok = outcomes == "goal"
+    times = np.array([m["time"] for m in metrics])
+    speeds = np.array([m["speed"] for m in metrics])
+    return {"n": len(metrics), "success": float(ok.mean()),
+            "collision": float((outcomes == "collision").mean()),
+            "timeout": float((outcomes == "timeout").mean()),
+            "travel_time": float(times[ok].mean()) if ok.any() else float("nan"),
+            "speed": float(speeds[ok].mean()) if ok.any() else float("nan"),
+            "score": float(np.mean([m["score"] for m in metrics])),
+            "mean_v_max": float(np.mean([m["mean_v_max"] for m in metrics])),
+            "mean_a_max": float(np.mean([m["mean_a_max"] for m in metrics]))}
+
+
+def paired_ci(a, b, level: float = 0.95) -> tuple[float, float, float]:
+    """Mean of the paired differences a - b and its Student-t ``level`` interval."""
+    d = np.asarray(a, float) - np.asarray(b, float)
+    if d.size < 2:
+        return float(d.mean()) if d.size else float("nan"), float("nan"), float("nan")
+    half = stats.t.ppf(0.5 + level / 2, d.size - 1) * d.std(ddof=1) / np.sqrt(d.size)
+    return float(d.mean()), float(d.mean() - half), float(d.mean() + half)
+
+
+def travel_time_reduction(a: list[dict], b: list[dict]) -> float:
+    """1 - mean time(a) / mean time(b) over the maps that both methods completed."""
+    both = [(x["time"], y["time"]) for x, y in zip(a, b)
+            if x["outcome"] == "goal" and y["outcome"] == "goal"]
+    if not both:
+        return float("nan")
+    ta, tb = np.array(both).T
+    return float(1 - ta.mean() / tb.mean())
+
+
+# ============================================================================ the comparison
+
+
+def _cache_key(env_config: EnvConfig, seeds, cfg: EvalConfig, method) -> str:
+    blob = json.dumps([dataclasses.asdict(env_config), [int(s) for s in seeds],
+                       cfg.n_obstacles, cfg.v_limit, list(method)], sort_keys=True,
+                      default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def fixed_results(env_config: EnvConfig, seeds, cfg: EvalConfig, cache_dir: str | None,
+                  progress=None) -> dict:
+    """{name: metrics list} for every fixed setting of the grid (and the baseline), cached."""
+    settings = [(v, a) for v in cfg.grid_v for a in cfg.grid_a]
+    if tuple(cfg.baseline) not in settings:
+        settings.append(tuple(cfg.baseline))
+    out = {}
+    for v, a in settings:
+        method = ("fixed", float(v), float(a))
+        path = None
+        if cache_dir is not None:
+            path = os.path.join(cache_dir, f"{_cache_key(env_config, seeds, cfg, method)}.json")
+            if os.path.exists(path):
+                with open(path) as f:
+                    out[fixed_name(v, a)] = json.load(f)
+                if progress is not None:
+                    progress.update(len(seeds))
+                continue
+        out[fixed_name(v, a)] = run_method(env_config, method, seeds, cfg, progress=progress)
+        if path is not None:
+            os.makedirs(cache_dir, exist_ok=True)
+            tmp = path + ".tmp"
+            with open(tmp, "w") as f:
+                json.dump(out[fixed_name(v, a)], f)
+            os.replace(tmp, path)
+    return out
+
+
+def compare(results: dict, cfg: EvalConfig) -> dict:
+    """The table: a summary per method, paired score differences of the policy against the
+    baseline and against the best fixed setting, and the travel-time reduction."""
+    base = fixed_name(*cfg.baseline)
+    summary = {name: summarize(m) for name, m in results.items()}
+    fixed = [n for n in results if n.startswith("fixed")]
+    best = max(fixed, key=lambda n: summary[n]["score"])
+    report = {"summary": summary, "baseline": base, "best_fixed": best}
+    if "policy" in results:
+        pol = results["policy"]
+        score = lambda name: [m["score"] for m in results[name]]  # noqa: E731
+        report["policy_vs_baseline"] = paired_ci(score("policy"), score(base))
+        report["policy_vs_best_fixed"] = paired_ci(score("policy"), score(best))
+        report["time_reduction_vs_baseline"] = travel_time_reduction(pol, results[base])
+        report["success_gap_vs_baseline"] = summary["policy"]["success"] - \
+            summary[base]["success"]
+    return report
+
+
+def format_table(report: dict) -> str:
+    """The comparison as a Markdown table, best score first, with the paired intervals."""
+    s = report["summary"]
+    lines = ["| method | success | collision | timeout | travel time (s) | speed (m/s) | "
+             "score | mean v_max | mean a_max |", "|---" * 9 + "|"]
+    for name in sorted(s, key=lambda n: -s[n]["score"]):
+        r = s[name]
+        tag = " (baseline)" if name == report["baseline"] else \
+            " (best fixed)" if name == report["best_fixed"] else ""
+        lines.append(f"| {name}{tag} | {r['success']:.1%} | {r['collision']:.1%} | "
+                     f"{r['timeout']:.1%} | {r['travel_time']:.2f} | {r['speed']:.2f} | "
+                     f"{r['score']:.3f} | {r['mean_v_max']:.2f} | {r['mean_a_max']:.2f} |")
+    if "policy_vs_baseline" in report:
+        for key, label in (("policy_vs_baseline", "baseline"),
+                           ("policy_vs_best_fixed", f"best fixed ({report['best_fixed']})")):
+            d, lo, hi = report[key]
+            lines.append(f"\nscore(policy) - score({label}) = {d:+.3f}, "
+                         f"95 % CI [{lo:+.3f}, {hi:+.3f}] (paired over maps)")
+        lines.append(f"travel time vs baseline (maps both completed): "
+                     f"{report['time_reduction_vs_baseline']:.1%} shorter; success "
+                     f"{report['success_gap_vs_baseline']:+.1%} points")
+    return "\n".join(lines) + "\n"
+
+
+def evaluate(policy_path: str | None, env_config: EnvConfig, cfg: EvalConfig, out_dir: str,
+             *, cache_dir: str | None = None, episodes_csv: str | None = None,
+             include_grid: bool = True, progress: bool = True) -> dict:
+    """Run the comparison and write ``table.md``, ``results.json`` and the figures.
+
+    Args:
+        policy_path: a ``policy.npz`` written by ``train`` (None: fixed settings only).
+        env_config: the env the policy was trained in (its observation must match).
+        cfg: EvalConfig.  out_dir: where the table and figures go.
+        cache_dir: where fixed-setting results are cached (None: no cache).
+        episodes_csv: the training log, for the training-curve figure.
+        include_grid: run the whole fixed grid (else only the baseline).
+    Returns the report dict (see :func:`compare`).
+    """
+    env_config = dataclasses.replace(env_config, info_timing=False,
+                                     n_obstacles=cfg.n_obstacles)
+    seeds = W.evaluation_seeds(cfg.eval_set, cfg.maps)
+    grid_cfg = cfg if include_grid else dataclasses.replace(cfg, grid_v=(), grid_a=())
+    n_methods = len(grid_cfg.grid_v) * len(grid_cfg.grid_a) + 1 + (policy_path is not None)
+    bar = progress_bar(n_methods * len(seeds), progress, unit="episode", desc="evaluate")
+    try:
+        results = fixed_results(env_config, seeds, grid_cfg, cache_dir, bar)
+        if policy_path is not None:
+            results["policy"] = run_method(env_config, ("policy",), seeds, cfg, policy_path,
+                                           bar)
+    finally:
+        bar.close()
+    report = compare(results, cfg)
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, "table.md"), "w") as f:
+        f.write(format_table(report))
+    with open(os.path.join(out_dir, "results.json"), "w") as f:
+        json.dump({"report": report, "seeds": [int(s) for s in seeds],
+                   "per_map": results}, f, indent=1)
+    from ugvlearn import figures
+
+    figures.write_all(out_dir, env_config, seeds[:cfg.figure_maps], cfg, policy_path,
+                      episodes_csv)
+    return report

@@ -1,0 +1,159 @@
+"""The evaluation's figures (matplotlib): training curve (``paper.txt`` Fig. 5), trajectories
+(Fig. 7), velocity and yaw-rate profiles with the commanded limits (Fig. 8)."""
+
+from __future__ import annotations
+
+import os
+
+import matplotlib
+
+matplotlib.use(os.environ.get("MPLBACKEND", "Agg"))
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from scipy.ndimage import gaussian_filter1d  # noqa: E402
+
+from ugvlearn.env import FixedParamPolicy, ParamControlEnv, run_episode  # noqa: E402
+from ugvlearn.sac import EpisodePolicy  # noqa: E402
+
+NEAR_OBSTACLE = 1.0
+"""Clearance (m) below which a stretch of a run counts as obstacle-near (shaded)."""
+
+
+def ewma(x, alpha: float = 0.05) -> np.ndarray:
+    """Exponentially weighted moving average, y_t = (1 - alpha) y_{t-1} + alpha x_t."""
+    y = np.empty(len(x))
+    acc = float(x[0]) if len(x) else 0.0
+    for i, v in enumerate(x):
+        acc = (1 - alpha) * acc + alpha * float(v)
+        y[i] = acc
+    return y
+
+
+def plot_training_curve(episodes: dict, path: str) -> None:
+    """Episode reward and success against env steps, raw and EW-smoothed (Fig. 5)."""
+    step, reward = episodes["step"], episodes["reward"]
+    success = (episodes["outcome"] == "goal").astype(float)
+    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
+    ax[0].plot(step, reward, ".", alpha=0.3, label="episode")
+    ax[0].plot(step, ewma(reward), lw=2, label="EW-smoothed")
+    ax[0].set_xlabel("environment step")
+    ax[0].set_ylabel("episode reward (Eq. 6)")
+    ax[0].legend()
+    ax[1].plot(step, ewma(success), lw=2, color="C2", label="success (EW)")
+    ax[1].plot(step, ewma(episodes["mean_v_max"] / 4.5), lw=2, color="C3",
+               label="mean v_max / 4.5 (EW)")
+    ax[1].set_ylim(0, 1.05)
+    ax[1].set_xlabel("environment step")
+    ax[1].legend()
+    fig.suptitle("Training")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _episode(env, policy, seed, n_obstacles):
+    r = run_episode(env, policy, seed=int(seed) % 2**31,
+                    options={"map_seed": int(seed), "n_obstacles": n_obstacles})
+    return r, env.world.map
+
+
+def _near_mask(world_map, xy) -> np.ndarray:
+    dist = world_map.grid.distance_to_obstacle()
+    cells = world_map.grid.to_cell(xy)
+    ny, nx = dist.shape
+    ix = np.clip(cells[:, 0], 0, nx - 1)
+    iy = np.clip(cells[:, 1], 0, ny - 1)
+    return dist[iy, ix] < NEAR_OBSTACLE
+
+
+def _shade(ax, t, mask) -> None:
+    edges = np.flatnonzero(np.diff(np.r_[0, mask.astype(int), 0]))
+    for a, b in zip(edges[::2], edges[1::2]):
+        ax.axvspan(t[a], t[min(b, len(t) - 1)], color="0.85", lw=0)
+
+
+def write_all(out_dir, env_config, seeds, cfg, policy_path=None, episodes_csv=None) -> list:
+    """Write every figure into ``out_dir``; returns their paths."""
+    paths = []
+    if episodes_csv is not None and os.path.exists(episodes_csv):
+        from ugvlearn.train import read_csv
+
+        episodes = read_csv(episodes_csv)
+        if len(episodes.get("step", [])):
+            paths.append(os.path.join(out_dir, "training_curve.png"))
+            plot_training_curve(episodes, paths[-1])
+    env = ParamControlEnv(env_config)
+    runs = []  # (seed, world_map, {label: EpisodeResult})
+    agent = None
+    if policy_path is not None:
+        from ugvlearn.sac import SACAgent
+
+        agent = SACAgent.load(policy_path)
+    for s in seeds:
+        res = {}
+        r, wm = _episode(env, FixedParamPolicy(*cfg.baseline, env.config), s, cfg.n_obstacles)
+        res[f"baseline {cfg.baseline[0]:g},{cfg.baseline[1]:g}"] = r
+        if agent is not None:
+            res["policy"] = _episode(env, EpisodePolicy(agent), s, cfg.n_obstacles)[0]
+        runs.append((s, wm, res))
+    paths.append(os.path.join(out_dir, "trajectories.png"))
+    plot_trajectories(runs, paths[-1])
+    paths.append(os.path.join(out_dir, "profiles.png"))
+    plot_profiles(runs, paths[-1])
+    return paths
+
+
+def plot_trajectories(runs, path: str) -> None:
+    """The maps with each method's driven path (Fig. 7)."""
+    fig, axes = plt.subplots(1, len(runs), figsize=(5 * len(runs), 5), squeeze=False)
+    for ax, (seed, wm, res) in zip(axes[0], runs):
+        ax.imshow(wm.grid.occupied, origin="lower", extent=wm.grid.extent, cmap="Greys",
+                  interpolation="nearest")
+        for i, (label, r) in enumerate(res.items()):
+            ax.plot(r.trace[:, 1], r.trace[:, 2], lw=1.8, color=f"C{i}",
+                    label=f"{label}: {r.outcome}, {r.time:.1f} s")
+        ax.plot(*wm.start, "go")
+        ax.plot(*wm.goal, "r*", ms=12)
+        pad = 3.0
+        lo = np.minimum(wm.start, wm.goal) - pad
+        hi = np.maximum(wm.start, wm.goal) + pad
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_title(f"map {seed}")
+        ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_profiles(runs, path: str, sigma_s: float = 0.2) -> None:
+    """Speed and yaw rate (Gaussian-filtered) against time, obstacle-near stretches shaded,
+    and the commanded v_max / a_max (Fig. 8)."""
+    fig, axes = plt.subplots(4, len(runs), figsize=(5 * len(runs), 10), squeeze=False,
+                             sharex="col")
+    for col, (seed, wm, res) in enumerate(runs):
+        ax_v, ax_w, ax_vmax, ax_amax = axes[:, col]
+        # shade where the last method (the policy, when there is one) runs near obstacles
+        last = list(res.values())[-1]
+        near = _near_mask(wm, last.trace[:, 1:3])
+        for ax in axes[:, col]:
+            _shade(ax, last.trace[:, 0], near)
+        for i, (label, r) in enumerate(res.items()):
+            t, v, w = r.trace[:, 0], r.trace[:, 4], r.trace[:, 5]
+            dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.02
+            ax_v.plot(t, gaussian_filter1d(v, sigma_s / dt), color=f"C{i}", label=label)
+            ax_w.plot(t, gaussian_filter1d(w, sigma_s / dt), color=f"C{i}", label=label)
+            steps = np.arange(len(r.actions)) * (r.time / max(len(r.actions), 1))
+            ax_vmax.step(steps, r.actions[:, 0], where="post", color=f"C{i}", label=label)
+            ax_amax.step(steps, r.actions[:, 1], where="post", color=f"C{i}", label=label)
+        ax_v.set_ylabel("speed (m/s)")
+        ax_w.set_ylabel("yaw rate (rad/s)")
+        ax_vmax.set_ylabel("commanded v_max (m/s)")
+        ax_amax.set_ylabel("commanded a_max (m/s²)")
+        ax_amax.set_xlabel("time (s)")
+        ax_v.set_title(f"map {seed}\n(grey: {list(res)[-1]} within {NEAR_OBSTACLE:g} m "
+                       f"of an obstacle)", fontsize=9)
+        ax_v.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

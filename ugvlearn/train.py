@@ -1,0 +1,537 @@
+"""Algorithm 1 of ``paper.txt``: train the SAC agent that sets (v_max, a_max) online.
+
+One run, in the order of Algorithm 1::
+
+    for episode i = 0, 1, ...:                       (until total_steps env steps)
+        n_i = min(ceil(n0 + k i), n_max)              Eq. 7: a new random map, n_i obstacles
+        o_0 = env.reset(map_seed = training_seed(seed, i), n_obstacles = n_i); h = 0
+        for t = 0, 1, ...:
+            u_t, h = actor(o_t, h)  (uniform random for the first learning_starts steps)
+            o_t+1, r_t, done = env.step(u_t)           Eq. 6 reward
+            replay <- (o_t, u_t, r_t, o_t+1, terminated, truncated)
+            every update_every steps: SAC updates (Eq. 3-5) and polyak (agent.update)
+
+A run lives in one directory::
+
+    RUN/config.json        the resolved TrainConfig (SAC and env configs included)
+    RUN/episodes.csv       one row per episode (reward, steps, travel time, outcome, ...)
+    RUN/updates.csv        one row per gradient step (losses, alpha, entropy)
+    RUN/LATEST             name of the newest complete checkpoint folder
+    RUN/ckpt-<step>/       agent.npz (+ .json), replay.npz, state.json
+    RUN/policy.npz         the final agent (what ``evaluate`` and ``demo`` load)
+
+Checkpoints are taken at episode boundaries (the first one after every ``checkpoint_every``
+steps, and at the end), written into a fresh folder that ``LATEST`` points to only once it is
+complete: a killed process loses at most the steps since the last checkpoint, and never a
+half-written one. ``Ctrl-C`` finishes the current episode, checkpoints and exits (a second
+``Ctrl-C`` stops at once). Resuming restores the agent, its optimisers, the replay and every
+random generator, and truncates the logs to the checkpoint, so that an interrupted and resumed
+run gives bit for bit the result of one that was not interrupted.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import shutil
+import signal
+import time
+import typing
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ugvlearn import nn, sac
+from ugvlearn import world as W
+from ugvlearn.env import EnvConfig, ParamControlEnv
+from ugvlearn.progress import progress_bar
+
+# ============================================================================ configuration
+
+
+@dataclass
+class TrainConfig:
+    """One training run. Every field can be overridden from the command line
+    (``--set total_steps=2000 --set sac.batch_size=32 --set env.control_period=0.4``)."""
+
+    preset: str = "laptop"
+    """Name of the preset this config was built from ('laptop', 'paper', 'tiny')."""
+    total_steps: int = 20_000
+    """Environment steps to train for (Algorithm 1's M episodes, counted in steps)."""
+    seed: int = 0
+    """Seed of the run: maps (via ``world.training_seed``) and the agent."""
+    checkpoint_every: int = 2_000
+    """Checkpoint at the first episode end after every this many steps (and at the end)."""
+    eval_maps: int = 200
+    """Held-out maps for the evaluation that ``ugvlearn train`` runs at the end (0: none)."""
+    curriculum: W.CurriculumConfig = field(default_factory=W.CurriculumConfig)
+    """Eq. 7: n0, k, n_max."""
+    sac: sac.SACConfig = field(default_factory=sac.laptop_config)
+    """The agent (networks, SAC hyper-parameters, replay)."""
+    env: EnvConfig = field(default_factory=EnvConfig)
+    """The POMDP (action ranges, control period, observation, world, rover)."""
+
+
+def laptop_preset() -> TrainConfig:
+    """Sized to train on a 2-core laptop in <= 30 minutes: ``sac.laptop_config`` on the
+    paper's 8.4 m window at 0.2 m per cell (2 x 42 x 42)."""
+    env = EnvConfig(obs_size=sac.LAPTOP_OBS_SHAPE[1], obs_resolution=0.2)
+    return TrainConfig(preset="laptop", total_steps=15_000, env=env)
+
+
+def paper_preset() -> TrainConfig:
+    """Table 3 networks and Table 4 values; 500 episodes are about 30,000 steps (Fig. 5)."""
+    return TrainConfig(preset="paper", total_steps=30_000, checkpoint_every=5_000,
+                       sac=sac.paper_config())
+
+
+def tiny_preset() -> TrainConfig:
+    """A few hundred steps on small networks and small observations: for tests and CI."""
+    env = EnvConfig(obs_size=42, obs_resolution=0.2, max_steps=60)
+    cfg = sac.laptop_config(channels=(4, 4, 4), fc=(32,), gru_hidden=16, head=(16,),
+                            batch_size=4, seq_len=4, burn_in=2, buffer_size=2_000,
+                            learning_starts=50)
+    return TrainConfig(preset="tiny", total_steps=300, checkpoint_every=100, eval_maps=3,
+                       sac=cfg, env=env, curriculum=W.CurriculumConfig(n0=50, k=1, n_max=250))
+
+
+PRESETS = {"laptop": laptop_preset, "paper": paper_preset, "tiny": tiny_preset}
+
+
+def make_config(preset: str = "laptop", overrides: typing.Sequence[str] = ()) -> TrainConfig:
+    """A preset with ``key=value`` overrides applied (dotted keys reach nested configs)."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
+    cfg = PRESETS[preset]()
+    for item in overrides:
+        cfg = apply_override(cfg, item)
+    return cfg
+
+
+def apply_override(obj, item: str):
+    """``apply_override(cfg, "sac.batch_size=32")`` -> a copy of ``cfg`` with that field set.
+
+    The value is parsed as JSON when it can be (numbers, true/false, null, [lists]) and taken
+    as a string otherwise; it must fit the type of the field's current value.
+    """
+    if "=" not in item:
+        raise ValueError(f"override {item!r} is not of the form key=value")
+    key, text = item.split("=", 1)
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError:
+        value = text
+    return _set_path(obj, key.strip().split("."), value, key)
+
+
+def _set_path(obj, path: list, value, key: str):
+    if not dataclasses.is_dataclass(obj):
+        raise ValueError(f"override {key!r}: {type(obj).__name__} has no fields")
+    names = {f.name for f in dataclasses.fields(obj)}
+    if path[0] not in names:
+        raise ValueError(f"override {key!r}: {type(obj).__name__} has no field {path[0]!r}; "
+                         f"fields: {sorted(names)}")
+    current = getattr(obj, path[0])
+    if len(path) > 1:
+        new = _set_path(current, path[1:], value, key)
+    else:
+        new = _coerce(current, value, key)
+    return dataclasses.replace(obj, **{path[0]: new})
+
+
+def _coerce(current, value, key: str):
+    """``value`` converted to the type of ``current`` (bool, int, float, str, tuple)."""
+    if current is None or value is None:
+        return value
+    kind = type(current)
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"override {key!r}: expected true or false, got {value!r}")
+        return value
+    if kind in (int, float) and isinstance(value, (int, float)) and not isinstance(value, bool):
+        if kind is int and value != int(value):
+            raise ValueError(f"override {key!r}: expected an integer, got {value!r}")
+        return kind(value)
+    if kind is tuple and isinstance(value, list):
+        return tuple(value)
+    if kind is str and isinstance(value, str):
+        return value
+    raise ValueError(f"override {key!r}: expected a value like {current!r}, got {value!r}")
+
+
+def config_to_dict(cfg: TrainConfig) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def config_from_dict(d: dict) -> TrainConfig:
+    """Rebuild a TrainConfig saved by :func:`config_to_dict` (nested dataclasses included)."""
+    return _from_dict(TrainConfig, d)
+
+
+def _from_dict(cls, d):
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in d:
+            continue
+        v, t = d[f.name], hints[f.name]
+        if dataclasses.is_dataclass(t) and isinstance(v, dict):
+            v = _from_dict(t, v)
+        elif isinstance(v, list):
+            v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+        kwargs[f.name] = v
+    unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown fields {sorted(unknown)}")
+    return cls(**kwargs)
+
+
+# ============================================================================ logs
+
+EPISODE_FIELDS = ["episode", "step", "n_obstacles", "map_seed", "reward", "steps",
+                  "travel_time", "outcome", "mean_v_max", "mean_a_max", "wall_time"]
+UPDATE_FIELDS = ["update", "step", "loss_q", "loss_pi", "loss_alpha", "alpha", "entropy", "q1"]
+
+
+class CsvLog:
+    """An append-only CSV file that can be cut back to its first ``n`` rows (on resume)."""
+
+    def __init__(self, path: str, fields: list):
+        self.path, self.fields = path, fields
+        if not os.path.exists(path):
+            with open(path, "w", newline="") as f:
+                csv.writer(f).writerow(fields)
+        self.rows = self._count()
+        self._file = open(path, "a", newline="")
+        self._writer = csv.DictWriter(self._file, fields)
+
+    def _count(self) -> int:
+        with open(self.path, newline="") as f:
+            return max(sum(1 for _ in f) - 1, 0)
+
+    def write(self, row: dict) -> None:
+        self._writer.writerow({k: _fmt(row[k]) for k in self.fields})
+        self.rows += 1
+
+    def flush(self, sync: bool = False) -> None:
+        """Hand the rows to the OS (and with ``sync`` to the disk)."""
+        self._file.flush()
+        if sync:
+            os.fsync(self._file.fileno())
+
+    def truncate(self, n: int) -> None:
+        """Keep the header and the first ``n`` rows."""
+        self._file.close()
+        with open(self.path, newline="") as f:
+            lines = f.readlines()[: n + 1]
+        with open(self.path, "w", newline="") as f:
+            f.writelines(lines)
+        self.rows = n
+        self._file = open(self.path, "a", newline="")
+        self._writer = csv.DictWriter(self._file, self.fields)
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def _fmt(v):
+    return f"{v:.6g}" if isinstance(v, float) else v
+
+
+def read_csv(path: str) -> dict:
+    """A CSV log as a dict of column -> numpy array (strings stay strings)."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    out = {}
+    for k in rows[0].keys() if rows else []:
+        col = [r[k] for r in rows]
+        try:
+            out[k] = np.array([float(x) for x in col])
+        except ValueError:
+            out[k] = np.array(col)
+    return out
+
+
+# ============================================================================ checkpoints
+
+
+def _buffer_state(buf) -> tuple[dict, dict]:
+    """The replay buffer's arrays and scalars (its generator state included)."""
+    arrays, scalars = {}, {}
+    for k, v in vars(buf).items():
+        if isinstance(v, np.ndarray):
+            arrays[k] = v
+        elif isinstance(v, np.random.Generator):
+            scalars[k] = {"__rng__": v.bit_generator.state}
+        elif isinstance(v, (bool, int, float, str)) or v is None:
+            scalars[k] = v
+        elif isinstance(v, (tuple, list)):
+            scalars[k] = list(v)
+    return arrays, scalars
+
+
+def _load_buffer_state(buf, arrays: dict, scalars: dict) -> None:
+    for k, v in arrays.items():
+        current = getattr(buf, k)
+        if current.shape != v.shape:
+            raise ValueError(f"replay checkpoint: '{k}' has shape {v.shape}, the buffer "
+                             f"expects {current.shape} (a different config?)")
+        current[...] = v
+    for k, v in scalars.items():
+        if isinstance(v, dict) and "__rng__" in v:
+            getattr(buf, k).bit_generator.state = v["__rng__"]
+        elif isinstance(getattr(buf, k), tuple):
+            setattr(buf, k, tuple(v))
+        else:
+            setattr(buf, k, v)
+
+
+@dataclass
+class RunState:
+    """Where a run is: what a checkpoint must restore besides the agent and the replay."""
+
+    episode: int = 0
+    """Index of the next episode (Eq. 7's i)."""
+    step: int = 0
+    """Environment steps taken so far."""
+    update_debt: float = 0.0
+    """Fractional gradient steps owed (updates_per_step may be < 1)."""
+    episode_rows: int = 0
+    """Rows of episodes.csv written at this point."""
+    update_rows: int = 0
+    """Rows of updates.csv written at this point."""
+    wall_time: float = 0.0
+    """Seconds of training wall time so far (across resumes)."""
+
+
+def save_checkpoint(run_dir: str, agent: sac.SACAgent, state: RunState) -> str:
+    """Write a complete checkpoint folder, then point ``LATEST`` at it; remove older ones."""
+    name = f"ckpt-{state.step:08d}"
+    final = os.path.join(run_dir, name)
+    tmp = final + ".tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    os.makedirs(tmp)
+    agent.save(os.path.join(tmp, "agent.npz"))
+    arrays, scalars = _buffer_state(agent.buffer)
+    nn.save_npz(os.path.join(tmp, "replay.npz"), arrays)
+    _write_json(os.path.join(tmp, "state.json"),
+                {"run": dataclasses.asdict(state), "replay": scalars})
+    shutil.rmtree(final, ignore_errors=True)
+    os.replace(tmp, final)
+    _write_text_atomic(os.path.join(run_dir, "LATEST"), name + "\n")
+    for old in os.listdir(run_dir):
+        if old.startswith("ckpt-") and old != name:
+            shutil.rmtree(os.path.join(run_dir, old), ignore_errors=True)
+    return final
+
+
+def load_checkpoint(run_dir: str) -> tuple[sac.SACAgent, RunState]:
+    """The agent (with its replay) and the run state of the newest complete checkpoint."""
+    latest = os.path.join(run_dir, "LATEST")
+    if not os.path.exists(latest):
+        raise ValueError(f"'{run_dir}' holds no checkpoint (no LATEST file)")
+    with open(latest) as f:
+        folder = os.path.join(run_dir, f.read().strip())
+    try:
+        agent = sac.SACAgent.load(os.path.join(folder, "agent.npz"))
+        with open(os.path.join(folder, "state.json")) as f:
+            meta = json.load(f)
+        _load_buffer_state(agent.buffer, nn.load_npz(os.path.join(folder, "replay.npz")),
+                           meta["replay"])
+        state = RunState(**meta["run"])
+    except (OSError, KeyError, TypeError, json.JSONDecodeError) as e:
+        raise ValueError(f"checkpoint '{folder}' is unreadable: {e}") from e
+    return agent, state
+
+
+def _write_text_atomic(path: str, text: str) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _write_json(path: str, obj) -> None:
+    _write_text_atomic(path, json.dumps(obj, indent=1))
+
+
+def load_run_config(run_dir: str) -> TrainConfig:
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.isdir(run_dir):
+        raise ValueError(f"run directory '{run_dir}' does not exist")
+    if not os.path.exists(path):
+        raise ValueError(f"'{run_dir}' is not a ugvlearn run (no config.json)")
+    try:
+        with open(path) as f:
+            return config_from_dict(json.load(f))
+    except (json.JSONDecodeError, TypeError, ValueError) as e:
+        raise ValueError(f"'{path}' is not a valid run config: {e}") from e
+
+
+# ============================================================================ Algorithm 1
+
+
+class _Interrupt:
+    """Turns the first Ctrl-C into a request to stop at the end of the episode."""
+
+    def __init__(self):
+        self.requested = False
+        self._old = None
+
+    def __enter__(self):
+        def handler(signum, frame):
+            if self.requested:  # second Ctrl-C: stop now
+                raise KeyboardInterrupt
+            self.requested = True
+            print("\nCtrl-C: finishing this episode, then saving a checkpoint "
+                  "(Ctrl-C again to stop at once)", flush=True)
+
+        try:
+            self._old = signal.signal(signal.SIGINT, handler)
+        except ValueError:  # not in the main thread: leave Ctrl-C alone
+            self._old = None
+        return self
+
+    def __exit__(self, *exc):
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+        return False
+
+
+def make_env(cfg: TrainConfig) -> ParamControlEnv:
+    return ParamControlEnv(dataclasses.replace(cfg.env, info_timing=False))
+
+
+def make_agent(cfg: TrainConfig, env: ParamControlEnv) -> sac.SACAgent:
+    sac_cfg = dataclasses.replace(cfg.sac, seed=cfg.seed)
+    space = env.action_space
+    return sac.SACAgent(env.observation_space.shape, space.low, space.high, sac_cfg)
+
+
+def train(run_dir: str, cfg: TrainConfig | None = None, *, resume: bool = False,
+          progress: bool = True, stop_after_steps: int | None = None) -> str:
+    """Run Algorithm 1 into ``run_dir``; returns the path of the final ``policy.npz``.
+
+    Args:
+        run_dir: the run's folder (created; must not hold a run unless ``resume``).
+        cfg: the configuration (ignored with ``resume``: the run's own is used).
+        resume: continue the run in ``run_dir`` from its newest checkpoint.
+        progress: show a progress bar.
+        stop_after_steps: stop (with a checkpoint) at the first episode end after this many
+            total steps, as an interruption would; for tests of resuming.
+    """
+    if resume:
+        cfg = load_run_config(run_dir)
+    else:
+        cfg = cfg or laptop_preset()
+        if os.path.exists(os.path.join(run_dir, "config.json")):
+            raise ValueError(f"'{run_dir}' already holds a run; use --resume to continue it "
+                             f"or choose another directory")
+        os.makedirs(run_dir, exist_ok=True)
+        _write_json(os.path.join(run_dir, "config.json"), config_to_dict(cfg))
+
+    env = make_env(cfg)
+    if resume:
+        agent, state = load_checkpoint(run_dir)
+    else:
+        agent, state = make_agent(cfg, env), RunState()
+    episodes = CsvLog(os.path.join(run_dir, "episodes.csv"), EPISODE_FIELDS)
+    updates = CsvLog(os.path.join(run_dir, "updates.csv"), UPDATE_FIELDS)
+    if resume:
+        episodes.truncate(state.episode_rows)
+        updates.truncate(state.update_rows)
+
+    bar = progress_bar(cfg.total_steps, progress, initial=state.step, unit="step",
+                       desc="train")
+    recent: list[dict] = [] if not resume else _recent_rows(episodes.path)
+    last_ckpt = state.step
+    t_start = time.perf_counter() - state.wall_time
+    try:
+        with _Interrupt() as interrupt:
+            while state.step < cfg.total_steps:
+                row = _run_episode(env, agent, cfg, state, updates, bar)
+                state.wall_time = time.perf_counter() - t_start
+                row["wall_time"] = state.wall_time
+                episodes.write(row)
+                episodes.flush()
+                updates.flush()
+                recent = (recent + [row])[-20:]
+                _show(bar, recent)
+                state.episode += 1
+                state.episode_rows, state.update_rows = episodes.rows, updates.rows
+                stop = interrupt.requested or (
+                    stop_after_steps is not None and state.step >= stop_after_steps)
+                if stop or state.step - last_ckpt >= cfg.checkpoint_every:
+                    episodes.flush(sync=True)
+                    updates.flush(sync=True)
+                    save_checkpoint(run_dir, agent, state)
+                    last_ckpt = state.step
+                if stop:
+                    if interrupt.requested:
+                        print(f"saved a checkpoint at step {state.step}; continue with "
+                              f"`ugvlearn train --resume {run_dir}`")
+                    return os.path.join(run_dir, "policy.npz")
+    finally:
+        bar.close()
+        episodes.close()
+        updates.close()
+    if state.step != last_ckpt or not os.path.exists(os.path.join(run_dir, "LATEST")):
+        save_checkpoint(run_dir, agent, state)
+    policy = os.path.join(run_dir, "policy.npz")
+    agent.save(policy)
+    return policy
+
+
+def _run_episode(env, agent: sac.SACAgent, cfg: TrainConfig, state: RunState,
+                 updates: CsvLog, bar) -> dict:
+    """One episode of Algorithm 1 (lines 4-20); returns its row for episodes.csv."""
+    sc = agent.config
+    n_i = W.curriculum_n_obstacles(state.episode, cfg.curriculum)  # Eq. 7
+    map_seed = W.training_seed(cfg.seed, state.episode)
+    obs, info = env.reset(seed=map_seed, options={"map_seed": map_seed, "n_obstacles": n_i})
+    hidden, ret, params, done = None, 0.0, [], False
+    while not done:
+        if state.step < sc.learning_starts:
+            action = agent.random_action()
+        else:
+            action, hidden = agent.act(obs, hidden)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        agent.buffer.add(obs, action, reward, next_obs, terminated, truncated)
+        obs, ret, done = next_obs, ret + float(reward), terminated or truncated
+        params.append((info["v_max"], info["a_max"]))
+        state.step += 1
+        bar.update(1)
+        if state.step >= sc.learning_starts and state.step % sc.update_every == 0:
+            state.update_debt += sc.update_every * sc.updates_per_step
+            while state.update_debt >= 1.0:
+                out = agent.update()
+                updates.write({"update": agent.updates, "step": state.step, **out})
+                state.update_debt -= 1.0
+    outcome = "goal" if info.get("reached") else "collision" if info.get("collided") \
+        else "timeout"
+    p = np.array(params)
+    return {"episode": state.episode, "step": state.step, "n_obstacles": n_i,
+            "map_seed": map_seed, "reward": ret, "steps": env.steps,
+            "travel_time": float(info["time"]), "outcome": outcome,
+            "mean_v_max": float(p[:, 0].mean()), "mean_a_max": float(p[:, 1].mean())}
+
+
+def _recent_rows(path: str) -> list:
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))[-20:]
+    return [{"reward": float(r["reward"]), "outcome": r["outcome"],
+             "mean_v_max": float(r["mean_v_max"]), "mean_a_max": float(r["mean_a_max"])}
+            for r in rows]
+
+
+def _show(bar, recent: list) -> None:
+    last = recent[-10:]
+    success = np.mean([r["outcome"] == "goal" for r in recent])
+    bar.set_postfix_str(
+        f"R {np.mean([r['reward'] for r in last]):+.2f} success {success:.0%} "
+        f"v {np.mean([r['mean_v_max'] for r in last]):.2f} "
+        f"a {np.mean([r['mean_a_max'] for r in last]):.1f}")
