@@ -120,6 +120,7 @@ def torch_cases(threads: int):
 def peak_train_memory_mb(net, rng) -> float:
     obs = (rng.random((8, 32, 2, 84, 84)) < 0.2).astype(np.float32)
     dout = np.ones((8, 32, 2), np.float32)
+    nn.WORKSPACE.clear()  # count the reusable workspace too: it is part of a step's memory
     tracemalloc.start()
     out, _, cache = net.forward(obs)
     net.zero_grad()

@@ -1,33 +1,135 @@
 """The ``ugvlearn`` command line: one subcommand per job.
 
-Each subcommand lives in a small ``_cmd_*`` function that parses nothing itself; the parser is
-built in :func:`build_parser`. Subcommands arrive as the modules behind them land.
+    ugvlearn demo                      the shipped policy vs the baseline on 20 held-out maps
+    ugvlearn train [--preset laptop] [--set key=value ...] [--run DIR] [--resume DIR]
+    ugvlearn evaluate RUN [--maps 200] [--workers 2] [--baseline-only]
+    ugvlearn simrover [--autopilot px4|ardupilot] [--map SEED|FILE] [--listen HOST:PORT]
+    ugvlearn drive --connect URL --goal X,Y [--policy RUN | --fixed V,A] [--map FILE]
+
+Each subcommand is a small ``_cmd_*`` function; the parser is built in :func:`build_parser`.
+Errors that name a user's mistake (a bad path, a bad override) are printed on one line and
+exit with status 2.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import time
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from ugvlearn import demo
 
-    return demo.run(out=args.out, small=args.small)
+    return demo.run(out=args.out, maps=args.maps, workers=args.workers,
+                    progress=not args.quiet)
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from ugvlearn import evaluate, train
+
+    if args.resume:
+        run_dir = args.resume
+        policy = train.train(run_dir, resume=True, progress=not args.quiet)
+        cfg = train.load_run_config(run_dir)
+    else:
+        cfg = train.make_config(args.preset, args.set)
+        run_dir = args.run or os.path.join(
+            "runs", f"{cfg.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
+        print(f"training run: {run_dir}")
+        policy = train.train(run_dir, cfg, progress=not args.quiet)
+    if not os.path.exists(policy):  # interrupted: a checkpoint was saved, nothing to evaluate
+        return 0
+    if cfg.eval_maps > 0 and not args.no_eval:
+        ecfg = evaluate.EvalConfig(maps=cfg.eval_maps, workers=args.workers)
+        report = evaluate.evaluate(policy, cfg.env, ecfg, os.path.join(run_dir, "eval"),
+                                   cache_dir=os.path.join("runs", ".cache"),
+                                   episodes_csv=os.path.join(run_dir, "episodes.csv"),
+                                   progress=not args.quiet)
+        print(evaluate.format_table(report))
+        print(f"table and figures: {os.path.join(run_dir, 'eval')}")
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from ugvlearn import evaluate, train
+
+    cfg = train.load_run_config(args.run)
+    policy = os.path.join(args.run, "policy.npz")
+    if not os.path.exists(policy):
+        raise ValueError(f"'{args.run}' has no policy.npz yet (is the run finished? "
+                         f"`ugvlearn train --resume {args.run}` completes it)")
+    ecfg = evaluate.EvalConfig(maps=args.maps, workers=args.workers, eval_set=args.set_name)
+    out = args.out or os.path.join(args.run, "eval")
+    report = evaluate.evaluate(policy, cfg.env, ecfg, out,
+                               cache_dir=os.path.join("runs", ".cache"),
+                               episodes_csv=os.path.join(args.run, "episodes.csv"),
+                               include_grid=not args.baseline_only, progress=not args.quiet)
+    print(evaluate.format_table(report))
+    print(f"table and figures: {out}")
+    return 0
+
+
+def _cmd_simrover(args: argparse.Namespace) -> int:
+    from ugvlearn import simrover
+
+    return simrover.run(args)
+
+
+def _cmd_drive(args: argparse.Namespace) -> int:
+    from ugvlearn import drive
+
+    return drive.run(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from ugvlearn import drive, simrover
+
     parser = argparse.ArgumentParser(
         prog="ugvlearn",
-        description="Learned real-time v_max / a_max control for rover trajectory planning.",
-    )
+        description="Learned real-time v_max / a_max control for rover trajectory planning.")
     parser.add_argument("--version", action="store_true", help="print the version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    p = sub.add_parser("demo", help="run the most complete demo of what exists so far")
-    p.add_argument("--out", default="runs/demo", help="directory for the demo's figures")
-    p.add_argument("--small", action="store_true", help="tiny sizes (for tests)")
+    p = sub.add_parser("demo", help="evaluate the shipped policy against the baseline")
+    p.add_argument("--out", default=os.path.join("runs", "demo"),
+                   help="directory for the table and figures (default: runs/demo)")
+    p.add_argument("--maps", type=int, default=20, help="held-out maps (default 20)")
+    p.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_demo)
+
+    p = sub.add_parser("train", help="train an agent (Algorithm 1), then evaluate it")
+    p.add_argument("--preset", default="laptop", help="laptop (default), paper or tiny")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config field, e.g. total_steps=5000, sac.batch_size=32, "
+                        "env.control_period=0.4 (repeatable)")
+    p.add_argument("--run", help="run directory (default: runs/<preset>-<date>)")
+    p.add_argument("--resume", metavar="RUN", help="continue the run in RUN")
+    p.add_argument("--no-eval", action="store_true", help="skip the final evaluation")
+    p.add_argument("--workers", type=int, default=2, help="evaluation processes (default 2)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("evaluate", help="compare a trained policy with fixed parameters")
+    p.add_argument("run", help="a run directory written by `ugvlearn train`")
+    p.add_argument("--maps", type=int, default=200, help="held-out maps (default 200)")
+    p.add_argument("--set-name", default="test", help="held-out map set (default: test)")
+    p.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
+    p.add_argument("--baseline-only", action="store_true",
+                   help="compare with the baseline only, not the whole fixed grid")
+    p.add_argument("--out", help="output directory (default: RUN/eval)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("simrover", help="a simulated rover that speaks MAVLink (loopback)")
+    simrover.add_arguments(p)
+    p.set_defaults(func=_cmd_simrover)
+
+    p = sub.add_parser("drive", help="drive a rover over MAVLink with a policy or fixed limits")
+    drive.add_arguments(p)
+    p.set_defaults(func=_cmd_drive)
     return parser
 
 
@@ -42,7 +144,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except ValueError as e:
+        print(f"ugvlearn {args.command}: error: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -1,0 +1,538 @@
+"""Tests for ugvlearn.mavlink, ugvlearn.simrover and ugvlearn.drive.
+
+Every socket is a real UDP socket on 127.0.0.1; every wait has a deadline; simulated rovers
+run in daemon threads (or subprocesses) and stop by themselves.
+"""
+
+import contextlib
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from ugvlearn import drive as D
+from ugvlearn import mavlink as M
+from ugvlearn import simrover as S
+from ugvlearn import world as W
+from ugvlearn.grid import OccupancyGrid
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def open_map(width=60.0, height=12.0, start=(5.0, 6.0)) -> W.WorldMap:
+    """An obstacle-free map, start heading east."""
+    occ = np.zeros((int(height * 10), int(width * 10)), dtype=bool)
+    return W.WorldMap(OccupancyGrid(occ), np.array(start), np.array([width - 5, start[1]]),
+                      0.0, np.zeros((0, 6)))
+
+
+@contextlib.contextmanager
+def sim_and_client(autopilot="px4", world_map=None, sim_config=None, client_config=None,
+                   key=None, client_key="same"):
+    port = free_port()
+    cfg = sim_config or S.SimRoverConfig(autopilot=autopilot)
+    sim = S.SimRover(f"udpout:127.0.0.1:{port}", world_map or S.demo_map(), cfg,
+                     signing_key=key).start()
+    ck = key if client_key == "same" else client_key
+    client = M.RoverClient(f"udpin:127.0.0.1:{port}",
+                           client_config or M.ClientConfig(connect_timeout=5.0), signing_key=ck)
+    try:
+        yield sim, client
+    finally:
+        client.close()
+        sim.stop()
+
+
+def wait_until(pred, timeout, step=0.01):
+    """Poll ``pred`` until true (returns the elapsed seconds) or raise after ``timeout``."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if pred():
+            return time.monotonic() - t0
+        time.sleep(step)
+    raise AssertionError(f"condition not met within {timeout} s")
+
+
+# ------------------------------------------------------------------------------ pure parts
+def test_frames_are_one_consistent_conversion():
+    xy = np.array([[3.0, -2.0], [0.5, 7.0]])                  # world: east, north
+    ne = M.world_to_ned(xy)
+    assert np.allclose(ne, [[-2.0, 3.0], [7.0, 0.5]])         # NED: north, east
+    assert np.allclose(M.ned_to_world(ne), xy)
+    # yaw: east in the world (0) is 90 deg in NED; north (pi/2) is 0; west is 270 = -90
+    assert math.isclose(M.world_yaw_to_ned(0.0), math.pi / 2)
+    assert math.isclose(M.world_yaw_to_ned(math.pi / 2), 0.0, abs_tol=1e-12)
+    assert math.isclose(M.world_yaw_to_ned(math.pi), -math.pi / 2)
+    for yaw in np.linspace(-3.1, 3.1, 13):
+        assert math.isclose(M.ned_yaw_to_world(M.world_yaw_to_ned(yaw)), yaw, abs_tol=1e-12)
+
+
+def test_masks_and_mode_numbers_match_the_mavlink_spec():
+    assert (M.MASK_POS, M.MASK_POS_VEL, M.MASK_POS_VEL_ACC, M.MASK_VEL) == (3576, 3520, 3072,
+                                                                            3527)
+    assert M.custom_mode_for(M.AUTOPILOT_PX4, "offboard") == 393216
+    assert M.custom_mode_for(M.AUTOPILOT_ARDUPILOT, "guided") == 15
+    assert M.mode_name(M.AUTOPILOT_PX4, 393216) == "offboard"
+
+
+def test_setpoint_form_per_autopilot():
+    traj = M.LineTrajectory((0.0, 0.0), (10.0, 0.0), speed=2.0, accel=1.0)
+    cfg = M.ClientConfig()
+    px4 = M.trajectory_setpoint(M.AUTOPILOT_PX4, traj, 1.0, np.zeros(2), cfg)
+    lead = cfg.velocity_lead                    # speed read lead s ahead, position at t
+    assert px4.type_mask == 3072 and np.allclose(px4.position, [0.5, 0])
+    assert np.allclose(px4.velocity, [1.0 + lead, 0]) and np.allclose(px4.acceleration, [1, 0])
+    ap = M.trajectory_setpoint(M.AUTOPILOT_ARDUPILOT, traj, 1.0, np.array([0.0, 0.3]), cfg)
+    assert ap.type_mask & M.IGNORE_ACC == M.IGNORE_ACC                # ArduPilot's rule
+    assert ap.type_mask & M.IGNORE_POS == M.IGNORE_POS                # velocity only
+    assert np.allclose(ap.velocity, [1.0 + lead + 0.5, -0.3])         # lead + feedback k = 1
+    end = M.trajectory_setpoint(M.AUTOPILOT_ARDUPILOT, traj, 99.0, np.zeros(2), cfg)
+    assert end.type_mask == M.MASK_POS and np.allclose(end.position, [10, 0])
+
+
+def test_speed_clamp_and_geofence_on_every_setpoint():
+    cfg = M.ClientConfig(max_speed=2.0, geofence=(0.0, 10.0, 0.0, 5.0))
+    sp = M.apply_limits(M.Setpoint(3072, np.array([5.0, 2.0]), np.array([3.0, 4.0])), cfg)
+    assert math.isclose(np.hypot(*sp.velocity), 2.0) and np.allclose(sp.position, [5, 2])
+    out = M.apply_limits(M.Setpoint(3072, np.array([12.0, 2.0]), np.array([1.0, 0.0]),
+                                    np.array([1.0, 0.0])), cfg)
+    assert np.allclose(out.position, [10, 2]) and not out.velocity.any()
+    assert M.inside_fence([5, 2], cfg.geofence) and not M.inside_fence([5, 6], cfg.geofence)
+
+
+def test_ardupilot_rules_in_the_simulated_vehicle():
+    mav = M.mavlink.MAVLink(None)
+    def msg(mask):
+        return mav.set_position_target_local_ned_encode(0, 1, 1, 1, mask, 1, 2, 0, 0.5, 0, 0,
+                                                        0, 0, 0, 0, 0)
+    assert S.interpret(msg(3072), M.AUTOPILOT_ARDUPILOT, 0.0) == (None, "set ACC_IGNORE in mask")
+    tgt, _ = S.interpret(msg(3520), M.AUTOPILOT_ARDUPILOT, 0.0)
+    assert tgt.kind == "position"                                   # position overrides v
+    tgt, _ = S.interpret(msg(3072), M.AUTOPILOT_PX4, 0.0)
+    assert tgt.kind == "track" and np.allclose(tgt.position, [2, 1])  # NED (1, 2) -> world
+
+
+def test_lidar_and_obstacle_distance_round_trip():
+    wm = S.demo_map()                      # cylinder radius 0.5 at (10, 6.4); rover looks east
+    p, yaw = np.array([7.0, 6.4]), 0.0
+    d = S.lidar_scan(wm.grid, p, yaw, 5.0)
+    assert d.shape == (72,)
+    assert abs(d[0] - 2.5) < 0.1                                     # straight ahead
+    assert np.isinf(d[36])                                           # behind: free to x = 2
+    cm = S.obstacle_distance_cm(d, 10, 500)
+    mav = M.mavlink.MAVLink(None)
+    m = mav.obstacle_distance_encode(0, 0, cm, 5, 10, 500, 5.0, 0.0, 12)
+    scan = M.parse_obstacle_distance(m, 0.0)
+    hits = scan.hits_world(p, yaw)
+    assert len(hits) > 0 and wm.grid.inflate(0.1).is_occupied(hits).all()
+
+
+def test_map_file_round_trip(tmp_path):
+    wm = W.map_from_seed(3, 20, W.MapConfig(width=20, height=20, goal_distance=(8, 10)))
+    S.save_map(tmp_path / "m.npz", wm)
+    back = S.map_from_arg(str(tmp_path / "m.npz"))
+    assert np.array_equal(back.grid.occupied, wm.grid.occupied)
+    assert np.allclose(back.goal, wm.goal) and back.start_yaw == wm.start_yaw
+
+
+def test_simrover_refuses_non_loopback():
+    with pytest.raises(ValueError, match="loopback"):
+        S.SimRover("udpout:192.0.2.1:14550")
+
+
+# ------------------------------------------------------------------------------ end to end
+@pytest.mark.parametrize("autopilot,map_source", [("px4", "scan"), ("ardupilot", "file")])
+def test_drive_ten_metres_around_an_obstacle(autopilot, map_source, tmp_path):
+    wm = S.demo_map()
+    with sim_and_client(autopilot, wm) as (sim, client):
+        t0 = time.monotonic()
+        client.connect()
+        assert client.flavour == autopilot and client.vehicle_type == 10
+        known = D.FileMap(wm.grid, 5.0, 0.25) if map_source == "file" else None
+        rep = D.drive(client, wm.goal, fixed=(1.5, 6.0), known=known,
+                      config=D.DriveConfig(max_time=40.0), csv_path=tmp_path / "t.csv",
+                      print_fn=None)
+        wall = time.monotonic() - t0
+        print(f"{autopilot}: travel {rep.travel_time:.2f} s, error {rep.final_error:.3f} m, "
+              f"wall {wall:.1f} s")
+        assert rep.outcome == "goal" and rep.final_error <= 0.5
+        assert np.hypot(*(sim.world.state.p - wm.goal)) <= 0.5       # the vehicle agrees
+        assert not sim.armed and sim.mode == "hold" and sim.world.state.v < 0.05
+        assert sim.collisions == 0
+        ys = rep.track[:, 2]
+        assert ys.min() < 5.4                                        # went round (south)
+        clear = [sim.world.clearance(p) for p in rep.track[:, 1:3]]
+        assert min(clear) > 0.25
+        assert rep.travel_time < 15.0
+        rate = sim.setpoints_received / (rep.track[-1, 0] + 1.0)     # + 1 s of hold streaming
+        assert rate >= 10.0                                          # the issue's floor
+        assert sim.rates[M.MSG_LOCAL_POSITION_NED] == 20.0           # interval honoured
+        assert not any("ACC_IGNORE" in e for _, e in sim.events)
+        header = (tmp_path / "t.csv").read_text().splitlines()[0]
+        assert header == ",".join(D.TRACK_COLUMNS)
+
+
+def test_cli_functions_drive_a_subprocess_simrover(tmp_path):
+    """``simrover.run`` in a subprocess (listening), ``drive.run`` here (udpout)."""
+    port = free_port()
+    S.save_map(tmp_path / "demo.npz", S.demo_map())
+    sim = subprocess.Popen([sys.executable, "-m", "ugvlearn.simrover", "--listen",
+                            f"127.0.0.1:{port}", "--autopilot", "ardupilot", "--map",
+                            str(tmp_path / "demo.npz"), "--duration", "40"],
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        import argparse
+        p = argparse.ArgumentParser()
+        D.add_arguments(p)
+        args = p.parse_args(["--connect", f"udpout:127.0.0.1:{port}", "--map",
+                             str(tmp_path / "demo.npz"), "--fixed", "1.5,6",
+                             "--csv", str(tmp_path / "track.csv"), "--max-time", "30"])
+        assert D.run(args) == 0
+        track = np.loadtxt(tmp_path / "track.csv", delimiter=",", skiprows=1)
+        assert np.hypot(track[-1, 1] - 15.0, track[-1, 2] - 6.0) <= 0.5
+    finally:
+        sim.terminate()
+        sim.wait(timeout=10)
+
+
+# ---------------------------------------------------------------------------------- faults
+CLIENT_SCRIPT = textwrap.dedent("""
+    import sys, time
+    from ugvlearn import mavlink as M
+    c = M.RoverClient(sys.argv[1], M.ClientConfig(connect_timeout=10)).connect()
+    c.start_offboard()
+    c.arm()
+    p = c.state().position
+    c.follow(M.LineTrajectory(tuple(p), (p[0] + 40.0, p[1]), speed=1.5, accel=1.5))
+    print("driving", flush=True)
+    time.sleep(60)
+""")
+
+
+@pytest.mark.parametrize("autopilot,limit", [("px4", 1.0), ("ardupilot", 3.0)])
+def test_killed_client_rover_stops_within_failsafe_timeout(autopilot, limit):
+    port = free_port()
+    sim = S.SimRover(f"udpout:127.0.0.1:{port}", open_map(),
+                     S.SimRoverConfig(autopilot=autopilot)).start()
+    proc = subprocess.Popen([sys.executable, "-c", CLIENT_SCRIPT, f"udpin:127.0.0.1:{port}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_until(lambda: sim.world.state.v > 1.4, 20.0)
+        os.kill(proc.pid, signal.SIGKILL)
+        t_kill, sim_kill = time.monotonic(), sim.now
+        wall = wait_until(lambda: sim.world.state.v < 0.05, limit + 3.0)
+        stopped = sim.now - sim_kill                                 # on the vehicle's clock
+        braking = 1.5 / min(sim.world.rover.max_brake, sim.world.rover.mu * W.GRAVITY)
+        print(f"{autopilot}: stopped {stopped:.2f} s (vehicle clock; wall {wall:.2f} s) after "
+              f"the kill (timeout {limit} s, braking {braking:.2f} s)")
+        assert limit - 0.1 <= stopped <= limit + braking + 0.4
+        if autopilot == "px4":
+            assert sim.mode == "hold"
+            assert any("offboard lost" in e for _, e in sim.events)
+        else:
+            assert any("timed out" in e for _, e in sim.events)
+        assert time.monotonic() - t_kill < limit + 3.0
+    finally:
+        proc.kill()
+        proc.wait(timeout=5)
+        sim.stop()
+
+
+def test_ctrl_c_stops_holds_and_disarms(tmp_path):
+    """SIGINT to ``python -m ugvlearn.drive`` mid-drive: stop, HOLD, disarm, exit 130."""
+    port = free_port()
+    sim = S.SimRover(f"udpout:127.0.0.1:{port}", open_map()).start()
+    proc = subprocess.Popen([sys.executable, "-m", "ugvlearn.drive", "--connect",
+                             f"udpin:127.0.0.1:{port}", "--goal", "55,6", "--fixed", "1.5,6",
+                             "--csv", str(tmp_path / "t.csv")],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_until(lambda: sim.world.state.v > 1.2, 20.0)
+        proc.send_signal(signal.SIGINT)
+        stopped = wait_until(lambda: sim.world.state.v < 0.05, 3.0)
+        out, _ = proc.communicate(timeout=15)
+        print(f"Ctrl-C: rover stopped {stopped:.2f} s after SIGINT")
+        assert proc.returncode == 130, out
+        assert "interrupted" in out
+        assert not sim.armed and sim.mode == "hold"
+        assert stopped < 1.0                                         # no failsafe needed
+        assert (tmp_path / "t.csv").read_text().count("\n") > 10      # track written
+    finally:
+        proc.kill()
+        proc.wait(timeout=5)
+        sim.stop()
+
+
+def test_speedup_runs_the_vehicle_clock_faster():
+    port = free_port()
+    sim = S.SimRover(f"udpout:127.0.0.1:{port}", open_map(), S.SimRoverConfig(speedup=3.0))
+    t0 = time.monotonic()
+    sim.run(duration=1.0)
+    wall = time.monotonic() - t0
+    assert abs(sim.now - 3.0 * wall) < 0.3
+
+
+def test_stale_telemetry_stops_the_rover_and_reports():
+    with sim_and_client("px4", open_map()) as (sim, client):
+        client.connect()
+        client.start_offboard()
+        client.arm()
+        p = client.state().position
+        client.follow(M.LineTrajectory(tuple(p), (p[0] + 40, p[1]), 1.5, 1.5))
+        wait_until(lambda: sim.world.state.v > 1.4, 10.0)
+        sim.mute_telemetry = True
+        t_mute = time.monotonic()
+        latency = wait_until(lambda: client.fault is not None, 2.0)
+        print(f"stale telemetry detected after {latency:.2f} s")
+        assert "telemetry stale" in client.fault
+        assert 0.45 <= latency <= 0.8
+        wait_until(lambda: sim.mode == "hold", 2.0)                  # HOLD from the client
+        wait_until(lambda: sim.world.state.v < 0.05, 2.0)
+        print(f"rover stopped {time.monotonic() - t_mute:.2f} s after telemetry stopped")
+        with pytest.raises(M.SafetyStop, match="telemetry stale"):
+            client.follow(M.LineTrajectory((0, 0), (1, 0)))
+        client.stop_and_disarm(timeout=1.0)
+        wait_until(lambda: not sim.armed, 2.0)
+
+
+def test_lost_heartbeat_stops_the_rover():
+    cfg = M.ClientConfig(connect_timeout=5.0, heartbeat_timeout=1.5)
+    with sim_and_client("ardupilot", open_map(), client_config=cfg) as (sim, client):
+        client.connect()
+        client.start_offboard()
+        client.arm()
+        sim.mute_heartbeat = True
+        t = wait_until(lambda: client.fault is not None, 3.5)
+        assert "HEARTBEAT lost" in client.fault and t <= 2.6
+        wait_until(lambda: sim.mode == "hold", 2.0)
+
+
+def test_rover_outside_the_geofence_is_stopped():
+    cfg = M.ClientConfig(connect_timeout=5.0, geofence=(0.0, 4.0, 0.0, 12.0))  # start x = 5
+    with sim_and_client("ardupilot", open_map(), client_config=cfg) as (sim, client):
+        client.connect()
+        client.start_offboard()
+        wait_until(lambda: client.fault is not None, 1.0)
+        assert "geofence" in client.fault
+        wait_until(lambda: sim.mode == "hold", 2.0)
+
+
+def test_no_heartbeat_is_a_clear_error_within_the_timeout():
+    port = free_port()
+    client = M.RoverClient(f"udpin:127.0.0.1:{port}", M.ClientConfig(connect_timeout=1.0))
+    t0 = time.monotonic()
+    with pytest.raises(M.NoHeartbeatError, match="no vehicle HEARTBEAT"):
+        client.connect()
+    assert 1.0 <= time.monotonic() - t0 < 1.6
+
+
+def test_non_rover_is_refused():
+    with sim_and_client(sim_config=S.SimRoverConfig(vehicle_type=2)) as (sim, client):
+        with pytest.raises(M.NotARoverError, match="not a ground rover"):
+            client.connect()
+
+
+def test_garbage_and_foreign_systems_are_ignored():
+    port = free_port()
+    sim = S.SimRover(f"udpout:127.0.0.1:{port}", open_map()).start()
+    client = M.RoverClient(f"udpin:127.0.0.1:{port}", M.ClientConfig(connect_timeout=5.0))
+    intruder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        # after the rover is known: garbage, a foreign quadrotor, foreign positions
+        foreign = M.mavlink.MAVLink(None, srcSystem=42, srcComponent=1)
+        rng = np.random.default_rng(0)
+        def inject():
+            intruder.sendto(rng.integers(0, 256, 300, dtype=np.uint8).tobytes(),
+                            ("127.0.0.1", port))
+            intruder.sendto(foreign.heartbeat_encode(2, 12, 0, 0, 4).pack(foreign),
+                            ("127.0.0.1", port))
+            intruder.sendto(foreign.local_position_ned_encode(0, 99, 99, 0, 5, 5, 0)
+                            .pack(foreign), ("127.0.0.1", port))
+            intruder.sendto(b"\xfd\x09\x00\x00" + bytes(40), ("127.0.0.1", port))
+        client.connect()
+        for _ in range(20):
+            inject()
+            time.sleep(0.01)
+        time.sleep(0.2)
+        st = client.state()
+        assert client.target_system == 1 and client.fault is None
+        assert np.hypot(*(st.position - sim.world.state.p)) < 0.1   # not (99, 99)
+        assert client.ignored["foreign"] > 0 and client.ignored["bad_data"] > 0
+        client.start_offboard()                                       # still fully working
+        assert client.mode == "offboard"
+    finally:
+        intruder.close()
+        client.close()
+        sim.stop()
+
+
+def test_px4_refuses_offboard_without_a_stream_and_arducopter_style_masks():
+    with sim_and_client("px4", open_map()) as (sim, client):
+        client.connect()
+        with pytest.raises(M.CommandError, match="TEMPORARILY_REJECTED"):
+            client.set_mode("offboard")                              # nothing streamed yet
+    with sim_and_client("ardupilot", open_map()) as (sim, client):
+        client.connect()
+        client.set_mode("guided")
+        client.arm()
+        n, e = M.world_to_ned(client.state().position + [1.0, 0.0])
+        for _ in range(5):                          # PX4-form setpoints (3072) to ArduPilot
+            client.conn.mav.set_position_target_local_ned_send(
+                0, 1, 1, M.FRAME_LOCAL_NED, M.MASK_POS_VEL_ACC, n, e, 0, 0, 1.0, 0, 0, 0.5, 0,
+                0, 0)
+            time.sleep(0.05)
+        wait_until(lambda: any(t[2] == "set ACC_IGNORE in mask" for t in client.statustext),
+                   2.0)
+        assert sim.world.state.v == 0.0 and sim.target is None       # ignored
+        client.stop_and_disarm(timeout=0.5)
+
+
+def test_message_interval_request_is_honoured():
+    with sim_and_client("px4", S.demo_map()) as (sim, client):
+        client.connect()                         # requests 20 Hz position, 10 Hz obstacles
+        n0 = sim.sent[M.MSG_OBSTACLE_DISTANCE]
+        time.sleep(1.0)
+        n = sim.sent[M.MSG_OBSTACLE_DISTANCE] - n0
+        assert 8 <= n <= 12
+        scan = client.scan()
+        assert scan is not None and scan.distances.shape == (72,)
+        assert np.isfinite(scan.distances).any()                    # sees the cylinder
+        msgs = client.conn.messages                                 # what a GCS would show
+        gpi = msgs["GLOBAL_POSITION_INT"]
+        lat0, lon0, _ = sim.config.home
+        north = (gpi.lat / 1e7 - lat0) * math.pi / 180 * S.EARTH_RADIUS
+        assert abs(north - sim.world.state.p[1]) < 0.05             # y world = north
+        assert abs(gpi.hdg / 100 - 90.0) < 0.5                      # facing east
+        assert msgs["SYS_STATUS"].voltage_battery > 0
+
+
+def test_signing_key_from_file_or_env(tmp_path, monkeypatch):
+    (tmp_path / "k").write_text("00" * 31 + "ff\n")
+    assert M.load_signing_key(str(tmp_path / "k")) == bytes(31) + b"\xff"
+    monkeypatch.setenv("UGVLEARN_MAVLINK_KEY", "a passphrase")
+    key = M.load_signing_key()
+    assert len(key) == 32 and key != M.load_signing_key(str(tmp_path / "k"))
+    monkeypatch.delenv("UGVLEARN_MAVLINK_KEY")
+    assert M.load_signing_key() is None
+
+
+def test_signing_same_key_works_wrong_key_is_ignored():
+    key = bytes(range(32))
+    with sim_and_client("px4", open_map(), key=key) as (sim, client):
+        client.connect()
+        client.arm()
+        assert sim.armed
+    cfg = M.ClientConfig(connect_timeout=1.0, ack_timeout=0.3, command_retries=1)
+    with sim_and_client("px4", open_map(), key=key, client_key=bytes(32),
+                        client_config=cfg) as (sim, client):
+        with pytest.raises(M.MavlinkError):
+            client.connect()
+            client.arm()
+        assert not sim.armed
+
+
+# ------------------------------------------------------------------- sim-to-real consistency
+def resample(t, y, grid):
+    return np.interp(grid, t, y)
+
+
+def test_same_setting_same_map_env_vs_mavlink_simrover(tmp_path):
+    """The paper's Fig. 11 analog: the fixed baseline (1.5 m/s, 6 m/s^2) on one map, once in
+    ``ParamControlEnv`` and once through MAVLink + simrover + the deploy loop."""
+    from ugvlearn import env as E
+
+    wm = S.demo_map()
+    env = E.ParamControlEnv()
+    ref = E.run_episode(env, E.FixedParamPolicy(1.5, 6.0), options={"world_map": wm})
+    assert ref.outcome == "goal"
+    with sim_and_client("px4", wm) as (sim, client):
+        client.connect()
+        rep = D.drive(client, wm.goal, fixed=(1.5, 6.0), known=D.FileMap(wm.grid, 5.0, 0.25),
+                      print_fn=None)
+    assert rep.outcome == "goal"
+    rel = abs(rep.travel_time - ref.time) / ref.time
+    T = min(rep.travel_time, ref.time)
+    grid = np.arange(0.0, T, 0.05)
+    v_env = resample(ref.trace[:, 0], ref.trace[:, 4], grid)
+    v_mav = resample(rep.track[:, 0], rep.track[:, 5], grid)
+    corr = float(np.corrcoef(v_env, v_mav)[0, 1])
+    print(f"travel time env {ref.time:.2f} s, MAVLink {rep.travel_time:.2f} s ({rel:.1%}); "
+          f"speed correlation {corr:.3f}")
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.5))
+    a1.imshow(wm.grid.occupied, origin="lower", extent=wm.grid.extent, cmap="Greys")
+    a1.plot(ref.trace[:, 1], ref.trace[:, 2], label="ParamControlEnv")
+    a1.plot(rep.track[:, 1], rep.track[:, 2], "--", label="MAVLink + simrover")
+    a1.legend()
+    a2.plot(grid, v_env, label="env")
+    a2.plot(grid, v_mav, "--", label="MAVLink")
+    a2.set_xlabel("t [s]")
+    a2.set_ylabel("speed [m/s]")
+    fig.savefig(tmp_path / "sim_to_real.png")
+    plt.close(fig)
+    assert (tmp_path / "sim_to_real.png").stat().st_size > 0
+    assert rel <= 0.10
+    assert corr >= 0.9
+
+
+def test_same_policy_env_vs_mavlink_and_the_policy_path(tmp_path):
+    """The --policy path: an (untrained, laptop-preset) SAC actor saved and loaded as a run,
+    deployed through MAVLink and run in the env on the same map: same travel time (10 %) and
+    speed profile (correlation 0.9), and the (v_max, a_max) it chose are in the track."""
+    from ugvlearn import env as E
+    from ugvlearn import sac
+
+    agent = sac.SACAgent(sac.LAPTOP_OBS_SHAPE, [-1, -1], [1, 1],
+                         sac.laptop_config(buffer_size=10, seed=3))
+    (tmp_path / "run").mkdir()
+    agent.save(tmp_path / "run" / "policy.npz")  # the layout `ugvlearn train` writes
+    runner = D.load_policy(str(tmp_path / "run"))
+    env_cfg = D.env_config_for(runner)
+    assert env_cfg.obs_size == 42 and math.isclose(env_cfg.obs_resolution, 0.2)
+    wm = S.demo_map()
+    ref_policy = D.load_policy(str(tmp_path / "run"))
+    ref = E.run_episode(E.ParamControlEnv(env_cfg), ref_policy, options={"world_map": wm})
+    assert ref.outcome == "goal"
+    with sim_and_client("px4", wm) as (sim, client):
+        client.connect()
+        rep = D.drive(client, wm.goal, policy=runner, known=D.FileMap(wm.grid, 5.0, 0.25),
+                      config=D.DriveConfig(env=env_cfg), print_fn=None)
+    assert rep.outcome == "goal"
+    v_chosen = rep.track[np.isfinite(rep.track[:, 8]), 8]
+    assert np.allclose(v_chosen.mean(), ref.actions[:, 0].mean(), rtol=0.05)
+    rel = abs(rep.travel_time - ref.time) / ref.time
+    grid = np.arange(0.0, min(rep.travel_time, ref.time), 0.05)
+    corr = float(np.corrcoef(resample(ref.trace[:, 0], ref.trace[:, 4], grid),
+                             resample(rep.track[:, 0], rep.track[:, 5], grid))[0, 1])
+    print(f"policy: env {ref.time:.2f} s, MAVLink {rep.travel_time:.2f} s ({rel:.1%}), "
+          f"v_max ~ {v_chosen.mean():.2f} m/s, speed correlation {corr:.3f}")
+    assert rel <= 0.10 and corr >= 0.9
+
+
+def test_failsafe_parameters_are_read_checked_and_live():
+    with sim_and_client("px4", open_map()) as (sim, client):
+        client.connect()
+        assert client.check_failsafes() == []                       # 1 s, Hold
+        assert client.read_param("GND_L1_PERIOD") == 1.0            # Table 1
+        assert client.set_param("COM_OF_LOSS_T", 5.0) == 5.0
+        assert sim.params["COM_OF_LOSS_T"] == 5.0
+        assert any("COM_OF_LOSS_T" in w for w in client.check_failsafes())
+        assert client.read_param("NO_SUCH_PARAM", timeout=0.2) is None
+    with sim_and_client("ardupilot", open_map()) as (sim, client):
+        client.connect()
+        assert any("FS_GCS_ENABLE" in w for w in client.check_failsafes())
+        client.set_param("FS_GCS_ENABLE", 1)
+        assert client.check_failsafes() == []

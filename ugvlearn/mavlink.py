@@ -1,0 +1,1030 @@
+"""A tiny MAVLink 2 client that drives a ground rover (PX4 or ArduPilot) along a trajectory.
+
+This replaces the paper's PX4-ROS2 / XRCE-DDS bridge (``paper.txt`` IV-C). It knows nothing of
+the world, the planner or the policy: it takes any trajectory object with ``.position(t)``,
+``.velocity(t)`` (each (2,) or (k, 2) in the world frame, metres and m/s), optionally
+``.acceleration(t)``, and ``.duration`` (s), and streams it as SET_POSITION_TARGET_LOCAL_NED.
+The same client drives ``ugvlearn simrover`` and a real rover.
+
+Frames -- the one place where NED and the world frame meet
+----------------------------------------------------------
+MAVLink's MAV_FRAME_LOCAL_NED is x north, y east, z down, yaw 0 = north, positive clockwise.
+ugvlearn's world frame is x east, y north (ENU in the plane), yaw counter-clockwise from east.
+With the same origin (the vehicle's local / EKF origin):
+
+    x_world = y_ned (east)          y_world = x_ned (north)
+    yaw_world = pi/2 - yaw_ned      yaw_rate_world = -yaw_rate_ned
+
+Every conversion goes through :func:`ned_to_world` / :func:`world_to_ned` (positions, velocities
+and accelerations alike: a swap of the two axes) and :func:`ned_yaw_to_world` /
+:func:`world_yaw_to_ned`.
+
+Setpoint form per autopilot (and why)
+-------------------------------------
+* **PX4** (autopilot 12) -- position + velocity + acceleration, type_mask 3072 (yaw and yaw
+  rate ignored). PX4 accepts the full triple; the position keeps the rover on the planned
+  curve and the velocity / acceleration are feed-forward, so the trajectory's timing (the
+  speed profile the policy asked for) is kept. Hold = position + zero velocity (3520).
+* **ArduPilot Rover** (autopilot 3) -- velocity only, type_mask 3527. ArduPilot rejects every
+  mask that does not ignore acceleration, and a position would *override* the velocity (the
+  rover would then drive to the point at WP_SPEED and lose the planned speed profile). So we
+  send ``v = v_lead + k * (p_ref(t) - p_measured)``: the planned velocity (its speed read
+  ``velocity_lead`` s ahead, see below; ArduPilot takes no acceleration), plus a small
+  position feedback (``ClientConfig.velocity_gain``). A velocity target is a speed/heading
+  target, which ArduPilot drops after 3 s -- a vehicle-side failsafe for free. Hold =
+  position only at the hold point (3576).
+* For both, the velocity's magnitude is read ``velocity_lead`` (0.33 s) ahead on the
+  trajectory (its direction is today's): that is the speed feed-forward the env's tracker
+  gives the rover in training.
+
+Safety (client side)
+--------------------
+* every setpoint goes through :func:`apply_limits`: speed clamp to ``max_speed`` and a
+  rectangular geofence (a setpoint outside is moved onto the fence with zero velocity);
+* a watchdog in the I/O thread: LOCAL_POSITION_NED / ATTITUDE older than
+  ``telemetry_timeout`` (0.5 s), no vehicle HEARTBEAT for ``heartbeat_timeout``, or the rover
+  outside the geofence -> stop (hold setpoint at the last known position, then HOLD mode) and
+  :attr:`RoverClient.fault` holds a clear message; every blocking call then raises
+  :class:`SafetyStop`;
+* leaving a ``with RoverClient(...)`` block by an exception (including Ctrl-C, i.e.
+  ``KeyboardInterrupt``) runs :meth:`RoverClient.stop_and_disarm`: stop, HOLD, disarm.
+
+Vehicle-side failsafes that back the client up (set them before a real drive)
+-----------------------------------------------------------------------------
+* PX4: ``COM_OF_LOSS_T`` (1 s) without setpoints in OFFBOARD -> ``COM_OBL_RC_ACT``
+  (5 = Hold, 7 = Disarm); ``COM_RCL_EXCEPT = 4`` lets OFFBOARD run without an RC link (then
+  the offboard-loss failsafe is the only one, so keep COM_OF_LOSS_T small); the GCS-link loss
+  failsafe ``NAV_DLL_ACT``.
+* ArduPilot Rover: speed/heading and speed/turn-rate GUIDED targets time out after 3 s and the
+  rover stops; ``FS_GCS_ENABLE = 1`` (default 0!) with ``FS_GCS_TIMEOUT`` (5 s) and
+  ``FS_ACTION = 2`` (Hold) stops it when our heartbeat disappears.
+
+The client never leaves a rover driving on its own: if the process dies, the vehicle stops
+within COM_OF_LOSS_T (PX4) or the 3 s GUIDED timeout (ArduPilot).
+:meth:`RoverClient.check_failsafes` reads these parameters and warns about weak settings
+(``ugvlearn drive`` prints its warnings before arming).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import os
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")                  # before pymavlink.mavutil: MAVLink 2
+from pymavlink import mavutil  # noqa: E402
+
+if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":        # mavutil imported earlier as v1
+    os.environ["MAVLINK20"] = "1"
+    mavutil.set_dialect("ardupilotmega")
+mavlink = mavutil.mavlink
+
+log = logging.getLogger("ugvlearn.mavlink")
+
+# ------------------------------------------------------------------------------ constants
+AUTOPILOT_ARDUPILOT = 3
+"""MAV_AUTOPILOT_ARDUPILOTMEGA."""
+AUTOPILOT_INVALID = 8
+"""MAV_AUTOPILOT_INVALID: a GCS or another non-vehicle component."""
+AUTOPILOT_PX4 = 12
+"""MAV_AUTOPILOT_PX4."""
+TYPE_GCS = 6
+"""MAV_TYPE_GCS (our identity)."""
+TYPE_GROUND_ROVER = 10
+"""MAV_TYPE_GROUND_ROVER."""
+ARMED_FLAG = 128
+"""MAV_MODE_FLAG_SAFETY_ARMED in HEARTBEAT.base_mode."""
+CUSTOM_MODE_FLAG = 1
+"""MAV_MODE_FLAG_CUSTOM_MODE_ENABLED."""
+FRAME_LOCAL_NED = 1
+"""MAV_FRAME_LOCAL_NED."""
+
+CMD_ARM_DISARM = 400
+CMD_DO_SET_MODE = 176
+CMD_SET_MESSAGE_INTERVAL = 511
+MSG_ATTITUDE, MSG_LOCAL_POSITION_NED, MSG_GLOBAL_POSITION_INT = 30, 32, 33
+MSG_SYS_STATUS, MSG_OBSTACLE_DISTANCE = 1, 330
+
+# SET_POSITION_TARGET_LOCAL_NED.type_mask: a set bit means "ignore this field".
+IGNORE_POS, IGNORE_VEL, IGNORE_ACC = 1 | 2 | 4, 8 | 16 | 32, 64 | 128 | 256
+IGNORE_FORCE, IGNORE_YAW, IGNORE_YAW_RATE = 512, 1024, 2048
+MASK_POS_VEL_ACC = IGNORE_YAW | IGNORE_YAW_RATE                              # 3072
+MASK_POS_VEL = MASK_POS_VEL_ACC | IGNORE_ACC                                 # 3520
+MASK_POS = MASK_POS_VEL | IGNORE_VEL                                         # 3576
+MASK_VEL = IGNORE_POS | IGNORE_ACC | IGNORE_YAW | IGNORE_YAW_RATE            # 3527
+
+PX4_MODES: dict[str, tuple[int, int]] = {"manual": (1, 0), "hold": (4, 3), "offboard": (6, 0)}
+"""PX4 (main mode, sub mode): MANUAL, AUTO.LOITER (hold), OFFBOARD."""
+ARDUPILOT_MODES: dict[str, int] = {"manual": 0, "hold": 4, "auto": 10, "rtl": 11, "guided": 15}
+"""ArduPilot Rover custom mode numbers."""
+AUTOPILOT_NAMES = {AUTOPILOT_PX4: "px4", AUTOPILOT_ARDUPILOT: "ardupilot"}
+
+
+def px4_custom_mode(main: int, sub: int = 0) -> int:
+    """PX4's HEARTBEAT.custom_mode for a (main, sub) mode: ``main << 16 | sub << 24``."""
+    return (int(main) << 16) | (int(sub) << 24)
+
+
+def custom_mode_for(autopilot: int, mode: str) -> int:
+    """The HEARTBEAT.custom_mode that confirms ``mode`` ("hold", "offboard", "guided", ...)."""
+    if autopilot == AUTOPILOT_PX4:
+        return px4_custom_mode(*PX4_MODES[mode])
+    return ARDUPILOT_MODES[mode]
+
+
+def mode_name(autopilot: int, custom_mode: int) -> str:
+    """Name of a HEARTBEAT.custom_mode ("hold", "offboard", "guided", ...; else "mode<N>")."""
+    for name in (PX4_MODES if autopilot == AUTOPILOT_PX4 else ARDUPILOT_MODES):
+        if custom_mode_for(autopilot, name) == custom_mode:
+            return name
+    return f"mode{custom_mode}"
+
+
+# ------------------------------------------------------------------- frames (NED <-> world)
+def ned_to_world(ne) -> np.ndarray:
+    """(..., 2) [north, east] (position, velocity or acceleration) -> (..., 2) world [x, y]
+    = [east, north]."""
+    return np.asarray(ne, dtype=float)[..., ::-1].copy()
+
+
+def world_to_ned(xy) -> np.ndarray:
+    """(..., 2) world [x (east), y (north)] -> (..., 2) [north, east]."""
+    return np.asarray(xy, dtype=float)[..., ::-1].copy()
+
+
+def wrap_angle(a: float) -> float:
+    """Wrap an angle to [-pi, pi)."""
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def ned_yaw_to_world(yaw_ned: float) -> float:
+    """NED yaw (0 = north, clockwise) -> world yaw (0 = east, counter-clockwise), radians."""
+    return wrap_angle(math.pi / 2 - yaw_ned)
+
+
+def world_yaw_to_ned(yaw: float) -> float:
+    """World yaw -> NED yaw (its own inverse), radians."""
+    return wrap_angle(math.pi / 2 - yaw)
+
+
+# --------------------------------------------------------------------------- data types
+class MavlinkError(RuntimeError):
+    """Anything that went wrong talking to the vehicle."""
+
+
+class NoHeartbeatError(MavlinkError):
+    """No vehicle HEARTBEAT arrived within the timeout."""
+
+
+class NotARoverError(MavlinkError):
+    """The vehicle is not a ground rover on a supported autopilot (we refuse to drive it)."""
+
+
+class CommandError(MavlinkError):
+    """A command was not acknowledged, was refused, or its effect was not confirmed."""
+
+
+class SafetyStop(MavlinkError):
+    """The watchdog stopped the rover (stale telemetry, lost heartbeat, geofence)."""
+
+
+@dataclass(frozen=True)
+class ClientConfig:
+    """How the client talks to the vehicle and keeps it safe."""
+
+    source_system: int = 255
+    """Our MAVLink system id (255: a GCS)."""
+    source_component: int = 190
+    """Our component id (190: MAV_COMP_ID_MISSIONPLANNER)."""
+    system_id: int | None = None
+    """Talk only to this vehicle (None: the first vehicle heard, refused if not a rover)."""
+    baud: int = 57600
+    """Serial baud rate (serial connection strings only)."""
+    heartbeat_period: float = 1.0
+    """Seconds between two of our HEARTBEATs (1 Hz)."""
+    connect_timeout: float = 10.0
+    """Seconds to wait for the vehicle's first HEARTBEAT and first telemetry."""
+    heartbeat_timeout: float = 3.0
+    """The vehicle counts as lost when its last HEARTBEAT is older than this (s)."""
+    telemetry_timeout: float = 0.5
+    """LOCAL_POSITION_NED / ATTITUDE older than this (s) while driving -> stop."""
+    telemetry_rate: float = 20.0
+    """Requested LOCAL_POSITION_NED and ATTITUDE rate in Hz."""
+    obstacle_rate: float = 10.0
+    """Requested OBSTACLE_DISTANCE rate in Hz (0: do not request)."""
+    setpoint_rate: float = 20.0
+    """SET_POSITION_TARGET_LOCAL_NED rate in Hz (>= 10)."""
+    offboard_prestream: float = 1.2
+    """PX4: seconds of setpoints streamed before switching to OFFBOARD (PX4 wants >= 1 s)."""
+    ack_timeout: float = 1.0
+    """Seconds to wait for one COMMAND_ACK."""
+    command_retries: int = 3
+    """Attempts per command (the confirmation field counts them)."""
+    mode_timeout: float = 3.0
+    """Seconds to wait for the heartbeat to confirm a mode or the armed state."""
+    max_speed: float = 4.5
+    """Speed clamp on every setpoint in m/s (the paper's largest v_max)."""
+    geofence: tuple[float, float, float, float] | None = None
+    """(x_min, x_max, y_min, y_max) world metres; setpoints are kept inside; None: no fence."""
+    velocity_gain: float = 1.0
+    """ArduPilot: position feedback k (1/s) in ``v = v_lead + k (p_ref(t) - p)``."""
+    velocity_lead: float = 0.33
+    """Seconds ahead at which v_ref is read (feed-forward; the env tracker's speed look-ahead)."""
+    hold_radius: float = 0.5
+    """Switch to a hold when the planned speed is ~0 this close (m) to the trajectory's end."""
+    stop_speed: float = 0.1
+    """The rover counts as stopped below this speed in m/s."""
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """The vehicle's state in the world frame, stamped with the client's monotonic clock.
+
+    Attributes:
+        time: ``time.monotonic()`` when the last LOCAL_POSITION_NED arrived, s.
+        position: (2,) [x east, y north] in metres (local origin).
+        velocity: (2,) world velocity in m/s.
+        yaw: heading in radians, counter-clockwise from east.
+        yaw_rate: d(yaw)/dt in rad/s (counter-clockwise positive).
+        attitude_time: ``time.monotonic()`` of the last ATTITUDE, s.
+        boot_ms: the vehicle's time_boot_ms of the position sample.
+    """
+
+    time: float
+    position: np.ndarray
+    velocity: np.ndarray
+    yaw: float
+    yaw_rate: float
+    attitude_time: float
+    boot_ms: int = 0
+
+    @property
+    def speed(self) -> float:
+        """Ground speed in m/s."""
+        return float(np.hypot(*self.velocity))
+
+
+@dataclass(frozen=True)
+class ObstacleScan:
+    """One OBSTACLE_DISTANCE message in metres and radians.
+
+    Attributes:
+        time: ``time.monotonic()`` on receipt, s.
+        distances: (72,) metres; ``inf`` where nothing was seen, ``nan`` where unknown.
+        angles: (72,) body-frame angles in radians, clockwise from forward (FRD).
+        max_distance: sensor range in metres.
+    """
+
+    time: float
+    distances: np.ndarray
+    angles: np.ndarray
+    max_distance: float
+
+    def hits_world(self, position: np.ndarray, yaw: float) -> np.ndarray:
+        """(k, 2) world positions of the seen obstacles, for a rover at ``position`` (2,)
+        with world ``yaw``. A body angle theta (clockwise) is world direction yaw - theta."""
+        ok = np.isfinite(self.distances)
+        ang = yaw - self.angles[ok]
+        d = self.distances[ok]
+        return np.asarray(position)[None, :] + d[:, None] * np.column_stack(
+            [np.cos(ang), np.sin(ang)])
+
+
+def parse_obstacle_distance(msg, now: float) -> ObstacleScan:
+    """OBSTACLE_DISTANCE (distances in cm; max+1 = nothing; 65535 = unknown) -> ObstacleScan."""
+    raw = np.asarray(msg.distances, dtype=float)
+    inc = msg.increment_f if msg.increment_f > 0 else float(msg.increment)
+    angles = np.radians(msg.angle_offset + inc * np.arange(len(raw)))
+    d = raw / 100.0
+    d[raw > msg.max_distance] = np.inf
+    d[raw == 65535] = np.nan
+    d[raw < msg.min_distance] = np.nan
+    return ObstacleScan(now, d, angles, msg.max_distance / 100.0)
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """One SET_POSITION_TARGET_LOCAL_NED in the world frame (converted at send time).
+
+    Attributes:
+        type_mask: the MAVLink ignore mask (see the module docstring).
+        position: (2,) world metres. velocity: (2,) m/s. acceleration: (2,) m/s^2.
+    """
+
+    type_mask: int
+    position: np.ndarray
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    acceleration: np.ndarray = field(default_factory=lambda: np.zeros(2))
+
+
+def trajectory_setpoint(autopilot: int, traj, t: float, position: np.ndarray,
+                        config: ClientConfig) -> Setpoint:
+    """The setpoint at time ``t`` (s since the trajectory's start) for ``autopilot``.
+
+    Both autopilots get the velocity ``v_lead = |v_ref(t + lead)| * v_ref(t) / |v_ref(t)|``:
+    today's direction with the speed read ``lead = velocity_lead`` s ahead. A rover's speed
+    loop has no acceleration input, and the env's tracker reads its speed setpoint just as far
+    ahead on the trajectory (``world.ControllerConfig.speed_lookahead``), so the rover gets the
+    feed-forward it was trained with (the direction is not led: that would cut corners).
+
+    PX4: position ``p_ref(t)`` + that velocity + the acceleration ``a_ref(t)`` (mask 3072).
+
+    ArduPilot: velocity only (mask 3527), ``v = v_lead + k (p_ref(t) - position)``
+    with ``position`` (2,) the measured world position and ``k = velocity_gain``; the feedback
+    is dropped when it would point the rover backwards (it would turn round to chase a point
+    behind it).
+
+    At the end of the trajectory (``t >= duration``, or nearly stopped within ``hold_radius``
+    of its end) :func:`hold_setpoint` at the end.
+    """
+    T = float(traj.duration)
+    t = min(max(float(t), 0.0), T)
+    p = np.asarray(traj.position(t), dtype=float).reshape(2)
+    end = np.asarray(traj.position(T), dtype=float).reshape(2)
+    v_now = np.asarray(traj.velocity(t), dtype=float).reshape(2)
+    v_ahead = np.asarray(traj.velocity(min(t + config.velocity_lead, T)), float).reshape(2)
+    speed_now, speed_ahead = float(np.hypot(*v_now)), float(np.hypot(*v_ahead))
+    direction = v_now / speed_now if speed_now > 1e-3 else v_ahead / max(speed_ahead, 1e-9)
+    v_lead = direction * speed_ahead                # direction now, speed from ahead
+    if t >= T or (np.hypot(*v_lead) < 0.05 and np.hypot(*(end - p)) < config.hold_radius):
+        return hold_setpoint(autopilot, end)
+    if autopilot == AUTOPILOT_ARDUPILOT:
+        cmd = v_lead + config.velocity_gain * (p - position)
+        if cmd @ v_lead < 0:
+            cmd = v_lead
+        return Setpoint(MASK_VEL, p, cmd)
+    acc = getattr(traj, "acceleration", None)
+    a = np.zeros(2) if acc is None else np.asarray(acc(t), dtype=float).reshape(2)
+    return Setpoint(MASK_POS_VEL_ACC, p, v_lead, a)
+
+
+def hold_setpoint(autopilot: int, position: np.ndarray) -> Setpoint:
+    """Stop and stay at ``position`` (2,): PX4 position + zero velocity (3520), ArduPilot
+    position only (3576; it drives there and stops)."""
+    mask = MASK_POS if autopilot == AUTOPILOT_ARDUPILOT else MASK_POS_VEL
+    return Setpoint(mask, np.asarray(position, dtype=float).reshape(2).copy())
+
+
+def apply_limits(sp: Setpoint, config: ClientConfig) -> Setpoint:
+    """Speed clamp and geofence on one setpoint.
+
+    The velocity is scaled down to ``max_speed`` (m/s) if faster, the acceleration is left as
+    it is; with a geofence, a reference position outside is moved onto the fence and the
+    velocity and acceleration are zeroed (the rover stops at the fence). This holds for
+    velocity-only setpoints too, whose ``position`` is the trajectory's reference point.
+    """
+    v = np.asarray(sp.velocity, dtype=float)
+    speed = float(np.hypot(*v))
+    if speed > config.max_speed:
+        v = v * (config.max_speed / speed)
+    p, a = np.asarray(sp.position, dtype=float), np.asarray(sp.acceleration, dtype=float)
+    if config.geofence is not None:
+        x0, x1, y0, y1 = config.geofence
+        q = np.array([min(max(p[0], x0), x1), min(max(p[1], y0), y1)])
+        if not np.allclose(q, p):
+            p, v, a = q, np.zeros(2), np.zeros(2)
+    return Setpoint(sp.type_mask, p, v, a)
+
+
+def inside_fence(p: np.ndarray, fence) -> bool:
+    """True if world point ``p`` (2,) lies in ``fence`` (x_min, x_max, y_min, y_max) or
+    there is no fence."""
+    if fence is None:
+        return True
+    x0, x1, y0, y1 = fence
+    return bool(x0 <= p[0] <= x1 and y0 <= p[1] <= y1)
+
+
+@dataclass(frozen=True)
+class LineTrajectory:
+    """A straight-line trajectory with a trapezoidal speed profile (for bring-up and tests).
+
+    Has the duck-typed trajectory interface: ``position(t)``, ``velocity(t)``,
+    ``acceleration(t)`` (each (2,) world, SI units) and ``duration`` (s).
+
+    Attributes:
+        start: (2,) world metres. end: (2,) world metres.
+        speed: cruise speed m/s. accel: acceleration and deceleration m/s^2.
+    """
+
+    start: tuple[float, float]
+    end: tuple[float, float]
+    speed: float = 1.0
+    accel: float = 1.0
+
+    def _profile(self):
+        L = float(np.hypot(self.end[0] - self.start[0], self.end[1] - self.start[1]))
+        v = min(self.speed, math.sqrt(max(L, 0.0) * self.accel))
+        t_a = v / self.accel if v > 0 else 0.0
+        t_c = (L - v * t_a) / v if v > 0 else 0.0
+        return L, v, t_a, t_c
+
+    @property
+    def duration(self) -> float:
+        """Total time in seconds."""
+        _, _, t_a, t_c = self._profile()
+        return 2 * t_a + t_c
+
+    def _s(self, t: float) -> tuple[float, float, float]:
+        """(arc length m, speed m/s, acceleration m/s^2) at time t."""
+        L, v, t_a, t_c = self._profile()
+        t = min(max(float(t), 0.0), 2 * t_a + t_c)
+        if t < t_a:
+            return 0.5 * self.accel * t * t, self.accel * t, self.accel
+        if t < t_a + t_c:
+            return 0.5 * v * t_a + v * (t - t_a), v, 0.0
+        r = 2 * t_a + t_c - t
+        return L - 0.5 * self.accel * r * r, self.accel * r, -self.accel
+
+    def _dir(self) -> np.ndarray:
+        d = np.subtract(self.end, self.start).astype(float)
+        n = float(np.hypot(*d))
+        return d / n if n > 0 else np.zeros(2)
+
+    def position(self, t) -> np.ndarray:
+        return np.asarray(self.start, float) + self._s(t)[0] * self._dir()
+
+    def velocity(self, t) -> np.ndarray:
+        return self._s(t)[1] * self._dir()
+
+    def acceleration(self, t) -> np.ndarray:
+        return self._s(t)[2] * self._dir()
+
+
+def load_signing_key(path: str | None = None, env_var: str = "UGVLEARN_MAVLINK_KEY"
+                     ) -> bytes | None:
+    """A 32-byte MAVLink 2 signing key from a file or an environment variable.
+
+    The text (file content, else ``$env_var``) is either 64 hex digits (the key itself) or a
+    passphrase, hashed with SHA-256 (MAVProxy's convention). Returns None if neither is set.
+    """
+    text = None
+    if path:
+        with open(path, encoding="utf-8") as f:
+            text = f.read().strip()
+    elif os.environ.get(env_var):
+        text = os.environ[env_var].strip()
+    if not text:
+        return None
+    try:
+        key = bytes.fromhex(text)
+        if len(key) == 32:
+            return key
+    except ValueError:
+        pass
+    return hashlib.sha256(text.encode()).digest()
+
+
+# ------------------------------------------------------------------------------- client
+class RoverClient:
+    """Connects to one rover and drives it. Use as a context manager::
+
+        with RoverClient("udpin:127.0.0.1:14550") as rover:    # connect() on entry
+            rover.start_offboard()        # PX4: pre-stream + OFFBOARD; ArduPilot: GUIDED
+            rover.arm()
+            rover.follow(trajectory)      # streamed at setpoint_rate until replaced
+            ...
+            rover.stop_and_disarm()       # also runs on an exception or Ctrl-C
+
+    One background I/O thread receives every message, sends our HEARTBEAT at 1 Hz, streams
+    the current setpoint and runs the watchdog. The public methods run in the caller's thread.
+
+    Args:
+        url: a pymavlink connection string (``udpin:HOST:PORT``, ``udpout:HOST:PORT``,
+            ``tcp:HOST:PORT``, or a serial device such as ``/dev/ttyUSB0``).
+        config: :class:`ClientConfig`.
+        signing_key: optional 32-byte MAVLink 2 signing key (see :func:`load_signing_key`).
+    """
+
+    def __init__(self, url: str, config: ClientConfig | None = None,
+                 signing_key: bytes | None = None):
+        self.url = url
+        self.config = config or ClientConfig()
+        self.signing_key = signing_key
+        self.conn = None
+        self.target_system: int | None = None
+        self.target_component: int = 1
+        self.autopilot: int | None = None
+        self.vehicle_type: int | None = None
+        self.fault: str | None = None
+        self.stop_time: float | None = None          # monotonic s of the watchdog stop
+        self.statustext: deque[tuple[float, int, str]] = deque(maxlen=200)
+        self.ignored = {"bad_data": 0, "foreign": 0}
+        self._cv = threading.Condition()
+        self._send_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._refusal: str | None = None
+        self._hb_time = -math.inf
+        self._base_mode = 0
+        self._custom_mode = -1
+        self._pos = self._att = None               # raw (time, msg) of the latest samples
+        self._state: VehicleState | None = None
+        self._scan: ObstacleScan | None = None
+        self._acks: dict[int, object] = {}
+        self.params: dict[str, float] = {}          # PARAM_VALUEs heard, by name
+        self._target = None                         # ("hold", Setpoint) or ("traj", traj, t0)
+        self._streaming = False
+        self._guarding = False
+        self._t_start = time.monotonic()
+        self.setpoints_sent = 0
+
+    # ------------------------------------------------------------------ life cycle
+    def __enter__(self) -> RoverClient:
+        self.connect()
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        try:
+            if exc_type is not None and self.target_system is not None:
+                log.warning("leaving on %s: stop, hold, disarm", exc_type.__name__)
+                self.stop_and_disarm()
+        finally:
+            self.close()
+
+    def connect(self) -> RoverClient:
+        """Open the link, start the I/O thread, wait for a rover's HEARTBEAT, request the
+        telemetry streams and wait for the first position and attitude.
+
+        Raises :class:`NoHeartbeatError` after ``connect_timeout`` without a vehicle heartbeat
+        and :class:`NotARoverError` for a vehicle that is not a PX4 / ArduPilot ground rover.
+        """
+        c = self.config
+        self.conn = mavutil.mavlink_connection(
+            self.url, baud=c.baud, source_system=c.source_system,
+            source_component=c.source_component, autoreconnect=self.url.startswith("tcp"))
+        if self.signing_key is not None:
+            self.conn.setup_signing(self.signing_key, sign_outgoing=True)
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._io_loop, name="mavlink-io", daemon=True)
+        self._thread.start()
+        try:
+            self._wait_for_vehicle(c.connect_timeout)
+            self._request_streams()
+            self._wait_for_telemetry(c.connect_timeout)
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def close(self) -> None:
+        """Stop the I/O thread and close the link (does not command the vehicle)."""
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=2.0)
+        self._thread = None
+        if self.conn is not None:
+            try:
+                self.conn.close()
+            except OSError:
+                pass
+
+    # ------------------------------------------------------------------ state access
+    @property
+    def flavour(self) -> str:
+        """"px4" or "ardupilot"."""
+        return AUTOPILOT_NAMES.get(self.autopilot, "unknown")
+
+    @property
+    def armed(self) -> bool:
+        """Armed bit of the vehicle's last HEARTBEAT."""
+        with self._cv:
+            return bool(self._base_mode & ARMED_FLAG)
+
+    @property
+    def mode(self) -> str:
+        """Name of the vehicle's mode from its last HEARTBEAT."""
+        with self._cv:
+            return mode_name(self.autopilot, self._custom_mode)
+
+    def state(self) -> VehicleState:
+        """The latest :class:`VehicleState` (raises :class:`MavlinkError` before any)."""
+        with self._cv:
+            if self._state is None:
+                raise MavlinkError("no telemetry received yet")
+            return self._state
+
+    def scan(self) -> ObstacleScan | None:
+        """The latest OBSTACLE_DISTANCE, or None."""
+        with self._cv:
+            return self._scan
+
+    def check(self) -> None:
+        """Raise :class:`SafetyStop` if the watchdog has stopped the rover."""
+        if self.fault is not None:
+            raise SafetyStop(self.fault)
+
+    def wait_state(self, after: float, timeout: float = 1.0) -> VehicleState:
+        """Block until a position sample newer than ``after`` (monotonic s) arrives."""
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while self._state is None or self._state.time <= after:
+                left = deadline - time.monotonic()
+                if left <= 0 or self.fault is not None:
+                    break
+                self._cv.wait(left)
+            st = self._state
+        self.check()
+        if st is None or st.time <= after:
+            raise SafetyStop(f"no LOCAL_POSITION_NED within {timeout:.2f} s")
+        return st
+
+    # ------------------------------------------------------------------ commands
+    def command(self, command: int, *params: float, timeout: float | None = None) -> int:
+        """Send COMMAND_LONG ``command`` with up to 7 params; wait for its COMMAND_ACK.
+
+        Retries ``command_retries`` times (confirmation 0, 1, ...). Returns MAV_RESULT_ACCEPTED
+        (0); raises :class:`CommandError` for any other result or no ack at all.
+        """
+        c = self.config
+        p = list(params) + [0.0] * (7 - len(params))
+        timeout = c.ack_timeout if timeout is None else timeout
+        for attempt in range(c.command_retries):
+            with self._cv:
+                self._acks.pop(command, None)
+            with self._send_lock:
+                self.conn.mav.command_long_send(self.target_system, self.target_component,
+                                                command, attempt, *p)
+            ack = self._wait_ack(command, timeout)
+            if ack is None:
+                continue
+            if ack.result != 0:
+                name = mavlink.enums["MAV_RESULT"][ack.result].name \
+                    if ack.result in mavlink.enums["MAV_RESULT"] else str(ack.result)
+                raise CommandError(f"command {command} refused: {name}")
+            return 0
+        raise CommandError(f"no COMMAND_ACK for command {command} after "
+                           f"{c.command_retries} attempts of {timeout:.1f} s")
+
+    def arm(self) -> None:
+        """MAV_CMD_COMPONENT_ARM_DISARM(1), ack, then wait for the heartbeat's armed bit."""
+        self.command(CMD_ARM_DISARM, 1)
+        self._wait_heartbeat(lambda: self._base_mode & ARMED_FLAG, "armed")
+
+    def disarm(self, force: bool = False) -> None:
+        """MAV_CMD_COMPONENT_ARM_DISARM(0) (21196 forces it), ack, then the heartbeat."""
+        self.command(CMD_ARM_DISARM, 0, 21196 if force else 0)
+        self._wait_heartbeat(lambda: not self._base_mode & ARMED_FLAG, "disarmed")
+
+    def set_mode(self, mode: str) -> None:
+        """MAV_CMD_DO_SET_MODE to ``mode`` ("hold", "offboard" (PX4), "guided" (ArduPilot),
+        "manual"); ack, then confirmed from the heartbeat's custom_mode."""
+        if self.autopilot == AUTOPILOT_PX4:
+            if mode not in PX4_MODES:
+                raise ValueError(f"PX4 mode must be one of {sorted(PX4_MODES)}; got {mode!r}")
+            main, sub = PX4_MODES[mode]
+        else:
+            if mode not in ARDUPILOT_MODES:
+                raise ValueError(f"ArduPilot mode must be one of {sorted(ARDUPILOT_MODES)}")
+            main, sub = ARDUPILOT_MODES[mode], 0
+        self.command(CMD_DO_SET_MODE, CUSTOM_MODE_FLAG, main, sub)
+        want = custom_mode_for(self.autopilot, mode)
+        self._wait_heartbeat(lambda: self._custom_mode == want, f"mode {mode}")
+
+    def set_message_interval(self, message_id: int, rate_hz: float) -> None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL: ``rate_hz`` > 0, or 0 to stop the message."""
+        interval = 1e6 / rate_hz if rate_hz > 0 else -1
+        self.command(CMD_SET_MESSAGE_INTERVAL, message_id, interval)
+
+    def read_param(self, name: str, timeout: float | None = None) -> float | None:
+        """PARAM_REQUEST_READ ``name``; its value, or None if the vehicle does not answer."""
+        timeout = self.config.ack_timeout if timeout is None else timeout
+        with self._cv:
+            self.params.pop(name, None)
+        with self._send_lock:
+            self.conn.mav.param_request_read_send(self.target_system, self.target_component,
+                                                  name.encode(), -1)
+        return self._wait_param(name, timeout)
+
+    def set_param(self, name: str, value: float, timeout: float | None = None) -> float:
+        """PARAM_SET; returns the value the vehicle echoes (raises :class:`CommandError` if
+        it does not echo ``value``)."""
+        timeout = self.config.ack_timeout if timeout is None else timeout
+        ptype = (mavlink.MAV_PARAM_TYPE_INT32 if float(value).is_integer()
+                 else mavlink.MAV_PARAM_TYPE_REAL32)
+        with self._cv:
+            self.params.pop(name, None)
+        with self._send_lock:
+            self.conn.mav.param_set_send(self.target_system, self.target_component,
+                                         name.encode(), float(value), ptype)
+        got = self._wait_param(name, timeout)
+        if got is None or not math.isclose(got, float(value), rel_tol=1e-6):
+            raise CommandError(f"parameter {name} = {value} not confirmed (vehicle says {got})")
+        return got
+
+    def check_failsafes(self) -> list[str]:
+        """Read the vehicle-side failsafe parameters that back this client up; returns a list
+        of warnings (empty: all set). PX4: COM_OF_LOSS_T <= 2 s and COM_OBL_RC_ACT Hold (5) or
+        Disarm (7). ArduPilot: FS_GCS_ENABLE on (the 3 s GUIDED timeout works regardless)."""
+        warn = []
+        if self.autopilot == AUTOPILOT_PX4:
+            t, act = self.read_param("COM_OF_LOSS_T"), self.read_param("COM_OBL_RC_ACT")
+            if t is None or t > 2.0:
+                warn.append(f"COM_OF_LOSS_T = {t}: set <= 2 s (offboard-loss failsafe delay)")
+            if act is None or int(act) not in (5, 7):
+                warn.append(f"COM_OBL_RC_ACT = {act}: set 5 (Hold) or 7 (Disarm)")
+        else:
+            fs = self.read_param("FS_GCS_ENABLE")
+            if not fs:
+                warn.append(f"FS_GCS_ENABLE = {fs}: the GCS failsafe is off; only the 3 s "
+                            "GUIDED timeout stops the rover if this client dies")
+        for w in warn:
+            log.warning("failsafe check: %s", w)
+        return warn
+
+    # ------------------------------------------------------------------ driving
+    def start_offboard(self) -> None:
+        """Enter the mode that follows our setpoints, holding the current position.
+
+        PX4: stream hold setpoints for ``offboard_prestream`` s (PX4 refuses OFFBOARD
+        without a stream), then OFFBOARD. ArduPilot: GUIDED, then stream. From here on the
+        watchdog guards the stream.
+        """
+        self.hold()
+        self._streaming = True
+        if self.autopilot == AUTOPILOT_PX4:
+            self._sleep(self.config.offboard_prestream)
+            self.set_mode("offboard")
+        else:
+            self.set_mode("guided")
+        self._guarding = True
+
+    def follow(self, traj, t0: float | None = None) -> None:
+        """Stream ``traj`` from now on; its time 0 is the monotonic instant ``t0`` (default
+        now; pass the time of the state the plan started from)."""
+        self.check()
+        with self._cv:
+            self._target = ("traj", traj, time.monotonic() if t0 is None else float(t0))
+
+    def hold(self, position=None) -> None:
+        """Stream a hold setpoint at ``position`` (2,) world (default: where the rover is)."""
+        if position is None:
+            position = self._state.position if self._state is not None else np.zeros(2)
+        with self._cv:
+            self._target = ("hold", hold_setpoint(self.autopilot, position))
+
+    def wait_stopped(self, timeout: float = 5.0) -> bool:
+        """Block until the speed is below ``stop_speed`` (True) or the timeout (False).
+        Returns False at once when telemetry is stale (the speed is unknown)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            st = self._state
+            if st is None or time.monotonic() - st.time > self.config.telemetry_timeout:
+                return False
+            if st.speed < self.config.stop_speed:
+                return True
+            time.sleep(0.02)
+        return False
+
+    def stop_and_disarm(self, timeout: float = 5.0) -> None:
+        """The safe way out: hold here, wait until stopped, HOLD mode, disarm, stop streaming.
+
+        Best effort: every step runs even if an earlier one failed; errors are logged.
+        """
+        self.hold()
+        self.wait_stopped(timeout)
+        for step in (lambda: self.set_mode("hold"), lambda: self.disarm()):
+            try:
+                step()
+            except MavlinkError as e:
+                log.warning("stop_and_disarm: %s", e)
+        self._guarding = False
+        self._streaming = False
+
+    # ------------------------------------------------------------------ internals
+    def _sleep(self, seconds: float) -> None:
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            self.check()
+            time.sleep(min(0.02, max(deadline - time.monotonic(), 0.0)))
+
+    def _wait_for_vehicle(self, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while self.target_system is None and self._refusal is None:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise NoHeartbeatError(
+                        f"no vehicle HEARTBEAT on {self.url!r} within {timeout:.1f} s: is the "
+                        "vehicle (or `ugvlearn simrover`) running and sending to this address?")
+                self._cv.wait(left)
+            if self._refusal is not None:
+                raise NotARoverError(self._refusal)
+        log.info("vehicle: system %d, %s ground rover", self.target_system, self.flavour)
+
+    def _request_streams(self) -> None:
+        c = self.config
+        for msg_id, rate in ((MSG_LOCAL_POSITION_NED, c.telemetry_rate),
+                             (MSG_ATTITUDE, c.telemetry_rate),
+                             (MSG_OBSTACLE_DISTANCE, c.obstacle_rate)):
+            if rate <= 0:
+                continue
+            try:
+                self.set_message_interval(msg_id, rate)
+            except CommandError as e:              # OBSTACLE_DISTANCE may be unavailable
+                log.warning("message interval for %d: %s", msg_id, e)
+
+    def _wait_for_telemetry(self, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while self._state is None:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise MavlinkError(f"no LOCAL_POSITION_NED + ATTITUDE within {timeout:.1f}"
+                                       " s after the heartbeat (no position estimate?)")
+                self._cv.wait(left)
+
+    def _wait_ack(self, command: int, timeout: float):
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while True:
+                ack = self._acks.get(command)
+                if ack is not None and ack.result != mavlink.MAV_RESULT_IN_PROGRESS:
+                    return ack
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cv.wait(left)
+
+    def _wait_param(self, name: str, timeout: float) -> float | None:
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while name not in self.params:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cv.wait(left)
+            return self.params[name]
+
+    def _wait_heartbeat(self, predicate, what: str) -> None:
+        deadline = time.monotonic() + self.config.mode_timeout
+        with self._cv:
+            while not predicate():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise CommandError(f"vehicle acknowledged but its heartbeat does not show "
+                                       f"{what} after {self.config.mode_timeout:.1f} s")
+                self._cv.wait(left)
+
+    # ------------------------------------------------------------------ the I/O thread
+    def _io_loop(self) -> None:
+        c = self.config
+        next_hb = next_sp = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                msg = self.conn.recv_match(blocking=True, timeout=0.01)
+            except (OSError, ValueError) as e:     # closed socket, EOF on TCP, ...
+                if self._stop.is_set():
+                    break
+                log.debug("recv: %s", e)
+                time.sleep(0.01)
+                msg = None
+            if msg is not None:
+                self._handle(msg)
+            now = time.monotonic()
+            if now >= next_hb:
+                self._send_heartbeat()
+                next_hb = now + c.heartbeat_period
+            if self._streaming and now >= next_sp:
+                self._send_setpoint(now)
+                next_sp = now + 1.0 / c.setpoint_rate
+            if self._guarding:
+                self._watchdog(now)
+
+    def _handle(self, msg) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self.ignored["bad_data"] += 1
+            return
+        src = msg.get_srcSystem()
+        now = time.monotonic()
+        with self._cv:
+            if kind == "HEARTBEAT" and self.target_system is None:
+                self._consider_vehicle(msg, src)
+            if src != self.target_system:
+                self.ignored["foreign"] += 1
+                return
+            if kind == "HEARTBEAT":
+                if msg.get_srcComponent() != self.target_component:
+                    return
+                self._hb_time, self._base_mode = now, msg.base_mode
+                self._custom_mode = msg.custom_mode
+            elif kind == "LOCAL_POSITION_NED":
+                self._pos = (now, msg)
+                self._update_state()
+            elif kind == "ATTITUDE":
+                self._att = (now, msg)
+                self._update_state()
+            elif kind == "COMMAND_ACK":
+                self._acks[msg.command] = msg
+            elif kind == "PARAM_VALUE":
+                self.params[msg.param_id] = float(msg.param_value)
+            elif kind == "OBSTACLE_DISTANCE":
+                self._scan = parse_obstacle_distance(msg, now)
+            elif kind == "STATUSTEXT":
+                self.statustext.append((now, msg.severity, msg.text))
+                log.info("vehicle says: %s", msg.text)
+            else:
+                return
+            self._cv.notify_all()
+
+    def _consider_vehicle(self, msg, src: int) -> None:
+        """First heartbeat of a vehicle: accept a PX4 / ArduPilot ground rover, refuse others.
+        Heartbeats of GCSs and other non-vehicles (autopilot INVALID) are ignored."""
+        if msg.autopilot == AUTOPILOT_INVALID or src == self.config.source_system:
+            return
+        if self.config.system_id is not None and src != self.config.system_id:
+            return
+        if msg.type != TYPE_GROUND_ROVER:
+            self._refusal = (f"system {src} is MAV_TYPE {msg.type}, not a ground rover "
+                             f"({TYPE_GROUND_ROVER}); refusing to drive it")
+        elif msg.autopilot not in AUTOPILOT_NAMES:
+            self._refusal = (f"system {src} runs MAV_AUTOPILOT {msg.autopilot}; only PX4 (12)"
+                             " and ArduPilot (3) are supported")
+        else:
+            self.target_system, self.target_component = src, msg.get_srcComponent()
+            self.autopilot, self.vehicle_type = msg.autopilot, msg.type
+        self._cv.notify_all()
+
+    def _update_state(self) -> None:
+        if self._pos is None or self._att is None:
+            return
+        (tp, p), (ta, a) = self._pos, self._att
+        self._state = VehicleState(
+            time=tp, position=ned_to_world([p.x, p.y]), velocity=ned_to_world([p.vx, p.vy]),
+            yaw=ned_yaw_to_world(a.yaw), yaw_rate=-float(a.yawspeed), attitude_time=ta,
+            boot_ms=int(p.time_boot_ms))
+
+    def _send_heartbeat(self) -> None:
+        with self._send_lock:
+            self.conn.mav.heartbeat_send(TYPE_GCS, AUTOPILOT_INVALID, 0, 0,
+                                         mavlink.MAV_STATE_ACTIVE)
+
+    def _current_setpoint(self, now: float) -> Setpoint | None:
+        with self._cv:
+            target, st = self._target, self._state
+        if target is None:
+            return None
+        if target[0] == "hold":
+            return target[1]
+        _, traj, t0 = target
+        pos = st.position if st is not None else np.asarray(traj.position(0.0), float)
+        return trajectory_setpoint(self.autopilot, traj, now - t0, pos, self.config)
+
+    def _send_setpoint(self, now: float) -> None:
+        sp = self._current_setpoint(now)
+        if sp is None:
+            return
+        sp = apply_limits(sp, self.config)
+        (pn, pe), (vn, ve), (an, ae) = (world_to_ned(sp.position), world_to_ned(sp.velocity),
+                                        world_to_ned(sp.acceleration))
+        boot_ms = int((now - self._t_start) * 1000) & 0xFFFFFFFF
+        with self._send_lock:
+            self.conn.mav.set_position_target_local_ned_send(
+                boot_ms, self.target_system, self.target_component, FRAME_LOCAL_NED,
+                sp.type_mask, pn, pe, 0.0, vn, ve, 0.0, an, ae, 0.0, 0.0, 0.0)
+        self.setpoints_sent += 1
+
+    def _watchdog(self, now: float) -> None:
+        if self.fault is not None:
+            return
+        c = self.config
+        with self._cv:
+            st, hb = self._state, self._hb_time
+        reason = None
+        if now - hb > c.heartbeat_timeout:
+            reason = f"vehicle HEARTBEAT lost: none for {now - hb:.2f} s"
+        elif st is None or now - st.time > c.telemetry_timeout:
+            age = math.inf if st is None else now - st.time
+            reason = (f"telemetry stale: LOCAL_POSITION_NED is {age:.2f} s old "
+                      f"(limit {c.telemetry_timeout} s)")
+        elif now - st.attitude_time > c.telemetry_timeout:
+            reason = (f"telemetry stale: ATTITUDE is {now - st.attitude_time:.2f} s old "
+                      f"(limit {c.telemetry_timeout} s)")
+        elif not inside_fence(st.position, c.geofence):
+            reason = f"geofence: rover at {np.round(st.position, 2)} outside {c.geofence}"
+        if reason is not None:
+            self._trip(reason)
+
+    def _trip(self, reason: str) -> None:
+        """Watchdog action: hold at the last known position, ask for HOLD mode (no wait: we
+        are the receiving thread), remember the reason."""
+        self.fault = reason
+        self.stop_time = time.monotonic()
+        log.error("SAFETY STOP: %s", reason)
+        self.hold()
+        main, sub = (PX4_MODES["hold"] if self.autopilot == AUTOPILOT_PX4
+                     else (ARDUPILOT_MODES["hold"], 0))
+        with self._send_lock:
+            self.conn.mav.command_long_send(self.target_system, self.target_component,
+                                            CMD_DO_SET_MODE, 0, CUSTOM_MODE_FLAG, main, sub,
+                                            0, 0, 0, 0)
+        with self._cv:
+            self._cv.notify_all()

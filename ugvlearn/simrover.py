@@ -1,0 +1,687 @@
+"""A simulated rover that speaks MAVLink 2 (``ugvlearn simrover``), backed by ``ugvlearn.world``.
+
+The vehicle is the same :class:`world.World` the agent trained in: the true map, the kinematic
+bicycle, PX4-style L1 guidance and speed PI at 50 Hz, collisions against the true map. On top
+it speaks enough MAVLink to be driven by :class:`ugvlearn.mavlink.RoverClient` and to show up
+in MAVProxy or QGroundControl:
+
+* sends HEARTBEAT (1 Hz, MAV_TYPE_GROUND_ROVER; PX4-flavoured by default, ArduPilot-flavoured
+  with ``autopilot="ardupilot"``), SYS_STATUS, LOCAL_POSITION_NED, ATTITUDE,
+  GLOBAL_POSITION_INT and OBSTACLE_DISTANCE (72 sectors of 5 degrees from a simulated 2-D
+  lidar on the true map); honours MAV_CMD_SET_MESSAGE_INTERVAL (511) and REQUEST_MESSAGE (512);
+* acknowledges every COMMAND_LONG (unknown ones with MAV_RESULT_UNSUPPORTED); arms / disarms
+  (400) and switches modes (176) with each autopilot's mode numbers;
+* follows SET_POSITION_TARGET_LOCAL_NED by each autopilot's rules (see :func:`interpret`);
+* runs the vehicle-side failsafes: PX4's offboard loss (no setpoint for ``COM_OF_LOSS_T`` s in
+  OFFBOARD -> Hold or Disarm, COM_OBL_RC_ACT), ArduPilot's 3 s GUIDED velocity-target timeout
+  and (optional, off by default like FS_GCS_ENABLE) its GCS-heartbeat failsafe;
+* for GCSs: answers PARAM_REQUEST_LIST / READ / SET with those failsafe parameters (settable,
+  live) and Table 1's GND_* values, MISSION_REQUEST_LIST with an empty mission and
+  REQUEST_AUTOPILOT_CAPABILITIES with AUTOPILOT_VERSION.
+
+Frames: the local NED origin is the world map's origin (its lower-left corner), so
+``north = y_world`` and ``east = x_world`` (conversions in :mod:`ugvlearn.mavlink`).
+
+Clock: the vehicle runs on its own clock, ``speedup`` times the wall clock. Physics, telemetry
+intervals and failsafe timeouts all run on it. The client always runs on the wall clock, so
+drive a client with ``speedup = 1``; other values are for watching the sim in a GCS.
+
+Setpoint following (how a setpoint becomes a :class:`world.Path` for the L1 tracker):
+
+* position + velocity (+ acceleration, PX4): the points ``p + v tau + a_perp tau^2 / 2`` for
+  tau in [0, ``lookahead``] s (a_perp: the acceleration across v, i.e. the curvature) plus 1 m
+  straight on, at the speed ``|v| + along_track_gain * (p - rover) . v_hat`` (like PX4's
+  rover position control, no acceleration feed-forward: the client leads the velocity
+  instead); with ``v = 0`` a hold: stop within ``position_tolerance`` of ``p``, else creep
+  there;
+* velocity only: a straight path from the rover along ``v`` at speed ``|v|``;
+* position only: a straight path from the rover to ``p`` at ``wp_speed``, slowing to stop there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ugvlearn import mavlink as M
+from ugvlearn import world as W
+from ugvlearn.grid import OccupancyGrid
+
+mavutil, mavlink = M.mavutil, M.mavlink
+
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+EARTH_RADIUS = 6_378_137.0
+"""WGS-84 equatorial radius in metres (flat-earth GLOBAL_POSITION_INT)."""
+
+
+# ------------------------------------------------------------------------------- maps
+def demo_map() -> W.WorldMap:
+    """The test map: 20 m x 12 m, start (5, 6), goal (15, 6) 10 m east, one 1 m cylinder
+    at (10, 6.4), 0.4 m off the straight line between them: the line cuts it, so the
+    rover must drive around it, and the south side is clearly the shorter way."""
+    cfg = W.MapConfig(width=20.0, height=12.0)
+    obstacles = np.array([[W.CYLINDER, 10.0, 6.4, 1.0, 0.0, 0.0]])
+    return W.WorldMap(grid=W.rasterise(obstacles, cfg), start=np.array([5.0, 6.0]),
+                      goal=np.array([15.0, 6.0]), start_yaw=0.0, obstacles=obstacles)
+
+
+def save_map(path, world_map: W.WorldMap) -> None:
+    """Write a :class:`world.WorldMap` to an ``.npz`` (occupied, resolution, origin, start,
+    goal, start_yaw, obstacles)."""
+    g = world_map.grid
+    np.savez_compressed(path, occupied=g.occupied, resolution=g.resolution,
+                        origin=np.asarray(g.origin), start=world_map.start, goal=world_map.goal,
+                        start_yaw=world_map.start_yaw, obstacles=world_map.obstacles)
+
+
+def load_map(path) -> W.WorldMap:
+    """Read a map written by :func:`save_map` (``allow_pickle=False``)."""
+    with np.load(path, allow_pickle=False) as z:
+        grid = OccupancyGrid(z["occupied"].astype(bool), float(z["resolution"]),
+                             tuple(z["origin"]))
+        return W.WorldMap(grid=grid, start=z["start"].astype(float),
+                          goal=z["goal"].astype(float), start_yaw=float(z["start_yaw"]),
+                          obstacles=z["obstacles"])
+
+
+def map_from_arg(spec: str | None, n_obstacles: int = 50) -> W.WorldMap:
+    """``--map``: None or "demo" -> :func:`demo_map`; an integer -> the random map of that seed
+    with ``n_obstacles``; anything else -> a file read by :func:`load_map`."""
+    if spec is None or spec == "demo":
+        return demo_map()
+    try:
+        seed = int(spec)
+    except ValueError:
+        return load_map(spec)
+    return W.map_from_seed(seed, n_obstacles)
+
+
+# ------------------------------------------------------------------------------ sensing
+def lidar_scan(grid: OccupancyGrid, p: np.ndarray, yaw: float, max_range: float,
+               n_sectors: int = 72, step: float = 0.05, min_range: float = 0.1) -> np.ndarray:
+    """A 2-D lidar on the true map: (n_sectors,) distances in metres, ``inf`` if nothing
+    within ``max_range``. Sector k looks at body angle ``k * 360 / n_sectors`` degrees
+    clockwise from forward (FRD), i.e. world direction ``yaw - theta_k``. Off the map counts
+    as an obstacle (the map's edge is a wall)."""
+    theta = np.radians(np.arange(n_sectors) * 360.0 / n_sectors)
+    ang = yaw - theta                                           # (S,) world directions
+    r = np.arange(min_range, max_range + 1e-9, step)            # (R,)
+    pts = p[None, None, :] + r[None, :, None] * np.stack([np.cos(ang), np.sin(ang)],
+                                                         axis=-1)[:, None, :]
+    hit = grid.is_occupied(pts)                                 # (S, R)
+    first = np.where(hit.any(axis=1), r[np.argmax(hit, axis=1)], np.inf)
+    return first
+
+
+def obstacle_distance_cm(d: np.ndarray, min_cm: int, max_cm: int) -> list[int]:
+    """Metres -> OBSTACLE_DISTANCE's uint16 centimetres (nothing seen -> max_cm + 1)."""
+    cm = np.where(np.isfinite(d), np.clip(np.round(d * 100), min_cm, max_cm), max_cm + 1)
+    return [int(x) for x in cm]
+
+
+# --------------------------------------------------------------------------- setpoints
+@dataclass(frozen=True)
+class Target:
+    """What the vehicle was told to do by one SET_POSITION_TARGET_LOCAL_NED (world frame).
+
+    Attributes:
+        kind: "track" (position + velocity), "velocity" or "position".
+        position, velocity, acceleration: (2,) world, SI units (unused ones zero).
+        time: vehicle clock of receipt, s.
+    """
+
+    kind: str
+    position: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    time: float
+
+
+def interpret(msg, autopilot: int, now: float) -> tuple[Target | None, str | None]:
+    """Apply the autopilot's setpoint rules to one SET_POSITION_TARGET_LOCAL_NED.
+
+    Both: only MAV_FRAME_LOCAL_NED. ArduPilot: a mask that does not ignore the acceleration is
+    rejected ("set ACC_IGNORE in mask"); a position overrides a velocity. PX4: position +
+    velocity (+ acceleration) is tracked; position only / velocity only as below.
+    Returns (target, None) or (None, reason).
+    """
+    if msg.coordinate_frame != M.FRAME_LOCAL_NED:
+        return None, f"setpoint frame {msg.coordinate_frame} unsupported (use LOCAL_NED)"
+    m = msg.type_mask
+    use_pos, use_vel = not m & M.IGNORE_POS, not m & M.IGNORE_VEL
+    use_acc = not m & M.IGNORE_ACC
+    p = M.ned_to_world([msg.x, msg.y])
+    v = M.ned_to_world([msg.vx, msg.vy]) if use_vel else np.zeros(2)
+    a = M.ned_to_world([msg.afx, msg.afy]) if use_acc else np.zeros(2)
+    if not (np.all(np.isfinite(p)) or not use_pos) or not np.all(np.isfinite(v)):
+        return None, "setpoint with NaN fields"
+    if autopilot == M.AUTOPILOT_ARDUPILOT:
+        if (m & M.IGNORE_ACC) != M.IGNORE_ACC:
+            return None, "set ACC_IGNORE in mask"
+        if use_pos:
+            return Target("position", p, np.zeros(2), np.zeros(2), now), None
+        if use_vel:
+            return Target("velocity", np.zeros(2), v, np.zeros(2), now), None
+        return None, "setpoint with neither position nor velocity"
+    if use_pos and use_vel:
+        return Target("track", p, v, a, now), None
+    if use_pos:
+        return Target("position", p, np.zeros(2), np.zeros(2), now), None
+    if use_vel:
+        return Target("velocity", np.zeros(2), v, np.zeros(2), now), None
+    return None, "setpoint with neither position nor velocity"
+
+
+def target_path(target: Target, rover_p: np.ndarray, config: SimRoverConfig,
+                brake: float) -> W.Path | None:
+    """The :class:`world.Path` the L1 tracker follows for ``target`` (module docstring)."""
+    v, p = target.velocity, target.position
+    speed = float(np.hypot(*v))
+    if target.kind == "velocity":
+        if speed < 1e-3:
+            return None
+        end = rover_p + v / speed * max(speed * config.lookahead, 1.0)
+        return W.Path(np.stack([rover_p, end]), np.array([speed, speed]))
+    if target.kind == "position":
+        d = float(np.hypot(*(p - rover_p)))
+        if d < config.position_tolerance:
+            return None
+        s = min(config.wp_speed, math.sqrt(2 * 0.5 * brake * d))
+        return W.Path(np.stack([rover_p, p]), np.array([s, 0.0]))
+    # "track": position + velocity (+ acceleration) feed-forward
+    if speed < 1e-3:
+        d = float(np.hypot(*(p - rover_p)))
+        if d < config.position_tolerance:
+            return None
+        s = min(config.along_track_gain * d, config.wp_speed)
+        return W.Path(np.stack([rover_p, p]), np.array([s, 0.0]))
+    tau = np.linspace(0.0, config.lookahead, 6)
+    v_hat = v / speed
+    a = target.acceleration
+    a_perp = a - float(a @ v_hat) * v_hat          # across v: the curvature of the path
+    pts = p[None, :] + v[None, :] * tau[:, None] + 0.5 * a_perp[None, :] * tau[:, None] ** 2
+    tail = pts[-1] - pts[-2]                       # go on 1 m so L1 never runs off the end
+    pts = np.vstack([pts, pts[-1] + tail / max(float(np.hypot(*tail)), 1e-9)])
+    along = float((p - rover_p) @ v_hat)           # how far the rover lags the setpoint
+    s = max(speed + config.along_track_gain * along, 0.0)
+    return W.Path(pts, np.full(len(pts), s))
+
+
+# ---------------------------------------------------------------------------- parameters
+SETTABLE_PARAMS = ("COM_OF_LOSS_T", "COM_OBL_RC_ACT", "FS_GCS_ENABLE", "FS_GCS_TIMEOUT",
+                   "FS_ACTION")
+"""Parameters a GCS may change (the failsafes); the rest describe the simulated rover."""
+INT_PARAMS = ("COM_OBL_RC_ACT", "COM_RCL_EXCEPT", "GND_SP_CTRL_MODE", "FS_GCS_ENABLE",
+              "FS_ACTION")
+
+
+def vehicle_params(autopilot: int, config: SimRoverConfig, world: W.World) -> dict:
+    """The vehicle's parameters (PARAM_VALUE), named as on the real autopilot.
+
+    PX4: the offboard-loss failsafe (COM_OF_LOSS_T, COM_OBL_RC_ACT 5 = Hold / 7 = Disarm,
+    COM_RCL_EXCEPT 4) and ``paper.txt`` Table 1's GND_* values of the simulated rover.
+    ArduPilot: the GCS failsafe (FS_GCS_ENABLE, FS_GCS_TIMEOUT, FS_ACTION 2 = Hold), WP_SPEED.
+    The failsafe values are live: the vehicle reads them every step.
+    """
+    if autopilot == M.AUTOPILOT_PX4:
+        r, c = world.rover, world.tracker.config
+        return {"COM_OF_LOSS_T": config.offboard_loss_timeout,
+                "COM_OBL_RC_ACT": 7 if config.offboard_loss_action == "disarm" else 5,
+                "COM_RCL_EXCEPT": 4, "GND_L1_PERIOD": c.l1_period,
+                "GND_L1_DAMPING": c.l1_damping, "GND_MAX_ANG": r.max_steer,
+                "GND_WHEEL_BASE": r.wheel_base, "GND_SP_CTRL_MODE": 1}
+    return {"FS_GCS_ENABLE": int(config.gcs_failsafe), "FS_GCS_TIMEOUT": config.gcs_timeout,
+            "FS_ACTION": 2, "WP_SPEED": config.wp_speed}
+
+
+# ---------------------------------------------------------------------------- the vehicle
+@dataclass(frozen=True)
+class SimRoverConfig:
+    """The simulated vehicle's identity, link and failsafe parameters."""
+
+    autopilot: str = "px4"
+    """"px4" (MAV_AUTOPILOT 12) or "ardupilot" (3): mode numbers and setpoint rules."""
+    vehicle_type: int = M.TYPE_GROUND_ROVER
+    """MAV_TYPE in the heartbeat (10; other values exist only to test that clients refuse)."""
+    system_id: int = 1
+    """Our MAVLink system id."""
+    component_id: int = 1
+    """Our component id (1: the autopilot)."""
+    speedup: float = 1.0
+    """Vehicle clock / wall clock."""
+    offboard_loss_timeout: float = 1.0
+    """PX4 COM_OF_LOSS_T, seconds without a setpoint in OFFBOARD before the failsafe."""
+    offboard_loss_action: str = "hold"
+    """PX4 COM_OBL_RC_ACT: "hold" (5) or "disarm" (7)."""
+    offboard_prestream: float = 1.0
+    """PX4 refuses OFFBOARD unless setpoints have streamed for this long (s)."""
+    guided_timeout: float = 3.0
+    """ArduPilot: a velocity (speed/heading) target older than this (s) stops the rover."""
+    gcs_failsafe: bool = False
+    """ArduPilot FS_GCS_ENABLE: hold when the GCS heartbeat stops (default off, as in AP)."""
+    gcs_timeout: float = 5.0
+    """ArduPilot FS_GCS_TIMEOUT in seconds."""
+    wp_speed: float = 2.0
+    """Speed (m/s) for position-only targets (ArduPilot WP_SPEED)."""
+    lookahead: float = 1.0
+    """Seconds of a position + velocity setpoint extrapolated into the tracked path."""
+    along_track_gain: float = 1.0
+    """Speed correction (1/s) per metre the rover lags its position setpoint."""
+    position_tolerance: float = 0.5
+    """Acceptance radius (m): a position / hold target closer than this is reached (stop)."""
+    lidar_range: float = 5.0
+    """OBSTACLE_DISTANCE max range in metres (the env's sensing range)."""
+    home: tuple[float, float, float] = (47.397742, 8.545594, 488.0)
+    """(lat deg, lon deg, alt m) of the local origin, for GLOBAL_POSITION_INT."""
+    default_rates: dict = field(default_factory=lambda: {
+        M.MSG_SYS_STATUS: 1.0, M.MSG_LOCAL_POSITION_NED: 10.0, M.MSG_ATTITUDE: 10.0,
+        M.MSG_GLOBAL_POSITION_INT: 5.0, M.MSG_OBSTACLE_DISTANCE: 0.0})
+    """Message id -> rate in Hz before any SET_MESSAGE_INTERVAL (0: off)."""
+
+
+class SimRover:
+    """A MAVLink vehicle around a :class:`world.World`.
+
+    Args:
+        url: pymavlink connection string. ``udpout:127.0.0.1:14550`` talks to a GCS or client
+            listening there (like PX4 SITL); ``udpin:127.0.0.1:PORT`` waits for a client.
+            Non-loopback addresses are refused unless ``allow_remote``.
+        world_map: the map (default :func:`demo_map`).
+        config: :class:`SimRoverConfig`.
+        rover, controller: the ``world`` rover body and L1 / speed controllers (defaults: the
+            env's, i.e. ``paper.txt`` Table 1).
+        signing_key: optional 32-byte MAVLink 2 signing key (unsigned input is then dropped).
+        allow_remote: permit a non-loopback address.
+    Use :meth:`start` / :meth:`stop` (a background thread) or :meth:`run` (blocking).
+    Test hooks: ``mute_telemetry`` (stop position / attitude, keep heartbeats) and
+    ``mute_heartbeat``.
+    """
+
+    def __init__(self, url: str = "udpout:127.0.0.1:14550", world_map: W.WorldMap | None = None,
+                 config: SimRoverConfig | None = None, rover: W.RoverConfig | None = None,
+                 controller: W.ControllerConfig | None = None, signing_key: bytes | None = None,
+                 allow_remote: bool = False):
+        self.config = config or SimRoverConfig()
+        if self.config.autopilot not in ("px4", "ardupilot"):
+            raise ValueError(f"autopilot must be 'px4' or 'ardupilot'; got {self.config.autopilot}")
+        host = url.split(":")[1] if url.count(":") >= 2 else ""
+        if url.startswith(("udp", "tcp")) and host not in LOOPBACK and not allow_remote:
+            raise ValueError(f"simrover binds to loopback only; {url!r} needs allow_remote=True")
+        self.url = url
+        self.autopilot = (M.AUTOPILOT_PX4 if self.config.autopilot == "px4"
+                          else M.AUTOPILOT_ARDUPILOT)
+        self.world = W.World(world_map or demo_map(), rover, controller)
+        self.signing_key = signing_key
+        self.conn = None
+        self.lock = threading.Lock()
+        self.armed = False
+        self.mode = "hold"
+        self.target: Target | None = None
+        self.stream_start = None            # vehicle time the current setpoint stream began
+        self.last_setpoint = -math.inf      # vehicle time of the last accepted setpoint
+        self.last_gcs_heartbeat = -math.inf
+        self.params = vehicle_params(self.autopilot, self.config, self.world)
+        self.rates = dict(self.config.default_rates)
+        self.next_send = {k: 0.0 for k in self.rates}
+        self.events: list[tuple[float, str]] = []
+        self.sent = {k: 0 for k in self.rates}
+        self.collisions = 0
+        self.setpoints_received = 0
+        self.mute_telemetry = False
+        self.mute_heartbeat = False
+        self._path_dirty = False
+        self._stop = threading.Event()
+        self._thread = None
+        self._next_hb = 0.0
+
+    # ------------------------------------------------------------------ clock and life cycle
+    @property
+    def now(self) -> float:
+        """Vehicle clock in seconds since start (the simulated time)."""
+        return self.world.time
+
+    def start(self) -> SimRover:
+        """Open the link and run in a background daemon thread."""
+        self._open()
+        self._thread = threading.Thread(target=self._loop, name="simrover", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the thread and close the link."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        if self.conn is not None:
+            self.conn.close()
+
+    def run(self, duration: float | None = None) -> None:
+        """Run in this thread for ``duration`` wall seconds (None: until :meth:`stop`)."""
+        self._open()
+        try:
+            self._loop(duration)
+        finally:
+            self.conn.close()
+
+    def __enter__(self) -> SimRover:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def _open(self) -> None:
+        self.conn = mavutil.mavlink_connection(self.url, source_system=self.config.system_id,
+                                               source_component=self.config.component_id)
+        if self.signing_key is not None:
+            self.conn.setup_signing(self.signing_key, sign_outgoing=True)
+
+    def event(self, text: str, severity: int = 6) -> None:
+        """Record ``text`` and send it as STATUSTEXT (severity 6 = info, 4 = warning)."""
+        self.events.append((self.now, text))
+        self.conn.mav.statustext_send(severity, text.encode()[:50])
+
+    # ------------------------------------------------------------------ main loop
+    def _loop(self, duration: float | None = None) -> None:
+        dt = self.world.rover.dt
+        wall0 = time.monotonic()
+        sim0 = self.now
+        while not self._stop.is_set():
+            wall = time.monotonic() - wall0
+            if duration is not None and wall >= duration:
+                break
+            goal = sim0 + wall * self.config.speedup
+            n = 0
+            while self.now + 0.5 * dt < goal and n < 10:
+                with self.lock:
+                    self._step()
+                n += 1
+            if n == 10:                              # fell behind: do not try to catch up
+                sim0 += goal - self.now
+            self._receive(wall_timeout=dt / self.config.speedup / 2)
+            self._send_due()
+
+    def _step(self) -> None:
+        """One physics step plus the failsafes."""
+        self._failsafes()
+        w, dt = self.world, self.world.rover.dt
+        active = self.armed and self._following() and self.target is not None
+        path = None
+        if active and (self._path_dirty or w.tracker.path is None):
+            path = target_path(self.target, w.state.p, self.config, w.rover.max_brake)
+            if path is None:
+                active = False
+        self._path_dirty = False
+        if not active:
+            w.tracker.path = None                        # brake, wheels straight
+        w.drive(path, dt)
+        if self.world.in_collision(self.world.state.p):
+            self.collisions += 1
+            s = self.world.state
+            self.world.state = W.RoverState(p=s.p, yaw=s.yaw)     # stuck against it
+            if self.collisions == 1:
+                self.event("collision", 2)
+
+    def _following(self) -> bool:
+        return self.mode == ("offboard" if self.autopilot == M.AUTOPILOT_PX4 else "guided")
+
+    def _failsafes(self) -> None:
+        c, t = self.config, self.now
+        if not self.armed:
+            return
+        p = self.params
+        if self.autopilot == M.AUTOPILOT_PX4 and self.mode == "offboard":
+            if t - self.last_setpoint > p["COM_OF_LOSS_T"]:
+                self.mode = "hold"
+                action = "disarm" if int(p["COM_OBL_RC_ACT"]) == 7 else "hold"
+                self.armed = self.armed and action != "disarm"
+                self.event(f"Failsafe: offboard lost, {action}", 4)
+        if self.autopilot == M.AUTOPILOT_ARDUPILOT and self.mode == "guided":
+            if (self.target is not None and self.target.kind == "velocity"
+                    and t - self.target.time > c.guided_timeout):
+                self.target = None
+                self.event("Guided: velocity target timed out, stopping", 4)
+            if p["FS_GCS_ENABLE"] >= 1 and t - self.last_gcs_heartbeat > p["FS_GCS_TIMEOUT"]:
+                self.mode = "hold"
+                self.event("Failsafe: GCS lost, hold", 4)
+
+    # ------------------------------------------------------------------ receiving
+    def _receive(self, wall_timeout: float) -> None:
+        deadline = time.monotonic() + wall_timeout
+        while True:
+            left = deadline - time.monotonic()
+            try:
+                msg = self.conn.recv_match(blocking=left > 0, timeout=max(left, 0.0))
+            except (OSError, ValueError):
+                return
+            if msg is None:
+                return
+            with self.lock:
+                self._handle(msg)
+
+    def _handle(self, msg) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            return
+        if kind == "HEARTBEAT":
+            if msg.type == M.TYPE_GCS or msg.autopilot == M.AUTOPILOT_INVALID:
+                self.last_gcs_heartbeat = self.now
+            return
+        target = getattr(msg, "target_system", None)
+        if target not in (None, 0, self.config.system_id):
+            return
+        if kind == "COMMAND_LONG":
+            result = self._command(msg)
+            self.conn.mav.command_ack_send(msg.command, result, 0, 0, msg.get_srcSystem(),
+                                           msg.get_srcComponent())
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+            self._setpoint(msg)
+        elif kind == "PARAM_REQUEST_LIST":
+            for name in self.params:
+                self._param_value(name)
+        elif kind == "PARAM_REQUEST_READ":
+            name = msg.param_id if msg.param_index < 0 else \
+                list(self.params)[msg.param_index] if msg.param_index < len(self.params) else None
+            if name in self.params:
+                self._param_value(name)
+        elif kind == "PARAM_SET":
+            if msg.param_id in SETTABLE_PARAMS and msg.param_id in self.params:
+                self.params[msg.param_id] = float(msg.param_value)
+                self.event(f"{msg.param_id} = {msg.param_value:g}")
+            if msg.param_id in self.params:
+                self._param_value(msg.param_id)              # the echo confirms the value
+        elif kind == "MISSION_REQUEST_LIST":                 # GCSs ask; we have no mission
+            self.conn.mav.mission_count_send(msg.get_srcSystem(), msg.get_srcComponent(), 0,
+                                             msg.mission_type)
+
+    def _param_value(self, name: str) -> None:
+        names = list(self.params)
+        ptype = mavlink.MAV_PARAM_TYPE_INT32 if name in INT_PARAMS else \
+            mavlink.MAV_PARAM_TYPE_REAL32
+        self.conn.mav.param_value_send(name.encode(), float(self.params[name]), ptype,
+                                       len(names), names.index(name))
+
+    def _setpoint(self, msg) -> None:
+        t = self.now
+        tgt, reason = interpret(msg, self.autopilot, t)
+        if tgt is None:
+            if not self.events or self.events[-1][1] != reason:
+                self.event(reason, 4)
+            return
+        if self.autopilot == M.AUTOPILOT_ARDUPILOT and self.mode != "guided":
+            return                                   # ArduPilot ignores targets outside GUIDED
+        if t - self.last_setpoint > self.params.get("COM_OF_LOSS_T", 1.0):
+            self.stream_start = t                    # a new stream begins
+        self.last_setpoint = t
+        self.setpoints_received += 1
+        self.target = tgt
+        self._path_dirty = True
+
+    def _command(self, msg) -> int:
+        """Execute one COMMAND_LONG; returns the MAV_RESULT."""
+        cmd = msg.command
+        if cmd == M.CMD_ARM_DISARM:
+            self.armed = msg.param1 > 0.5
+            self.event("Armed" if self.armed else "Disarmed")
+            self._next_hb = self.now                 # announce the change at once
+            return mavlink.MAV_RESULT_ACCEPTED
+        if cmd == M.CMD_DO_SET_MODE:
+            return self._set_mode(int(msg.param1), int(msg.param2), int(msg.param3))
+        if cmd == M.CMD_SET_MESSAGE_INTERVAL:
+            msg_id, interval = int(msg.param1), msg.param2
+            if msg_id not in self.rates:
+                return mavlink.MAV_RESULT_UNSUPPORTED
+            if interval < 0:
+                self.rates[msg_id] = 0.0
+            elif interval == 0:
+                self.rates[msg_id] = self.config.default_rates[msg_id]
+            else:
+                self.rates[msg_id] = 1e6 / interval
+            self.next_send[msg_id] = self.now
+            return mavlink.MAV_RESULT_ACCEPTED
+        if cmd == 520:                          # MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES
+            caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+            self.conn.mav.autopilot_version_send(caps, 0, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+                                                 0, 0, self.config.system_id)
+            return mavlink.MAV_RESULT_ACCEPTED
+        if cmd == 512:                                          # MAV_CMD_REQUEST_MESSAGE
+            if int(msg.param1) not in self.rates:
+                return mavlink.MAV_RESULT_UNSUPPORTED
+            self._send(int(msg.param1))
+            return mavlink.MAV_RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_UNSUPPORTED
+
+    def _set_mode(self, base: int, main: int, sub: int) -> int:
+        if not base & M.CUSTOM_MODE_FLAG:
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        if self.autopilot == M.AUTOPILOT_PX4:
+            names = {v: k for k, v in M.PX4_MODES.items()}
+            name = names.get((main, sub)) or names.get((main, 0))
+        else:
+            name = {v: k for k, v in M.ARDUPILOT_MODES.items()}.get(main)
+        if name is None:
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        if name == "offboard":
+            t = self.now
+            streaming = (t - self.last_setpoint <= self.params["COM_OF_LOSS_T"]
+                         and self.stream_start is not None
+                         and t - self.stream_start >= self.config.offboard_prestream)
+            if not streaming:
+                self.event("Offboard refused: no setpoint stream", 4)
+                return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+        if name != self.mode:
+            self.mode = name
+            if name == "guided":
+                self.target = None
+            self.event(f"Mode {name}")
+            self._next_hb = self.now                 # announce the change at once
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    # ------------------------------------------------------------------ sending
+    def custom_mode(self) -> int:
+        """HEARTBEAT.custom_mode of the current mode."""
+        return M.custom_mode_for(self.autopilot, self.mode)
+
+    def _send_due(self) -> None:
+        t = self.now
+        if t >= self._next_hb:
+            self._next_hb = t + 1.0
+            if not self.mute_heartbeat:
+                self._heartbeat()
+        if self.mute_telemetry:
+            return
+        for msg_id, rate in self.rates.items():
+            if rate > 0 and t >= self.next_send[msg_id]:
+                self.next_send[msg_id] = max(self.next_send[msg_id] + 1.0 / rate, t)
+                self._send(msg_id)
+
+    def _heartbeat(self) -> None:
+        base = M.CUSTOM_MODE_FLAG | (M.ARMED_FLAG if self.armed else 0)
+        status = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
+        self.conn.mav.heartbeat_send(self.config.vehicle_type, self.autopilot, base,
+                                     self.custom_mode(), status)
+
+    def _send(self, msg_id: int) -> None:
+        s, t = self.world.state, self.now
+        ms = int(t * 1000) & 0xFFFFFFFF
+        n, e = M.world_to_ned(s.p)
+        vn, ve = M.world_to_ned(s.velocity)
+        mav = self.conn.mav
+        if msg_id == M.MSG_LOCAL_POSITION_NED:
+            mav.local_position_ned_send(ms, n, e, 0.0, vn, ve, 0.0)
+        elif msg_id == M.MSG_ATTITUDE:
+            mav.attitude_send(ms, 0.0, 0.0, M.world_yaw_to_ned(s.yaw), 0.0, 0.0, -s.yaw_rate)
+        elif msg_id == M.MSG_GLOBAL_POSITION_INT:
+            lat0, lon0, alt0 = self.config.home
+            lat = lat0 + math.degrees(n / EARTH_RADIUS)
+            lon = lon0 + math.degrees(e / (EARTH_RADIUS * math.cos(math.radians(lat0))))
+            hdg = int(round(math.degrees(M.world_yaw_to_ned(s.yaw)) * 100)) % 36000
+            mav.global_position_int_send(ms, int(lat * 1e7), int(lon * 1e7), int(alt0 * 1000),
+                                         0, int(vn * 100), int(ve * 100), 0, hdg)
+        elif msg_id == M.MSG_SYS_STATUS:
+            sensors = 0x20 | 0x08 | 0x04          # GPS, mag, gyro: present, enabled, healthy
+            mav.sys_status_send(sensors, sensors, sensors, 100, 12600, -1, 90, 0, 0, 0, 0, 0, 0)
+        elif msg_id == M.MSG_OBSTACLE_DISTANCE:
+            r = self.config.lidar_range
+            d = lidar_scan(self.world.map.grid, s.p, s.yaw, r)
+            mav.obstacle_distance_send(int(t * 1e6), 0, obstacle_distance_cm(d, 10, int(r * 100)),
+                                       5, 10, int(r * 100), 5.0, 0.0, 12)
+        else:
+            return
+        self.sent[msg_id] = self.sent.get(msg_id, 0) + 1
+
+
+# ------------------------------------------------------------------------------ the cli
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``ugvlearn simrover``."""
+    parser.add_argument("--connect", default="udpout:127.0.0.1:14550",
+                        help="pymavlink URL to talk to (default: a GCS/client listening on "
+                             "127.0.0.1:14550, like PX4 SITL)")
+    parser.add_argument("--listen", metavar="HOST:PORT", default=None,
+                        help="instead wait for a client on this UDP address (udpin)")
+    parser.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
+    parser.add_argument("--map", default=None,
+                        help="'demo' (default), a seed (int) or a map .npz file")
+    parser.add_argument("--obstacles", type=int, default=50, help="obstacles for a seed map")
+    parser.add_argument("--save-map", default=None, help="write the map to this .npz and go on")
+    parser.add_argument("--speedup", type=float, default=1.0, help="vehicle clock / wall clock")
+    parser.add_argument("--duration", type=float, default=None, help="stop after N wall s")
+    parser.add_argument("--system-id", type=int, default=1)
+    parser.add_argument("--signing-key", default=None, help="file with a MAVLink 2 key")
+    parser.add_argument("--allow-remote", action="store_true",
+                        help="allow a non-loopback address (default: loopback only)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """``ugvlearn simrover``: run the simulated rover until Ctrl-C or ``--duration``."""
+    wm = map_from_arg(args.map, args.obstacles)
+    if args.save_map:
+        save_map(args.save_map, wm)
+    url = f"udpin:{args.listen}" if args.listen else args.connect
+    cfg = SimRoverConfig(autopilot=args.autopilot, speedup=args.speedup,
+                         system_id=args.system_id)
+    sim = SimRover(url, wm, cfg, signing_key=M.load_signing_key(args.signing_key),
+                   allow_remote=args.allow_remote)
+    print(f"simrover ({args.autopilot}) on {url}: start {wm.start.round(2)}, "
+          f"goal {wm.goal.round(2)}", flush=True)
+    try:
+        sim.run(args.duration)
+    except KeyboardInterrupt:
+        pass
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m ugvlearn.simrover ...`` (the same as ``ugvlearn simrover``)."""
+    p = argparse.ArgumentParser(prog="ugvlearn simrover", description=__doc__.splitlines()[0])
+    add_arguments(p)
+    return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
