@@ -159,19 +159,22 @@ assert not sim.armed and sim.mode == "hold"
 # ## 5. Drive with a policy
 #
 # `ugvlearn drive --policy RUN` loads a SAC checkpoint and keeps its GRU state along the drive.
-# Set `UGVLEARN_POLICY` to a trained run to use it here; otherwise we deploy an *untrained*
+# The policy shipped with the package is used when there is one (or set `UGVLEARN_POLICY` to a
+# trained run); otherwise we deploy an *untrained*
 # laptop-preset actor (random weights: it just picks some fixed-ish limits) — enough to show
 # that the whole `--policy` path runs and behaves the same in both worlds.
 
 # %%
-from ugvlearn import sac  # noqa: E402
+from ugvlearn import demo, sac  # noqa: E402
 
-if os.environ.get("UGVLEARN_POLICY"):
-    make_policy = lambda: D.load_policy(os.environ["UGVLEARN_POLICY"])  # noqa: E731
+trained = os.environ.get("UGVLEARN_POLICY") or demo.shipped_run()
+if trained:
+    print("deploying the trained policy in", trained)
+    make_policy = lambda: D.load_policy(trained)  # noqa: E731
 else:
     agent = sac.SACAgent(sac.LAPTOP_OBS_SHAPE, [-1, -1], [1, 1],
                          sac.laptop_config(buffer_size=10, seed=3))
-    make_policy = lambda: D.PolicyRunner(agent)  # noqa: E731
+    make_policy = lambda: sac.EpisodePolicy(agent)  # noqa: E731
 env_cfg = D.env_config_for(make_policy())
 port = free_port()
 sim = S.SimRover(f"udpout:127.0.0.1:{port}", wm).start()
