@@ -130,6 +130,13 @@ def test_reward_collision():
     assert all(r == -0.1 for r in rewards[:-1])
 
 
+def test_collision_reward_is_configurable():
+    env = E.ParamControlEnv(E.EnvConfig(reward_collision=-5.0), replan=straight_planner)
+    rewards, flags, info = roll(env, E.params_to_action(2.0, 6.0, env.config),
+                                {"world_map": corridor_map(obstacle_at=7.0)})
+    assert rewards[-1] == -5.0 and info["collided"]
+
+
 def test_reward_step_limit():
     env = E.ParamControlEnv(E.EnvConfig(max_steps=3), replan=straight_planner)
     rewards, flags, info = roll(env, E.params_to_action(1.0, 6.0, env.config),

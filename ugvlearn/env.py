@@ -106,10 +106,14 @@ class EnvConfig:
     ``info`` deterministic as ``gymnasium.utils.env_checker`` demands)."""
     planner: P.PlannerConfig | None = None
     """``planner.PlannerConfig`` passed to every replan (None: the planner's defaults)."""
+    reward_collision: float = -1.0
+    """Reward of a collision (Eq. 6: -1). Eq. 6 prices a crash like 20 steps of driving; a
+    larger penalty makes the agent value safety more (see ``train.laptop_preset``)."""
 
 
 REWARD_GOAL, REWARD_COLLISION, REWARD_TIMEOUT, REWARD_STEP = 1.0, -1.0, -1.0, -0.1
-"""Eq. 6 of ``paper.txt``."""
+"""Eq. 6 of ``paper.txt`` (the collision reward is ``EnvConfig.reward_collision``, default
+``REWARD_COLLISION``)."""
 
 
 def action_to_params(action, config: EnvConfig) -> tuple[float, float]:
@@ -287,7 +291,7 @@ class ParamControlEnv(_EnvBase):
         if drive.reached:
             reward = REWARD_GOAL
         elif drive.collided:
-            reward = REWARD_COLLISION
+            reward = self.config.reward_collision
         elif truncated:
             reward = REWARD_TIMEOUT
         else:

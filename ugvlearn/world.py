@@ -217,7 +217,7 @@ EVAL_SEED_BASE = 2**32
 
 EVAL_SETS: dict[str, tuple[int, int, int]] = {
     "val": (1, 100, 250),
-    "test": (2, 100, 250),
+    "test": (2, 200, 250),
     "bench": (3, 1000, 250),
 }
 """Named held-out sets: name -> (set index, number of maps, number of obstacles)."""
