@@ -1,6 +1,5 @@
 """Unit tests of ugvlearn.sac (and ugvlearn.pendulum): math, gradients, replay, checkpoints."""
 
-import contextlib
 import dataclasses
 import json
 import math
@@ -13,18 +12,9 @@ from hypothesis import strategies as st
 from ugvlearn import nn, sac
 from ugvlearn.pendulum import Pendulum
 
+pytestmark = pytest.mark.usefixtures("one_blas_thread")
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_blas_thread():
-    """Tiny matrices: OpenBLAS threads only compete for the CPU (threadpoolctl if present)."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover
-        limit = contextlib.nullcontext()
-    else:
-        limit = threadpool_limits(1, user_api="blas")
-    with limit:
-        yield
+
 
 
 # ============================================================================ squashed Gaussian

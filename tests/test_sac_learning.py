@@ -4,7 +4,6 @@ Runs with one BLAS thread when threadpoolctl is there: these tiny matrices are s
 times slower with OpenBLAS threads competing for two cores.
 """
 
-import contextlib
 
 import numpy as np
 import pytest
@@ -12,19 +11,9 @@ import pytest
 from ugvlearn import sac
 from ugvlearn.pendulum import Box, Pendulum
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_blas_thread")]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_blas_thread():
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover
-        limit = contextlib.nullcontext()
-    else:
-        limit = threadpool_limits(1, user_api="blas")
-    with limit:
-        yield
 
 
 class IdentityEnv:

@@ -624,7 +624,7 @@ class SimRover:
             mav.global_position_int_send(ms, int(lat * 1e7), int(lon * 1e7), int(alt0 * 1000),
                                          0, int(vn * 100), int(ve * 100), 0, hdg)
         elif msg_id == M.MSG_SYS_STATUS:
-            sensors = 0x20 | 0x08 | 0x04          # GPS, mag, gyro: present, enabled, healthy
+            sensors = 0x20 | 0x04 | 0x02 | 0x01   # GPS, mag, accel, gyro: present, enabled, healthy
             mav.sys_status_send(sensors, sensors, sensors, 100, 12600, -1, 90, 0, 0, 0, 0, 0, 0)
         elif msg_id == M.MSG_OBSTACLE_DISTANCE:
             r = self.config.lidar_range
