@@ -15,8 +15,6 @@ from ugvlearn.pendulum import Pendulum
 pytestmark = pytest.mark.usefixtures("one_blas_thread")
 
 
-
-
 # ============================================================================ squashed Gaussian
 
 
@@ -540,6 +538,24 @@ def test_checkpoint_round_trip_and_clear_errors(tmp_path):
         sac.SACAgent.load(tmp_path / "text.npz")
     with pytest.raises(ValueError, match="no such file"):
         sac.SACAgent.load(tmp_path / "missing.npz")
+
+
+def test_actor_only_checkpoint_is_small_and_acts_the_same(tmp_path):
+    cfg = _tiny_config("gru", dtype="float32", learning_starts=30, buffer_size=200)
+    agent, _ = _short_run(cfg, 60)
+    agent.save(tmp_path / "full.npz")
+    agent.save(tmp_path / "actor.npz", actor_only=True)
+    full, small = (tmp_path / "full.npz").stat().st_size, (tmp_path / "actor.npz").stat().st_size
+    assert small < full / 4
+    back = sac.SACAgent.load(tmp_path / "actor.npz")
+    for k in agent.actor.params:
+        np.testing.assert_array_equal(agent.actor.params[k], back.actor.params[k])
+    obs = np.ones(2, np.float32)
+    h_a = h_b = None
+    for _ in range(3):  # deterministic actions agree step by step, hidden state carried
+        a, h_a = agent.act(obs, h_a, deterministic=True)
+        b, h_b = back.act(obs, h_b, deterministic=True)
+        np.testing.assert_array_equal(a, b)
 
 
 # ============================================================================ pendulum + gymnasium

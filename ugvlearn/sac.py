@@ -804,19 +804,22 @@ class SACAgent:
         return {"actor_opt": self.actor_opt, "critic1_opt": self.critic1_opt,
                 "critic2_opt": self.critic2_opt, "alpha_opt": self.alpha_opt}
 
-    def save(self, path) -> None:
+    def save(self, path, actor_only: bool = False) -> None:
         """Write networks, optimisers, log alpha, RNG state and config to one ``.npz``
         atomically (temp file + rename); the config also goes to ``<path>.json`` beside it.
-        The replay buffer is not saved."""
+        The replay buffer is not saved. ``actor_only`` writes just what acting needs (the
+        actor, log alpha, the config): a small file to deploy, not one to resume training."""
         arrays = {}
-        for name, m in {**self._modules(), **self._optimizers()}.items():
+        parts = {"actor": self.actor} if actor_only else {**self._modules(),
+                                                           **self._optimizers()}
+        for name, m in parts.items():
             for k, v in m.state_dict().items():
                 arrays[f"{name}/{k}"] = v
         arrays["log_alpha"] = self.log_alpha.copy()
         meta = {"format": CHECKPOINT_FORMAT, "config": dataclasses.asdict(self.config),
                 "obs_shape": list(self.obs_shape), "low": self.low.tolist(),
                 "high": self.high.tolist(), "updates": self.updates,
-                "rng": self.rng.bit_generator.state}
+                "rng": self.rng.bit_generator.state, "actor_only": actor_only}
         arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
         nn.save_npz(path, arrays)
         _atomic_write_text(os.fspath(path) + ".json", self.config.to_json())
@@ -837,7 +840,9 @@ class SACAgent:
                              f"expected {CHECKPOINT_FORMAT!r}")
         agent = cls(meta["obs_shape"], meta["low"], meta["high"],
                     SACConfig.from_dict(meta["config"]))
-        for name, m in {**agent._modules(), **agent._optimizers()}.items():
+        parts = {"actor": agent.actor} if meta.get("actor_only") else \
+            {**agent._modules(), **agent._optimizers()}
+        for name, m in parts.items():
             prefix = name + "/"
             m.load_state_dict({k[len(prefix):]: v for k, v in arrays.items()
                                if k.startswith(prefix)})

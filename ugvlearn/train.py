@@ -18,7 +18,7 @@ A run lives in one directory::
     RUN/updates.csv        one row per gradient step (losses, alpha, entropy)
     RUN/LATEST             name of the newest complete checkpoint folder
     RUN/ckpt-<step>/       agent.npz (+ .json), replay.npz, state.json
-    RUN/policy.npz         the final agent (what ``evaluate`` and ``demo`` load)
+    RUN/policy.npz         the final actor (what ``evaluate``, ``demo`` and ``drive`` load)
 
 Checkpoints are taken at episode boundaries (the first one after every ``checkpoint_every``
 steps, and at the end), written into a fresh folder that ``LATEST`` points to only once it is
@@ -482,7 +482,7 @@ def train(run_dir: str, cfg: TrainConfig | None = None, *, resume: bool = False,
     if state.step != last_ckpt or not os.path.exists(os.path.join(run_dir, "LATEST")):
         save_checkpoint(run_dir, agent, state)
     policy = os.path.join(run_dir, "policy.npz")
-    agent.save(policy)
+    agent.save(policy, actor_only=True)  # the full agent stays in the checkpoint folder
     return policy
 
 
