@@ -151,6 +151,18 @@ def test_layouts_agree():
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12, err_msg=layout)
 
 
+@pytest.mark.parametrize("layout", ["NHWC", "NCHW"])
+def test_input_grad_equals_col2im_of_patch_gradient(layout):
+    rng = np.random.default_rng(0)
+    x_shape = (2, 13, 11, 3) if layout == "NHWC" else (2, 3, 13, 11)
+    W = rng.standard_normal((4, 3, 4, 3))
+    Ho, Wo = nn.conv_output_size(13, 4, 2), nn.conv_output_size(11, 3, 2)
+    dy2 = rng.standard_normal((2 * Ho * Wo, 4))
+    ref = nn.col2im(dy2 @ nn.weight_matrix(W, layout).T, x_shape, 4, 3, 2, layout)
+    np.testing.assert_allclose(nn.conv2d_input_grad(dy2, W, x_shape, 2, layout), ref,
+                               rtol=1e-12, atol=1e-12)
+
+
 def test_workspace_never_hands_out_live_memory():
     """Two forward passes, then both backward passes: each cache keeps its own patches."""
     rng = np.random.default_rng(0)

@@ -291,7 +291,7 @@ def conv2d_gemm_backward(dy, cache: Conv2dCache, param_grads=True, input_grad=Tr
         dy: (N, Ho, Wo, O).
     Returns:
         dx: the input's shape and layout (or None), grads: {"weight": (O, C, kh, kw),
-        "bias": (O,)}: dW_mat = cols^T dy, dcols = dy W_mat^T, dx = col2im(dcols).
+        "bias": (O,)}: dW_mat = cols^T dy, and dx by :func:`conv2d_input_grad`.
     """
     O, C, kh, kw = cache.W.shape
     dy2 = dy.reshape(-1, O)  # (N*Ho*Wo, O)
@@ -301,12 +301,42 @@ def conv2d_gemm_backward(dy, cache: Conv2dCache, param_grads=True, input_grad=Tr
         inverse = np.argsort(_WEIGHT_AXES[cache.layout])
         shape = [cache.W.shape[a] for a in _WEIGHT_AXES[cache.layout]]
         grads = {"weight": dW_mat.reshape(shape).transpose(inverse), "bias": dy2.sum(axis=0)}
-    dx = None
-    if input_grad:
-        W_mat = weight_matrix(cache.W, cache.layout)
-        dcols = np.matmul(dy2, W_mat.T, out=_scratch(cache.cols.shape, dy2.dtype))
-        dx = col2im(dcols, cache.x_shape, kh, kw, cache.stride, cache.layout)
+    dx = conv2d_input_grad(dy2, cache.W, cache.x_shape, cache.stride, cache.layout) \
+        if input_grad else None
     return dx, grads
+
+
+def conv2d_input_grad(dy2, W, x_shape, stride, layout="NHWC"):
+    """dL/dx of a valid convolution: one small GEMM and one strided add per kernel offset,
+
+        dx[n, p*s + i, q*s + j, :] += dy[n, p, q, :] @ W[:, :, i, j]      (adjoint of (C1))
+
+    Args:
+        dy2: (N*Ho*Wo, O) output gradient, rows in (n, p, q) order.  W: (O, C, kh, kw).
+        x_shape: the input's shape in ``layout``.
+    Returns:
+        dx: ``x_shape``. Equals ``col2im(dy2 @ W_mat^T)`` without building that
+        (N*Ho*Wo, kh*kw*C) patch gradient: less memory, and contiguous sources for the adds.
+    """
+    N, C, H, Wd = _spatial(x_shape, layout)
+    O, _, kh, kw = W.shape
+    Ho, Wo = conv_output_size(H, kh, stride), conv_output_size(Wd, kw, stride)
+    W_k = np.ascontiguousarray(W.transpose(2, 3, 0, 1))  # (kh, kw, O, C)
+    dx = _scratch(x_shape, dy2.dtype, zero=True)
+    g = _scratch((dy2.shape[0], C), dy2.dtype)
+    g4 = g.reshape(N, Ho, Wo, C)
+    if layout == "NCHW":
+        g4 = g4.transpose(0, 3, 1, 2)  # (N, C, Ho, Wo) view
+    for i in range(kh):
+        rows = slice(i, i + stride * (Ho - 1) + 1, stride)
+        for j in range(kw):
+            cols = slice(j, j + stride * (Wo - 1) + 1, stride)
+            np.matmul(dy2, W_k[i, j], out=g)
+            if layout == "NHWC":
+                dx[:, rows, cols] += g4
+            else:
+                dx[:, :, rows, cols] += g4
+    return dx
 
 
 def conv2d_forward(x, W, b, stride=1):

@@ -75,10 +75,18 @@ class TrainConfig:
 
 
 def laptop_preset() -> TrainConfig:
-    """Sized to train on a 2-core laptop in <= 30 minutes: ``sac.laptop_config`` on the
-    paper's 8.4 m window at 0.2 m per cell (2 x 42 x 42)."""
-    env = EnvConfig(obs_size=sac.LAPTOP_OBS_SHAPE[1], obs_resolution=0.2)
-    return TrainConfig(preset="laptop", total_steps=15_000, env=env)
+    """Sized to train on a 2-core laptop in about 25 minutes: ``sac.laptop_config`` on the
+    paper's 8.4 m window at 0.2 m per cell (2 x 42 x 42), 15k steps.
+
+    Two departures from the paper, both from measured runs (see the issue 6 notes): the
+    critics learn at 1e-3 (Table 4: 1e-4), and a collision costs -8 instead of Eq. 6's -1.
+    Eq. 6 prices a crash like 20 steps of driving, so an agent maximising it learns to drive
+    as fast as the riskiest fixed setting (about 70 % success at 4+ m/s in this world); with
+    -5 it still did, with -8 and the faster critic it began to slow down near obstacles.
+    The evaluation always reports outcomes, never these rewards."""
+    env = EnvConfig(obs_size=sac.LAPTOP_OBS_SHAPE[1], obs_resolution=0.2, reward_collision=-8.0)
+    return TrainConfig(preset="laptop", total_steps=15_000, env=env,
+                       sac=sac.laptop_config(critic_lr=1e-3))
 
 
 def paper_preset() -> TrainConfig:
