@@ -37,7 +37,7 @@ def plot_training_curve(episodes: dict, path: str) -> None:
     ax[0].plot(step, reward, ".", alpha=0.3, label="episode")
     ax[0].plot(step, ewma(reward), lw=2, label="EW-smoothed")
     ax[0].set_xlabel("environment step")
-    ax[0].set_ylabel("episode reward (Eq. 6)")
+    ax[0].set_ylabel("episode return")
     ax[0].legend()
     ax[1].plot(step, ewma(success), lw=2, color="C2", label="success (EW)")
     ax[1].plot(step, ewma(episodes["mean_v_max"] / 4.5), lw=2, color="C3",
@@ -114,11 +114,10 @@ def plot_trajectories(runs, path: str) -> None:
                     label=f"{label}: {r.outcome}, {r.time:.1f} s")
         ax.plot(*wm.start, "go")
         ax.plot(*wm.goal, "r*", ms=12)
-        pad = 3.0
-        lo = np.minimum(wm.start, wm.goal) - pad
-        hi = np.maximum(wm.start, wm.goal) + pad
-        ax.set_xlim(lo[0], hi[0])
-        ax.set_ylim(lo[1], hi[1])
+        centre = (wm.start + wm.goal) / 2
+        half = np.abs(wm.goal - wm.start).max() / 2 + 3.0  # a square window around both
+        ax.set_xlim(centre[0] - half, centre[0] + half)
+        ax.set_ylim(centre[1] - half, centre[1] + half)
         ax.set_title(f"map {seed}")
         ax.legend(fontsize=8, loc="best")
     fig.tight_layout()
