@@ -106,7 +106,10 @@ assert np.allclose(y_fast, y_loop, atol=1e-12)
 
 # %% [markdown]
 # Backward: `dW_mat = colsᵀ dy` and `dcols = dy W_matᵀ`; then `col2im` adds every patch
-# gradient back where the patch came from (overlapping patches add up). Check it:
+# gradient back where the patch came from (overlapping patches add up). The library computes
+# the same dx without the big `dcols` matrix: for each kernel offset (i, j) one small product
+# `dy @ W[:, :, i, j]` is added into the strided slice `dx[:, i::s, j::s]`
+# (`nn.conv2d_input_grad`). Check both against finite differences:
 
 # %%
 dy = rng.standard_normal(y_fast.shape)
@@ -114,8 +117,11 @@ dx, grads = nn.conv2d_backward(dy, conv_cache)
 loss = lambda: float(np.sum(dy * nn.conv2d_forward(x, Wc, bc, 2)[0]))  # noqa: E731
 err_x = relative_error(dx, numeric_gradient(loss, x))
 err_W = relative_error(grads["weight"], numeric_gradient(loss, Wc))
-print(f"conv: dx error {err_x:.1e}, dW error {err_W:.1e}")
-assert err_x < 1e-6 and err_W < 1e-6
+dy_nhwc = dy.transpose(0, 2, 3, 1).reshape(-1, 4)  # rows (n, p, q), as the GEMM produces them
+dx_col2im = nn.col2im(dy_nhwc @ nn.weight_matrix(Wc, "NCHW").T, x.shape, 3, 3, 2, "NCHW")
+print(f"conv: dx error {err_x:.1e}, dW error {err_W:.1e}, "
+      f"|dx - col2im(dcols)| = {np.abs(dx - dx_col2im).max():.1e}")
+assert err_x < 1e-6 and err_W < 1e-6 and np.allclose(dx, dx_col2im, atol=1e-12)
 
 # %% [markdown]
 # ## 3. The GRU and backpropagation through an episode reset

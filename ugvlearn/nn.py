@@ -238,6 +238,10 @@ def im2col(x, kh, kw, stride, layout="NHWC"):
 def col2im(dcols, x_shape, kh, kw, stride, layout="NHWC"):
     """Adjoint of :func:`im2col`: scatter-add patch gradients back onto the image.
 
+    The textbook conv backward is ``dx = col2im(dy W_mat^T)``; ours computes the same dx with
+    :func:`conv2d_input_grad`, which never builds that big patch-gradient matrix. This one is
+    the reference (tests, tutorial 01).
+
     Args:
         dcols: (N*Ho*Wo, kh*kw*C), same column order as :func:`im2col`.
         x_shape: the input's shape, in ``layout``.
@@ -246,7 +250,7 @@ def col2im(dcols, x_shape, kh, kw, stride, layout="NHWC"):
     """
     N, C, H, W = _spatial(x_shape, layout)
     Ho, Wo = conv_output_size(H, kh, stride), conv_output_size(W, kw, stride)
-    dx = _scratch(x_shape, dcols.dtype, zero=True)
+    dx = np.zeros(x_shape, dtype=dcols.dtype)
     if layout == "NHWC":
         d = dcols.reshape(N, Ho, Wo, kh, kw, C)
     else:
