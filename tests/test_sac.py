@@ -318,6 +318,20 @@ def test_sequence_buffer_before_it_wraps_and_too_short():
     assert b["index"].min() >= 0 and b["index"].max() <= buf.head
 
 
+def test_replay_state_round_trip_continues_identically():
+    a = sac.SequenceReplayBuffer(30, (2,), 1, rng=np.random.default_rng(8))
+    _fill(a, [7, 9, 12])  # wraps the circular buffer
+    arrays, scalars = a.state()
+    b = sac.SequenceReplayBuffer(30, (2,), 1, rng=np.random.default_rng(99))
+    b.load_state({k: v.copy() for k, v in arrays.items()}, json.loads(json.dumps(scalars)))
+    sa, sb = a.sample_sequences(5, 3, 1), b.sample_sequences(5, 3, 1)
+    for k in sa:
+        np.testing.assert_array_equal(sa[k], sb[k], err_msg=k)
+    small = sac.SequenceReplayBuffer(20, (2,), 1, rng=np.random.default_rng(0))
+    with pytest.raises(ValueError, match="different config"):
+        small.load_state(arrays, scalars)
+
+
 # ============================================================================ agent gradients
 
 

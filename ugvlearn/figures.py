@@ -73,7 +73,11 @@ def _shade(ax, t, mask) -> None:
 
 
 def write_all(out_dir, env_config, seeds, cfg, policy_path=None, episodes_csv=None) -> list:
-    """Write every figure into ``out_dir``; returns their paths."""
+    """Write every figure into ``out_dir``; returns their paths.
+
+    The evaluation's worker processes return only per-map metrics (traces are large), so the
+    few maps drawn here are driven again; episodes are deterministic, so these are the same
+    runs the table counts."""
     paths = []
     if episodes_csv is not None and os.path.exists(episodes_csv):
         from ugvlearn.train import read_csv

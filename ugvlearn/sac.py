@@ -290,6 +290,32 @@ class ReplayBuffer:
         self._episodes = 0
         self._in_episode = False
 
+    def state(self) -> tuple[dict, dict]:
+        """Everything needed to continue exactly: (arrays, JSON-able scalars incl. the RNG)."""
+        arrays, scalars = {}, {}
+        for k, v in vars(self).items():
+            if isinstance(v, np.ndarray):
+                arrays[k] = v
+            elif isinstance(v, np.random.Generator):
+                scalars[k] = {"__rng__": v.bit_generator.state}
+            elif isinstance(v, (bool, int, float, str, tuple)) or v is None:
+                scalars[k] = list(v) if isinstance(v, tuple) else v
+        return arrays, scalars
+
+    def load_state(self, arrays: dict, scalars: dict) -> None:
+        """Restore what :meth:`state` returned; a shape mismatch is a ``ValueError``."""
+        for k, v in arrays.items():
+            if getattr(self, k).shape != v.shape:
+                raise ValueError(f"replay state: '{k}' has shape {v.shape}, the buffer "
+                                 f"expects {getattr(self, k).shape} (a different config?)")
+        for k, v in arrays.items():
+            getattr(self, k)[...] = v
+        for k, v in scalars.items():
+            if isinstance(v, dict) and "__rng__" in v:
+                getattr(self, k).bit_generator.state = v["__rng__"]
+            else:
+                setattr(self, k, tuple(v) if isinstance(getattr(self, k), tuple) else v)
+
     def __len__(self) -> int:
         """Number of valid transitions stored."""
         return int(self.valid.sum())

@@ -265,37 +265,6 @@ def read_csv(path: str) -> dict:
 # ============================================================================ checkpoints
 
 
-def _buffer_state(buf) -> tuple[dict, dict]:
-    """The replay buffer's arrays and scalars (its generator state included)."""
-    arrays, scalars = {}, {}
-    for k, v in vars(buf).items():
-        if isinstance(v, np.ndarray):
-            arrays[k] = v
-        elif isinstance(v, np.random.Generator):
-            scalars[k] = {"__rng__": v.bit_generator.state}
-        elif isinstance(v, (bool, int, float, str)) or v is None:
-            scalars[k] = v
-        elif isinstance(v, (tuple, list)):
-            scalars[k] = list(v)
-    return arrays, scalars
-
-
-def _load_buffer_state(buf, arrays: dict, scalars: dict) -> None:
-    for k, v in arrays.items():
-        current = getattr(buf, k)
-        if current.shape != v.shape:
-            raise ValueError(f"replay checkpoint: '{k}' has shape {v.shape}, the buffer "
-                             f"expects {current.shape} (a different config?)")
-        current[...] = v
-    for k, v in scalars.items():
-        if isinstance(v, dict) and "__rng__" in v:
-            getattr(buf, k).bit_generator.state = v["__rng__"]
-        elif isinstance(getattr(buf, k), tuple):
-            setattr(buf, k, tuple(v))
-        else:
-            setattr(buf, k, v)
-
-
 @dataclass
 class RunState:
     """Where a run is: what a checkpoint must restore besides the agent and the replay."""
@@ -322,7 +291,7 @@ def save_checkpoint(run_dir: str, agent: sac.SACAgent, state: RunState) -> str:
     shutil.rmtree(tmp, ignore_errors=True)
     os.makedirs(tmp)
     agent.save(os.path.join(tmp, "agent.npz"))
-    arrays, scalars = _buffer_state(agent.buffer)
+    arrays, scalars = agent.buffer.state()
     nn.save_npz(os.path.join(tmp, "replay.npz"), arrays)
     _write_json(os.path.join(tmp, "state.json"),
                 {"run": dataclasses.asdict(state), "replay": scalars})
@@ -346,8 +315,8 @@ def load_checkpoint(run_dir: str) -> tuple[sac.SACAgent, RunState]:
         agent = sac.SACAgent.load(os.path.join(folder, "agent.npz"))
         with open(os.path.join(folder, "state.json")) as f:
             meta = json.load(f)
-        _load_buffer_state(agent.buffer, nn.load_npz(os.path.join(folder, "replay.npz")),
-                           meta["replay"])
+        agent.buffer.load_state(nn.load_npz(os.path.join(folder, "replay.npz")),
+                                meta["replay"])
         state = RunState(**meta["run"])
     except (OSError, KeyError, TypeError, json.JSONDecodeError) as e:
         raise ValueError(f"checkpoint '{folder}' is unreadable: {e}") from e
@@ -529,11 +498,11 @@ def _run_episode(env, agent: sac.SACAgent, cfg: TrainConfig, state: RunState,
 
 
 def _recent_rows(path: str) -> list:
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))[-20:]
-    return [{"reward": float(r["reward"]), "outcome": r["outcome"],
-             "mean_v_max": float(r["mean_v_max"]), "mean_a_max": float(r["mean_a_max"])}
-            for r in rows]
+    """The last 20 rows of episodes.csv, for the progress bar of a resumed run."""
+    log = read_csv(path)
+    n = len(log.get("episode", []))
+    return [{k: log[k][i] for k in ("reward", "outcome", "mean_v_max", "mean_a_max")}
+            for i in range(max(n - 20, 0), n)]
 
 
 def _show(bar, recent: list) -> None:
