@@ -163,6 +163,32 @@ def test_input_grad_equals_col2im_of_patch_gradient(layout):
                                rtol=1e-12, atol=1e-12)
 
 
+def test_threads_give_bit_identical_results():
+    """Splitting the conv copies over threads changes nothing: forward and every gradient of a
+    conv net are bit-for-bit those of the one-thread run (batch big enough to be split)."""
+    rng = np.random.default_rng(1)
+    net = nn.conv_gru_net((2, 84, 84), 2, rng=rng, channels=(8, 16, 16), fc=(16,), hidden=8,
+                          head=(8,))
+    obs = (rng.random((2, 24, 2, 84, 84)) < 0.2).astype(np.float32)
+    w = rng.standard_normal((2, 24, 2)).astype(np.float32)
+    runs = []
+    before = nn.num_threads()
+    try:
+        for k in (1, 3):
+            nn.set_num_threads(k)
+            out, _, cache = net.forward(obs)
+            net.zero_grad()
+            net.backward(w, cache)
+            runs.append((out.copy(), {n: g.copy() for n, g in net.grads.items()}))
+    finally:
+        nn.set_num_threads(before)
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    for n in runs[0][1]:
+        np.testing.assert_array_equal(runs[0][1][n], runs[1][1][n], err_msg=n)
+    with pytest.raises(ValueError, match="n >= 1"):
+        nn.set_num_threads(0)
+
+
 def test_workspace_never_hands_out_live_memory():
     """Two forward passes, then both backward passes: each cache keeps its own patches."""
     rng = np.random.default_rng(0)

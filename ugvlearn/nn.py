@@ -44,6 +44,68 @@ from numpy.lib.stride_tricks import sliding_window_view
 
 # ============================================================================ helpers
 
+# ---------------------------------------------------------------------------- threads
+# NumPy runs copies and elementwise ufuncs on one core, while the GEMMs use every BLAS
+# thread. The conv layers' big copies (im2col, the input-gradient adds) and elementwise
+# passes are split along the batch over a few Python threads instead: NumPy releases the
+# GIL inside them, so the pieces run in parallel. Results are bit-for-bit the same.
+
+_THREADS: int | None = None
+_POOL = None
+_PARALLEL_MIN_BYTES = 1 << 21  # below 2 MiB the thread hand-off costs more than it saves
+
+
+def _default_threads() -> int:
+    for var in ("UGVLEARN_NUM_THREADS", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):
+        if os.environ.get(var, "").strip().isdigit():
+            return max(int(os.environ[var]), 1)
+    return max(min(os.cpu_count() or 1, 8), 1)
+
+
+def num_threads() -> int:
+    """Threads the conv layers split their copies over: ``set_num_threads``, else the first
+    of $UGVLEARN_NUM_THREADS, $OPENBLAS_NUM_THREADS, $OMP_NUM_THREADS, else the cores (<= 8).
+    One BLAS thread (as ``ugvlearn train`` uses beside the env) means one thread here too."""
+    global _THREADS
+    if _THREADS is None:
+        _THREADS = _default_threads()
+    return _THREADS
+
+
+def set_num_threads(n: int) -> None:
+    """Use ``n`` >= 1 threads for the copies (like ``torch.set_num_threads``)."""
+    global _THREADS, _POOL
+    if int(n) < 1:
+        raise ValueError(f"set_num_threads needs n >= 1, received {n}")
+    _THREADS = int(n)
+    if _POOL is not None:
+        _POOL.shutdown()
+        _POOL = None
+
+
+def _split(fn, n: int, nbytes: int) -> None:
+    """Run ``fn(lo, hi)`` over [0, n) in ``num_threads()`` contiguous pieces, in parallel
+    (in the caller alone when ``nbytes`` is small or there is one thread)."""
+    global _POOL
+    k = min(num_threads(), n)
+    if k <= 1 or nbytes < _PARALLEL_MIN_BYTES:
+        fn(0, n)
+        return
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+        _POOL = ThreadPoolExecutor(num_threads() - 1, thread_name_prefix="ugvlearn-nn")
+    bounds = [n * i // k for i in range(k + 1)]
+    futures = [_POOL.submit(fn, lo, hi) for lo, hi in zip(bounds[1:-1], bounds[2:])]
+    fn(bounds[0], bounds[1])
+    for f in futures:
+        f.result()
+
+
+def parallel_copyto(dst: np.ndarray, src: np.ndarray) -> None:
+    """``np.copyto(dst, src)`` split along axis 0 (same shapes)."""
+    _split(lambda lo, hi: np.copyto(dst[lo:hi], src[lo:hi]), dst.shape[0], dst.nbytes)
+
+
 
 def _check(x: np.ndarray, shape: tuple, dtype, name: str) -> None:
     """Raise ``ValueError`` unless ``x`` has ``shape`` (``None`` = any size) and ``dtype``."""
@@ -231,7 +293,7 @@ def im2col(x, kh, kw, stride, layout="NHWC"):
         win = win[:, :, :(Ho - 1) * stride + 1:stride, :(Wo - 1) * stride + 1:stride]
     win = win.transpose(_PATCH_AXES[layout])
     cols = _scratch(win.shape, x.dtype)
-    np.copyto(cols, win)
+    parallel_copyto(cols, win)
     return cols.reshape(N * Ho * Wo, kh * kw * C)
 
 
@@ -284,7 +346,7 @@ def conv2d_gemm_forward(x, W, b, stride=1, layout="NHWC"):
     Ho, Wo = conv_output_size(H, kh, stride), conv_output_size(Wd, kw, stride)
     cols = im2col(x, kh, kw, stride, layout)
     y = np.matmul(cols, weight_matrix(W, layout), out=_scratch((cols.shape[0], O), cols.dtype))
-    y += b
+    _split(lambda lo, hi: np.add(y[lo:hi], b, out=y[lo:hi]), y.shape[0], y.nbytes)
     return y.reshape(N, Ho, Wo, O), Conv2dCache(cols, W, x.shape, stride, layout)
 
 
@@ -336,10 +398,12 @@ def conv2d_input_grad(dy2, W, x_shape, stride, layout="NHWC"):
         for j in range(kw):
             cols = slice(j, j + stride * (Wo - 1) + 1, stride)
             np.matmul(dy2, W_k[i, j], out=g)
-            if layout == "NHWC":
-                dx[:, rows, cols] += g4
-            else:
-                dx[:, :, rows, cols] += g4
+            target = dx[:, rows, cols] if layout == "NHWC" else dx[:, :, rows, cols]
+
+            def add(lo, hi, target=target):
+                np.add(target[lo:hi], g4[lo:hi], out=target[lo:hi])
+
+            _split(add, N, g.nbytes)
     return dx
 
 
@@ -648,7 +712,7 @@ class ReLU(_Stateless):
     def forward(self, x):
         if not self.inplace:
             return relu_forward(x)
-        np.maximum(x, 0, out=x)
+        _split(lambda lo, hi: np.maximum(x[lo:hi], 0, out=x[lo:hi]), len(x), x.nbytes)
         return x, ActivationCache(x)
 
     def backward(self, dy, cache, param_grads=True, input_grad=True):
@@ -656,7 +720,9 @@ class ReLU(_Stateless):
             return None
         if not self.inplace:
             return relu_backward(dy, cache)[0]
-        dy *= cache.y > 0
+        y = cache.y
+        _split(lambda lo, hi: np.multiply(dy[lo:hi], y[lo:hi] > 0, out=dy[lo:hi]), len(dy),
+               dy.nbytes)
         return dy
 
     def __repr__(self):
