@@ -111,6 +111,30 @@ def test_observation_coarse_resolution_max_pools():
     assert plus.tolist() == [[iy, 21] for iy in range(22, 42)]   # clipped at the edge
 
 
+def test_plan_channel_draws_the_plan_ahead():
+    c = E.EnvConfig(plan_horizon=1.5)
+    known = np.zeros((500, 500), dtype=bool)
+    p = np.array([25.05, 25.05])
+    plan = np.array([[25.05, 25.05], [25.55, 25.05], [25.55, 25.55]])  # 0.5 m east, 0.5 north
+    obs = E.render_observation(known, 0.1, p, np.zeros(2), np.array([40.05, 25.05]), c, plan)
+    assert obs.shape == (3, 84, 84)
+    cells = {tuple(x) for x in np.argwhere(obs[2] == 1)}
+    assert cells == {(42, 42 + k) for k in range(6)} | {(42 + k, 47) for k in range(6)}
+    assert E.render_observation(known, 0.1, p, np.zeros(2), p, E.EnvConfig()).shape[0] == 2
+
+
+def test_env_plan_channel_follows_the_trajectory():
+    env = E.ParamControlEnv(E.EnvConfig(plan_horizon=1.0), replan=straight_planner)
+    obs, _ = env.reset(seed=1, options={"world_map": corridor_map()})
+    assert obs.shape == (3, 84, 84) and env.observation_space.shape == (3, 84, 84)
+    assert not obs[2].any()                                   # no plan yet
+    obs, *_ = env.step(E.params_to_action(2.0, 6.0, env.config))
+    t = env.world.tracker.clock
+    pts = E.plan_points(env.plan.trajectory, t, 1.0)
+    assert np.allclose(pts[0], env.plan.trajectory.position(np.array([t]))[0])
+    assert obs[2].sum() >= 0.8 * np.linalg.norm(pts[-1] - pts[0]) / 0.1   # ~ its length
+
+
 # ------------------------------------------------------------------------------ reward
 def test_reward_goal():
     env = E.ParamControlEnv(replan=straight_planner)
@@ -135,6 +159,22 @@ def test_collision_reward_is_configurable():
     rewards, flags, info = roll(env, E.params_to_action(2.0, 6.0, env.config),
                                 {"world_map": corridor_map(obstacle_at=7.0)})
     assert rewards[-1] == -5.0 and info["collided"]
+
+
+def test_score_reward_is_the_evaluation_score():
+    env = E.ParamControlEnv(E.EnvConfig(reward="score"), replan=straight_planner)
+    rewards, flags, info = roll(env, E.params_to_action(2.0, 6.0, env.config),
+                                {"world_map": corridor_map()})
+    wm = env.world.map
+    d = float(np.linalg.norm(wm.goal - wm.start))
+    assert info["reached"] and all(r == 0.0 for r in rewards[:-1])
+    assert rewards[-1] == pytest.approx((d / 4.5) / info["time"])
+    assert 0.2 < rewards[-1] < 0.5          # about v / v_hi = 2 / 4.5 (goal radius 0.5 m)
+    rewards, _, info = roll(env, E.params_to_action(2.0, 6.0, env.config),
+                            {"world_map": corridor_map(obstacle_at=7.0)})
+    assert info["collided"] and rewards == [0.0] * len(rewards)
+    with pytest.raises(ValueError, match="reward must be"):
+        E.ParamControlEnv(E.EnvConfig(reward="fast"))
 
 
 def test_reward_step_limit():

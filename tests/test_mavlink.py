@@ -488,20 +488,31 @@ def test_same_setting_same_map_env_vs_mavlink_simrover(tmp_path):
     assert corr >= 0.9
 
 
-def test_same_policy_env_vs_mavlink_and_the_policy_path(tmp_path):
+def test_env_config_for_rejects_other_channel_counts():
+    import types
+
+    policy = types.SimpleNamespace(agent=types.SimpleNamespace(obs_shape=(4, 42, 42)))
+    with pytest.raises(ValueError, match="4 observation channels"):
+        D.env_config_for(policy)
+
+
+@pytest.mark.parametrize("channels", [2, 3])
+def test_same_policy_env_vs_mavlink_and_the_policy_path(tmp_path, channels):
     """The --policy path: an (untrained, laptop-preset) SAC actor saved and loaded as a run,
     deployed through MAVLink and run in the env on the same map: same travel time (10 %) and
-    speed profile (correlation 0.9), and the (v_max, a_max) it chose are in the track."""
+    speed profile (correlation 0.9), and the (v_max, a_max) it chose are in the track.
+    With 3 channels the observation includes o_plan, drawn from the plan being followed."""
     from ugvlearn import env as E
     from ugvlearn import sac
 
-    agent = sac.SACAgent(sac.LAPTOP_OBS_SHAPE, [-1, -1], [1, 1],
+    agent = sac.SACAgent((channels, 42, 42), [-1, -1], [1, 1],
                          sac.laptop_config(buffer_size=10, seed=3))
     (tmp_path / "run").mkdir()
     agent.save(tmp_path / "run" / "policy.npz")  # the layout `ugvlearn train` writes
     runner = D.load_policy(str(tmp_path / "run"))
     env_cfg = D.env_config_for(runner)
     assert env_cfg.obs_size == 42 and math.isclose(env_cfg.obs_resolution, 0.2)
+    assert env_cfg.plan_horizon == (0.0 if channels == 2 else E.PLAN_HORIZON)
     wm = S.demo_map()
     ref_policy = D.load_policy(str(tmp_path / "run"))
     ref = E.run_episode(E.ParamControlEnv(env_cfg), ref_policy, options={"world_map": wm})

@@ -194,6 +194,22 @@ ax[2].set_title("true map (grey) and known map (black)")
 plt.show()
 
 # %% [markdown]
+# An optional third channel, `o_plan` (`EnvConfig(plan_horizon=1.5)`; not in the paper), marks
+# the next 1.5 s of the trajectory the rover is following: its length shows the planned speed
+# and its bends the turns ahead, i.e. when the plan asks for more grip than the tyres have.
+
+# %%
+env3 = E.ParamControlEnv(E.EnvConfig(plan_horizon=1.5))
+obs3, _ = env3.reset(seed=1, options={"n_obstacles": N_OBSTACLES})
+for _ in range(10):
+    obs3, *_ = env3.step(E.params_to_action(3.0, 6.0, env3.config))
+print("obs", obs3.shape, "- o_plan cells:", int(obs3[2].sum()))
+fig, ax = plt.subplots(figsize=(4.5, 4.5))
+ax.imshow(obs3[0] * 0.4 + obs3[2], origin="lower", cmap="Greys", extent=ext)
+ax.set_title("o_map (grey) and o_plan (black) at 3 m/s")
+plt.show()
+
+# %% [markdown]
 # ## 4 · A baseline episode
 #
 # The paper's baseline is EGO-Planner with fixed `(v_max, a_max) = (1.5, 6.0)`. Each env step:

@@ -164,21 +164,30 @@ def load_policy(run: str):
 
 
 def env_config_for(policy, base: E.EnvConfig | None = None) -> E.EnvConfig:
-    """The env config whose observation matches the policy's input (2, S, S): the paper's
-    8.4 m window at 8.4 / S metres per cell (S = 84: 0.1 m; the laptop preset's 42: 0.2 m)."""
+    """The env config whose observation matches the policy's input (C, S, S): the paper's
+    8.4 m window at 8.4 / S metres per cell (S = 84: 0.1 m; the laptop preset's 42: 0.2 m),
+    and the ``o_plan`` channel if C = 3 (``base.plan_horizon``, else ``env.PLAN_HORIZON``)."""
     base = base or E.EnvConfig()
-    s = int(policy.agent.obs_shape[-1])
-    return dataclasses.replace(base, obs_size=s, obs_resolution=round(8.4 / s, 6))
+    c, s = int(policy.agent.obs_shape[0]), int(policy.agent.obs_shape[-1])
+    if c not in (2, 3):
+        raise ValueError(f"the policy expects {c} observation channels; the rover's "
+                         "observation has 2 or 3")
+    horizon = 0.0 if c == 2 else (base.plan_horizon or E.PLAN_HORIZON)
+    return dataclasses.replace(base, obs_size=s, obs_resolution=round(8.4 / s, 6),
+                               plan_horizon=horizon)
 
 
 def choose_limits(policy, known, state: M.VehicleState, goal: np.ndarray,
-                  fixed: tuple[float, float], config: DriveConfig) -> tuple[float, float]:
-    """(v_max m/s, a_max m/s^2): from ``policy(observation)`` or the fixed pair."""
+                  fixed: tuple[float, float], config: DriveConfig,
+                  plan_points: np.ndarray | None = None) -> tuple[float, float]:
+    """(v_max m/s, a_max m/s^2): from ``policy(observation)`` or the fixed pair.
+    ``plan_points`` (k, 2): the next seconds of the current plan, for ``o_plan``."""
     if policy is None:
         return float(fixed[0]), float(fixed[1])
     o = known.origin
+    plan = None if plan_points is None else plan_points - o
     obs = E.render_observation(known.occupied, known.resolution, state.position - o,
-                               state.velocity, goal - o, config.env)
+                               state.velocity, goal - o, config.env, plan)
     return E.action_to_params(policy(obs), config.env)
 
 
@@ -251,7 +260,7 @@ def drive(client: M.RoverClient, goal, policy=None, fixed=(1.5, 6.0), known=None
         client.arm()
         t_start = time.monotonic()
         next_step, next_print, last, prev = t_start, t_start, t_start, None
-        plan = None
+        plan, plan_t0 = None, 0.0
         while True:
             st = client.wait_state(after=last, timeout=2 * client.config.telemetry_timeout)
             last = st.time
@@ -268,7 +277,12 @@ def drive(client: M.RoverClient, goal, policy=None, fixed=(1.5, 6.0), known=None
                 a_lon = 0.0 if prev is None else (st.speed - prev.speed) / max(
                     st.time - prev.time, 1e-3)
                 prev = st
-                v_max, a_max = choose_limits(policy, known, st, goal, fixed, config)
+                points = None
+                if plan is not None and config.env.plan_horizon > 0:
+                    points = E.plan_points(plan.trajectory, st.time - plan_t0,
+                                           config.env.plan_horizon)
+                v_max, a_max = choose_limits(policy, known, st, goal, fixed, config, points)
+                plan_t0 = st.time
                 plan = P.replan(plan_state(st, a_lon), goal, known.inflated_grid(), v_max,
                                 a_max, previous=plan, config=config.planner)
                 statuses[plan.status] = statuses.get(plan.status, 0) + 1
@@ -357,7 +371,11 @@ def run(args: argparse.Namespace) -> int:
     policy = load_policy(args.policy) if args.policy else None
     config = DriveConfig(max_time=args.max_time)
     if policy is not None:
-        config = dataclasses.replace(config, env=env_config_for(policy))
+        base = None
+        if os.path.isfile(os.path.join(args.policy, "config.json")):   # a run directory
+            from ugvlearn.train import load_run_config
+            base = load_run_config(args.policy).env
+        config = dataclasses.replace(config, env=env_config_for(policy, base))
     cc = M.ClientConfig(baud=args.baud, max_speed=args.max_speed)
     client = M.RoverClient(args.connect, cc, signing_key=M.load_signing_key(args.signing_key))
     try:

@@ -17,10 +17,15 @@ world-aligned (north up):
 * channel 0, ``o_map``: 1 where the known map holds an obstacle (or the map ends), else 0;
 * channel 1, ``o_path``: +1 on the straight line rover -> goal (clipped to the window), -1 on the
   line rover -> its position 1 s ahead at its current velocity (drawn second, so it wins where
-  the two cross), 0 elsewhere.
+  the two cross), 0 elsewhere;
+* channel 2, ``o_plan`` (only if ``EnvConfig.plan_horizon > 0``; not in the paper): 1 on the
+  cells under the next ``plan_horizon`` seconds of the trajectory the rover is following, 0
+  elsewhere. Its length shows the planned speed and its bends the turns ahead, so together
+  with the heading line it shows when the plan asks for more grip than the tyres have.
 
 Reward (Eq. 6): +1 goal reached, -1 collision, -1 step limit exceeded (``truncated``),
--0.1 otherwise.
+-0.1 otherwise; or, with ``EnvConfig.reward = "score"``, the evaluation's score at the goal
+and 0 otherwise.
 """
 
 from __future__ import annotations
@@ -106,10 +111,22 @@ class EnvConfig:
     ``info`` deterministic as ``gymnasium.utils.env_checker`` demands)."""
     planner: P.PlannerConfig | None = None
     """``planner.PlannerConfig`` passed to every replan (None: the planner's defaults)."""
+    plan_horizon: float = 0.0
+    """Seconds of the current plan drawn as a third observation channel ``o_plan`` (0: the
+    paper's two channels; see the module docstring and ``train.laptop_preset``)."""
     reward_collision: float = -1.0
     """Reward of a collision (Eq. 6: -1). Eq. 6 prices a crash like 20 steps of driving; a
     larger penalty makes the agent value safety more (see ``train.laptop_preset``)."""
+    reward: str = "eq6"
+    """Which reward: "eq6" (Eq. 6 with ``reward_collision``) or "score": the evaluation's
+    score as a terminal reward, ``(d / v_hi) / t`` on reaching the goal (d the straight
+    start-goal distance, v_hi the top of ``v_max_range``, t the travel time), 0 otherwise.
+    With "score" the return is the success-weighted travel time that ``ugvlearn evaluate``
+    reports (discounted by gamma^steps)."""
 
+
+PLAN_HORIZON = 1.5
+"""Seconds of plan that ``o_plan`` shows in the laptop preset (about the 1-2 s a turn takes)."""
 
 REWARD_GOAL, REWARD_COLLISION, REWARD_TIMEOUT, REWARD_STEP = 1.0, -1.0, -1.0, -0.1
 """Eq. 6 of ``paper.txt`` (the collision reward is ``EnvConfig.reward_collision``, default
@@ -178,13 +195,22 @@ def draw_line(img: np.ndarray, q0: np.ndarray, q1: np.ndarray, value: float) -> 
     img[pts[:, 1], pts[:, 0]] = value
 
 
+def observation_channels(config: EnvConfig) -> int:
+    """2 (the paper's ``o_map``, ``o_path``), or 3 with ``o_plan`` when ``plan_horizon > 0``."""
+    return 3 if config.plan_horizon > 0 else 2
+
+
 def render_observation(known: np.ndarray, map_resolution: float, p: np.ndarray,
-                       velocity: np.ndarray, goal: np.ndarray, config: EnvConfig) -> np.ndarray:
-    """The two-channel observation ``(2, S, S)`` float32 (see the module docstring).
+                       velocity: np.ndarray, goal: np.ndarray, config: EnvConfig,
+                       plan_points: np.ndarray | None = None) -> np.ndarray:
+    """The observation ``(C, S, S)`` float32, C = :func:`observation_channels` (see the module
+    docstring).
 
     Args:
         known: (ny, nx) bool known map (origin (0, 0), ``map_resolution`` metres per cell).
         p: (2,) rover position, m. velocity: (2,) m/s. goal: (2,) m.
+        plan_points: (k, 2) positions, m, of the next ``plan_horizon`` seconds of the plan
+            (only read when ``config.plan_horizon > 0``; None: nothing drawn).
     """
     s = config.obs_size
     f = int(round(config.obs_resolution / map_resolution))
@@ -200,13 +226,17 @@ def render_observation(known: np.ndarray, map_resolution: float, p: np.ndarray,
         win[ys - y0:ye - y0, xs - x0:xe - x0] = known[ys:ye, xs:xe]
     if f > 1:
         win = win.reshape(s, f, s, f).any(axis=(1, 3))
-    obs = np.zeros((2, s, s), dtype=np.float32)
+    obs = np.zeros((observation_channels(config), s, s), dtype=np.float32)
     obs[0] = win
     origin = np.array([x0, y0]) * map_resolution            # world position of the corner
     q = (p - origin) / config.obs_resolution                # rover in observation cells
     draw_line(obs[1], q, (goal - origin) / config.obs_resolution, 1.0)
     ahead = p + velocity * config.heading_horizon
     draw_line(obs[1], q, (ahead - origin) / config.obs_resolution, -1.0)
+    if config.plan_horizon > 0 and plan_points is not None:
+        cells = (np.asarray(plan_points, float) - origin) / config.obs_resolution
+        for a, b in zip(cells[:-1], cells[1:]):
+            draw_line(obs[2], a, b, 1.0)
     return obs
 
 
@@ -216,6 +246,14 @@ def trajectory_to_path(traj, dt: float) -> W.Path:
     ``dt`` seconds into a timed :class:`world.Path` (points (m, 2), speeds (m,), times (m,))."""
     t = np.append(np.arange(0.0, traj.duration, dt), traj.duration)
     return W.Path(traj.position(t), np.linalg.norm(traj.velocity(t), axis=1), t)
+
+
+def plan_points(traj, t0: float, horizon: float, dt: float = 0.1) -> np.ndarray:
+    """(k, 2) positions of ``traj`` from time ``t0`` to ``t0 + horizon`` (clipped to its
+    duration), every ``dt`` seconds: what ``o_plan`` draws."""
+    t0 = min(max(t0, 0.0), traj.duration)
+    t1 = min(t0 + horizon, traj.duration)
+    return traj.position(np.append(np.arange(t0, t1, dt), t1))
 
 
 class ParamControlEnv(_EnvBase):
@@ -241,8 +279,11 @@ class ParamControlEnv(_EnvBase):
         n_sub = c.control_period / c.rover.dt
         if c.control_period <= 0 or abs(n_sub - round(n_sub)) > 1e-6:
             raise ValueError("control_period must be a positive multiple of rover.dt")
+        if c.reward not in ("eq6", "score"):
+            raise ValueError(f"reward must be 'eq6' or 'score'; got {c.reward!r}")
         s = self.config.obs_size
-        self.observation_space = make_box(-1.0, 1.0, (2, s, s), np.float32)
+        self.observation_space = make_box(-1.0, 1.0, (observation_channels(c), s, s),
+                                          np.float32)
         self.action_space = make_box(-1.0, 1.0, (2,), np.float32)
         if _gym is None:                                # gymnasium.Env provides np_random
             self.np_random = np.random.default_rng()  # pragma: no cover
@@ -288,7 +329,9 @@ class ParamControlEnv(_EnvBase):
         self.last_drive = drive
         terminated = drive.collided or drive.reached
         truncated = (not terminated) and self.steps >= self.config.max_steps
-        if drive.reached:
+        if self.config.reward == "score":
+            reward = self.score() if drive.reached else 0.0
+        elif drive.reached:
             reward = REWARD_GOAL
         elif drive.collided:
             reward = self.config.reward_collision
@@ -299,6 +342,13 @@ class ParamControlEnv(_EnvBase):
         info = self._info()
         info.update(collided=drive.collided, reached=drive.reached, slid_steps=drive.slid)
         return self._observe(), reward, terminated, truncated, info
+
+    def score(self) -> float:
+        """``(d / v_hi) / t``: the time the straight start-goal distance d takes at the top
+        speed v_hi of ``v_max_range``, over the time driven so far (1.0: the physical limit)."""
+        wm = self.world.map
+        d = float(np.linalg.norm(wm.goal - wm.start))
+        return (d / self.config.v_max_range[1]) / max(self.world.time, 1e-9)
 
     # ------------------------------------------------------------------------ helpers
     def _replan_now(self) -> None:
@@ -324,8 +374,12 @@ class ParamControlEnv(_EnvBase):
 
     def _observe(self) -> np.ndarray:
         s = self.world.state
+        plan = None
+        if self.config.plan_horizon > 0 and self.plan is not None:
+            plan = plan_points(self.plan.trajectory, self.world.tracker.clock,
+                               self.config.plan_horizon)
         return render_observation(self.world.known.occupied, self.world.map.grid.resolution,
-                                  s.p, s.velocity, self.world.map.goal, self.config)
+                                  s.p, s.velocity, self.world.map.goal, self.config, plan)
 
     def _info(self) -> dict:
         s, w = self.world.state, self.world
