@@ -167,8 +167,16 @@ def travel_time_reduction(a: list[dict], b: list[dict]) -> float:
 # ============================================================================ the comparison
 
 
+_OBSERVATION_FIELDS = ("obs_size", "obs_resolution", "heading_horizon", "plan_horizon",
+                       "reward", "reward_collision", "info_timing")
+"""EnvConfig fields a fixed-setting episode does not depend on (it ignores observations and
+rewards): left out of the cache key, so policies with other observations share the cache."""
+
+
 def _cache_key(env_config: EnvConfig, seeds, cfg: EvalConfig, method) -> str:
-    blob = json.dumps([dataclasses.asdict(env_config), [int(s) for s in seeds],
+    world = {k: v for k, v in dataclasses.asdict(env_config).items()
+             if k not in _OBSERVATION_FIELDS}
+    blob = json.dumps([world, [int(s) for s in seeds],
                        cfg.n_obstacles, cfg.v_limit, list(method)], sort_keys=True,
                       default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
