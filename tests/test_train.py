@@ -58,6 +58,31 @@ def test_resume_equals_uninterrupted(uninterrupted, tmp_path):
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
+def test_snapshots_and_model_selection_on_validation_maps(uninterrupted, tmp_path):
+    import shutil
+
+    full, _ = uninterrupted
+    run = tmp_path / "copy"
+    shutil.copytree(full, run)
+    snaps = sorted((run / "policies").glob("policy-*.npz"))
+    assert len(snaps) >= 2                       # one per checkpoint (every 100 steps + end)
+    cfg = train.load_run_config(str(run))
+    cfg = train.apply_override(train.apply_override(cfg, "select_maps=2"),
+                               "select_workers=1")
+    table = train.select_policy(str(run), cfg, progress=False)
+    assert [r["step"] for r in table] == [int(p.stem[len("policy-"):]) for p in snaps]
+    assert all(0 <= r["success"] <= 1 and r["score"] >= 0 for r in table)
+    best = [r for r in table if r["selected"]]
+    assert len(best) == 1 and best[0]["score"] == max(r["score"] for r in table)
+    chosen = run / "policies" / f"policy-{best[0]['step']:08d}.npz"
+    assert (run / "policy.npz").read_bytes() == chosen.read_bytes()
+    assert len(rows(run / "selection.csv", drop=())) == len(snaps)
+    for p in snaps:
+        p.unlink()
+    with pytest.raises(ValueError, match="no policy snapshots"):
+        train.select_policy(str(run), cfg, progress=False)
+
+
 def test_bad_paths_and_overrides(tmp_path, uninterrupted):
     with pytest.raises(ValueError, match="does not exist"):
         train.train(str(tmp_path / "nope"), resume=True, progress=False)

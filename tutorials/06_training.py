@@ -69,6 +69,20 @@ print(f"{len(episodes['episode'])} episodes, {len(updates['update'])} updates")
 assert os.path.exists(policy_path) and episodes["step"][-1] >= cfg.total_steps
 
 # %% [markdown]
+# Every checkpoint also keeps the actor as `policies/policy-<step>.npz`. An RL policy changes a
+# lot from one checkpoint to the next, so the last one is not necessarily the best: with
+# `select_maps > 0` the run ends with *model selection*, scoring every snapshot on maps of the
+# `val` set (never the `test` maps of the evaluation) and copying the best to `policy.npz`.
+
+# %%
+sel_cfg = train.apply_override(cfg, "select_maps=2")
+table = train.select_policy(run_dir, train.apply_override(sel_cfg, "select_workers=1"),
+                            progress=False)
+for row in table:
+    print(row)
+assert sum(r["selected"] for r in table) == 1
+
+# %% [markdown]
 # ## 3. Read the logs
 #
 # The per-update log has the three losses of Eq. 3-5, the temperature α and the policy's

@@ -18,7 +18,10 @@ A run lives in one directory::
     RUN/updates.csv        one row per gradient step (losses, alpha, entropy)
     RUN/LATEST             name of the newest complete checkpoint folder
     RUN/ckpt-<step>/       agent.npz (+ .json), replay.npz, state.json
-    RUN/policy.npz         the final actor (what ``evaluate``, ``demo`` and ``drive`` load)
+    RUN/policies/          policy-<step>.npz: the actor at every checkpoint
+    RUN/policy.npz         the final actor (what ``evaluate``, ``demo`` and ``drive`` load):
+                           the last one, or the best snapshot on validation maps
+                           (``select_maps`` > 0; ``RUN/selection.csv``)
 
 Checkpoints are taken at episode boundaries (the first one after every ``checkpoint_every``
 steps, and at the end), written into a fresh folder that ``LATEST`` points to only once it is
@@ -66,6 +69,12 @@ class TrainConfig:
     """Checkpoint at the first episode end after every this many steps (and at the end)."""
     eval_maps: int = 200
     """Held-out maps for the evaluation that ``ugvlearn train`` runs at the end (0: none)."""
+    select_maps: int = 0
+    """Model selection: at the end, score every policy snapshot (``RUN/policies/``) on this
+    many maps of the ``val`` set and make the best one ``policy.npz`` (0: the last actor).
+    The ``test`` maps of the evaluation are never used for it."""
+    select_workers: int = 2
+    """Processes for the model selection's episodes."""
     curriculum: W.CurriculumConfig = field(default_factory=W.CurriculumConfig)
     """Eq. 7: n0, k, n_max."""
     sac: sac.SACConfig = field(default_factory=sac.laptop_config)
@@ -83,10 +92,13 @@ def laptop_preset() -> TrainConfig:
     Eq. 6 prices a crash like 20 steps of driving, so an agent maximising it learns to drive
     as fast as the riskiest fixed setting (about 70 % success at 4+ m/s in this world); with
     -5 it still did, with -8 and the faster critic it began to slow down near obstacles.
-    The evaluation always reports outcomes, never these rewards."""
+    The evaluation always reports outcomes, never these rewards.
+
+    The run ends with model selection: the actor of each of its 10 checkpoints is scored on
+    30 ``val`` maps (about 2 minutes) and the best becomes ``policy.npz``."""
     env = EnvConfig(obs_size=sac.LAPTOP_OBS_SHAPE[1], obs_resolution=0.2, reward_collision=-8.0)
-    return TrainConfig(preset="laptop", total_steps=15_000, env=env,
-                       sac=sac.laptop_config(critic_lr=1e-3))
+    return TrainConfig(preset="laptop", total_steps=15_000, checkpoint_every=1_500,
+                       select_maps=30, env=env, sac=sac.laptop_config(critic_lr=1e-3))
 
 
 def paper_preset() -> TrainConfig:
@@ -284,8 +296,13 @@ class RunState:
 
 
 def save_checkpoint(run_dir: str, agent: sac.SACAgent, state: RunState) -> str:
-    """Write a complete checkpoint folder, then point ``LATEST`` at it; remove older ones."""
+    """Write a complete checkpoint folder, then point ``LATEST`` at it; remove older ones.
+    The actor alone is also kept, for good, as ``policies/policy-<step>.npz`` (a few hundred
+    kB each), so that every stage of training can be evaluated afterwards."""
     name = f"ckpt-{state.step:08d}"
+    os.makedirs(os.path.join(run_dir, "policies"), exist_ok=True)
+    agent.save(os.path.join(run_dir, "policies", f"policy-{state.step:08d}.npz"),
+               actor_only=True)
     final = os.path.join(run_dir, name)
     tmp = final + ".tmp"
     shutil.rmtree(tmp, ignore_errors=True)
@@ -459,8 +476,61 @@ def train(run_dir: str, cfg: TrainConfig | None = None, *, resume: bool = False,
     if state.step != last_ckpt or not os.path.exists(os.path.join(run_dir, "LATEST")):
         save_checkpoint(run_dir, agent, state)
     policy = os.path.join(run_dir, "policy.npz")
-    agent.save(policy, actor_only=True)  # the full agent stays in the checkpoint folder
+    if cfg.select_maps > 0:
+        select_policy(run_dir, cfg, progress=progress)
+    else:
+        agent.save(policy, actor_only=True)  # the full agent stays in the checkpoint folder
     return policy
+
+
+def select_policy(run_dir: str, cfg: TrainConfig, progress: bool = True) -> list[dict]:
+    """Model selection on held-out *validation* maps.
+
+    RL policies change a lot from one checkpoint to the next, so the last one is not
+    necessarily the best. Every snapshot ``RUN/policies/policy-<step>.npz`` runs
+    deterministically on the first ``cfg.select_maps`` maps of the ``val`` set (densest level);
+    the one with the highest mean score (success-weighted travel time, as ``evaluate``) is
+    copied to ``RUN/policy.npz`` (atomically), and the table goes to ``RUN/selection.csv``.
+    Returns its rows: step, success, travel_time, score, selected.
+    """
+    from ugvlearn import evaluate
+
+    folder = os.path.join(run_dir, "policies")
+    snaps = sorted(f for f in os.listdir(folder)
+                   if f.startswith("policy-") and f.endswith(".npz"))
+    if not snaps:
+        raise ValueError(f"'{folder}' holds no policy snapshots to select from")
+    env_cfg = dataclasses.replace(cfg.env, info_timing=False,
+                                  n_obstacles=cfg.curriculum.n_max)
+    ecfg = evaluate.EvalConfig(maps=cfg.select_maps, eval_set="val",
+                               workers=cfg.select_workers)
+    seeds = W.evaluation_seeds("val", cfg.select_maps)
+    bar = progress_bar(len(snaps) * len(seeds), progress, unit="episode", desc="select")
+    rows = []
+    try:
+        for name in snaps:
+            m = evaluate.run_method(env_cfg, ("policy",), seeds, ecfg,
+                                    os.path.join(folder, name), bar)
+            r = evaluate.summarize(m)
+            rows.append({"step": int(name[len("policy-"):-len(".npz")]),
+                         "success": r["success"], "travel_time": r["travel_time"],
+                         "score": r["score"], "selected": 0})
+    finally:
+        bar.close()
+    best = max(range(len(rows)), key=lambda i: (rows[i]["score"], rows[i]["step"]))
+    rows[best]["selected"] = 1
+    for ext in (".json", ""):                   # the config beside it, then the weights
+        tmp = os.path.join(run_dir, "policy.npz" + ext + ".tmp")
+        shutil.copyfile(os.path.join(folder, snaps[best] + ext), tmp)
+        os.replace(tmp, os.path.join(run_dir, "policy.npz" + ext))
+    table = os.path.join(run_dir, "selection.csv")
+    if os.path.exists(table):
+        os.remove(table)
+    log = CsvLog(table, list(rows[0]))
+    for row in rows:
+        log.write(row)
+    log.close()
+    return rows
 
 
 def _run_episode(env, agent: sac.SACAgent, cfg: TrainConfig, state: RunState,
