@@ -1,0 +1,155 @@
+"""How much can *any* state-dependent choice of v_max gain over a fixed one in this world?
+
+    python benchmarks/bench_adaptive.py [--maps 50] [--set test] [--workers 2]
+
+Before asking a learned policy to beat every fixed setting (issue 6), this measures what
+hand-written rules get on the same held-out maps and env as ``ugvlearn evaluate`` (laptop
+preset, 250 obstacles, a_max 6 throughout), with the same score (success-weighted travel
+time, 1.0 = the straight distance at 4.5 m/s):
+
+  fixed v        the planner with constant v_max (the baseline is 1.5)
+  nearest        v_max from the distance to the nearest *known* obstacle: 1.5 m/s at
+                 <= 0.6 m, 4.5 m/s at >= 2 m, linear between
+  plan           4.5 m/s unless the plan being followed asks, within the next 1.5 s, for a
+                 lateral acceleration above 3 m/s^2 (the tyres give 3.4): then 2.5 m/s
+  replan         the fastest of 4.5 / 3.5 / 2.5 / 1.5 m/s whose new plan is "ok" and
+                 stays under 3 m/s^2 lateral for 2 s (one planner call per candidate)
+  rollout-known  an oracle that *simulates* each candidate 2 steps ahead (then 3 steps at
+                 1.5 m/s) on a copy of the env whose world is only the known map, and takes
+                 the fastest that does not crash: the best use of what the rover knows
+  rollout-true   the same on the true map: it sees obstacles the sensor has not seen yet
+                 (an upper bound no policy can reach)
+
+The rules only read the env's state; they are not policies a rover could run as such
+(rollouts need a simulator), but they show whether the information to beat fixed settings
+is there, and where the remaining failures come from.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+from ugvlearn import env as E
+from ugvlearn import train
+from ugvlearn import world as W
+from ugvlearn.grid import OccupancyGrid
+
+ENV = dataclasses.replace(train.make_config("laptop").env, info_timing=False,
+                          n_obstacles=250)
+CANDIDATES = (4.5, 3.5, 2.5, 1.5)
+GRIP_MARGIN = 3.0  # m/s^2, a little under mu * g = 3.4
+
+
+def peak_lateral_acceleration(traj, t0: float, horizon: float) -> float:
+    """max |v x a| / |v| of a trajectory over [t0, t0 + horizon] (m/s^2)."""
+    t = np.linspace(t0, min(t0 + horizon, traj.duration), 40)
+    v, a = traj.velocity(t), traj.acceleration(t)
+    return float(np.max(np.abs(v[:, 0] * a[:, 1] - v[:, 1] * a[:, 0])
+                        / (np.linalg.norm(v, axis=1) + 1e-6)))
+
+
+def rule_nearest(env) -> float:
+    known, res = env.world.known.occupied, env.world.map.grid.resolution
+    ix, iy = (env.world.state.p / res).astype(int)
+    r = int(2.0 / res) + 1
+    y0, x0 = max(iy - r, 0), max(ix - r, 0)
+    yy, xx = np.nonzero(known[y0:iy + r + 1, x0:ix + r + 1])
+    d = 2.0 if len(yy) == 0 else float(np.hypot((yy + y0 - iy) * res,
+                                                (xx + x0 - ix) * res).min())
+    return 1.5 + 3.0 * float(np.clip((d - 0.6) / 1.4, 0, 1))
+
+
+def rule_plan(env) -> float:
+    if env.plan is None:
+        return 4.5
+    tc = env.world.tracker.clock
+    traj = env.plan.trajectory
+    if tc < traj.duration and peak_lateral_acceleration(traj, tc, 1.5) > GRIP_MARGIN:
+        return 2.5
+    return 4.5
+
+
+def rule_replan(env) -> float:
+    for v in CANDIDATES:
+        e = copy.deepcopy(env)
+        e.v_max, e.a_max = v, 6.0
+        e._replan_now()
+        if e.plan.status == "ok" and \
+                peak_lateral_acceleration(e.plan.trajectory, 0.0, 2.0) <= GRIP_MARGIN:
+            return v
+    return CANDIDATES[-1]
+
+
+def _survives(env, v: float, known_only: bool) -> bool:
+    e = copy.deepcopy(env)
+    if known_only:  # the world becomes what the rover knows: no surprises
+        g = OccupancyGrid(e.world.known.occupied.copy(), e.world.map.grid.resolution,
+                          e.world.map.grid.origin)
+        e.world.known.true, e.world._clearance = g, g.distance_to_obstacle()
+    for u in (v, v, 1.5, 1.5, 1.5):
+        _, _, term, trunc, info = e.step(E.params_to_action(u, 6.0, ENV))
+        if info["collided"]:
+            return False
+        if term or trunc:
+            return True
+    return True
+
+
+def rule_rollout(env, known_only: bool) -> float:
+    for v in CANDIDATES:
+        if _survives(env, v, known_only):
+            return v
+    return CANDIDATES[-1]
+
+
+RULES = {"nearest": rule_nearest, "plan": rule_plan, "replan": rule_replan,
+         "rollout-known": lambda env: rule_rollout(env, True),
+         "rollout-true": lambda env: rule_rollout(env, False)}
+
+
+def episode(job) -> tuple[bool, float, float, float]:
+    """(reached, travel time, score, mean v_max) of one rule on one map."""
+    seed, rule = job
+    env = E.ParamControlEnv(ENV)
+    env.reset(seed=int(seed) % 2**31, options={"map_seed": int(seed), "n_obstacles": 250})
+    done, vs = False, []
+    while not done:
+        v = rule if isinstance(rule, float) else RULES[rule](env)
+        vs.append(v)
+        _, _, term, trunc, info = env.step(E.params_to_action(v, 6.0, ENV))
+        done = term or trunc
+    ok = bool(info["reached"])
+    return ok, env.world.time, env.score() if ok else 0.0, float(np.mean(vs))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--maps", type=int, default=50)
+    ap.add_argument("--set", default="test", help="held-out map set (world.EVAL_SETS)")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--fixed", type=float, nargs="*", default=[1.5, 2.0, 2.5, 3.0, 3.5, 4.0,
+                                                               4.5])
+    ap.add_argument("--rules", nargs="*", default=list(RULES))
+    args = ap.parse_args(argv)
+    seeds = W.evaluation_seeds(args.set, args.maps)
+    print(f"{args.maps} maps of set {args.set!r}, 250 obstacles, a_max 6")
+    print("| rule | success | travel time of successes (s) | score | mean v_max |")
+    print("|---|---|---|---|---|")
+    with ProcessPoolExecutor(args.workers) as pool:
+        for rule in [float(v) for v in args.fixed] + list(args.rules):
+            out = list(pool.map(episode, [(s, rule) for s in seeds], chunksize=2))
+            ok = np.array([o[0] for o in out])
+            t = np.array([o[1] for o in out])
+            name = f"fixed {rule:g}" if isinstance(rule, float) else rule
+            print(f"| {name} | {ok.mean():.0%} | {t[ok].mean():.2f} | "
+                  f"{np.mean([o[2] for o in out]):.3f} | {np.mean([o[3] for o in out]):.2f} |",
+                  flush=True)
+
+
+if __name__ == "__main__":
+    main()
