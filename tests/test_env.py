@@ -116,10 +116,13 @@ def test_plan_channel_draws_the_plan_ahead():
     known = np.zeros((500, 500), dtype=bool)
     p = np.array([25.05, 25.05])
     plan = np.array([[25.05, 25.05], [25.55, 25.05], [25.55, 25.55]])  # 0.5 m east, 0.5 north
-    obs = E.render_observation(known, 0.1, p, np.zeros(2), np.array([40.05, 25.05]), c, plan)
+    obs = E.render_observation(known, 0.1, p, np.zeros(2), np.array([40.05, 25.05]), c,
+                               (plan, np.array([1.0, -1.0])))
     assert obs.shape == (3, 84, 84)
-    cells = {tuple(x) for x in np.argwhere(obs[2] == 1)}
-    assert cells == {(42, 42 + k) for k in range(6)} | {(42 + k, 47) for k in range(6)}
+    plus = {tuple(x) for x in np.argwhere(obs[2] == 1)}
+    minus = {tuple(x) for x in np.argwhere(obs[2] == -1)}
+    assert plus == {(42, 42 + k) for k in range(5)}                  # east, up to the corner
+    assert minus == {(42 + k, 47) for k in range(6)}                 # north, drawn second
     assert E.render_observation(known, 0.1, p, np.zeros(2), p, E.EnvConfig()).shape[0] == 2
 
 
@@ -130,9 +133,36 @@ def test_env_plan_channel_follows_the_trajectory():
     assert not obs[2].any()                                   # no plan yet
     obs, *_ = env.step(E.params_to_action(2.0, 6.0, env.config))
     t = env.world.tracker.clock
-    pts = E.plan_points(env.plan.trajectory, t, 1.0)
+    pts, values = E.plan_trace(env.plan.trajectory, t, env.config)
     assert np.allclose(pts[0], env.plan.trajectory.position(np.array([t]))[0])
+    assert np.all(values == 1.0)                                  # plan_grip 0: never marked
     assert obs[2].sum() >= 0.8 * np.linalg.norm(pts[-1] - pts[0]) / 0.1   # ~ its length
+
+
+def test_plan_trace_marks_what_needs_more_grip():
+    """A circle of radius 2 m at 3 m/s needs 4.5 m/s^2 lateral: marked -1 above 4, not above 5."""
+    class Circle:
+        duration = 10.0
+
+        def _w(self, t):
+            return 1.5 * np.asarray(t, float)
+
+        def position(self, t):
+            w = self._w(t)
+            return 2.0 * np.column_stack([np.cos(w), np.sin(w)])
+
+        def velocity(self, t):
+            w = self._w(t)
+            return 3.0 * np.column_stack([-np.sin(w), np.cos(w)])
+
+        def acceleration(self, t):
+            w = self._w(t)
+            return -4.5 * np.column_stack([np.cos(w), np.sin(w)])
+
+    pts, v = E.plan_trace(Circle(), 0.0, E.EnvConfig(plan_horizon=1.0, plan_grip=4.0))
+    assert pts.shape == (11, 2) and np.all(v == -1.0)
+    _, v = E.plan_trace(Circle(), 0.0, E.EnvConfig(plan_horizon=1.0, plan_grip=5.0))
+    assert np.all(v == 1.0)
 
 
 # ------------------------------------------------------------------------------ reward

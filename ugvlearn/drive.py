@@ -179,13 +179,13 @@ def env_config_for(policy, base: E.EnvConfig | None = None) -> E.EnvConfig:
 
 def choose_limits(policy, known, state: M.VehicleState, goal: np.ndarray,
                   fixed: tuple[float, float], config: DriveConfig,
-                  plan_points: np.ndarray | None = None) -> tuple[float, float]:
+                  plan: tuple | None = None) -> tuple[float, float]:
     """(v_max m/s, a_max m/s^2): from ``policy(observation)`` or the fixed pair.
-    ``plan_points`` (k, 2): the next seconds of the current plan, for ``o_plan``."""
+    ``plan``: ``env.plan_trace`` of the plan being followed, for ``o_plan`` (world metres)."""
     if policy is None:
         return float(fixed[0]), float(fixed[1])
     o = known.origin
-    plan = None if plan_points is None else plan_points - o
+    plan = None if plan is None else (plan[0] - o, plan[1])
     obs = E.render_observation(known.occupied, known.resolution, state.position - o,
                                state.velocity, goal - o, config.env, plan)
     return E.action_to_params(policy(obs), config.env)
@@ -277,11 +277,10 @@ def drive(client: M.RoverClient, goal, policy=None, fixed=(1.5, 6.0), known=None
                 a_lon = 0.0 if prev is None else (st.speed - prev.speed) / max(
                     st.time - prev.time, 1e-3)
                 prev = st
-                points = None
+                trace = None
                 if plan is not None and config.env.plan_horizon > 0:
-                    points = E.plan_points(plan.trajectory, st.time - plan_t0,
-                                           config.env.plan_horizon)
-                v_max, a_max = choose_limits(policy, known, st, goal, fixed, config, points)
+                    trace = E.plan_trace(plan.trajectory, st.time - plan_t0, config.env)
+                v_max, a_max = choose_limits(policy, known, st, goal, fixed, config, trace)
                 plan_t0 = st.time
                 plan = P.replan(plan_state(st, a_lon), goal, known.inflated_grid(), v_max,
                                 a_max, previous=plan, config=config.planner)

@@ -21,7 +21,8 @@ world-aligned (north up):
 * channel 2, ``o_plan`` (only if ``EnvConfig.plan_horizon > 0``; not in the paper): 1 on the
   cells under the next ``plan_horizon`` seconds of the trajectory the rover is following, 0
   elsewhere. Its length shows the planned speed and its bends the turns ahead, so together
-  with the heading line it shows when the plan asks for more grip than the tyres have.
+  with the heading line it shows when the plan asks for more grip than the tyres have; with
+  ``plan_grip > 0`` the stretches whose lateral acceleration exceeds ``plan_grip`` are -1.
 
 Reward (Eq. 6): +1 goal reached, -1 collision, -1 step limit exceeded (``truncated``),
 -0.1 otherwise; or, with ``EnvConfig.reward = "score"``, the evaluation's score at the goal
@@ -114,6 +115,9 @@ class EnvConfig:
     plan_horizon: float = 0.0
     """Seconds of the current plan drawn as a third observation channel ``o_plan`` (0: the
     paper's two channels; see the module docstring and ``train.laptop_preset``)."""
+    plan_grip: float = 0.0
+    """Lateral acceleration (m/s^2) above which ``o_plan`` marks the plan -1 instead of +1
+    (0: never; the tyres give ``rover.mu * g`` = 3.4 m/s^2 by default)."""
     reward_collision: float = -1.0
     """Reward of a collision (Eq. 6: -1). Eq. 6 prices a crash like 20 steps of driving; a
     larger penalty makes the agent value safety more (see ``train.laptop_preset``)."""
@@ -202,15 +206,16 @@ def observation_channels(config: EnvConfig) -> int:
 
 def render_observation(known: np.ndarray, map_resolution: float, p: np.ndarray,
                        velocity: np.ndarray, goal: np.ndarray, config: EnvConfig,
-                       plan_points: np.ndarray | None = None) -> np.ndarray:
+                       plan: tuple | None = None) -> np.ndarray:
     """The observation ``(C, S, S)`` float32, C = :func:`observation_channels` (see the module
     docstring).
 
     Args:
         known: (ny, nx) bool known map (origin (0, 0), ``map_resolution`` metres per cell).
         p: (2,) rover position, m. velocity: (2,) m/s. goal: (2,) m.
-        plan_points: (k, 2) positions, m, of the next ``plan_horizon`` seconds of the plan
-            (only read when ``config.plan_horizon > 0``; None: nothing drawn).
+        plan: ``(points (k, 2) m, values (k-1,))`` from :func:`plan_trace`, the next
+            ``plan_horizon`` seconds of the plan and the value of each segment (only read when
+            ``config.plan_horizon > 0``; None: nothing drawn).
     """
     s = config.obs_size
     f = int(round(config.obs_resolution / map_resolution))
@@ -233,10 +238,11 @@ def render_observation(known: np.ndarray, map_resolution: float, p: np.ndarray,
     draw_line(obs[1], q, (goal - origin) / config.obs_resolution, 1.0)
     ahead = p + velocity * config.heading_horizon
     draw_line(obs[1], q, (ahead - origin) / config.obs_resolution, -1.0)
-    if config.plan_horizon > 0 and plan_points is not None:
-        cells = (np.asarray(plan_points, float) - origin) / config.obs_resolution
-        for a, b in zip(cells[:-1], cells[1:]):
-            draw_line(obs[2], a, b, 1.0)
+    if config.plan_horizon > 0 and plan is not None:
+        points, values = plan
+        cells = (np.asarray(points, float) - origin) / config.obs_resolution
+        for a, b, value in zip(cells[:-1], cells[1:], values):
+            draw_line(obs[2], a, b, float(value))
     return obs
 
 
@@ -248,12 +254,22 @@ def trajectory_to_path(traj, dt: float) -> W.Path:
     return W.Path(traj.position(t), np.linalg.norm(traj.velocity(t), axis=1), t)
 
 
-def plan_points(traj, t0: float, horizon: float, dt: float = 0.1) -> np.ndarray:
-    """(k, 2) positions of ``traj`` from time ``t0`` to ``t0 + horizon`` (clipped to its
-    duration), every ``dt`` seconds: what ``o_plan`` draws."""
+def plan_trace(traj, t0: float, config: EnvConfig, dt: float = 0.1):
+    """What ``o_plan`` draws: the positions (k, 2) of ``traj`` from time ``t0`` to
+    ``t0 + plan_horizon`` (clipped to its duration) every ``dt`` seconds, and a value (k-1,)
+    per segment: +1, or -1 where ``config.plan_grip > 0`` and the lateral acceleration
+    ``|v x a| / |v|`` at either end of the segment exceeds it."""
     t0 = min(max(t0, 0.0), traj.duration)
-    t1 = min(t0 + horizon, traj.duration)
-    return traj.position(np.append(np.arange(t0, t1, dt), t1))
+    t1 = min(t0 + config.plan_horizon, traj.duration)
+    t = np.append(np.arange(t0, t1, dt), t1)
+    values = np.ones(len(t) - 1)
+    if config.plan_grip > 0:
+        v, a = traj.velocity(t), traj.acceleration(t)
+        lateral = np.abs(v[:, 0] * a[:, 1] - v[:, 1] * a[:, 0]) / \
+            np.maximum(np.linalg.norm(v, axis=1), 1e-6)
+        over = lateral > config.plan_grip
+        values[over[:-1] | over[1:]] = -1.0
+    return traj.position(t), values
 
 
 class ParamControlEnv(_EnvBase):
@@ -376,8 +392,7 @@ class ParamControlEnv(_EnvBase):
         s = self.world.state
         plan = None
         if self.config.plan_horizon > 0 and self.plan is not None:
-            plan = plan_points(self.plan.trajectory, self.world.tracker.clock,
-                               self.config.plan_horizon)
+            plan = plan_trace(self.plan.trajectory, self.world.tracker.clock, self.config)
         return render_observation(self.world.known.occupied, self.world.map.grid.resolution,
                                   s.p, s.velocity, self.world.map.goal, self.config, plan)
 
