@@ -197,16 +197,19 @@ plt.show()
 # An optional third channel, `o_plan` (`EnvConfig(plan_horizon=1.5)`; not in the paper), marks
 # the next 1.5 s of the trajectory the rover is following: its length shows the planned speed
 # and its bends the turns ahead, i.e. when the plan asks for more grip than the tyres have.
+# With `plan_grip=3.0` the stretches that need more than 3 m/s² of lateral acceleration (the
+# tyres give 3.4) are drawn −1 instead of +1.
 
 # %%
-env3 = E.ParamControlEnv(E.EnvConfig(plan_horizon=1.5))
+env3 = E.ParamControlEnv(E.EnvConfig(plan_horizon=1.5, plan_grip=3.0))
 obs3, _ = env3.reset(seed=1, options={"n_obstacles": N_OBSTACLES})
 for _ in range(10):
     obs3, *_ = env3.step(E.params_to_action(3.0, 6.0, env3.config))
 print("obs", obs3.shape, "- o_plan cells:", int(obs3[2].sum()))
 fig, ax = plt.subplots(figsize=(4.5, 4.5))
-ax.imshow(obs3[0] * 0.4 + obs3[2], origin="lower", cmap="Greys", extent=ext)
-ax.set_title("o_map (grey) and o_plan (black) at 3 m/s")
+ax.imshow(obs3[0] * 0.4 + obs3[2], origin="lower", cmap="bwr_r", vmin=-1, vmax=1,
+          extent=ext)
+ax.set_title("o_map (pale) and o_plan (blue +1, red -1) at 3 m/s")
 plt.show()
 
 # %% [markdown]
