@@ -2,7 +2,7 @@
 
     ugvlearn demo                      the shipped policy vs the baseline on 20 held-out maps
     ugvlearn train [--preset laptop] [--set key=value ...] [--run DIR] [--resume DIR]
-    ugvlearn evaluate RUN [--maps 200] [--workers 2] [--baseline-only]
+    ugvlearn evaluate RUN [--maps 200] [--workers 2] [--grid]
     ugvlearn simrover [--autopilot px4|ardupilot] [--map SEED|FILE] [--listen HOST:PORT]
     ugvlearn drive --connect URL --goal X,Y [--policy RUN | --fixed V,A] [--map FILE]
 
@@ -46,7 +46,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         report = evaluate.evaluate(policy, cfg.env, ecfg, os.path.join(run_dir, "eval"),
                                    cache_dir=os.path.join("runs", ".cache"),
                                    episodes_csv=os.path.join(run_dir, "episodes.csv"),
-                                   progress=not args.quiet)
+                                   include_grid=False, progress=not args.quiet)
         print(evaluate.format_table(report))
         print(f"table and figures: {os.path.join(run_dir, 'eval')}")
     return 0
@@ -65,7 +65,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     report = evaluate.evaluate(policy, cfg.env, ecfg, out,
                                cache_dir=os.path.join("runs", ".cache"),
                                episodes_csv=os.path.join(args.run, "episodes.csv"),
-                               include_grid=not args.baseline_only, progress=not args.quiet)
+                               include_grid=args.grid, progress=not args.quiet)
     print(evaluate.format_table(report))
     print(f"table and figures: {out}")
     return 0
@@ -117,8 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--maps", type=int, default=200, help="held-out maps (default 200)")
     p.add_argument("--set-name", default="test", help="held-out map set (default: test)")
     p.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
-    p.add_argument("--baseline-only", action="store_true",
-                   help="compare with the baseline only, not the whole fixed grid")
+    p.add_argument("--grid", action="store_true",
+                   help="also the 8 x 3 grid of fixed (v_max, a_max) (default: the baseline)")
     p.add_argument("--out", help="output directory (default: RUN/eval)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_evaluate)
