@@ -158,3 +158,21 @@ def test_paired_ci_and_score():
     b = a + rng.normal(0.02, 0.05, 400)
     d, lo, hi = evaluate.paired_ci(b, a)
     assert lo < 0.02 < hi and lo > 0
+
+
+def test_fixed_cache_key_ignores_what_a_fixed_policy_ignores():
+    import dataclasses
+
+    from ugvlearn import evaluate
+    from ugvlearn import world as W
+    from ugvlearn.env import EnvConfig
+
+    seeds, cfg, m = W.evaluation_seeds("test", 3), evaluate.EvalConfig(), ("fixed", 1.5, 6.0)
+    key = evaluate._cache_key(EnvConfig(), seeds, cfg, m)
+    other_obs = EnvConfig(obs_size=42, obs_resolution=0.2, plan_horizon=1.5, plan_grip=3.0,
+                          reward="score", reward_collision=-8.0)
+    assert evaluate._cache_key(other_obs, seeds, cfg, m) == key
+    slippery = EnvConfig(rover=dataclasses.replace(W.RoverConfig(), mu=0.3))
+    assert evaluate._cache_key(slippery, seeds, cfg, m) != key
+    assert evaluate._cache_key(EnvConfig(max_steps=100), seeds, cfg, m) != key
+    assert evaluate._cache_key(EnvConfig(), seeds[:2], cfg, m) != key

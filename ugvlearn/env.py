@@ -114,7 +114,7 @@ class EnvConfig:
     """``planner.PlannerConfig`` passed to every replan (None: the planner's defaults)."""
     plan_horizon: float = 0.0
     """Seconds of the current plan drawn as a third observation channel ``o_plan`` (0: the
-    paper's two channels; see the module docstring and ``train.laptop_preset``)."""
+    paper's two channels; see the module docstring and ``benchmarks/RESULTS.md``)."""
     plan_grip: float = 0.0
     """Lateral acceleration (m/s^2) above which ``o_plan`` marks the plan -1 instead of +1
     (0: never; the tyres give ``rover.mu * g`` = 3.4 m/s^2 by default)."""
@@ -130,7 +130,8 @@ class EnvConfig:
 
 
 PLAN_HORIZON = 1.5
-"""Seconds of plan that ``o_plan`` shows in the laptop preset (about the 1-2 s a turn takes)."""
+"""Seconds of plan for ``o_plan`` when a 3-channel policy comes without its run's config
+(``drive.env_config_for``): about the 1-2 s a turn takes."""
 
 REWARD_GOAL, REWARD_COLLISION, REWARD_TIMEOUT, REWARD_STEP = 1.0, -1.0, -1.0, -0.1
 """Eq. 6 of ``paper.txt`` (the collision reward is ``EnvConfig.reward_collision``, default

@@ -106,7 +106,6 @@ def parallel_copyto(dst: np.ndarray, src: np.ndarray) -> None:
     _split(lambda lo, hi: np.copyto(dst[lo:hi], src[lo:hi]), dst.shape[0], dst.nbytes)
 
 
-
 def _check(x: np.ndarray, shape: tuple, dtype, name: str) -> None:
     """Raise ``ValueError`` unless ``x`` has ``shape`` (``None`` = any size) and ``dtype``."""
     if not isinstance(x, np.ndarray):

@@ -95,7 +95,7 @@ def laptop_preset() -> TrainConfig:
     The evaluation always reports outcomes, never these rewards.
 
     The run ends with model selection: the actor of each of its 10 checkpoints is scored on
-    30 ``val`` maps (about 2 minutes) and the best becomes ``policy.npz``."""
+    30 ``val`` maps (about a minute) and the best becomes ``policy.npz``."""
     env = EnvConfig(obs_size=sac.LAPTOP_OBS_SHAPE[1], obs_resolution=0.2, reward_collision=-8.0)
     return TrainConfig(preset="laptop", total_steps=15_000, checkpoint_every=1_500,
                        select_maps=30, env=env, sac=sac.laptop_config(critic_lr=1e-3))
