@@ -255,6 +255,14 @@ def trajectory_to_path(traj, dt: float) -> W.Path:
     return W.Path(traj.position(t), np.linalg.norm(traj.velocity(t), axis=1), t)
 
 
+def travel_score(world_map, time: float, v_limit: float) -> float:
+    """``(d / v_limit) / t``: the time the straight start-goal distance d of ``world_map``
+    takes at ``v_limit`` m/s, over the travel time ``t`` s (1.0: the physical limit). The
+    per-map score of ``ugvlearn.evaluate`` for a success, and the "score" reward."""
+    d = float(np.linalg.norm(world_map.goal - world_map.start))
+    return (d / v_limit) / max(time, 1e-9)
+
+
 def plan_trace(traj, t0: float, config: EnvConfig, dt: float = 0.1):
     """What ``o_plan`` draws: the positions (k, 2) of ``traj`` from time ``t0`` to
     ``t0 + plan_horizon`` (clipped to its duration) every ``dt`` seconds, and a value (k-1,)
@@ -361,11 +369,9 @@ class ParamControlEnv(_EnvBase):
         return self._observe(), reward, terminated, truncated, info
 
     def score(self) -> float:
-        """``(d / v_hi) / t``: the time the straight start-goal distance d takes at the top
-        speed v_hi of ``v_max_range``, over the time driven so far (1.0: the physical limit)."""
-        wm = self.world.map
-        d = float(np.linalg.norm(wm.goal - wm.start))
-        return (d / self.config.v_max_range[1]) / max(self.world.time, 1e-9)
+        """:func:`travel_score` of the time driven so far, with v_limit the top of
+        ``v_max_range``."""
+        return travel_score(self.world.map, self.world.time, self.config.v_max_range[1])
 
     # ------------------------------------------------------------------------ helpers
     def _replan_now(self) -> None:

@@ -34,7 +34,7 @@ import numpy as np
 from scipy import stats
 
 from ugvlearn import world as W
-from ugvlearn.env import EnvConfig, FixedParamPolicy, ParamControlEnv, run_episode
+from ugvlearn.env import EnvConfig, FixedParamPolicy, ParamControlEnv, run_episode, travel_score
 from ugvlearn.progress import progress_bar
 from ugvlearn.sac import EpisodePolicy, SACAgent
 
@@ -87,7 +87,7 @@ def episode_metrics(result, world_map, v_limit: float) -> dict:
     ok = result.outcome == "goal"
     return {"outcome": result.outcome, "time": float(result.time), "distance": d,
             "driven": driven, "speed": driven / max(result.time, 1e-9),
-            "score": (d / v_limit) / result.time if ok else 0.0,
+            "score": travel_score(world_map, result.time, v_limit) if ok else 0.0,
             "mean_v_max": float(np.mean(result.actions[:, 0])),
             "mean_a_max": float(np.mean(result.actions[:, 1]))}
 
@@ -167,7 +167,7 @@ def travel_time_reduction(a: list[dict], b: list[dict]) -> float:
 # ============================================================================ the comparison
 
 
-_OBSERVATION_FIELDS = ("obs_size", "obs_resolution", "heading_horizon", "plan_horizon",
+_IGNORED_BY_FIXED = ("obs_size", "obs_resolution", "heading_horizon", "plan_horizon",
                        "plan_grip", "reward", "reward_collision", "info_timing")
 """EnvConfig fields a fixed-setting episode does not depend on (it ignores observations and
 rewards): left out of the cache key, so policies with other observations share the cache."""
@@ -175,7 +175,7 @@ rewards): left out of the cache key, so policies with other observations share t
 
 def _cache_key(env_config: EnvConfig, seeds, cfg: EvalConfig, method) -> str:
     world = {k: v for k, v in dataclasses.asdict(env_config).items()
-             if k not in _OBSERVATION_FIELDS}
+             if k not in _IGNORED_BY_FIXED}
     blob = json.dumps([world, [int(s) for s in seeds],
                        cfg.n_obstacles, cfg.v_limit, list(method)], sort_keys=True,
                       default=str)
