@@ -14,6 +14,8 @@ time, 1.0 = the straight distance at 4.5 m/s):
                  lateral acceleration above 3 m/s^2 (the tyres give 3.4): then 2.5 m/s
   replan         the fastest of 4.5 / 3.5 / 2.5 / 1.5 m/s whose new plan is "ok" and
                  stays under 3 m/s^2 lateral for 2 s (one planner call per candidate)
+  probe-v        4.5 m/s if the plan at 4.5 m/s passes replan's test, else v: what the
+                 ``o_plan`` channel shows with ``env.plan_probe`` (one planner call)
   rollout-known  an oracle that *simulates* each candidate 2 steps ahead (then 3 steps at
                  1.5 m/s) on a copy of the env whose world is only the known map, and takes
                  the fastest that does not crash: the best use of what the rover knows
@@ -74,15 +76,21 @@ def rule_plan(env) -> float:
     return 4.5
 
 
+def _plan_is_safe(plan) -> bool:
+    return plan.status == "ok" and \
+        peak_lateral_acceleration(plan.trajectory, 0.0, 2.0) <= GRIP_MARGIN
+
+
 def rule_replan(env) -> float:
     for v in CANDIDATES:
-        e = copy.deepcopy(env)
-        e.v_max, e.a_max = v, 6.0
-        e._replan_now()
-        if e.plan.status == "ok" and \
-                peak_lateral_acceleration(e.plan.trajectory, 0.0, 2.0) <= GRIP_MARGIN:
+        if _plan_is_safe(env._plan_from_here(v, 6.0)):
             return v
     return CANDIDATES[-1]
+
+
+def rule_probe(env, slow: float) -> float:
+    """What ``o_plan`` shows with ``plan_probe``: full speed unless its plan is unsafe."""
+    return CANDIDATES[0] if _plan_is_safe(env.probe()) else slow
 
 
 def _survives(env, v: float, known_only: bool) -> bool:
@@ -108,6 +116,8 @@ def rule_rollout(env, known_only: bool) -> float:
 
 
 RULES = {"nearest": rule_nearest, "plan": rule_plan, "replan": rule_replan,
+         "probe-2.5": lambda env: rule_probe(env, 2.5),
+         "probe-3.5": lambda env: rule_probe(env, 3.5),
          "rollout-known": lambda env: rule_rollout(env, True),
          "rollout-true": lambda env: rule_rollout(env, False)}
 

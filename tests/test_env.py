@@ -1,5 +1,7 @@
 """Tests for ugvlearn.env: Gymnasium API, action mapping, observation cells, Eq. 6, seeding."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -137,6 +139,45 @@ def test_env_plan_channel_follows_the_trajectory():
     assert np.allclose(pts[0], env.plan.trajectory.position(np.array([t]))[0])
     assert np.all(values == 1.0)                                  # plan_grip 0: never marked
     assert obs[2].sum() >= 0.8 * np.linalg.norm(pts[-1] - pts[0]) / 0.1   # ~ its length
+
+
+def test_plan_probe_shows_full_speed_without_changing_the_drive():
+    """With plan_probe, o_plan is the planner's answer at (v_hi, a_lo) from the current state;
+    the rover still follows the agent's plan, so a fixed policy drives exactly as without."""
+    calls = []
+
+    def recording(state, goal, grid, v_max, a_max, previous=None, config=None):
+        calls.append((v_max, a_max))
+        return straight_planner(state, goal, grid, v_max, a_max)
+
+    probing = E.EnvConfig(plan_horizon=1.0, plan_probe=True)
+    env = E.ParamControlEnv(probing, replan=recording)
+    obs, _ = env.reset(seed=1, options={"world_map": corridor_map()})
+    assert calls == [(4.5, 6.0)] and (obs[2] == 1).sum() >= 0.8 * 4.5 / 0.1  # 4.5 m of probe
+    calls.clear()
+    obs, *_ = env.step(E.params_to_action(2.0, 8.0, probing))
+    assert np.allclose(calls, [(2.0, 8.0), (4.5, 6.0)])       # follow, then probe
+    assert env.v_max == pytest.approx(2.0) and env.plan.trajectory.velocity(np.array([1.0]))[0, 0] < 2.1
+    pts, values = E.probe_trace(env.probe(), probing)
+    assert np.linalg.norm(pts[-1] - pts[0]) == pytest.approx(4.5, abs=0.2) and (values == 1).all()
+
+    traces = []
+    for config in (E.EnvConfig(), E.EnvConfig(plan_horizon=1.5, plan_grip=3.0, plan_probe=True)):
+        env = E.ParamControlEnv(dataclasses.replace(config, info_timing=False))
+        r = E.run_episode(env, E.FixedParamPolicy(3.0, 6.0, env.config), seed=0,
+                          options={"world_map": corridor_map(obstacle_at=7.0)})
+        traces.append(r.trace)
+    assert np.array_equal(traces[0], traces[1])
+
+
+def test_a_probe_that_is_not_ok_is_drawn_all_minus_one():
+    def failing(state, goal, grid, v_max, a_max, previous=None, config=None):
+        r = straight_planner(state, goal, grid, v_max, a_max)
+        return PlanResult(r.trajectory, "failed", "test", time_s=0.0)
+
+    env = E.ParamControlEnv(E.EnvConfig(plan_horizon=1.0, plan_probe=True), replan=failing)
+    obs, _ = env.reset(seed=1, options={"world_map": corridor_map()})
+    assert (obs[2] == -1).sum() >= 40 and not (obs[2] == 1).any()
 
 
 def test_plan_trace_marks_what_needs_more_grip():

@@ -496,12 +496,13 @@ def test_env_config_for_rejects_other_channel_counts():
         D.env_config_for(policy)
 
 
-@pytest.mark.parametrize("channels", [2, 3])
-def test_same_policy_env_vs_mavlink_and_the_policy_path(tmp_path, channels):
+@pytest.mark.parametrize("channels, probe", [(2, False), (3, False), (3, True)])
+def test_same_policy_env_vs_mavlink_and_the_policy_path(tmp_path, channels, probe):
     """The --policy path: an (untrained, laptop-preset) SAC actor saved and loaded as a run,
     deployed through MAVLink and run in the env on the same map: same travel time (10 %) and
     speed profile (correlation 0.9), and the (v_max, a_max) it chose are in the track.
-    With 3 channels the observation includes o_plan, drawn from the plan being followed."""
+    With 3 channels the observation includes o_plan, drawn from the plan being followed or,
+    with ``plan_probe``, from the full-speed probe."""
     from ugvlearn import env as E
     from ugvlearn import sac
 
@@ -510,7 +511,7 @@ def test_same_policy_env_vs_mavlink_and_the_policy_path(tmp_path, channels):
     (tmp_path / "run").mkdir()
     agent.save(tmp_path / "run" / "policy.npz")  # the layout `ugvlearn train` writes
     runner = D.load_policy(str(tmp_path / "run"))
-    env_cfg = D.env_config_for(runner)
+    env_cfg = D.env_config_for(runner, E.EnvConfig(plan_probe=probe))
     assert env_cfg.obs_size == 42 and math.isclose(env_cfg.obs_resolution, 0.2)
     assert env_cfg.plan_horizon == (0.0 if channels == 2 else E.PLAN_HORIZON)
     wm = S.demo_map()

@@ -213,6 +213,28 @@ ax.set_title("o_map (pale) and o_plan (blue +1, red -1) at 3 m/s")
 plt.show()
 
 # %% [markdown]
+# With `plan_probe=True`, `o_plan` shows instead the *probe*: the plan the planner would make
+# from here at full speed (4.5 m/s, a_max 6). The followed plan already reflects the agent's
+# last choice (slow down and its marks go away); the probe asks the same question at every
+# step, "is full speed safe here?", and a probe that is not "ok" is drawn −1 all along. The
+# rover still follows the agent's plan: the probe is one extra planner call per step.
+
+# %%
+probing = E.EnvConfig(plan_horizon=1.5, plan_grip=3.0, plan_probe=True)
+env4 = E.ParamControlEnv(probing)
+obs4, _ = env4.reset(seed=1, options={"n_obstacles": N_OBSTACLES})
+for _ in range(10):
+    obs4, *_ = env4.step(E.params_to_action(3.0, 6.0, probing))
+probe = env4.probe()
+print("probe:", probe.status, "- cells +1:", int((obs4[2] == 1).sum()),
+      "-1:", int((obs4[2] == -1).sum()))
+assert np.array_equal(obs4[:2], obs3[:2])      # same drive as above: only o_plan differs
+fig, ax = plt.subplots(figsize=(4.5, 4.5))
+ax.imshow(obs4[0] * 0.4 + obs4[2], origin="lower", cmap="bwr_r", vmin=-1, vmax=1, extent=ext)
+ax.set_title("o_plan as the full-speed probe")
+plt.show()
+
+# %% [markdown]
 # ## 4 · A baseline episode
 #
 # The paper's baseline is EGO-Planner with fixed `(v_max, a_max) = (1.5, 6.0)`. Each env step:

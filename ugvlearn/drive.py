@@ -181,7 +181,8 @@ def choose_limits(policy, known, state: M.VehicleState, goal: np.ndarray,
                   fixed: tuple[float, float], config: DriveConfig,
                   plan: tuple | None = None) -> tuple[float, float]:
     """(v_max m/s, a_max m/s^2): from ``policy(observation)`` or the fixed pair.
-    ``plan``: ``env.plan_trace`` of the plan being followed, for ``o_plan`` (world metres)."""
+    ``plan``: what ``o_plan`` draws (world metres): ``env.plan_trace`` of the plan being
+    followed, or ``env.probe_trace`` of the full-speed probe when ``config.env.plan_probe``."""
     if policy is None:
         return float(fixed[0]), float(fixed[1])
     o = known.origin
@@ -277,13 +278,17 @@ def drive(client: M.RoverClient, goal, policy=None, fixed=(1.5, 6.0), known=None
                 a_lon = 0.0 if prev is None else (st.speed - prev.speed) / max(
                     st.time - prev.time, 1e-3)
                 prev = st
-                trace = None
-                if plan is not None and config.env.plan_horizon > 0:
+                trace, grid, start = None, known.inflated_grid(), plan_state(st, a_lon)
+                if policy is not None and config.env.plan_horizon > 0 and config.env.plan_probe:
+                    (_, v_hi), (a_lo, _) = config.env.v_max_range, config.env.a_max_range
+                    trace = E.probe_trace(P.replan(start, goal, grid, v_hi, a_lo, previous=plan,
+                                                   config=config.planner), config.env)
+                elif plan is not None and config.env.plan_horizon > 0:
                     trace = E.plan_trace(plan.trajectory, st.time - plan_t0, config.env)
                 v_max, a_max = choose_limits(policy, known, st, goal, fixed, config, trace)
                 plan_t0 = st.time
-                plan = P.replan(plan_state(st, a_lon), goal, known.inflated_grid(), v_max,
-                                a_max, previous=plan, config=config.planner)
+                plan = P.replan(start, goal, grid, v_max, a_max, previous=plan,
+                                config=config.planner)
                 statuses[plan.status] = statuses.get(plan.status, 0) + 1
                 client.follow(plan.trajectory, t0=st.time)
                 steps += 1

@@ -23,6 +23,8 @@ world-aligned (north up):
   elsewhere. Its length shows the planned speed and its bends the turns ahead, so together
   with the heading line it shows when the plan asks for more grip than the tyres have; with
   ``plan_grip > 0`` the stretches whose lateral acceleration exceeds ``plan_grip`` are -1.
+  With ``plan_probe`` it shows instead the plan full speed would give from here (-1 all
+  along if the planner cannot make one that is "ok").
 
 Reward (Eq. 6): +1 goal reached, -1 collision, -1 step limit exceeded (``truncated``),
 -0.1 otherwise; or, with ``EnvConfig.reward = "score"``, the evaluation's score at the goal
@@ -118,6 +120,13 @@ class EnvConfig:
     plan_grip: float = 0.0
     """Lateral acceleration (m/s^2) above which ``o_plan`` marks the plan -1 instead of +1
     (0: never; the tyres give ``rover.mu * g`` = 3.4 m/s^2 by default)."""
+    plan_probe: bool = False
+    """Draw in ``o_plan`` not the plan being followed but a *probe*: the plan the planner
+    makes from the current state at the top of ``v_max_range`` and the bottom of
+    ``a_max_range``, i.e. what full speed would do next (one extra planner call per step).
+    A probe that is not "ok" is drawn all -1. Unlike the followed plan, which the agent's
+    own last v_max shaped, the probe asks the same question at every step: is full speed
+    safe here?"""
     reward_collision: float = -1.0
     """Reward of a collision (Eq. 6: -1). Eq. 6 prices a crash like 20 steps of driving; a
     larger penalty makes the agent value safety more (see ``train.laptop_preset``)."""
@@ -281,6 +290,13 @@ def plan_trace(traj, t0: float, config: EnvConfig, dt: float = 0.1):
     return traj.position(t), values
 
 
+def probe_trace(result, config: EnvConfig):
+    """What ``o_plan`` draws with ``plan_probe``: :func:`plan_trace` of a fresh planner
+    result from its start, all -1 if its status is not "ok"."""
+    points, values = plan_trace(result.trajectory, 0.0, config)
+    return points, values if result.status == "ok" else -np.ones_like(values)
+
+
 class ParamControlEnv(_EnvBase):
     """The POMDP of ``paper.txt`` IV-B-1: choose (v_max, a_max) every ``control_period``.
 
@@ -375,30 +391,41 @@ class ParamControlEnv(_EnvBase):
 
     # ------------------------------------------------------------------------ helpers
     def _replan_now(self) -> None:
-        """Replan on the known map inflated by the rover's radius.
+        """Replan with the agent's limits and follow the result (see :meth:`_plan_from_here`).
+        The result is always followed: on "failed" the planner returns an emergency stop
+        (braking at a_max), on "infeasible" its best trajectory or a stop."""
+        self.plan = self._plan_from_here(self.v_max, self.a_max)
+
+    def _plan_from_here(self, v_max: float, a_max: float):
+        """A planner result from the rover's current state on the known map inflated by
+        the rover's radius.
 
         The start state is the rover's measured position and velocity and the *planned*
         acceleration of the previous trajectory at the current time (zero at the first step),
         as EGO-Planner continues its previous command: the measured acceleration lags the
-        plan, and planning from it makes every new plan start too slowly.
-        The result is always followed: on "failed" the planner returns an emergency stop
-        (braking at a_max), on "infeasible" its best trajectory or a stop."""
+        plan, and planning from it makes every new plan start too slowly."""
         s = self.world.state
         a = np.zeros(2)
         if self.plan is not None:
             a = self.plan.trajectory.acceleration(self.world.tracker.clock)
             norm = float(np.linalg.norm(a))
-            if norm > self.a_max:
-                a = a * (self.a_max / norm)
+            if norm > a_max:
+                a = a * (a_max / norm)
         state = P.PlanState(p=s.p.copy(), v=s.velocity, a=a)
-        self.plan = self._replan(state, self.world.map.goal, self.world.known.inflated_grid,
-                                 self.v_max, self.a_max, previous=self.plan,
-                                 config=self.config.planner)
+        return self._replan(state, self.world.map.goal, self.world.known.inflated_grid,
+                            v_max, a_max, previous=self.plan, config=self.config.planner)
+
+    def probe(self):
+        """The ``plan_probe`` of ``o_plan``: the planner result at full speed from here,
+        ``(v_max_range[1], a_max_range[0])``; it does not change what the rover follows."""
+        return self._plan_from_here(self.config.v_max_range[1], self.config.a_max_range[0])
 
     def _observe(self) -> np.ndarray:
         s = self.world.state
         plan = None
-        if self.config.plan_horizon > 0 and self.plan is not None:
+        if self.config.plan_horizon > 0 and self.config.plan_probe:
+            plan = probe_trace(self.probe(), self.config)
+        elif self.config.plan_horizon > 0 and self.plan is not None:
             plan = plan_trace(self.plan.trajectory, self.world.tracker.clock, self.config)
         return render_observation(self.world.known.occupied, self.world.map.grid.resolution,
                                   s.p, s.velocity, self.world.map.goal, self.config, plan)
