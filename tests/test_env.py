@@ -157,7 +157,8 @@ def test_plan_probe_shows_full_speed_without_changing_the_drive():
     calls.clear()
     obs, *_ = env.step(E.params_to_action(2.0, 8.0, probing))
     assert np.allclose(calls, [(2.0, 8.0), (4.5, 6.0)])       # follow, then probe
-    assert env.v_max == pytest.approx(2.0) and env.plan.trajectory.velocity(np.array([1.0]))[0, 0] < 2.1
+    assert env.v_max == pytest.approx(2.0)                    # the rover follows 2 m/s
+    assert env.plan.trajectory.velocity(np.array([1.0]))[0, 0] < 2.1
     pts, values = E.probe_trace(env.probe(), probing)
     assert np.linalg.norm(pts[-1] - pts[0]) == pytest.approx(4.5, abs=0.2) and (values == 1).all()
 
