@@ -164,9 +164,8 @@ def test_input_grad_equals_col2im_of_patch_gradient(layout):
 
 
 def test_threads_give_bit_identical_results():
-    """Splitting the convs and their copies over threads changes nothing: forward and every
-    gradient of a conv net are bit-for-bit those of the one-thread run (the batch is big
-    enough for several conv pieces)."""
+    """Splitting the conv copies over threads changes nothing: forward and every gradient of a
+    conv net are bit-for-bit those of the one-thread run (batch big enough to be split)."""
     rng = np.random.default_rng(1)
     net = nn.conv_gru_net((2, 84, 84), 2, rng=rng, channels=(8, 16, 16), fc=(16,), hidden=8,
                           head=(8,))
@@ -188,28 +187,6 @@ def test_threads_give_bit_identical_results():
         np.testing.assert_array_equal(runs[0][1][n], runs[1][1][n], err_msg=n)
     with pytest.raises(ValueError, match="n >= 1"):
         nn.set_num_threads(0)
-
-
-def test_one_blas_thread_sets_and_restores_openblas():
-    """The conv pieces run with one OpenBLAS thread each; the counts come back afterwards."""
-    controls = nn._openblas_thread_controls()
-    if not controls:
-        pytest.skip("NumPy does not use OpenBLAS here")
-    before = [get() for get, _ in controls]
-    for _, set_ in controls:
-        set_(2)
-    try:
-        with nn._one_blas_thread():
-            assert [get() for get, _ in controls] == [1] * len(controls)
-        assert [get() for get, _ in controls] == [2] * len(controls)
-    finally:
-        for (_, set_), n in zip(controls, before):
-            set_(n)
-
-
-def test_conv_pieces_cover_the_batch_whatever_the_threads():
-    assert nn._conv_pieces(48, 400) == [(0, 10), (10, 20), (20, 30), (30, 40), (40, 48)]
-    assert nn._conv_pieces(1, 10_000) == [(0, 1)]
 
 
 def test_workspace_never_hands_out_live_memory():

@@ -46,23 +46,13 @@ from numpy.lib.stride_tricks import sliding_window_view
 
 # ---------------------------------------------------------------------------- threads
 # NumPy runs copies and elementwise ufuncs on one core, while the GEMMs use every BLAS
-# thread. Two ways the conv layers use the other cores:
-#
-# * big copies and elementwise passes (``_split``) are cut along the batch over a few
-#   Python threads: NumPy releases the GIL inside them, so the pieces run in parallel;
-# * a whole convolution, im2col *and* GEMM, is cut into pieces of whole images
-#   (``_conv_pieces``) that the threads take in turn, each with one BLAS thread
-#   (``_one_blas_thread``). OpenBLAS's own threads busy-wait after every call and hold the
-#   other core, so a conv's copies could not overlap with its GEMM; one piece's patches also
-#   stay in cache while its GEMM reads them.
-#
-# The pieces depend only on the shapes, never on the thread count, and each piece's sums run
-# in a fixed order: results are bit-for-bit the same with 1 thread or 8.
+# thread. The conv layers' big copies (im2col, the input-gradient adds) and elementwise
+# passes are split along the batch over a few Python threads instead: NumPy releases the
+# GIL inside them, so the pieces run in parallel. Results are bit-for-bit the same.
 
 _THREADS: int | None = None
 _POOL = None
 _PARALLEL_MIN_BYTES = 1 << 21  # below 2 MiB the thread hand-off costs more than it saves
-_PIECE_ROWS = 4096  # GEMM rows (output pixels) per conv piece: its patches are a few MB
 
 
 def _default_threads() -> int:
@@ -73,8 +63,8 @@ def _default_threads() -> int:
 
 
 def num_threads() -> int:
-    """Threads the conv layers use: ``set_num_threads``, else the first of
-    $UGVLEARN_NUM_THREADS, $OPENBLAS_NUM_THREADS, $OMP_NUM_THREADS, else the cores (<= 8).
+    """Threads the conv layers split their copies over: ``set_num_threads``, else the first
+    of $UGVLEARN_NUM_THREADS, $OPENBLAS_NUM_THREADS, $OMP_NUM_THREADS, else the cores (<= 8).
     One BLAS thread (as ``ugvlearn train`` uses beside the env) means one thread here too."""
     global _THREADS
     if _THREADS is None:
@@ -83,7 +73,7 @@ def num_threads() -> int:
 
 
 def set_num_threads(n: int) -> None:
-    """Use ``n`` >= 1 threads in the conv layers (like ``torch.set_num_threads``)."""
+    """Use ``n`` >= 1 threads for the copies (like ``torch.set_num_threads``)."""
     global _THREADS, _POOL
     if int(n) < 1:
         raise ValueError(f"set_num_threads needs n >= 1, received {n}")
@@ -93,23 +83,19 @@ def set_num_threads(n: int) -> None:
         _POOL = None
 
 
-def _pool():
-    global _POOL
-    if _POOL is None:
-        from concurrent.futures import ThreadPoolExecutor
-        _POOL = ThreadPoolExecutor(num_threads() - 1, thread_name_prefix="ugvlearn-nn")
-    return _POOL
-
-
 def _split(fn, n: int, nbytes: int) -> None:
     """Run ``fn(lo, hi)`` over [0, n) in ``num_threads()`` contiguous pieces, in parallel
     (in the caller alone when ``nbytes`` is small or there is one thread)."""
+    global _POOL
     k = min(num_threads(), n)
     if k <= 1 or nbytes < _PARALLEL_MIN_BYTES:
         fn(0, n)
         return
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+        _POOL = ThreadPoolExecutor(num_threads() - 1, thread_name_prefix="ugvlearn-nn")
     bounds = [n * i // k for i in range(k + 1)]
-    futures = [_pool().submit(fn, lo, hi) for lo, hi in zip(bounds[1:-1], bounds[2:])]
+    futures = [_POOL.submit(fn, lo, hi) for lo, hi in zip(bounds[1:-1], bounds[2:])]
     fn(bounds[0], bounds[1])
     for f in futures:
         f.result()
@@ -118,76 +104,6 @@ def _split(fn, n: int, nbytes: int) -> None:
 def parallel_copyto(dst: np.ndarray, src: np.ndarray) -> None:
     """``np.copyto(dst, src)`` split along axis 0 (same shapes)."""
     _split(lambda lo, hi: np.copyto(dst[lo:hi], src[lo:hi]), dst.shape[0], dst.nbytes)
-
-
-_BLAS_THREADS = None  # [(get, set)] of the loaded OpenBLAS libraries, found on first use
-
-
-def _openblas_thread_controls() -> list:
-    """(get_num_threads, set_num_threads) of every OpenBLAS loaded in this process (NumPy's
-    and SciPy's), read from /proc/self/maps; [] where there is none (other BLAS, not Linux)."""
-    import ctypes
-    try:
-        with open("/proc/self/maps") as f:
-            paths = sorted({line.split()[-1] for line in f if "openblas" in line.lower()})
-    except OSError:
-        return []
-    controls = []
-    for path in paths:
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for prefix, suffix in (("openblas", ""), ("scipy_openblas", "64_"),
-                               ("scipy_openblas", "")):
-            get = getattr(lib, f"{prefix}_get_num_threads{suffix}", None)
-            set_ = getattr(lib, f"{prefix}_set_num_threads{suffix}", None)
-            if get is not None and set_ is not None:
-                get.restype, set_.argtypes = ctypes.c_int, [ctypes.c_int]
-                controls.append((get, set_))
-                break
-    return controls
-
-
-class _one_blas_thread:
-    """``with _one_blas_thread():`` OpenBLAS runs each call on the calling thread only;
-    the previous thread counts come back on exit. A no-op without OpenBLAS."""
-
-    def __enter__(self):
-        global _BLAS_THREADS
-        if _BLAS_THREADS is None:
-            _BLAS_THREADS = _openblas_thread_controls()
-        self.before = [get() for get, _ in _BLAS_THREADS]
-        for _, set_ in _BLAS_THREADS:
-            set_(1)
-
-    def __exit__(self, *exc):
-        for (_, set_), n in zip(_BLAS_THREADS, self.before):
-            set_(n)
-
-
-def _conv_pieces(n_images: int, rows_per_image: int) -> list[tuple[int, int]]:
-    """Image ranges [lo, hi) of about ``_PIECE_ROWS`` GEMM rows each (shapes alone decide)."""
-    per = max(1, _PIECE_ROWS // max(rows_per_image, 1))
-    return [(lo, min(lo + per, n_images)) for lo in range(0, n_images, per)]
-
-
-def _run_pieces(fn, pieces: list) -> list:
-    """``[fn(lo, hi) for lo, hi in pieces]``; with several threads the threads take pieces in
-    turn (thread j: pieces j, j + k, ...), each with one BLAS thread."""
-    k = min(num_threads(), len(pieces))
-    if k <= 1:
-        return [fn(lo, hi) for lo, hi in pieces]
-
-    def share(j):
-        return [(i, fn(*pieces[i])) for i in range(j, len(pieces), k)]
-
-    with _one_blas_thread():
-        futures = [_pool().submit(share, j) for j in range(1, k)]
-        done = share(0)
-        for f in futures:
-            done += f.result()
-    return [out for _, out in sorted(done, key=lambda item: item[0])]
 
 
 def _check(x: np.ndarray, shape: tuple, dtype, name: str) -> None:
@@ -356,20 +272,6 @@ def weight_matrix(W, layout="NHWC"):
     return W.transpose(_WEIGHT_AXES[layout]).reshape(-1, W.shape[0])
 
 
-def _windows(x, kh, kw, stride, layout):
-    """The strided view of ``x`` that :func:`im2col` copies: (N, Ho, Wo, kh, kw, C) for NHWC,
-    (N, Ho, Wo, C, kh, kw) for NCHW (no copy)."""
-    N, C, H, W = _spatial(x.shape, layout)
-    Ho, Wo = conv_output_size(H, kh, stride), conv_output_size(W, kw, stride)
-    hw = (1, 2) if layout == "NHWC" else (2, 3)
-    win = sliding_window_view(x, (kh, kw), axis=hw)  # (N, H', W', C, kh, kw) or (N, C, H', W', ..)
-    if layout == "NHWC":
-        win = win[:, :(Ho - 1) * stride + 1:stride, :(Wo - 1) * stride + 1:stride]
-    else:
-        win = win[:, :, :(Ho - 1) * stride + 1:stride, :(Wo - 1) * stride + 1:stride]
-    return win.transpose(_PATCH_AXES[layout])
-
-
 def im2col(x, kh, kw, stride, layout="NHWC"):
     """Image patches, one row per output pixel.
 
@@ -380,10 +282,18 @@ def im2col(x, kh, kw, stride, layout="NHWC"):
         NHWC and (C, kh, kw) for NCHW. Built by one ``np.copyto`` from a strided
         ``sliding_window_view`` into reusable workspace memory.
     """
-    win = _windows(x, kh, kw, stride, layout)
+    N, C, H, W = _spatial(x.shape, layout)
+    Ho, Wo = conv_output_size(H, kh, stride), conv_output_size(W, kw, stride)
+    hw = (1, 2) if layout == "NHWC" else (2, 3)
+    win = sliding_window_view(x, (kh, kw), axis=hw)  # (N, H', W', C, kh, kw) or (N, C, H', W', ..)
+    if layout == "NHWC":
+        win = win[:, :(Ho - 1) * stride + 1:stride, :(Wo - 1) * stride + 1:stride]
+    else:
+        win = win[:, :, :(Ho - 1) * stride + 1:stride, :(Wo - 1) * stride + 1:stride]
+    win = win.transpose(_PATCH_AXES[layout])
     cols = _scratch(win.shape, x.dtype)
     parallel_copyto(cols, win)
-    return cols.reshape(-1, int(np.prod(win.shape[3:])))
+    return cols.reshape(N * Ho * Wo, kh * kw * C)
 
 
 def col2im(dcols, x_shape, kh, kw, stride, layout="NHWC"):
@@ -428,24 +338,14 @@ def conv2d_gemm_forward(x, W, b, stride=1, layout="NHWC"):
 
     y[n, p, q, o] = b[o] + sum_{c, i, j} x[n, c, p*s + i, q*s + j] W[o, c, i, j]   (C1)
     computed as cols (N*Ho*Wo, K) @ W_mat (K, O): the GEMM's (N*Ho*Wo, O) output already is
-    the NHWC input of the next convolution. The batch is done in pieces of whole images
-    (im2col of the piece, then its rows of the GEMM), spread over the threads.
+    the NHWC input of the next convolution.
     """
     N, C, H, Wd = _spatial(x.shape, layout)
     O, _, kh, kw = W.shape
     Ho, Wo = conv_output_size(H, kh, stride), conv_output_size(Wd, kw, stride)
-    P, K = Ho * Wo, C * kh * kw                             # rows per image, patch length
-    win = _windows(x, kh, kw, stride, layout)
-    cols, y = _scratch((N * P, K), x.dtype), _scratch((N * P, O), x.dtype)
-    W_mat, patches = np.ascontiguousarray(weight_matrix(W, layout)), cols.reshape(win.shape)
-
-    def piece(lo, hi):                                      # images [lo, hi)
-        rows = slice(lo * P, hi * P)
-        np.copyto(patches[lo:hi], win[lo:hi])
-        np.matmul(cols[rows], W_mat, out=y[rows])
-        np.add(y[rows], b, out=y[rows])
-
-    _run_pieces(piece, _conv_pieces(N, P))
+    cols = im2col(x, kh, kw, stride, layout)
+    y = np.matmul(cols, weight_matrix(W, layout), out=_scratch((cols.shape[0], O), cols.dtype))
+    _split(lambda lo, hi: np.add(y[lo:hi], b, out=y[lo:hi]), y.shape[0], y.nbytes)
     return y.reshape(N, Ho, Wo, O), Conv2dCache(cols, W, x.shape, stride, layout)
 
 
@@ -456,31 +356,18 @@ def conv2d_gemm_backward(dy, cache: Conv2dCache, param_grads=True, input_grad=Tr
         dy: (N, Ho, Wo, O).
     Returns:
         dx: the input's shape and layout (or None), grads: {"weight": (O, C, kh, kw),
-        "bias": (O,)}: dW_mat = cols^T dy (summed over the pieces of the forward pass, in
-        order), and dx by the per-offset adds of :func:`conv2d_input_grad`.
+        "bias": (O,)}: dW_mat = cols^T dy, and dx by :func:`conv2d_input_grad`.
     """
     O, C, kh, kw = cache.W.shape
-    N = cache.x_shape[0]
     dy2 = dy.reshape(-1, O)  # (N*Ho*Wo, O)
-    P = dy2.shape[0] // N
-    dx = _scratch(cache.x_shape, dy2.dtype, zero=True) if input_grad else None
-    W_k = np.ascontiguousarray(cache.W.transpose(2, 3, 0, 1))  # (kh, kw, O, C)
-
-    def piece(lo, hi):
-        rows = slice(lo * P, hi * P)
-        if input_grad:
-            _add_input_grad(dx[lo:hi], dy2[rows], W_k, cache.stride, cache.layout)
-        return cache.cols[rows].T @ dy2[rows] if param_grads else None
-
-    parts = _run_pieces(piece, _conv_pieces(N, P))
     grads = {}
     if param_grads:
-        dW_mat = parts[0]  # (K, O)
-        for part in parts[1:]:
-            dW_mat += part
+        dW_mat = cache.cols.T @ dy2  # (K, O)
         inverse = np.argsort(_WEIGHT_AXES[cache.layout])
         shape = [cache.W.shape[a] for a in _WEIGHT_AXES[cache.layout]]
         grads = {"weight": dW_mat.reshape(shape).transpose(inverse), "bias": dy2.sum(axis=0)}
+    dx = conv2d_input_grad(dy2, cache.W, cache.x_shape, cache.stride, cache.layout) \
+        if input_grad else None
     return dx, grads
 
 
@@ -496,17 +383,12 @@ def conv2d_input_grad(dy2, W, x_shape, stride, layout="NHWC"):
         dx: ``x_shape``. Equals ``col2im(dy2 @ W_mat^T)`` without building that
         (N*Ho*Wo, kh*kw*C) patch gradient: less memory, and contiguous sources for the adds.
     """
-    dx = np.zeros(x_shape, dtype=dy2.dtype)
-    _add_input_grad(dx, dy2, np.ascontiguousarray(W.transpose(2, 3, 0, 1)), stride, layout)
-    return dx
-
-
-def _add_input_grad(dx, dy2, W_k, stride, layout):
-    """``dx += conv2d_input_grad(dy2, ...)`` with W_k = W as (kh, kw, O, C), in place."""
-    N, C, H, Wd = _spatial(dx.shape, layout)
-    kh, kw, O, _ = W_k.shape
+    N, C, H, Wd = _spatial(x_shape, layout)
+    O, _, kh, kw = W.shape
     Ho, Wo = conv_output_size(H, kh, stride), conv_output_size(Wd, kw, stride)
-    g = np.empty((dy2.shape[0], C), dy2.dtype)
+    W_k = np.ascontiguousarray(W.transpose(2, 3, 0, 1))  # (kh, kw, O, C)
+    dx = _scratch(x_shape, dy2.dtype, zero=True)
+    g = _scratch((dy2.shape[0], C), dy2.dtype)
     g4 = g.reshape(N, Ho, Wo, C)
     if layout == "NCHW":
         g4 = g4.transpose(0, 3, 1, 2)  # (N, C, Ho, Wo) view
@@ -516,7 +398,12 @@ def _add_input_grad(dx, dy2, W_k, stride, layout):
             cols = slice(j, j + stride * (Wo - 1) + 1, stride)
             np.matmul(dy2, W_k[i, j], out=g)
             target = dx[:, rows, cols] if layout == "NHWC" else dx[:, :, rows, cols]
-            np.add(target, g4, out=target)
+
+            def add(lo, hi, target=target):
+                np.add(target[lo:hi], g4[lo:hi], out=target[lo:hi])
+
+            _split(add, N, g.nbytes)
+    return dx
 
 
 def conv2d_forward(x, W, b, stride=1):
