@@ -83,7 +83,7 @@ def _plan_is_safe(plan) -> bool:
 
 def rule_replan(env) -> float:
     for v in CANDIDATES:
-        if _plan_is_safe(env._plan_from_here(v, 6.0)):
+        if _plan_is_safe(env.plan_from_here(v, 6.0)):
             return v
     return CANDIDATES[-1]
 

@@ -7,7 +7,11 @@ Times (medians over repeats, float32, input 2x84x84):
   fwd 32x8  forward over 32 sequences x 8 steps
   train BxT forward + backward to every parameter, at 32x8 and 64x8
 and, when torch is importable, the same network in torch in the same run and the ratios
-NumPy / torch. Also the peak memory (tracemalloc, NumPy allocations) of one 32x8 training step.
+NumPy / torch. Also the peak memory (tracemalloc, NumPy allocations) of one 32x8 training step,
+and a *floor*: the time of the network's matrix products alone (every GEMM a 32x8 forward, and
+a forward + backward, must do, timed one by one with ``np.matmul`` into ready buffers). No
+NumPy implementation that does its multiply-adds through ``matmul`` can be faster than the
+floor; its ratio to torch bounds the reachable ratio from below.
 """
 
 from __future__ import annotations
@@ -117,6 +121,32 @@ def torch_cases(threads: int):
     return {"act": act, "fwd 32x8": fwd32, "train 32x8": train32, "train 64x8": train64}
 
 
+def gemm_shapes(B: int = 32, T: int = 8):
+    """(M, K, N, repeats) of every product of the paper actor at B sequences x T steps:
+    ``forward`` and ``backward`` (weight gradients, and input gradients except the first
+    conv's; conv input gradients as one patch-gradient GEMM)."""
+    n = B * T
+    layers = [(n * 400, 128, 32), (n * 81, 512, 64), (n * 49, 576, 64),  # conv1-3 (im2col)
+              (n, 3136, 512), (n, 512, 256), (n, 256, 1536),             # fc, fc, GRU input
+              (n, 512, 256), (n, 256, 128), (n, 128, 2)]                 # head
+    forward = [(m, k, o, 1) for m, k, o in layers] + [(B, 512, 1536, T)]  # + GRU recurrence
+    backward = [(k, m, o, 1) for m, k, o in layers]                       # dW = X^T dY
+    backward += [(m, o, k, 1) for m, k, o in layers[1:]]                  # dX = dY W^T
+    backward += [(B, 1536, 512, T), (512, B, 1536, T)]                    # GRU recurrence
+    return forward, backward
+
+
+def gemm_floor_ms(shapes, repeats: int) -> float:
+    total = 0.0
+    rng = np.random.default_rng(0)
+    for m, k, o, times in shapes:
+        a = rng.random((m, k), dtype=np.float32)
+        b = rng.random((k, o), dtype=np.float32)
+        out = np.empty((m, o), np.float32)
+        total += times * median_time(lambda a=a, b=b, out=out: np.matmul(a, b, out=out), repeats)
+    return total * 1e3
+
+
 def peak_train_memory_mb(net, rng) -> float:
     obs = (rng.random((8, 32, 2, 84, 84)) < 0.2).astype(np.float32)
     dout = np.ones((8, 32, 2), np.float32)
@@ -155,6 +185,16 @@ def main(argv=None):
             print(f"{name:<12} {t_np:>10.2f} {t_th:>10.2f} {t_np / t_th:>7.2f}")
     print(f"peak memory of one 32x8 training step (numpy allocations): "
           f"{peak_train_memory_mb(net, rng):.0f} MB")
+    fwd_shapes, bwd_shapes = gemm_shapes()
+    floor_fwd = gemm_floor_ms(fwd_shapes, args.repeats)
+    floor_train = floor_fwd + gemm_floor_ms(bwd_shapes, args.repeats)
+    print(f"GEMM floor (matmul alone): fwd 32x8 {floor_fwd:.1f} ms, train 32x8 "
+          f"{floor_train:.1f} ms")
+    if theirs is not None:
+        t_fwd = median_time(theirs["fwd 32x8"], args.repeats) * 1e3
+        t_train = median_time(theirs["train 32x8"], args.repeats) * 1e3
+        print(f"  against torch in this run ({t_fwd:.1f} / {t_train:.1f} ms): the ratios cannot "
+              f"go below fwd {floor_fwd / t_fwd:.2f}, train {floor_train / t_train:.2f}")
     if theirs is None:
         print("torch not importable: ratios skipped (pip install torch==2.13.0)")
 

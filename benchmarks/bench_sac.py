@@ -6,10 +6,10 @@
     python benchmarks/bench_sac.py --only gru --steps 30000
 
 ``update`` times the paper preset (Table 3 nets, batch 32 sequences x (8 + 4 burn-in) steps of
-2x84x84 observations) and the laptop preset (2x42x42) on random rover-like observations. ``mlp`` trains
-the feed-forward agent on Pendulum (target: mean return >= -200 at 20k steps); ``gru`` the
-recurrent agent on Pendulum *without* angular velocity (target >= -500). Prints the figures;
-it writes nothing.
+2x84x84 observations) and the laptop preset (2x42x42) on random rover-like observations.
+``mlp`` trains the feed-forward agent on Pendulum (target: mean return >= -200 at 20k steps);
+``gru`` the recurrent agent on Pendulum *without* angular velocity (target >= -500). Prints
+the figures; it writes nothing.
 """
 
 from __future__ import annotations

@@ -391,14 +391,14 @@ class ParamControlEnv(_EnvBase):
 
     # ------------------------------------------------------------------------ helpers
     def _replan_now(self) -> None:
-        """Replan with the agent's limits and follow the result (see :meth:`_plan_from_here`).
+        """Replan with the agent's limits and follow the result (see :meth:`plan_from_here`).
         The result is always followed: on "failed" the planner returns an emergency stop
         (braking at a_max), on "infeasible" its best trajectory or a stop."""
-        self.plan = self._plan_from_here(self.v_max, self.a_max)
+        self.plan = self.plan_from_here(self.v_max, self.a_max)
 
-    def _plan_from_here(self, v_max: float, a_max: float):
-        """A planner result from the rover's current state on the known map inflated by
-        the rover's radius.
+    def plan_from_here(self, v_max: float, a_max: float):
+        """The planner's result for limits ``(v_max, a_max)`` from the rover's current state,
+        on the known map inflated by the rover's radius (nothing follows it by itself).
 
         The start state is the rover's measured position and velocity and the *planned*
         acceleration of the previous trajectory at the current time (zero at the first step),
@@ -418,7 +418,7 @@ class ParamControlEnv(_EnvBase):
     def probe(self):
         """The ``plan_probe`` of ``o_plan``: the planner result at full speed from here,
         ``(v_max_range[1], a_max_range[0])``; it does not change what the rover follows."""
-        return self._plan_from_here(self.config.v_max_range[1], self.config.a_max_range[0])
+        return self.plan_from_here(self.config.v_max_range[1], self.config.a_max_range[0])
 
     def _observe(self) -> np.ndarray:
         s = self.world.state
