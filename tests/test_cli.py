@@ -33,3 +33,28 @@ def test_python_dash_m_is_the_same_command():
     r = subprocess.run([sys.executable, "-m", "ugvlearn", "--help"], capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 0 and "simrover" in r.stdout
+
+
+def test_the_shipped_run_is_the_laptop_preset_and_the_demo_evaluates_it(tmp_path, capsys):
+    """The package ships the run `ugvlearn train` (laptop preset) produced; `ugvlearn demo`
+    compares its policy with the baseline (2 maps here) and writes the table and figures."""
+    import dataclasses
+    import os
+
+    from ugvlearn import demo, train
+    from ugvlearn.drive import env_config_for, load_policy
+
+    run = demo.shipped_run()
+    assert run is not None, "no trained policy ships with the package"
+    shipped = train.load_run_config(run)
+    assert dataclasses.asdict(shipped) == dataclasses.asdict(train.make_config("laptop"))
+    log = train.read_csv(os.path.join(run, "episodes.csv"))
+    assert int(log["step"][-1]) >= shipped.total_steps
+    policy = load_policy(run)
+    assert policy.agent.obs_shape == (3, 42, 42)
+    assert env_config_for(policy, shipped.env) == shipped.env
+    assert demo.run(out=str(tmp_path / "demo"), maps=2, workers=1, progress=False) == 0
+    out = capsys.readouterr().out
+    assert "| policy |" in out and "(baseline)" in out
+    for name in ("table.md", "trajectories.png", "profiles.png", "training_curve.png"):
+        assert (tmp_path / "demo" / name).stat().st_size > 0

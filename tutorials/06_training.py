@@ -136,11 +136,20 @@ for name in ("trajectories.png", "profiles.png"):
 # ## 5. The shipped policy
 #
 # A tiny agent after a few hundred steps has learned little. The policy that ships with the
-# package was trained by `ugvlearn train` (laptop preset); `ugvlearn demo` evaluates it. Its
-# full results are in `benchmarks/RESULTS.md`.
+# package was trained by `ugvlearn train` (laptop preset: 30k steps, about 30 minutes);
+# `ugvlearn demo` evaluates it. Its full results are in `benchmarks/RESULTS.md`: on 200 test
+# maps it beats every fixed setting's success-weighted score, though not the baseline's
+# success rate.
+#
+# Its observation has a third channel, the *probe* (`env.plan_probe`): the plan the planner
+# would make at full speed from the current state, drawn −1 where it needs more lateral grip
+# than 3 m/s² (the tyres give 3.4) or when the planner cannot make one. Below, the policy drives
+# one test map; at every step we also ask whether full speed is safe.
 
 # %%
 from ugvlearn import demo  # noqa: E402
+from ugvlearn import env as E  # noqa: E402
+from ugvlearn.drive import load_policy  # noqa: E402
 
 shipped = demo.shipped_run()
 print("shipped run:", shipped)
@@ -148,10 +157,39 @@ if shipped is not None:
     shipped_cfg = train.load_run_config(shipped)
     log = train.read_csv(os.path.join(shipped, "episodes.csv"))
     print(f"trained for {int(log['step'][-1])} steps in {log['wall_time'][-1] / 60:.1f} min")
-    plt.plot(log["step"], log["reward"], ".", alpha=0.3)
-    plt.xlabel("env step")
-    plt.ylabel("episode reward")
+    policy = load_policy(shipped)
+    env = E.ParamControlEnv(shipped_cfg.env)
+    seed = int(W.evaluation_seeds("test", 6)[5])   # a test map with a few tight swerves
+    obs, _ = env.reset(seed=seed % 2**31, options={"map_seed": seed, "n_obstacles": 250})
+    steps, done = [], False
+    while not done:
+        marked = bool((obs[2] < 0).any())           # the probe says: full speed is unsafe
+        obs, _, term, trunc, info = env.step(policy(obs))
+        steps.append((info["time"], marked, info["v_max"], info["a_max"]))
+        done = term or trunc
+    t, marked, v, a = map(np.array, zip(*steps))
+    print("outcome:", "goal" if info["reached"] else "collision" if info["collided"] else
+          "timeout", f"after {t[-1]:.1f} s")
+    print(f"v_max where the probe is clear {v[~marked].mean():.2f} m/s, where it is marked "
+          f"{v[marked].mean() if marked.any() else float('nan'):.2f} m/s")
+    fig, ax = plt.subplots(1, 2, figsize=(12, 3.2))
+    ax[0].plot(log["step"], log["reward"], ".", alpha=0.3)
+    ax[0].set_xlabel("env step")
+    ax[0].set_ylabel("episode reward")
+    ax[1].step(t, v, where="post", label="v_max")
+    ax[1].step(t, a / 2, where="post", label="a_max / 2")
+    ax[1].fill_between(t, 0, 5, where=marked, step="post", color="0.85", label="probe marked")
+    ax[1].set_xlabel("time (s)")
+    ax[1].legend(loc="lower right")
     plt.show()
+
+# %% [markdown]
+# What it learned: it drives near the top of the range (4.5 m/s, a high a_max) while the
+# full-speed plan is feasible for the tyres, and lowers v_max, and a_max with it, when the probe
+# shows a swerve that would make the rover slide. On the first 50 test maps
+# (`python benchmarks/bench_probe_usage.py ugvlearn/data/laptop`) it commands about 4.2 m/s
+# where the probe is clear and 3.1 m/s where it is marked. Fixed settings cannot do this: a
+# fast one slides in the sharp swerves, a slow one wastes the open stretches.
 
 # %% [markdown]
 # ## Summary

@@ -84,21 +84,31 @@ class TrainConfig:
 
 
 def laptop_preset() -> TrainConfig:
-    """Sized to train on a 2-core laptop in about 25 minutes: ``sac.laptop_config`` on the
-    paper's 8.4 m window at 0.2 m per cell (2 x 42 x 42), 15k steps.
+    """Sized to train on a 2-core laptop in under 30 minutes: ``sac.laptop_config`` on the
+    paper's 8.4 m window at 0.2 m per cell (42 x 42), 30k env steps, one SAC update every
+    other step.
 
-    Two departures from the paper, both from measured runs (see the issue 6 notes): the
-    critics learn at 1e-3 (Table 4: 1e-4), and a collision costs -8 instead of Eq. 6's -1.
-    Eq. 6 prices a crash like 20 steps of driving, so an agent maximising it learns to drive
-    as fast as the riskiest fixed setting (about 70 % success at 4+ m/s in this world); with
-    -5 it still did, with -8 and the faster critic it began to slow down near obstacles.
-    The evaluation always reports outcomes, never these rewards.
+    Departures from the paper, each from measured runs (see ``benchmarks/RESULTS.md``):
 
-    The run ends with model selection: the actor of each of its 10 checkpoints is scored on
-    30 ``val`` maps (about a minute) and the best becomes ``policy.npz``."""
-    env = EnvConfig(obs_size=sac.LAPTOP_OBS_SHAPE[1], obs_resolution=0.2, reward_collision=-8.0)
-    return TrainConfig(preset="laptop", total_steps=15_000, checkpoint_every=1_500,
-                       select_maps=30, env=env, sac=sac.laptop_config(critic_lr=1e-3))
+    * a third observation channel, ``o_plan`` as the full-speed *probe*
+      (``env.plan_probe``): the plan the planner would make at 4.5 m/s from here, -1 where
+      it needs more than 3 m/s^2 of lateral grip (the tyres give 3.4) or is not "ok". The
+      paper's two channels do not show when speed is about to make the rover slide, and
+      agents trained on them only tied the best fixed setting;
+    * 30k steps at 0.5 updates per step: twice the experience of 15k steps for the same
+      number of (costly) updates;
+    * the actor learns at 3e-4 and the critics at 1e-3 (Table 4: 1e-3 and 1e-4), and a
+      collision costs -8 instead of Eq. 6's -1, which prices a crash like 20 steps of driving
+      (an agent maximising that drives as fast as the riskiest fixed setting).
+
+    The evaluation always reports outcomes, never these rewards. The run ends with model
+    selection: the actor of each of its 10 checkpoints is scored on 50 ``val`` maps and the
+    best becomes ``policy.npz``."""
+    env = EnvConfig(obs_size=sac.LAPTOP_OBS_SHAPE[1], obs_resolution=0.2, reward_collision=-8.0,
+                    plan_horizon=2.0, plan_grip=3.0, plan_probe=True)
+    agent = sac.laptop_config(actor_lr=3e-4, critic_lr=1e-3, updates_per_step=0.5)
+    return TrainConfig(preset="laptop", total_steps=30_000, checkpoint_every=3_000,
+                       select_maps=50, env=env, sac=agent)
 
 
 def paper_preset() -> TrainConfig:
