@@ -11,7 +11,9 @@ NumPy / torch. Also the peak memory (tracemalloc, NumPy allocations) of one 32x8
 and a *floor*: the time of the network's matrix products alone (every GEMM a 32x8 forward, and
 a forward + backward, must do, timed one by one with ``np.matmul`` into ready buffers). No
 NumPy implementation that does its multiply-adds through ``matmul`` can be faster than the
-floor; its ratio to torch bounds the reachable ratio from below.
+floor; its ratio to torch bounds the reachable ratio from below. With threadpoolctl installed
+it also times the products on one BLAS thread: divided by the cores, the floor of a network
+that runs each core on its share of the batch.
 """
 
 from __future__ import annotations
@@ -185,16 +187,28 @@ def main(argv=None):
             print(f"{name:<12} {t_np:>10.2f} {t_th:>10.2f} {t_np / t_th:>7.2f}")
     print(f"peak memory of one 32x8 training step (numpy allocations): "
           f"{peak_train_memory_mb(net, rng):.0f} MB")
+    act_shapes, _ = gemm_shapes(B=1, T=1)
     fwd_shapes, bwd_shapes = gemm_shapes()
-    floor_fwd = gemm_floor_ms(fwd_shapes, args.repeats)
-    floor_train = floor_fwd + gemm_floor_ms(bwd_shapes, args.repeats)
-    print(f"GEMM floor (matmul alone): fwd 32x8 {floor_fwd:.1f} ms, train 32x8 "
-          f"{floor_train:.1f} ms")
+    floor = {"act": gemm_floor_ms(act_shapes, 10 * args.repeats),
+             "fwd 32x8": gemm_floor_ms(fwd_shapes, args.repeats)}
+    floor["train 32x8"] = floor["fwd 32x8"] + gemm_floor_ms(bwd_shapes, args.repeats)
+    print("GEMM floor (matmul alone): " + ", ".join(f"{k} {v:.2f} ms" for k, v in floor.items()))
+    try:                       # optional: the same products on one BLAS thread
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        threadpool_limits = None
+    if threadpool_limits is not None and args.threads > 1:
+        with threadpool_limits(1):
+            one = gemm_floor_ms(fwd_shapes, args.repeats), gemm_floor_ms(bwd_shapes, args.repeats)
+        print(f"  on one BLAS thread: fwd {one[0]:.1f} ms, train {one[0] + one[1]:.1f} ms; split "
+              f"over {args.threads} cores without loss (each its share of the batch) that is "
+              f"fwd {one[0] / args.threads:.1f}, train {(one[0] + one[1]) / args.threads:.1f}")
     if theirs is not None:
-        t_fwd = median_time(theirs["fwd 32x8"], args.repeats) * 1e3
-        t_train = median_time(theirs["train 32x8"], args.repeats) * 1e3
-        print(f"  against torch in this run ({t_fwd:.1f} / {t_train:.1f} ms): the ratios cannot "
-              f"go below fwd {floor_fwd / t_fwd:.2f}, train {floor_train / t_train:.2f}")
+        ratios = []
+        for name, t_floor in floor.items():
+            reps = args.repeats * (10 if name == "act" else 1)
+            ratios.append(f"{name} {t_floor / (median_time(theirs[name], reps) * 1e3):.2f}")
+        print("  the ratios to torch (timed again) cannot go below: " + ", ".join(ratios))
     if theirs is None:
         print("torch not importable: ratios skipped (pip install torch==2.13.0)")
 
