@@ -139,7 +139,7 @@ for name in ("trajectories.png", "profiles.png"):
 # package was trained by `ugvlearn train` (laptop preset: 30k steps, about 30 minutes);
 # `ugvlearn demo` evaluates it. Its full results are in `benchmarks/RESULTS.md`: on 200 test
 # maps it beats every fixed setting's success-weighted score, though not the baseline's
-# success rate.
+# success rate; the same preset with other seeds only comes close (RL runs vary a lot).
 #
 # Its observation has a third channel, the *probe* (`env.plan_probe`): the plan the planner
 # would make at full speed from the current state, drawn −1 where it needs more lateral grip
