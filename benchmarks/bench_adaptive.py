@@ -76,21 +76,22 @@ def rule_plan(env) -> float:
     return 4.5
 
 
-def _plan_is_safe(plan) -> bool:
+def plan_is_safe(plan) -> bool:
+    """"ok", and under ``GRIP_MARGIN`` of lateral acceleration for its first 2 s."""
     return plan.status == "ok" and \
         peak_lateral_acceleration(plan.trajectory, 0.0, 2.0) <= GRIP_MARGIN
 
 
 def rule_replan(env) -> float:
     for v in CANDIDATES:
-        if _plan_is_safe(env.plan_from_here(v, 6.0)):
+        if plan_is_safe(env.plan_from_here(v, 6.0)):
             return v
     return CANDIDATES[-1]
 
 
 def rule_probe(env, slow: float) -> float:
     """What ``o_plan`` shows with ``plan_probe``: full speed unless its plan is unsafe."""
-    return CANDIDATES[0] if _plan_is_safe(env.probe()) else slow
+    return CANDIDATES[0] if plan_is_safe(env.probe()) else slow
 
 
 def _survives(env, v: float, known_only: bool) -> bool:

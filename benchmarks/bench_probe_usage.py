@@ -15,7 +15,7 @@ import argparse
 import dataclasses
 
 import numpy as np
-from bench_adaptive import _plan_is_safe
+from bench_adaptive import plan_is_safe
 
 from ugvlearn import env as E
 from ugvlearn import train
@@ -37,7 +37,7 @@ def main(argv=None):
                            options={"map_seed": int(seed), "n_obstacles": 250})
         done = False
         while not done:
-            unsafe = not _plan_is_safe(env.probe())
+            unsafe = not plan_is_safe(env.probe())
             clearance = env.world.clearance(env.world.state.p)
             obs, _, term, trunc, info = env.step(policy(obs))
             done = term or trunc

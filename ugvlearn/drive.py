@@ -279,12 +279,13 @@ def drive(client: M.RoverClient, goal, policy=None, fixed=(1.5, 6.0), known=None
                     st.time - prev.time, 1e-3)
                 prev = st
                 trace, grid, start = None, known.inflated_grid(), plan_state(st, a_lon)
-                if policy is not None and config.env.plan_horizon > 0 and config.env.plan_probe:
-                    (_, v_hi), (a_lo, _) = config.env.v_max_range, config.env.a_max_range
-                    trace = E.probe_trace(P.replan(start, goal, grid, v_hi, a_lo, previous=plan,
-                                                   config=config.planner), config.env)
-                elif plan is not None and config.env.plan_horizon > 0:
-                    trace = E.plan_trace(plan.trajectory, st.time - plan_t0, config.env)
+                if policy is not None and config.env.plan_horizon > 0:    # o_plan
+                    if config.env.plan_probe:
+                        probe = P.replan(start, goal, grid, *E.probe_limits(config.env),
+                                         previous=plan, config=config.planner)
+                        trace = E.probe_trace(probe, config.env)
+                    elif plan is not None:
+                        trace = E.plan_trace(plan.trajectory, st.time - plan_t0, config.env)
                 v_max, a_max = choose_limits(policy, known, st, goal, fixed, config, trace)
                 plan_t0 = st.time
                 plan = P.replan(start, goal, grid, v_max, a_max, previous=plan,

@@ -290,6 +290,12 @@ def plan_trace(traj, t0: float, config: EnvConfig, dt: float = 0.1):
     return traj.position(t), values
 
 
+def probe_limits(config: EnvConfig) -> tuple[float, float]:
+    """The (v_max, a_max) of the ``plan_probe``: full speed, the top of ``v_max_range``, at
+    the bottom of ``a_max_range``."""
+    return config.v_max_range[1], config.a_max_range[0]
+
+
 def probe_trace(result, config: EnvConfig):
     """What ``o_plan`` draws with ``plan_probe``: :func:`plan_trace` of a fresh planner
     result from its start, all -1 if its status is not "ok"."""
@@ -416,9 +422,9 @@ class ParamControlEnv(_EnvBase):
                             v_max, a_max, previous=self.plan, config=self.config.planner)
 
     def probe(self):
-        """The ``plan_probe`` of ``o_plan``: the planner result at full speed from here,
-        ``(v_max_range[1], a_max_range[0])``; it does not change what the rover follows."""
-        return self.plan_from_here(self.config.v_max_range[1], self.config.a_max_range[0])
+        """The ``plan_probe`` of ``o_plan``: the planner result at :func:`probe_limits` from
+        here; it does not change what the rover follows."""
+        return self.plan_from_here(*probe_limits(self.config))
 
     def _observe(self) -> np.ndarray:
         s = self.world.state
