@@ -40,7 +40,7 @@ import zipfile
 from typing import NamedTuple
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
+from numpy.lib.stride_tricks import as_strided
 
 # ============================================================================ helpers
 
@@ -253,8 +253,6 @@ class Conv2dCache(NamedTuple):
 # Patch order. From an NHWC input a patch is read in (kh, kw, C) order, from an NCHW input in
 # (C, kh, kw) order: in both cases the innermost run of the copy is contiguous in memory. The
 # weight matrix W_mat (K, O) is W's entries put in the same order.
-_PATCH_AXES = {"NHWC": (0, 1, 2, 4, 5, 3),  # windows (N, Ho, Wo, C, kh, kw) -> (.., kh, kw, C)
-               "NCHW": (0, 2, 3, 1, 4, 5)}  # windows (N, C, Ho, Wo, kh, kw) -> (.., C, kh, kw)
 _WEIGHT_AXES = {"NHWC": (2, 3, 1, 0), "NCHW": (1, 2, 3, 0)}  # W (O, C, kh, kw) -> (.., O)
 
 
@@ -279,18 +277,23 @@ def im2col(x, kh, kw, stride, layout="NHWC"):
         x: (N, H, W, C) if layout is "NHWC", (N, C, H, W) if "NCHW".
     Returns:
         cols: (N*Ho*Wo, kh*kw*C), rows in (n, p, q) order, columns in (kh, kw, C) order for
-        NHWC and (C, kh, kw) for NCHW. Built by one ``np.copyto`` from a strided
-        ``sliding_window_view`` into reusable workspace memory.
+        NHWC and (C, kh, kw) for NCHW. Built by one ``np.copyto`` from a strided view of
+        ``x`` (no copy) into reusable workspace memory.
+
+    The view: patch (n, p, q) entry (i, j, c) is x[n, p*s + i, q*s + j, c], so with x's byte
+    strides (sN, sH, sW, sC) the array of all patches (N, Ho, Wo, kh, kw, C) has strides
+    (sN, s*sH, s*sW, sH, sW, sC) over x's own memory (NCHW: inner axes (C, kh, kw)).
     """
     N, C, H, W = _spatial(x.shape, layout)
     Ho, Wo = conv_output_size(H, kh, stride), conv_output_size(W, kw, stride)
-    hw = (1, 2) if layout == "NHWC" else (2, 3)
-    win = sliding_window_view(x, (kh, kw), axis=hw)  # (N, H', W', C, kh, kw) or (N, C, H', W', ..)
     if layout == "NHWC":
-        win = win[:, :(Ho - 1) * stride + 1:stride, :(Wo - 1) * stride + 1:stride]
+        sN, sH, sW, sC = x.strides
+        inner, inner_strides = (kh, kw, C), (sH, sW, sC)
     else:
-        win = win[:, :, :(Ho - 1) * stride + 1:stride, :(Wo - 1) * stride + 1:stride]
-    win = win.transpose(_PATCH_AXES[layout])
+        sN, sC, sH, sW = x.strides
+        inner, inner_strides = (C, kh, kw), (sC, sH, sW)
+    win = as_strided(x, (N, Ho, Wo) + inner, (sN, stride * sH, stride * sW) + inner_strides,
+                     writeable=False)
     cols = _scratch(win.shape, x.dtype)
     parallel_copyto(cols, win)
     return cols.reshape(N * Ho * Wo, kh * kw * C)
