@@ -6,15 +6,14 @@ Times (medians over repeats, float32, input 2x84x84):
   act       batch 1, one step, hidden state carried (what the rover does at run time)
   fwd 32x8  forward over 32 sequences x 8 steps
   train BxT forward + backward to every parameter, at 32x8 and 64x8
-  ... dp    the same through ``nn.DataParallel``: each of ``--threads`` cores runs the whole
-            net on its share of the batch, on one BLAS thread
 and, when torch is importable, the same network in torch in the same run and the ratios
 NumPy / torch. Also the peak memory (tracemalloc, NumPy allocations) of one 32x8 training step,
 and a *floor*: the time of the network's matrix products alone (every GEMM a 32x8 forward, and
 a forward + backward, must do, timed one by one with ``np.matmul`` into ready buffers). No
 NumPy implementation that does its multiply-adds through ``matmul`` can be faster than the
-floor; its ratio to torch bounds the reachable ratio from below. It also times the products
-on one BLAS thread: divided by the cores, the floor of the data-parallel cases.
+floor; its ratio to torch bounds the reachable ratio from below. With threadpoolctl installed
+it also times the products on one BLAS thread: divided by the cores, the floor of a network
+that runs each core on its share of the batch.
 """
 
 from __future__ import annotations
@@ -39,10 +38,7 @@ def median_time(fn, repeats: int, warmup: int = 2) -> float:
     return float(np.median(ts))
 
 
-def numpy_cases(net, rng, threads: int):
-    """{case: (fn, the torch case it is compared with)}; "dp" cases run the net through
-    ``nn.DataParallel`` on ``threads`` cores."""
-    dp = nn.DataParallel(net, threads)
+def numpy_cases(net, rng):
     h = net.initial_state(1)
     obs1 = rng.random((1, 1, 2, 84, 84)).astype(np.float32)
 
@@ -50,30 +46,25 @@ def numpy_cases(net, rng, threads: int):
         nonlocal h
         _, h, _ = net.forward(obs1, h)
 
-    def make_train(B, T, model):
+    def make_train(B, T):
         obs = (rng.random((T, B, 2, 84, 84)) < 0.2).astype(np.float32)
         starts = np.zeros((T, B), bool)
         starts[0] = True
         dout = rng.standard_normal((T, B, 2)).astype(np.float32)
 
         def fwd():
-            model.forward(obs, None, starts)
+            net.forward(obs, None, starts)
 
         def train():
-            out, _, cache = model.forward(obs, None, starts)
-            model.zero_grad()
-            model.backward(dout, cache)
+            out, _, cache = net.forward(obs, None, starts)
+            net.zero_grad()
+            net.backward(dout, cache)
 
         return fwd, train
 
-    cases = {"act": (act, "act")}
-    for suffix, model in (("", net), (" dp", dp)):
-        fwd32, train32 = make_train(32, 8, model)
-        _, train64 = make_train(64, 8, model)
-        cases.update({f"fwd 32x8{suffix}": (fwd32, "fwd 32x8"),
-                      f"train 32x8{suffix}": (train32, "train 32x8"),
-                      f"train 64x8{suffix}": (train64, "train 64x8")})
-    return cases
+    fwd32, train32 = make_train(32, 8)
+    _, train64 = make_train(64, 8)
+    return {"act": act, "fwd 32x8": fwd32, "train 32x8": train32, "train 64x8": train64}
 
 
 def torch_cases(threads: int):
@@ -180,20 +171,20 @@ def main(argv=None):
 
     rng = np.random.default_rng(0)
     net = nn.paper_actor(rng=rng)
-    ours = numpy_cases(net, rng, args.threads)
+    ours = numpy_cases(net, rng)
     theirs = torch_cases(args.threads)
     print(f"paper actor: {net.num_params():,} parameters, float32; medians of "
           f"{args.repeats} runs")
-    print(f"{'case':<14} {'numpy ms':>10} {'torch ms':>10} {'ratio':>7}")
-    for name, (fn, theirs_name) in ours.items():
+    print(f"{'case':<12} {'numpy ms':>10} {'torch ms':>10} {'ratio':>7}")
+    for name, fn in ours.items():
         reps = args.repeats * (10 if name == "act" else 1)
         t_np = median_time(fn, reps) * 1e3
         if theirs is None:
-            print(f"{name:<14} {t_np:>10.2f} {'-':>10} {'-':>7}")
+            print(f"{name:<12} {t_np:>10.2f} {'-':>10} {'-':>7}")
         else:
             # interleave: our run, then theirs, so both see the same machine load
-            t_th = median_time(theirs[theirs_name], reps) * 1e3
-            print(f"{name:<14} {t_np:>10.2f} {t_th:>10.2f} {t_np / t_th:>7.2f}")
+            t_th = median_time(theirs[name], reps) * 1e3
+            print(f"{name:<12} {t_np:>10.2f} {t_th:>10.2f} {t_np / t_th:>7.2f}")
     print(f"peak memory of one 32x8 training step (numpy allocations): "
           f"{peak_train_memory_mb(net, rng):.0f} MB")
     act_shapes, _ = gemm_shapes(B=1, T=1)
@@ -202,8 +193,12 @@ def main(argv=None):
              "fwd 32x8": gemm_floor_ms(fwd_shapes, args.repeats)}
     floor["train 32x8"] = floor["fwd 32x8"] + gemm_floor_ms(bwd_shapes, args.repeats)
     print("GEMM floor (matmul alone): " + ", ".join(f"{k} {v:.2f} ms" for k, v in floor.items()))
-    if args.threads > 1:       # the same products on one BLAS thread
-        with nn.one_blas_thread():
+    try:                       # optional: the same products on one BLAS thread
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        threadpool_limits = None
+    if threadpool_limits is not None and args.threads > 1:
+        with threadpool_limits(1):
             one = gemm_floor_ms(fwd_shapes, args.repeats), gemm_floor_ms(bwd_shapes, args.repeats)
         print(f"  on one BLAS thread: fwd {one[0]:.1f} ms, train {one[0] + one[1]:.1f} ms; split "
               f"over {args.threads} cores without loss (each its share of the batch) that is "

@@ -6,9 +6,7 @@
     python benchmarks/bench_sac.py --only gru --steps 30000
 
 ``update`` times the paper preset (Table 3 nets, batch 32 sequences x (8 + 4 burn-in) steps of
-2x84x84 observations) and the laptop preset (2x42x42) on random rover-like observations, on
-one BLAS thread (``--threads 0``: the library default), then the laptop preset on every core
-twice: with the BLAS's threads, and with ``sac.threads`` = the cores (``nn.DataParallel``).
+2x84x84 observations) and the laptop preset (2x42x42) on random rover-like observations.
 ``mlp`` trains the feed-forward agent on Pendulum (target: mean return >= -200 at 20k steps);
 ``gru`` the recurrent agent on Pendulum *without* angular velocity (target >= -500). Prints
 the figures; it writes nothing.
@@ -18,23 +16,23 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
-import os
 import time
 
 import numpy as np
 
-from ugvlearn import nn, sac
+from ugvlearn import sac
 from ugvlearn.pendulum import Pendulum
 
 
 def blas_threads(n: int | None):
-    """One BLAS thread (n = 1), or leave the library default (None)."""
+    """Limit BLAS threads (threadpoolctl, if installed); None leaves them alone."""
     if n is None:
         return contextlib.nullcontext()
-    if n != 1:
-        raise ValueError("--threads: 1 (one BLAS thread) or 0 (the library default)")
-    return nn.one_blas_thread()
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return contextlib.nullcontext()
+    return threadpool_limits(n, user_api="blas")
 
 
 def fill_rover_like(agent: sac.SACAgent, steps: int, rng: np.random.Generator) -> None:
@@ -59,7 +57,7 @@ def bench_update(name: str, cfg: sac.SACConfig, repeats: int, obs_shape=(2, 84, 
         agent.update()
         times.append(time.perf_counter() - t0)
     ms = 1000 * float(np.median(times))
-    print(f"update() {name}: batch {cfg.batch_size} x ({cfg.seq_len} + {cfg.burn_in} burn-in)"
+    print(f"update() {name:7s}: batch {cfg.batch_size} x ({cfg.seq_len} + {cfg.burn_in} burn-in)"
           f" steps, {agent.actor.num_params():,} actor params: median {ms:.0f} ms "
           f"over {repeats} (min {1000 * min(times):.0f} ms)", flush=True)
     return ms
@@ -106,13 +104,6 @@ def main(argv=None) -> None:
         if "update" in parts:
             bench_update("paper", sac.paper_config(), args.repeats)
             bench_update("laptop", sac.laptop_config(), args.repeats, sac.LAPTOP_OBS_SHAPE)
-    if "update" in parts:  # the laptop preset on every core: BLAS threads, DataParallel
-        bench_update("laptop, BLAS on all cores", sac.laptop_config(), args.repeats,
-                     sac.LAPTOP_OBS_SHAPE)
-        bench_update(f"laptop, sac.threads={os.cpu_count()}",
-                     dataclasses.replace(sac.laptop_config(), threads=os.cpu_count()),
-                     args.repeats, sac.LAPTOP_OBS_SHAPE)
-    with blas_threads(args.threads or None):
         if "mlp" in parts:
             bench_pendulum(False, args.steps or 20_000, args.seed, 2000)
         if "gru" in parts:

@@ -189,62 +189,6 @@ def test_threads_give_bit_identical_results():
         nn.set_num_threads(0)
 
 
-@pytest.mark.parametrize("threads, B", [(2, 7), (3, 5), (4, 2)])
-def test_data_parallel_equals_the_net(threads, B):
-    """DataParallel: the outputs, the final hidden state, the extra input's gradient and
-    every parameter gradient (accumulated onto what is there) are the net's, in float64 up
-    to the rounding of the per-slice sums; uneven slices, h0, resets and an extra input."""
-    rng = np.random.default_rng(threads)
-    net = nn.conv_gru_net((2, 20, 20), 3, rng=rng, channels=(4, 8), kernels=(4, 3),
-                          strides=(2, 1), fc=(16,), hidden=8, head=(8,), extra_dim=2,
-                          dtype=np.float64)
-    dp = nn.DataParallel(net, threads)
-    T = 5
-    obs, extra = rng.random((T, B, 2, 20, 20)), rng.random((T, B, 2))
-    h0, starts = rng.random((B, 8)), rng.random((T, B)) < 0.3
-    dout = rng.standard_normal((T, B, 3))
-    runs = []
-    for model in (net, dp):
-        net.zero_grad()
-        for g in net.grads.values():
-            g += 1.0                       # backward must add onto this
-        out, h, cache = model.forward(obs, h0, starts, extra)
-        d_extra = model.backward(dout, cache)
-        runs.append((out, h, d_extra, {k: g.copy() for k, g in net.grads.items()}))
-    for a, b in zip(runs[0][:3], runs[1][:3]):
-        np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-14)
-    for k, g in runs[0][3].items():
-        np.testing.assert_allclose(runs[1][3][k], g, rtol=1e-12, atol=1e-12, err_msg=k)
-
-
-def test_data_parallel_replicas_share_the_parameters():
-    """An optimiser step on the net is seen by every worker; state I/O goes to the net."""
-    rng = np.random.default_rng(0)
-    net = nn.mlp_net(6, 2, rng=rng, fc=(8,), hidden=4, dtype=np.float64)
-    dp = nn.DataParallel(net, 2)
-    obs = rng.random((3, 4, 6))
-    out, _, cache = dp.forward(obs)
-    dp.zero_grad()
-    dp.backward(np.ones_like(out), cache)
-    nn.Adam(dp.params, dp.grads, lr=0.1).step()
-    np.testing.assert_allclose(dp.forward(obs)[0], net.forward(obs)[0], rtol=1e-13)
-    assert not np.allclose(dp.forward(obs)[0], out)
-    assert dp.state_dict().keys() == net.state_dict().keys() and dp.hidden_size == 4
-    h = dp.initial_state(1)                                 # batch 1: the net itself
-    np.testing.assert_array_equal(dp.forward(obs[:, :1], h)[0], net.forward(obs[:, :1], h)[0])
-
-
-def test_one_blas_thread_restores_the_thread_count():
-    blas = nn._numpy_openblas()
-    if blas is None:
-        pytest.skip("NumPy's BLAS is not a reachable OpenBLAS here")
-    get, _ = blas
-    before = get()
-    with nn.one_blas_thread():
-        assert get() == 1
-    assert get() == before
-
-
 def test_workspace_never_hands_out_live_memory():
     """Two forward passes, then both backward passes: each cache keeps its own patches."""
     rng = np.random.default_rng(0)

@@ -413,30 +413,6 @@ def test_every_loss_gradient_matches_finite_differences(kind):
     assert la_grad[0] == pytest.approx((vals[0] - vals[1]) / 2e-6, rel=1e-6)
 
 
-@pytest.mark.parametrize("kind", ["gru", "conv"])
-def test_threads_split_the_update_and_give_the_same_losses_and_grads(kind):
-    """threads=2 (nn.DataParallel over the batch) computes the same losses and gradients as
-    threads=1, up to float64 rounding; threads=0 is refused."""
-    rng = np.random.default_rng(5)
-    obs_shape = (2, 36, 36) if kind == "conv" else (3,)
-    batch = _tiny_batch(kind, rng, 6, 3, obs_shape)
-    eps = rng.normal(size=(6, 3, 2))
-    results = []
-    for threads in (1, 2):
-        agent = sac.SACAgent(obs_shape, [-1.0, 0.0], [1.0, 2.0],
-                             _tiny_config(kind, threads=threads))
-        info = agent.compute_losses(batch, eps)
-        results.append((info, {f"{name}.{k}": g.copy() for name, net in agent._modules().items()
-                               for k, g in net.grads.items()}))
-    assert isinstance(agent.actor, nn.DataParallel)
-    for key in ("loss_q", "loss_pi", "loss_alpha"):
-        assert results[1][0][key] == pytest.approx(results[0][0][key], rel=1e-12)
-    for k, g in results[0][1].items():
-        np.testing.assert_allclose(results[1][1][k], g, rtol=1e-10, atol=1e-13, err_msg=k)
-    with pytest.raises(ValueError, match="threads"):
-        sac.SACAgent(obs_shape, [-1.0, 0.0], [1.0, 2.0], _tiny_config(kind, threads=0))
-
-
 def test_actor_gradient_flows_through_the_critics_action_input():
     """With alpha = 0 the actor's only gradient is dQ/da; it must be non-zero and correct."""
     rng = np.random.default_rng(11)

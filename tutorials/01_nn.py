@@ -27,7 +27,6 @@
 
 # %%
 import os
-import time
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -229,42 +228,6 @@ print(f"loss {first_loss:.4f} -> {loss:.4f}")
 assert loss < first_loss
 
 # %% [markdown]
-# ## 5. Using every core: `DataParallel`
-#
-# NumPy spreads only the matrix products over the cores (inside the BLAS); the copies and
-# elementwise passes between them run on one core. `nn.DataParallel(net, threads)` instead
-# gives each core its share of the B sequences and runs the *whole* network on it, with the
-# BLAS on one thread per core (NumPy releases the GIL inside large operations, so the threads
-# really run side by side). The parameter gradients are the sum of the shares' gradients,
-# because the loss is a sum over samples. Same interface as the net:
-
-# %%
-dp = nn.DataParallel(actor, threads=2)
-out_net, _, cache_net = actor.forward(obs)
-out_dp, _, cache_dp = dp.forward(obs)
-print("max |dp - net| on the outputs:", float(np.abs(out_dp - out_net).max()))
-assert np.allclose(out_dp, out_net, atol=1e-5)
-actor.zero_grad()
-actor.backward(np.ones_like(out_net), cache_net)
-g_net = actor.grads["pre.0.weight"].copy()
-dp.zero_grad()
-dp.backward(np.ones_like(out_dp), cache_dp)
-print("max |dp - net| on a weight gradient:", float(np.abs(actor.grads["pre.0.weight"] - g_net).max()))
-assert np.allclose(actor.grads["pre.0.weight"], g_net, rtol=1e-4, atol=1e-6)
-reps = 1 if SMALL else 5
-for name, model in (("net", actor), ("DataParallel", dp)):
-    model.forward(obs)  # warm up: the first pass allocates the workspaces
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        model.forward(obs)
-    print(f"{name:>12}: forward {1e3 * (time.perf_counter() - t0) / reps:.1f} ms")
-
-# %% [markdown]
-# The sums are grouped by share, so the last bits differ from the single-threaded run (a
-# training run with `sac.threads=2` therefore takes its own course, like another seed).
-# `python benchmarks/bench_nn.py` compares both with torch.
-
-# %% [markdown]
 # ## Summary
 #
 # * Each layer is a forward/backward pair with a named cache; modules add parameter dicts.
@@ -272,7 +235,6 @@ for name, model in (("net", actor), ("DataParallel", dp)):
 # * A GRU over a sequence is one GEMM for all input projections, then a loop over time;
 #   BPTT runs the loop backwards, and `starts` cuts both the memory and its gradient.
 # * Finite differences in float64 check every gradient to ~1e-8.
-# * `DataParallel` runs the whole net on every core, each on its share of the batch.
 #
 # ## Exercises
 #

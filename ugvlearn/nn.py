@@ -26,9 +26,6 @@ Conventions
   NHWC, with image patches in (kh, kw, C) order, so one convolution's GEMM output *is* the next
   convolution's input. The conversion is an explicit layer (``ToNHWC`` / ``ToNCHW``).
 * Sequences are time-major: ``(T, B, features)``, as torch's ``nn.GRU`` default.
-* Cores: the BLAS splits each matrix product over the cores, and the conv layers split their
-  big copies over threads (bit-identical results). ``DataParallel`` goes further: every core
-  runs the whole network on its share of the batch.
 
 References: Cho et al. 2014 and PyTorch's ``nn.GRU`` documentation for the GRU equations
 (G1)-(G4) below; CS231n for im2col.
@@ -36,13 +33,9 @@ References: Cho et al. 2014 and PyTorch's ``nn.GRU`` documentation for the GRU e
 
 from __future__ import annotations
 
-import contextlib
-import copy
-import ctypes
 import os
 import sys
 import tempfile
-import threading
 import zipfile
 from typing import NamedTuple
 
@@ -95,7 +88,7 @@ def _split(fn, n: int, nbytes: int) -> None:
     (in the caller alone when ``nbytes`` is small or there is one thread)."""
     global _POOL
     k = min(num_threads(), n)
-    if k <= 1 or nbytes < _PARALLEL_MIN_BYTES or _in_worker():
+    if k <= 1 or nbytes < _PARALLEL_MIN_BYTES:
         fn(0, n)
         return
     if _POOL is None:
@@ -170,20 +163,13 @@ class Workspace:
 
 
 #: The workspace the conv functions use; small arrays (< 256 KiB) are allocated directly.
-#: Each :class:`DataParallel` worker thread uses a workspace of its own instead.
 WORKSPACE = Workspace()
-_WORKER = threading.local()  # .workspace is set inside a DataParallel worker thread
-
-
-def _in_worker() -> bool:
-    return getattr(_WORKER, "workspace", None) is not None
 
 
 def _scratch(shape, dtype, zero=False) -> np.ndarray:
     if np.prod(shape) * np.dtype(dtype).itemsize < 256 * 1024:
         return np.zeros(shape, dtype) if zero else np.empty(shape, dtype)
-    ws = getattr(_WORKER, "workspace", None) or WORKSPACE
-    return ws.zeros(shape, dtype) if zero else ws.empty(shape, dtype)
+    return WORKSPACE.zeros(shape, dtype) if zero else WORKSPACE.empty(shape, dtype)
 
 
 # ============================================================================ Linear
@@ -961,154 +947,6 @@ class RecurrentNet(Module):
             self.encoder.backward(np.ascontiguousarray(d[:, :cache.n_feat]), cache.enc,
                                   param_grads=True, input_grad=False)
         return d[:, cache.n_feat:].reshape(T, B, -1) if has_extra else None
-
-
-# ============================================================================ data parallelism
-
-
-def _numpy_openblas():
-    """(get, set) ctypes functions for the number of threads of the OpenBLAS that NumPy's
-    wheels bundle (found among the loaded libraries), or None (another BLAS, not Linux)."""
-    try:
-        with open("/proc/self/maps") as f:
-            paths = {line.split()[-1] for line in f if "openblas" in line.lower()}
-    except OSError:
-        return None
-    for path in sorted(p for p in paths if "numpy" in p):
-        lib = ctypes.CDLL(path)
-        for prefix, suffix in (("scipy_openblas_", "64_"), ("openblas_", "64_"),
-                               ("openblas_", "")):
-            get = getattr(lib, f"{prefix}get_num_threads{suffix}", None)
-            set_ = getattr(lib, f"{prefix}set_num_threads{suffix}", None)
-            if get is not None and set_ is not None:
-                get.restype, set_.argtypes = ctypes.c_int, [ctypes.c_int]
-                return get, set_
-    return None
-
-
-_OPENBLAS: tuple | None | bool = False  # False: not looked up yet
-
-
-@contextlib.contextmanager
-def one_blas_thread():
-    """Within the block, NumPy's BLAS runs every product on the calling thread only (restored
-    afterwards). A no-op where the BLAS cannot be reached (then set $OPENBLAS_NUM_THREADS=1)."""
-    global _OPENBLAS
-    if _OPENBLAS is False:
-        _OPENBLAS = _numpy_openblas()
-    if _OPENBLAS is None:
-        yield
-        return
-    get, set_ = _OPENBLAS
-    before = get()
-    set_(1)
-    try:
-        yield
-    finally:
-        set_(before)
-
-
-class DataParallelCache(NamedTuple):
-    bounds: list  # [(lo, hi)] the batch slice of each worker
-    caches: list  # each worker's RecurrentNetCache
-
-
-class DataParallel:
-    """A :class:`RecurrentNet` run on several cores at once, each on its share of the batch.
-
-    NumPy alone parallelises only inside the BLAS: one GEMM at a time is split over the
-    cores, while every copy and elementwise pass between two GEMMs runs on one core. Here
-    every worker thread runs the *whole* network on a contiguous slice of the B sequences,
-    with the BLAS on one thread (NumPy releases the GIL in every large operation, so the
-    slices really run side by side):
-
-        out[:, lo:hi], h_last[lo:hi] = net(obs[:, lo:hi], h0[lo:hi], starts[:, lo:hi])
-        grads = sum over the slices of each slice's grads     (the loss is a sum over samples)
-
-    Each worker has a replica of ``net`` that shares its parameter arrays (an optimiser
-    step is seen by all) but has its own grads and its own workspace. The results equal
-    ``net``'s up to float rounding (the batch sums are grouped by slice); they are the same
-    from run to run for a given number of threads. Batches smaller than ``threads`` run on
-    ``net`` directly. Same interface as ``RecurrentNet``: ``forward``, ``backward``,
-    ``params``, ``grads``, ``zero_grad``, ``initial_state``.
-    """
-
-    def __init__(self, net: RecurrentNet, threads: int | None = None):
-        self.net = net
-        self.threads = max(int(threads or num_threads()), 1)
-        self.params, self.grads = net.params, net.grads
-        shared = {id(v): v for v in net.params.values()}  # deepcopy keeps these, copies grads
-        self.replicas = [copy.deepcopy(net, dict(shared)) for _ in range(self.threads)]
-        self._workspaces = [Workspace() for _ in range(self.threads)]
-        self._pool = None
-
-    def __getattr__(self, name):  # hidden_size, initial_state, num_params, ... of the net
-        if name == "net":
-            raise AttributeError(name)
-        return getattr(self.net, name)
-
-    def zero_grad(self) -> None:
-        self.net.zero_grad()
-
-    def _run(self, fn, n: int):
-        """[fn(i) for i in range(n)], worker i on its own thread with workspace i."""
-        if self._pool is None:
-            from concurrent.futures import ThreadPoolExecutor
-            self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="ugvlearn-dp")
-
-        def job(i):
-            _WORKER.workspace = self._workspaces[i]
-            try:
-                return fn(i)
-            finally:
-                _WORKER.workspace = None
-
-        with one_blas_thread():
-            return list(self._pool.map(job, range(n)))
-
-    def forward(self, obs, h0=None, starts=None, extra=None):
-        """As :meth:`RecurrentNet.forward`: obs (T, B, ...) -> out (T, B, D), h_last (B, H),
-        cache (a DataParallelCache, for :meth:`backward`)."""
-        if obs.ndim < 3:
-            raise ValueError(f"DataParallel obs: expected (T, B, *obs_shape), received "
-                             f"shape {obs.shape}")
-        T, B = obs.shape[:2]
-        k = min(self.threads, B)
-        if k <= 1:
-            return self.net.forward(obs, h0, starts, extra)
-        bounds = [(B * i // k, B * (i + 1) // k) for i in range(k)]
-
-        def part(i):
-            lo, hi = bounds[i]
-            return self.replicas[i].forward(
-                np.ascontiguousarray(obs[:, lo:hi]), None if h0 is None else h0[lo:hi],
-                None if starts is None else np.asarray(starts)[:, lo:hi],
-                None if extra is None else np.ascontiguousarray(extra[:, lo:hi]))
-
-        parts = self._run(part, k)
-        out = np.concatenate([o for o, _, _ in parts], axis=1)
-        h_last = None if parts[0][1] is None else np.concatenate([h for _, h, _ in parts])
-        return out, h_last, DataParallelCache(bounds, [c for _, _, c in parts])
-
-    def backward(self, dout, cache, param_grads=True):
-        """As :meth:`RecurrentNet.backward`: accumulates into ``grads``; returns d_extra
-        (T, B, E) or None."""
-        if not isinstance(cache, DataParallelCache):
-            return self.net.backward(dout, cache, param_grads)
-
-        def part(i):
-            lo, hi = cache.bounds[i]
-            replica = self.replicas[i]
-            replica.zero_grad()
-            return replica.backward(np.ascontiguousarray(dout[:, lo:hi]), cache.caches[i],
-                                    param_grads)
-
-        d_extra = self._run(part, len(cache.bounds))
-        if param_grads:
-            for key, g in self.grads.items():
-                for replica in self.replicas[:len(cache.bounds)]:
-                    g += replica.grads[key]
-        return None if d_extra[0] is None else np.concatenate(d_extra, axis=1)
 
 
 # ============================================================================ builders

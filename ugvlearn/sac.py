@@ -566,11 +566,6 @@ class SACConfig:
     """Seed of every random number (nets, exploration, replay sampling)."""
     dtype: str = "float32"
     """Network dtype ('float64' for gradient checks)."""
-    threads: int = 1
-    """Cores for the networks in an update: > 1 runs every forward / backward of a batch
-    through ``nn.DataParallel`` (each core its share of the sequences, one BLAS thread each).
-    The sums are grouped differently, so the run's numbers differ in the last bits, and then
-    its course, as with another seed; acting (batch 1) is unaffected."""
 
     @property
     def recurrent(self) -> bool:
@@ -668,12 +663,6 @@ class SACAgent:
             self.obs_shape, A, cfg, np.random.default_rng(seeds[1]))
         self.critic1_targ.load_state_dict(self.critic1.state_dict())
         self.critic2_targ.load_state_dict(self.critic2.state_dict())
-        if cfg.threads < 1:
-            raise ValueError(f"SACConfig.threads must be >= 1, received {cfg.threads}")
-        if cfg.threads > 1:  # same params and grads dicts, forward / backward split over B
-            self.actor = nn.DataParallel(self.actor, cfg.threads)
-            for c in (self.critic1, self.critic2, self.critic1_targ, self.critic2_targ):
-                c.body = nn.DataParallel(c.body, cfg.threads)
         self.log_alpha = np.array([math.log(cfg.alpha0)], dtype=np.float64)
         self.log_alpha_grad = np.zeros(1)
         self.target_entropy = float(-A if cfg.target_entropy is None else cfg.target_entropy)
