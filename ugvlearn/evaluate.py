@@ -188,6 +188,9 @@ def fixed_results(env_config: EnvConfig, seeds, cfg: EvalConfig, cache_dir: str 
     settings = [(v, a) for v in cfg.grid_v for a in cfg.grid_a]
     if tuple(cfg.baseline) not in settings:
         settings.append(tuple(cfg.baseline))
+    # a fixed setting reads no observation: drop the probe's extra planner call per step
+    # (it never changes the drive, see test_env)
+    fixed_env = dataclasses.replace(env_config, plan_probe=False)
     out = {}
     for v, a in settings:
         method = ("fixed", float(v), float(a))
@@ -200,7 +203,7 @@ def fixed_results(env_config: EnvConfig, seeds, cfg: EvalConfig, cache_dir: str 
                 if progress is not None:
                     progress.update(len(seeds))
                 continue
-        out[fixed_name(v, a)] = run_method(env_config, method, seeds, cfg, progress=progress)
+        out[fixed_name(v, a)] = run_method(fixed_env, method, seeds, cfg, progress=progress)
         if path is not None:
             os.makedirs(cache_dir, exist_ok=True)
             tmp = path + ".tmp"
@@ -242,8 +245,10 @@ def format_table(report: dict) -> str:
                      f"{r['timeout']:.1%} | {r['travel_time']:.2f} | {r['speed']:.2f} | "
                      f"{r['score']:.3f} | {r['mean_v_max']:.2f} | {r['mean_a_max']:.2f} |")
     if "policy_vs_baseline" in report:
-        for key, label in (("policy_vs_baseline", "baseline"),
-                           ("policy_vs_best_fixed", f"best fixed ({report['best_fixed']})")):
+        pairs = [("policy_vs_baseline", "baseline")]
+        if report["best_fixed"] != report["baseline"]:     # a grid was run
+            pairs.append(("policy_vs_best_fixed", f"best fixed ({report['best_fixed']})"))
+        for key, label in pairs:
             d, lo, hi = report[key]
             lines.append(f"\nscore(policy) - score({label}) = {d:+.3f}, "
                          f"95 % CI [{lo:+.3f}, {hi:+.3f}] (paired over maps)")
