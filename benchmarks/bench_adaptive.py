@@ -1,6 +1,6 @@
 """How much can *any* state-dependent choice of v_max gain over a fixed one in this world?
 
-    python benchmarks/bench_adaptive.py [--maps 50] [--set test] [--workers 2]
+    python benchmarks/bench_adaptive.py [--maps 50] [--set test] [--workers 2] [--camera]
 
 Before asking a learned policy to beat every fixed setting (issue 6), this measures what
 hand-written rules get on the same held-out maps and env as ``ugvlearn evaluate`` (laptop
@@ -16,6 +16,8 @@ time, 1.0 = the straight distance at 4.5 m/s):
                  stays under 3 m/s^2 lateral for 2 s (one planner call per candidate)
   probe-v        4.5 m/s if the plan at 4.5 m/s passes replan's test, else v: what the
                  ``o_plan`` channel shows with ``env.plan_probe`` (one planner call)
+  visible        replan's v, capped so that the rover could stop inside the stretch of its
+                 plan the sensor sees free *now* (matters with ``--camera``)
   rollout-known  an oracle that *simulates* each candidate 2 steps ahead (then 3 steps at
                  1.5 m/s) on a copy of the env whose world is only the known map, and takes
                  the fastest that does not crash: the best use of what the rover knows
@@ -24,7 +26,9 @@ time, 1.0 = the straight distance at 4.5 m/s):
 
 The rules only read the env's state; they are not policies a rover could run as such
 (rollouts need a simulator), but they show whether the information to beat fixed settings
-is there, and where the remaining failures come from.
+is there, and where the remaining failures come from. ``--camera`` replaces the paper's
+all-around perception by a forward depth camera (87 deg field of view, line of sight), the
+default world of sessions 1-3.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
+import math
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
@@ -43,6 +48,10 @@ from ugvlearn.grid import OccupancyGrid
 
 ENV = dataclasses.replace(train.make_config("laptop").env, info_timing=False,
                           n_obstacles=250)
+#: ``--camera``: a forward depth camera (87 deg, line of sight) instead of the paper's
+#: all-around 5 m perception, the world of sessions 1-3.
+CAMERA = dataclasses.replace(ENV, world=dataclasses.replace(
+    ENV.world, sensing_fov=math.radians(87.0), line_of_sight=True))
 CANDIDATES = (4.5, 3.5, 2.5, 1.5)
 GRIP_MARGIN = 3.0  # m/s^2, a little under mu * g = 3.4
 
@@ -101,12 +110,52 @@ def _survives(env, v: float, known_only: bool) -> bool:
                           e.world.map.grid.origin)
         e.world.known.true, e.world._clearance = g, g.distance_to_obstacle()
     for u in (v, v, 1.5, 1.5, 1.5):
-        _, _, term, trunc, info = e.step(E.params_to_action(u, 6.0, ENV))
+        _, _, term, trunc, info = e.step(E.params_to_action(u, 6.0, e.config))
         if info["collided"]:
             return False
         if term or trunc:
             return True
     return True
+
+
+def visible_free_distance(env, reach: float = 6.0) -> float:
+    """Arc length (m) along the plan ahead that the sensor sees *now* as free: the first
+    point of the plan that is out of range, outside the field of view or behind a known
+    obstacle (ray sampled every half cell) ends it."""
+    w = env.world
+    p, yaw, res = w.state.p, w.state.yaw, w.map.grid.resolution
+    if env.plan is None:
+        ahead = p + np.outer(np.linspace(0, reach, 31), [np.cos(yaw), np.sin(yaw)])
+    else:
+        traj = env.plan.trajectory
+        t = np.linspace(w.tracker.clock, traj.duration, 60)
+        ahead = np.vstack([p, traj.position(t)])
+    seg = np.linalg.norm(np.diff(ahead, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    c = w.config
+    occ = w.known.occupied
+    for q, sq in zip(ahead[1:], s[1:]):
+        rel = q - p
+        d = float(np.hypot(*rel))
+        off = (math.atan2(rel[1], rel[0]) - yaw + math.pi) % (2 * math.pi) - math.pi
+        if d > c.sensing_range or abs(off) > 0.5 * c.sensing_fov:
+            return float(sq)
+        ray = p + np.outer(np.linspace(0, 1, max(2, int(d / (0.5 * res)) + 1)), rel)
+        cells = np.clip((ray / res).astype(int), 0, [occ.shape[1] - 1, occ.shape[0] - 1])
+        if occ[cells[:, 1], cells[:, 0]].any():
+            return float(sq)
+        if sq >= reach:
+            break
+    return float(s[-1])
+
+
+def rule_visible(env, margin: float = 0.5, tau: float = 0.4, brake: float = 3.0) -> float:
+    """The replan rule's v, but at most the v that stops inside the plan's visible free
+    stretch (minus ``margin`` m) when braking at ``brake`` m/s^2 after ``tau`` s:
+    v tau + v^2 / (2 brake) = d.  Clipped to 1.5-4.5 m/s."""
+    d = max(visible_free_distance(env) - margin, 0.0)
+    v = brake * (-tau + math.sqrt(tau ** 2 + 2 * d / brake))
+    return min(float(np.clip(v, 1.5, 4.5)), rule_replan(env))
 
 
 def rule_rollout(env, known_only: bool) -> float:
@@ -119,20 +168,21 @@ def rule_rollout(env, known_only: bool) -> float:
 RULES = {"nearest": rule_nearest, "plan": rule_plan, "replan": rule_replan,
          "probe-2.5": lambda env: rule_probe(env, 2.5),
          "probe-3.5": lambda env: rule_probe(env, 3.5),
+         "visible": rule_visible,
          "rollout-known": lambda env: rule_rollout(env, True),
          "rollout-true": lambda env: rule_rollout(env, False)}
 
 
 def episode(job) -> tuple[bool, float, float, float]:
     """(reached, travel time, score, mean v_max) of one rule on one map."""
-    seed, rule = job
-    env = E.ParamControlEnv(ENV)
+    seed, rule, config = job
+    env = E.ParamControlEnv(config)
     env.reset(seed=int(seed) % 2**31, options={"map_seed": int(seed), "n_obstacles": 250})
     done, vs = False, []
     while not done:
         v = rule if isinstance(rule, float) else RULES[rule](env)
         vs.append(v)
-        _, _, term, trunc, info = env.step(E.params_to_action(v, 6.0, ENV))
+        _, _, term, trunc, info = env.step(E.params_to_action(v, 6.0, config))
         done = term or trunc
     ok = bool(info["reached"])
     return ok, env.world.time, env.score() if ok else 0.0, float(np.mean(vs))
@@ -146,14 +196,18 @@ def main(argv=None):
     ap.add_argument("--fixed", type=float, nargs="*", default=[1.5, 2.0, 2.5, 3.0, 3.5, 4.0,
                                                                4.5])
     ap.add_argument("--rules", nargs="*", default=list(RULES))
+    ap.add_argument("--camera", action="store_true",
+                    help="sense with a forward depth camera (87 deg, line of sight)")
     args = ap.parse_args(argv)
+    config = CAMERA if args.camera else ENV
     seeds = W.evaluation_seeds(args.set, args.maps)
-    print(f"{args.maps} maps of set {args.set!r}, 250 obstacles, a_max 6")
+    sensor = "camera 87 deg, line of sight" if args.camera else "all around"
+    print(f"{args.maps} maps of set {args.set!r}, 250 obstacles, a_max 6, sensing {sensor}")
     print("| rule | success | travel time of successes (s) | score | mean v_max |")
     print("|---|---|---|---|---|")
     with ProcessPoolExecutor(args.workers) as pool:
         for rule in [float(v) for v in args.fixed] + list(args.rules):
-            out = list(pool.map(episode, [(s, rule) for s in seeds], chunksize=2))
+            out = list(pool.map(episode, [(s, rule, config) for s in seeds], chunksize=2))
             ok = np.array([o[0] for o in out])
             t = np.array([o[1] for o in out])
             name = f"fixed {rule:g}" if isinstance(rule, float) else rule

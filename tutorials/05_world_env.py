@@ -164,8 +164,10 @@ for v in (1.5, 3.0, 4.5):
 #
 # `o_t` is `(2, 84, 84)` float32: 8.4 m × 8.4 m around the rover, world-aligned (north up,
 # row 0 = south, so we draw with `origin="lower"`). Channel 0 is what the rover *knows* of
-# the map: its depth sensor sees 5 m ahead in an 87° field of view, and only the faces of
-# obstacles that nothing hides (line of sight); unknown space is free for the planner.
+# the map: like the paper's simulator (Swarm Playground's map server), its sensor reports every
+# obstacle within 5 m all around (`WorldConfig(sensing_fov=math.radians(87),
+# line_of_sight=True)` would make it a forward depth camera); unknown space is free for the
+# planner.
 # Channel 1 has +1 on the straight line to the goal and −1 on where its current velocity
 # takes it in 1 s.
 
@@ -269,8 +271,8 @@ plt.show()
 # * The rover is a kinematic bicycle with steering-rate, motor and friction-circle limits,
 #   tracked by PX4-style L1 guidance and a speed PI at 50 Hz. Its look-ahead grows with `v`,
 #   its grip-limited radius and its braking distance with `v²`: speed is physically risky.
-# * It senses the true map within 5 m, 87° and line of sight; unknown space is free for the
-#   planner; collisions are tested against the true map.
+# * It senses the true map within 5 m all around, as the paper's simulator does; unknown
+#   space is free for the planner; collisions are tested against the true map.
 # * `env.ParamControlEnv` is the POMDP: action in [−1, 1]² → (v_max, a_max) → replan → drive
 #   0.3 s → `(2, 84, 84)` observation and the reward of Eq. 6.
 #

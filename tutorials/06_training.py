@@ -138,8 +138,9 @@ for name in ("trajectories.png", "profiles.png"):
 # A tiny agent after a few hundred steps has learned little. The policy that ships with the
 # package was trained by `ugvlearn train` (laptop preset: 30k steps, about 30 minutes);
 # `ugvlearn demo` evaluates it. Its full results are in `benchmarks/RESULTS.md`: on 200 test
-# maps it beats every fixed setting's success-weighted score, though not the baseline's
-# success rate; the same preset with other seeds only comes close (RL runs vary a lot).
+# maps it is 53 % faster than the baseline at 97 % success (the baseline: 99.5 %), with a
+# success-weighted score just below the best fixed setting's; the same preset with seed 1
+# beats that score but crashes more often (RL runs vary a lot).
 #
 # Its observation has a third channel, the *probe* (`env.plan_probe`): the plan the planner
 # would make at full speed from the current state, drawn −1 where it needs more lateral grip
@@ -184,12 +185,14 @@ if shipped is not None:
     plt.show()
 
 # %% [markdown]
-# What it learned: it drives near the top of the range (4.5 m/s, a high a_max) while the
-# full-speed plan is feasible for the tyres, and lowers v_max, and a_max with it, when the probe
-# shows a swerve that would make the rover slide. On the first 50 test maps
-# (`python benchmarks/bench_probe_usage.py ugvlearn/data/laptop`) it commands about 4.2 m/s
-# where the probe is clear and 3.1 m/s where it is marked. Fixed settings cannot do this: a
-# fast one slides in the sharp swerves, a slow one wastes the open stretches.
+# What it learned: it drives fast (about 3.6 m/s) while the full-speed plan is feasible for
+# the tyres, and lowers v_max when the probe shows a swerve that would make the rover slide.
+# On the first 50 test maps (`python benchmarks/bench_probe_usage.py ugvlearn/data/laptop`)
+# the probe is marked at 40 % of the steps; there the policy commands 2.8 m/s (and a higher
+# a_max: 8.3 against 7.5 m/s²), against 3.6 m/s where it is clear. Fixed
+# settings cannot do this: a fast one slides in the sharp swerves, a slow one wastes the open
+# stretches. A hand-written rule that goes full speed unless the probe is marked, then 2.5 m/s,
+# still does better (RESULTS.md): the agent has not learned all there is to learn.
 
 # %% [markdown]
 # ## Summary

@@ -14,10 +14,11 @@ Four parts, in the order a reader meets them:
 3. **The rover** -- a kinematic bicycle (``paper.txt`` Table 1: wheel base 0.31 m, steering
    limit 0.7854 rad) with a steering-rate limit, a motor acceleration / braking limit and a
    friction-circle grip limit, plus PX4-style L1 lateral guidance and a speed PI.
-4. **Sensing** -- :class:`KnownMap` accumulates what a forward depth sensor sees of the true
-   map (5 m range, 87 deg field of view, line of sight; each configurable); what has not been
-   seen counts as free. :class:`World` ties map, rover, controllers and sensing together and
-   tests collisions against the *true* map.
+4. **Sensing** -- :class:`KnownMap` accumulates what the sensor sees of the true map: by
+   default every obstacle within 5 m all around, as the paper's simulator (Swarm Playground's
+   map server) reports it; a forward depth camera (87 deg field of view, line of sight) is a
+   configuration away. What has not been seen counts as free. :class:`World` ties map,
+   rover, controllers and sensing together and tests collisions against the *true* map.
 
 World frame: x east, y north, metres; headings in radians, counter-clockwise from +x.
 """
@@ -699,11 +700,14 @@ class WorldConfig:
 
     sensing_range: float = 5.0
     """Obstacles are perceived within this distance in metres (EGO's sensing horizon)."""
-    sensing_fov: float = math.radians(87.0)
-    """Horizontal field of view in radians centred on the heading (87 deg: a RealSense-class
-    depth camera as in EGO-Planner's simulator; 2*pi: all around)."""
-    line_of_sight: bool = True
-    """Obstacles hide what is behind them (a depth sensor) if True."""
+    sensing_fov: float = 2 * math.pi
+    """Horizontal field of view in radians centred on the heading. 2*pi (all around) is the
+    paper's perception: Swarm Playground's map server publishes every obstacle point within
+    the sensing range of the vehicle. ``math.radians(87)`` models a RealSense-class depth
+    camera instead."""
+    line_of_sight: bool = False
+    """Obstacles hide what is behind them (a depth camera) if True; the paper's map server
+    has no occlusion."""
     sense_period: float = 0.1
     """Seconds between two sensor updates (a 10 Hz depth sensor)."""
     goal_radius: float = 0.5
