@@ -84,9 +84,10 @@ class TrainConfig:
 
 
 def laptop_preset() -> TrainConfig:
-    """Sized to train on a 2-core laptop in under 30 minutes: ``sac.laptop_config`` on the
-    paper's 8.4 m window at 0.2 m per cell (42 x 42), 30k env steps, one SAC update every
-    other step.
+    """Sized to train on a 2-core laptop in about 30 minutes (29.5 measured in the camera
+    world; 34.5 in the current one, with a neighbour on the second core): ``sac.laptop_config``
+    on the paper's 8.4 m window at 0.2 m per cell (42 x 42), 30k env steps, one SAC update
+    every other step.
 
     Departures from the paper, each from measured runs (see ``benchmarks/RESULTS.md``):
 
