@@ -180,8 +180,8 @@ port = free_port()
 sim = S.SimRover(f"udpout:127.0.0.1:{port}", wm).start()
 with M.RoverClient(f"udpin:127.0.0.1:{port}") as client:
     rep_pol = D.drive(client, wm.goal, policy=make_policy(),
-                      known=D.FileMap(wm.grid, 5.0, 0.25), config=D.DriveConfig(env=env_cfg),
-                      print_fn=None)
+                      known=D.FileMap.for_world(wm.grid, env_cfg.world, env_cfg.rover.radius),
+                      config=D.DriveConfig(env=env_cfg), print_fn=None)
 sim.stop()
 ref_pol = E.run_episode(E.ParamControlEnv(env_cfg), make_policy(), options={"world_map": wm})
 print(f"policy: MAVLink {rep_pol.travel_time:.2f} s, env {ref_pol.time:.2f} s, "

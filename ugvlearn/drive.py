@@ -70,15 +70,24 @@ class DriveConfig:
 
 # ----------------------------------------------------------------------------- known maps
 class FileMap:
-    """A known map revealed from a given true map within the sensing range, as in the env."""
+    """A known map revealed from a given true map as the env's sensor would: within
+    ``sensing_range``, and optionally a field of view ``fov`` (radians) and line of sight,
+    as in :class:`world.WorldConfig` (defaults: the paper's all-around perception)."""
 
-    def __init__(self, grid: OccupancyGrid, sensing_range: float, rover_radius: float):
-        self.known = W.KnownMap(grid, sensing_range, rover_radius)
+    def __init__(self, grid: OccupancyGrid, sensing_range: float, rover_radius: float,
+                 fov: float = 2 * math.pi, line_of_sight: bool = False):
+        self.known = W.KnownMap(grid, sensing_range, rover_radius, fov, line_of_sight)
         self.grid_like = grid
 
+    @classmethod
+    def for_world(cls, grid: OccupancyGrid, world: W.WorldConfig, rover_radius: float):
+        """The sensor of ``world`` (range, field of view, line of sight) on ``grid``."""
+        return cls(grid, world.sensing_range, rover_radius, world.sensing_fov,
+                   world.line_of_sight)
+
     def update(self, state: M.VehicleState, scan: M.ObstacleScan | None) -> None:
-        """Reveal the cells within the sensing range of the rover (the scan is unused)."""
-        self.known.sense(state.position)
+        """Reveal what the sensor sees from the rover's pose (the scan is unused)."""
+        self.known.sense(state.position, state.yaw)
 
     @property
     def occupied(self) -> np.ndarray:
@@ -397,7 +406,7 @@ def _run_connected(client, args, wm, goal, policy, config) -> DriveReport:
     """The known map and geofence (default: the map's extent) for ``run``, then ``drive``."""
     st = client.state()
     if wm is not None:
-        known = FileMap(wm.grid, config.env.world.sensing_range, config.env.rover.radius)
+        known = FileMap.for_world(wm.grid, config.env.world, config.env.rover.radius)
     else:
         known = ScanMap.around(st.position, np.asarray(goal), config.scan_margin,
                                config.env.map.resolution, config.env.rover.radius)

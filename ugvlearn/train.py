@@ -84,10 +84,10 @@ class TrainConfig:
 
 
 def laptop_preset() -> TrainConfig:
-    """Sized to train on a 2-core laptop in about 30 minutes (29.5 measured in the camera
-    world; 34.5 in the current one, with a neighbour on the second core): ``sac.laptop_config``
-    on the paper's 8.4 m window at 0.2 m per cell (42 x 42), 30k env steps, one SAC update
-    every other step.
+    """Sized to train on a 2-core laptop in about 30 minutes (34.5 measured with another
+    job on the second core, see ``benchmarks/RESULTS.md``): ``sac.laptop_config`` on the
+    paper's 8.4 m window at 0.2 m per cell (42 x 42), 30k env steps, one SAC update every
+    other step.
 
     Departures from the paper, each from measured runs (see ``benchmarks/RESULTS.md``):
 
@@ -98,11 +98,11 @@ def laptop_preset() -> TrainConfig:
       agents trained on them only tied the best fixed setting;
     * 30k steps at 0.5 updates per step: twice the experience of 15k steps for the same
       number of (costly) updates;
-    * the actor learns at 3e-4 and the critics at 1e-3 (Table 4: 1e-3 and 1e-4), and a
-      collision costs -20 instead of Eq. 6's -1, which prices a crash like 20 steps of
-      driving (an agent maximising that drives as fast as the riskiest fixed setting); at -8
-      two seeds reached 90 % and 78.5 % success on the test maps, at -20 97 % and 91.5 %,
-      with higher scores too.
+    * the actor learns at 3e-4 and the critics at 1e-3 (Table 4: 1e-3 and 1e-4);
+    * a collision costs -20 instead of Eq. 6's -1. Eq. 6 prices a crash like a few seconds
+      of driving, and an agent maximising it drives as fast as the riskiest fixed setting;
+      at -8 two seeds reached 90 % and 78.5 % success on the test maps, at -20 97 % and
+      91.5 %, with higher scores too.
 
     The evaluation always reports outcomes, never these rewards. The run ends with model
     selection: the actor of each of its 10 checkpoints is scored on 50 ``val`` maps and the

@@ -709,7 +709,7 @@ class WorldConfig:
     """Obstacles hide what is behind them (a depth camera) if True; the paper's map server
     has no occlusion."""
     sense_period: float = 0.1
-    """Seconds between two sensor updates (a 10 Hz depth sensor)."""
+    """Seconds between two sensor updates (a 10 Hz sensor)."""
     goal_radius: float = 0.5
     """The goal counts as reached within this distance in metres."""
 
