@@ -151,6 +151,38 @@ def test_layouts_agree():
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12, err_msg=layout)
 
 
+def test_shared_patches_give_the_same_results_and_check_their_geometry():
+    """Nets that read the same images through the same first convolution can share one
+    im2col (``input_patches``): outputs and gradients are bit-identical to their own."""
+    rng = np.random.default_rng(0)
+    obs = rng.standard_normal((3, 2, 2, 20, 20)).astype(np.float32)  # (T, B, C, H, W)
+    nets = [nn.conv_gru_net((2, 20, 20), 2, rng=np.random.default_rng(s), channels=(4, 4),
+                            kernels=(4, 3), strides=(2, 1), fc=(8,), hidden=5, head=())
+            for s in (1, 2)]
+    pat = nets[0].input_patches(obs)
+    for net in nets:
+        for T, p in ((3, pat), (2, pat.first(2 * 2))):  # the first T steps: the first rows
+            out, _, cache = net.forward(obs[:T], patches=p)
+            ref, _, ref_cache = net.forward(obs[:T])
+            np.testing.assert_array_equal(out, ref)
+            dout = np.ones_like(out)
+            net.zero_grad()
+            net.backward(dout, cache)
+            g = {k: v.copy() for k, v in net.grads.items()}
+            net.zero_grad()
+            net.backward(dout, ref_cache)
+            for k in g:
+                np.testing.assert_array_equal(g[k], net.grads[k], err_msg=k)
+    with pytest.raises(ValueError, match="made from images"):
+        nets[0].forward(obs[:2], patches=pat)
+    other = nn.conv_gru_net((2, 20, 20), 2, rng=rng, channels=(4,), kernels=(5,),
+                            strides=(2,), fc=(8,), hidden=0, head=())
+    with pytest.raises(ValueError, match="kernel 4, stride 2"):
+        other.forward(obs, patches=pat)
+    with pytest.raises(ValueError, match="n must be in"):
+        pat.first(0)
+
+
 @pytest.mark.parametrize("layout", ["NHWC", "NCHW"])
 def test_input_grad_equals_col2im_of_patch_gradient(layout):
     rng = np.random.default_rng(0)

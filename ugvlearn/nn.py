@@ -242,6 +242,30 @@ def conv_output_size(size: int, kernel: int, stride: int) -> int:
     return (size - kernel) // stride + 1
 
 
+class Patches(NamedTuple):
+    """The im2col matrix of a batch of images, made once and read by several conv layers of
+    the same geometry (the SAC agent's five networks all start with the same convolution of
+    the same observations). A ``Conv2d`` given a ``Patches`` instead of images skips im2col.
+
+    Rows are in (n, p, q) order, so the patches of the first n images are the first rows:
+    :meth:`first` slices them without a copy.
+    """
+
+    cols: np.ndarray  # (N*Ho*Wo, kh*kw*C), as im2col returns it
+    x_shape: tuple  # the images' shape, in ``layout``
+    kernel: int
+    stride: int
+    layout: str  # "NHWC" or "NCHW": the images' layout
+
+    def first(self, n: int) -> "Patches":
+        """The patches of images [0, n)."""
+        N = self.x_shape[0]
+        if not 0 < n <= N:
+            raise ValueError(f"Patches.first: n must be in [1, {N}], received {n}")
+        return self._replace(cols=self.cols[: len(self.cols) // N * n],
+                             x_shape=(n, *self.x_shape[1:]))
+
+
 class Conv2dCache(NamedTuple):
     cols: np.ndarray  # (N*Ho*Wo, K) image patches, K = kh*kw*C
     W: np.ndarray  # (O, C, kh, kw)
@@ -342,14 +366,22 @@ def conv2d_gemm_forward(x, W, b, stride=1, layout="NHWC"):
     y[n, p, q, o] = b[o] + sum_{c, i, j} x[n, c, p*s + i, q*s + j] W[o, c, i, j]   (C1)
     computed as cols (N*Ho*Wo, K) @ W_mat (K, O): the GEMM's (N*Ho*Wo, O) output already is
     the NHWC input of the next convolution.
+
+    ``x`` may also be a :class:`Patches` of this geometry: its im2col is then reused.
     """
-    N, C, H, Wd = _spatial(x.shape, layout)
     O, _, kh, kw = W.shape
+    if isinstance(x, Patches):
+        if (x.kernel, x.stride, x.layout) != (kh, stride, layout):
+            raise ValueError(f"conv2d: patches for kernel {x.kernel}, stride {x.stride}, "
+                             f"{x.layout}; the layer has kernel {kh}, stride {stride}, {layout}")
+        cols, x_shape = x.cols, x.x_shape
+    else:
+        cols, x_shape = im2col(x, kh, kw, stride, layout), x.shape
+    N, C, H, Wd = _spatial(x_shape, layout)
     Ho, Wo = conv_output_size(H, kh, stride), conv_output_size(Wd, kw, stride)
-    cols = im2col(x, kh, kw, stride, layout)
     y = np.matmul(cols, weight_matrix(W, layout), out=_scratch((cols.shape[0], O), cols.dtype))
     _split(lambda lo, hi: np.add(y[lo:hi], b, out=y[lo:hi]), y.shape[0], y.nbytes)
-    return y.reshape(N, Ho, Wo, O), Conv2dCache(cols, W, x.shape, stride, layout)
+    return y.reshape(N, Ho, Wo, O), Conv2dCache(cols, W, x_shape, stride, layout)
 
 
 def conv2d_gemm_backward(dy, cache: Conv2dCache, param_grads=True, input_grad=True):
@@ -665,8 +697,27 @@ class Conv2d(Module):
                        "bias": _uniform(rng, bound, (out_channels,), dtype)}
         self.grads = _zeros_like_params(self.params)
 
+    @property
+    def input_layout(self) -> str:
+        return "NHWC" if self.layout == "NHWC" else "NCHW"
+
+    def patches(self, x) -> Patches:
+        """im2col of ``x`` for this layer, to pass to ``forward`` (of this or any layer of the
+        same kernel, stride and layout) in place of ``x``."""
+        k, layout = self.kernel_size, self.input_layout
+        return Patches(im2col(x, k, k, self.stride, layout), x.shape, k, self.stride, layout)
+
     def forward(self, x):
         c = self.in_channels
+        if isinstance(x, Patches):
+            if self.layout == "NCHW":
+                raise ValueError("Conv2d: the reference NCHW layer does not take Patches")
+            channels = x.x_shape[3 if x.layout == "NHWC" else 1]
+            if channels != c:
+                raise ValueError(f"Conv2d: patches of {channels}-channel images, the layer "
+                                 f"takes {c}")
+            return conv2d_gemm_forward(x, self.params["weight"], self.params["bias"],
+                                       self.stride, self.input_layout)
         if self.layout == "NHWC":
             _check(x, (None, None, None, c), self.dtype, "Conv2d input (N, H, W, C)")
             return conv2d_gemm_forward(x, self.params["weight"], self.params["bias"],
@@ -900,12 +951,23 @@ class RecurrentNet(Module):
         """Zero hidden state (B, H), or None for a feed-forward net."""
         return None if self.gru is None else self.gru.initial_state(batch)
 
-    def forward(self, obs, h0=None, starts=None, extra=None):
+    def input_patches(self, obs) -> Patches | None:
+        """The first convolution's im2col of obs (T, B, *obs_shape), to share with other nets
+        that start with the same convolution (``forward(obs, patches=...)``); None when the
+        encoder does not start with a fast (NHWC-output) convolution."""
+        first = self.encoder.layers[0] if self.encoder.layers else None
+        if not isinstance(first, Conv2d) or first.layout == "NCHW":
+            return None
+        return first.patches(obs.reshape(-1, *obs.shape[2:]))
+
+    def forward(self, obs, h0=None, starts=None, extra=None, patches=None):
         """Run the net over a batch of sequences.
 
         Args:
             obs: (T, B, *obs_shape).  h0: (B, H) or None (zeros).  starts: (T, B) bool or None.
             extra: (T, B, E) or None, concatenated to the encoder's features.
+            patches: ``input_patches(obs)`` (of this or another net), or None: the first
+                convolution then reads them instead of redoing im2col.
         Returns:
             out: (T, B, D), h_last: (B, H) (None without GRU), cache: RecurrentNetCache.
         """
@@ -913,7 +975,11 @@ class RecurrentNet(Module):
             raise ValueError(f"RecurrentNet obs: expected (T, B, *obs_shape), received "
                              f"shape {obs.shape}")
         T, B = obs.shape[:2]
-        f, c_enc = self.encoder.forward(obs.reshape(T * B, *obs.shape[2:]))
+        x = obs.reshape(T * B, *obs.shape[2:])
+        if patches is not None and patches.x_shape != x.shape:
+            raise ValueError(f"RecurrentNet patches: made from images {patches.x_shape}, "
+                             f"obs holds {x.shape}")
+        f, c_enc = self.encoder.forward(x if patches is None else patches)
         n_feat = f.shape[1]
         if extra is not None:
             _check(extra, (T, B, None), f.dtype, "RecurrentNet extra (T, B, E)")

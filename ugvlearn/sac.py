@@ -439,9 +439,10 @@ class Critic(nn.Module):
         self.grads = {**{f"body.{k}": v for k, v in body.grads.items()},
                       **{f"head.{k}": v for k, v in head.grads.items()}}
 
-    def features(self, obs, starts=None):
-        """obs (T, B, *obs_shape) -> (features (T, B, F), cache)."""
-        f, _, cache = self.body.forward(obs, None, starts)
+    def features(self, obs, starts=None, patches=None):
+        """obs (T, B, *obs_shape) -> (features (T, B, F), cache); ``patches``: see
+        ``nn.RecurrentNet.forward``."""
+        f, _, cache = self.body.forward(obs, None, starts, patches=patches)
         return f, cache
 
     def q(self, feats, a_norm):
@@ -526,6 +527,12 @@ class SACConfig:
     """Discount factor."""
     tau: float = 0.005
     """Polyak rate: target <- tau * online + (1 - tau) * target."""
+    actor_average: float = 0.0
+    """Rate of a moving average of the actor's weights, updated after every actor step
+    (avg <- rate * actor + (1 - rate) * avg, i.e. over about 1 / rate steps); 0: none. The
+    average is the policy that ``save(actor_only=True)`` writes (what is evaluated and
+    deployed); it changes less from one checkpoint to the next than the actor, which keeps
+    acting and learning as before."""
     actor_lr: float = 1e-3
     """Adam learning rate of the actor (lambda_pi)."""
     critic_lr: float = 1e-3
@@ -663,6 +670,11 @@ class SACAgent:
             self.obs_shape, A, cfg, np.random.default_rng(seeds[1]))
         self.critic1_targ.load_state_dict(self.critic1.state_dict())
         self.critic2_targ.load_state_dict(self.critic2.state_dict())
+        self.actor_avg = None  # the averaged actor (config.actor_average > 0)
+        if cfg.actor_average > 0:
+            self.actor_avg, _, _ = build_networks(self.obs_shape, A, cfg,
+                                                  np.random.default_rng(seeds[1]))
+            self.actor_avg.load_state_dict(self.actor.state_dict())
         self.log_alpha = np.array([math.log(cfg.alpha0)], dtype=np.float64)
         self.log_alpha_grad = np.zeros(1)
         self.target_entropy = float(-A if cfg.target_entropy is None else cfg.target_entropy)
@@ -747,8 +759,12 @@ class SACAgent:
         T = W - 1
         alpha = self.alpha
 
+        # the five nets start with the same convolution of the same obs: one im2col for all
+        pat = self.actor.input_patches(obs)
+        pat_T = None if pat is None else pat.first(T * obs.shape[1])
+
         # the policy on every observation of the window: a_pi for t < T, a' for t >= 1
-        out, _, c_actor = self.actor.forward(obs, None, starts)
+        out, _, c_actor = self.actor.forward(obs, None, starts, patches=pat)
         action_all, logp_all, c_sq = squashed_gaussian_forward(
             out[..., :A], out[..., A:], eps, self.low, self.high, cfg.log_std_min,
             cfg.log_std_max)
@@ -758,7 +774,7 @@ class SACAgent:
         # critic target (Eq. 3): target critics at (o', a'); constant for the losses below
         q_targ = []
         for net in (self.critic1_targ, self.critic2_targ):
-            f, _ = net.features(obs, starts)
+            f, _ = net.features(obs, starts, pat)
             q_targ.append(net.q(f[1:], self.normalize(a2))[0])
         backup = critic_backup(batch["reward"], batch["terminated"], q_targ[0], q_targ[1],
                                logp_a2, alpha, cfg.gamma)
@@ -766,7 +782,7 @@ class SACAgent:
         # critic loss (Eq. 3) and the critics at the policy's action (for Eq. 4)
         feats, q, q_pi = [], [], []
         for net in (self.critic1, self.critic2):
-            f, c_body = net.features(obs[:T], starts[:T])
+            f, c_body = net.features(obs[:T], starts[:T], pat_T)
             qi, c_q = net.q(f, self.normalize(batch["action"]))
             qpi, c_qpi = net.q(f, self.normalize(a_pi))
             feats.append(c_body)
@@ -818,13 +834,18 @@ class SACAgent:
             self.alpha_opt.step()
         polyak_update(self.critic1_targ.params, self.critic1.params, self.config.tau)
         polyak_update(self.critic2_targ.params, self.critic2.params, self.config.tau)
+        if self.actor_avg is not None:
+            polyak_update(self.actor_avg.params, self.actor.params, self.config.actor_average)
         self.updates += 1
         return info
 
     # ------------------------------------------------------------------ checkpoints
     def _modules(self):
-        return {"actor": self.actor, "critic1": self.critic1, "critic2": self.critic2,
-                "critic1_targ": self.critic1_targ, "critic2_targ": self.critic2_targ}
+        modules = {"actor": self.actor, "critic1": self.critic1, "critic2": self.critic2,
+                   "critic1_targ": self.critic1_targ, "critic2_targ": self.critic2_targ}
+        if self.actor_avg is not None:
+            modules["actor_avg"] = self.actor_avg
+        return modules
 
     def _optimizers(self):
         return {"actor_opt": self.actor_opt, "critic1_opt": self.critic1_opt,
@@ -834,10 +855,11 @@ class SACAgent:
         """Write networks, optimisers, log alpha, RNG state and config to one ``.npz``
         atomically (temp file + rename); the config also goes to ``<path>.json`` beside it.
         The replay buffer is not saved. ``actor_only`` writes just what acting needs (the
-        actor, log alpha, the config): a small file to deploy, not one to resume training."""
+        actor, or the averaged actor when there is one, log alpha, the config): a small file
+        to deploy, not one to resume training."""
         arrays = {}
-        parts = {"actor": self.actor} if actor_only else {**self._modules(),
-                                                           **self._optimizers()}
+        policy = self.actor if self.actor_avg is None else self.actor_avg
+        parts = {"actor": policy} if actor_only else {**self._modules(), **self._optimizers()}
         for name, m in parts.items():
             for k, v in m.state_dict().items():
                 arrays[f"{name}/{k}"] = v
@@ -872,6 +894,8 @@ class SACAgent:
             prefix = name + "/"
             m.load_state_dict({k[len(prefix):]: v for k, v in arrays.items()
                                if k.startswith(prefix)})
+        if meta.get("actor_only") and agent.actor_avg is not None:
+            agent.actor_avg.load_state_dict(agent.actor.state_dict())  # they are one policy
         agent.log_alpha[...] = arrays["log_alpha"]
         agent.updates = meta["updates"]
         agent.rng.bit_generator.state = meta["rng"]
