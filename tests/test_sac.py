@@ -572,32 +572,6 @@ def test_actor_only_checkpoint_is_small_and_acts_the_same(tmp_path):
         np.testing.assert_array_equal(a, b)
 
 
-def test_averaged_actor_is_a_moving_average_and_is_what_gets_deployed(tmp_path):
-    rate = 0.1
-    cfg = _tiny_config("gru", dtype="float64", learning_starts=30, buffer_size=200,
-                       actor_average=rate)
-    agent, _ = _short_run(cfg, 40)  # 11 updates
-    expected = {k: v.copy() for k, v in agent.actor_avg.params.items()}
-    before = {k: v.copy() for k, v in agent.actor.params.items()}
-    agent.update()
-    for k, v in agent.actor.params.items():
-        assert not np.array_equal(v, before[k])  # the actor moved
-        np.testing.assert_allclose(agent.actor_avg.params[k],
-                                   (1 - rate) * expected[k] + rate * v, rtol=1e-12)
-        assert not np.allclose(agent.actor_avg.params[k], v)  # and the average lags it
-    # the deployable file holds the average; the full checkpoint holds both
-    agent.save(tmp_path / "policy.npz", actor_only=True)
-    agent.save(tmp_path / "agent.npz")
-    small, full = (sac.SACAgent.load(tmp_path / n) for n in ("policy.npz", "agent.npz"))
-    for k in agent.actor.params:
-        np.testing.assert_array_equal(small.actor.params[k], agent.actor_avg.params[k])
-        np.testing.assert_array_equal(small.actor_avg.params[k], agent.actor_avg.params[k])
-        np.testing.assert_array_equal(full.actor.params[k], agent.actor.params[k])
-        np.testing.assert_array_equal(full.actor_avg.params[k], agent.actor_avg.params[k])
-    # without averaging there is no second actor, and the policy file holds the actor
-    assert _short_run(_tiny_config("gru", learning_starts=30), 35)[0].actor_avg is None
-
-
 # ============================================================================ pendulum + gymnasium
 
 

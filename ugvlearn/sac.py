@@ -527,12 +527,6 @@ class SACConfig:
     """Discount factor."""
     tau: float = 0.005
     """Polyak rate: target <- tau * online + (1 - tau) * target."""
-    actor_average: float = 0.0
-    """Rate of a moving average of the actor's weights, updated after every actor step
-    (avg <- rate * actor + (1 - rate) * avg, i.e. over about 1 / rate steps); 0: none. The
-    average is the policy that ``save(actor_only=True)`` writes (what is evaluated and
-    deployed); it changes less from one checkpoint to the next than the actor, which keeps
-    acting and learning as before."""
     actor_lr: float = 1e-3
     """Adam learning rate of the actor (lambda_pi)."""
     critic_lr: float = 1e-3
@@ -670,11 +664,6 @@ class SACAgent:
             self.obs_shape, A, cfg, np.random.default_rng(seeds[1]))
         self.critic1_targ.load_state_dict(self.critic1.state_dict())
         self.critic2_targ.load_state_dict(self.critic2.state_dict())
-        self.actor_avg = None  # the averaged actor (config.actor_average > 0)
-        if cfg.actor_average > 0:
-            self.actor_avg, _, _ = build_networks(self.obs_shape, A, cfg,
-                                                  np.random.default_rng(seeds[1]))
-            self.actor_avg.load_state_dict(self.actor.state_dict())
         self.log_alpha = np.array([math.log(cfg.alpha0)], dtype=np.float64)
         self.log_alpha_grad = np.zeros(1)
         self.target_entropy = float(-A if cfg.target_entropy is None else cfg.target_entropy)
@@ -834,18 +823,13 @@ class SACAgent:
             self.alpha_opt.step()
         polyak_update(self.critic1_targ.params, self.critic1.params, self.config.tau)
         polyak_update(self.critic2_targ.params, self.critic2.params, self.config.tau)
-        if self.actor_avg is not None:
-            polyak_update(self.actor_avg.params, self.actor.params, self.config.actor_average)
         self.updates += 1
         return info
 
     # ------------------------------------------------------------------ checkpoints
     def _modules(self):
-        modules = {"actor": self.actor, "critic1": self.critic1, "critic2": self.critic2,
-                   "critic1_targ": self.critic1_targ, "critic2_targ": self.critic2_targ}
-        if self.actor_avg is not None:
-            modules["actor_avg"] = self.actor_avg
-        return modules
+        return {"actor": self.actor, "critic1": self.critic1, "critic2": self.critic2,
+                "critic1_targ": self.critic1_targ, "critic2_targ": self.critic2_targ}
 
     def _optimizers(self):
         return {"actor_opt": self.actor_opt, "critic1_opt": self.critic1_opt,
@@ -855,11 +839,10 @@ class SACAgent:
         """Write networks, optimisers, log alpha, RNG state and config to one ``.npz``
         atomically (temp file + rename); the config also goes to ``<path>.json`` beside it.
         The replay buffer is not saved. ``actor_only`` writes just what acting needs (the
-        actor, or the averaged actor when there is one, log alpha, the config): a small file
-        to deploy, not one to resume training."""
+        actor, log alpha, the config): a small file to deploy, not one to resume training."""
         arrays = {}
-        policy = self.actor if self.actor_avg is None else self.actor_avg
-        parts = {"actor": policy} if actor_only else {**self._modules(), **self._optimizers()}
+        parts = {"actor": self.actor} if actor_only else {**self._modules(),
+                                                           **self._optimizers()}
         for name, m in parts.items():
             for k, v in m.state_dict().items():
                 arrays[f"{name}/{k}"] = v
@@ -894,8 +877,6 @@ class SACAgent:
             prefix = name + "/"
             m.load_state_dict({k[len(prefix):]: v for k, v in arrays.items()
                                if k.startswith(prefix)})
-        if meta.get("actor_only") and agent.actor_avg is not None:
-            agent.actor_avg.load_state_dict(agent.actor.state_dict())  # they are one policy
         agent.log_alpha[...] = arrays["log_alpha"]
         agent.updates = meta["updates"]
         agent.rng.bit_generator.state = meta["rng"]
