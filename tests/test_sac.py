@@ -552,6 +552,14 @@ def test_checkpoint_round_trip_and_clear_errors(tmp_path):
         sac.SACAgent.load(tmp_path / "text.npz")
     with pytest.raises(ValueError, match="no such file"):
         sac.SACAgent.load(tmp_path / "missing.npz")
+    # a checkpoint from another version of the config (an unknown field) names the file
+    arrays = nn.load_npz(path)
+    meta = json.loads(arrays["meta"].tobytes().decode())
+    meta["config"]["no_such_field"] = 1
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    nn.save_npz(tmp_path / "newer.npz", arrays)
+    with pytest.raises(ValueError, match=r"newer.npz.*unknown SACConfig fields \['no_such"):
+        sac.SACAgent.load(tmp_path / "newer.npz")
 
 
 def test_actor_only_checkpoint_is_small_and_acts_the_same(tmp_path):

@@ -111,6 +111,18 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
         train.train(str(run), resume=True, progress=False)
 
 
+def test_unreadable_policy_is_a_clear_error_before_any_worker_starts(uninterrupted, tmp_path):
+    from ugvlearn import evaluate
+
+    run, policy = uninterrupted
+    bad = tmp_path / "policy.npz"
+    bad.write_bytes(b"garbage")
+    cfg = train.load_run_config(str(run))
+    ecfg = evaluate.EvalConfig(maps=2, workers=2)
+    with pytest.raises(ValueError, match="policy.npz"):
+        evaluate.run_method(cfg.env, ("policy",), [1, 2], ecfg, str(bad))
+
+
 def test_override_reaches_nested_configs():
     cfg = train.make_config("tiny", ["env.control_period=0.4", "sac.gru_hidden=8",
                                      "env.rover.mu=0.7", "curriculum.n0=10"])

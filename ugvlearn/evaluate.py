@@ -108,6 +108,8 @@ def run_method(env_config: EnvConfig, method: tuple, seeds, cfg: EvalConfig,
                policy_path: str | None = None, progress=None) -> list[dict]:
     """Metrics of ``method`` (("fixed", v, a) or ("policy",)) on every map seed, in order."""
     jobs = [(method, int(s), cfg.n_obstacles, cfg.v_limit) for s in seeds]
+    if policy_path is not None and cfg.workers > 1:
+        SACAgent.load(policy_path)  # an unreadable file: a clear error here, not in a worker
     if cfg.workers <= 1:
         _init_worker(env_config, policy_path)
         out = []

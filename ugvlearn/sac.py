@@ -869,8 +869,11 @@ class SACAgent:
         if meta.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"'{path}': checkpoint format {meta.get('format')!r}, "
                              f"expected {CHECKPOINT_FORMAT!r}")
-        agent = cls(meta["obs_shape"], meta["low"], meta["high"],
-                    SACConfig.from_dict(meta["config"]))
+        try:
+            config = SACConfig.from_dict(meta["config"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"'{path}': unreadable agent config ({e})") from e
+        agent = cls(meta["obs_shape"], meta["low"], meta["high"], config)
         parts = {"actor": agent.actor} if meta.get("actor_only") else \
             {**agent._modules(), **agent._optimizers()}
         for name, m in parts.items():
