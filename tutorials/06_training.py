@@ -18,7 +18,7 @@
 # planner at fixed settings on held-out maps.
 #
 # Here we train a *tiny* agent for a few hundred steps, read its logs, evaluate it, and look
-# at the figures. `ugvlearn train` (the laptop preset, about 30 minutes) is how the shipped
+# at the figures. `ugvlearn train` (the laptop preset, about 25 minutes) is how the shipped
 # policy was made; the last section loads it.
 
 # %%
@@ -136,7 +136,7 @@ for name in ("trajectories.png", "profiles.png"):
 # ## 5. The shipped policy
 #
 # A tiny agent after a few hundred steps has learned little. The policy that ships with the
-# package was trained by `ugvlearn train` (laptop preset: 30k steps, about 30 minutes);
+# package was trained by `ugvlearn train` (laptop preset: 30k steps, about 25 minutes);
 # `ugvlearn demo` evaluates it. Its full results are in `benchmarks/RESULTS.md`: on 200 test
 # maps it is 53 % faster than the baseline at 97 % success (the baseline: 99.5 %), with a
 # success-weighted score just below the best fixed setting's; the same preset with seeds 1

@@ -84,10 +84,10 @@ class TrainConfig:
 
 
 def laptop_preset() -> TrainConfig:
-    """Sized to train on a 2-core laptop in about 30 minutes (34.5 measured with another
-    job on the second core, see ``benchmarks/RESULTS.md``): ``sac.laptop_config`` on the
-    paper's 8.4 m window at 0.2 m per cell (42 x 42), 30k env steps, one SAC update every
-    other step.
+    """Sized to train on a 2-core laptop in under 30 minutes (27.4 measured in all, selection
+    and evaluation included, with another job on the second core; ``benchmarks/RESULTS.md``):
+    ``sac.laptop_config`` on the paper's 8.4 m window at 0.2 m per cell (42 x 42), 30k env
+    steps, one SAC update every other step.
 
     Departures from the paper, each from measured runs (see ``benchmarks/RESULTS.md``):
 
