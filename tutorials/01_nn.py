@@ -228,10 +228,24 @@ print(f"loss {first_loss:.4f} -> {loss:.4f}")
 assert loss < first_loss
 
 # %% [markdown]
+# Several networks that read the same observations through the same first convolution (in
+# SAC: the actor, two critics and two target critics) need its im2col only once:
+# `input_patches(obs)` builds it, and `forward(obs, patches=...)` reads it instead of
+# copying the patches again. Same numbers, one big copy instead of five.
+
+# %%
+other = nn.paper_actor(rng=np.random.default_rng(1))  # another net, same first conv
+patches = actor.input_patches(obs)
+print("shared patches", patches.cols.shape)
+for net in (actor, other):
+    np.testing.assert_array_equal(net.forward(obs, patches=patches)[0], net.forward(obs)[0])
+
+# %% [markdown]
 # ## Summary
 #
 # * Each layer is a forward/backward pair with a named cache; modules add parameter dicts.
 # * A convolution is im2col + one GEMM; in NHWC the GEMM output is the next layer's input.
+#   Nets with the same first convolution of the same input can share its im2col (`Patches`).
 # * A GRU over a sequence is one GEMM for all input projections, then a loop over time;
 #   BPTT runs the loop backwards, and `starts` cuts both the memory and its gradient.
 # * Finite differences in float64 check every gradient to ~1e-8.

@@ -25,6 +25,8 @@ Conventions
 * Convolutions: the public functions take NCHW like torch. Internally the fast path works in
   NHWC, with image patches in (kh, kw, C) order, so one convolution's GEMM output *is* the next
   convolution's input. The conversion is an explicit layer (``ToNHWC`` / ``ToNCHW``).
+  Networks that start with the same convolution of the same images can share its patches
+  (``Patches``, ``RecurrentNet.input_patches``).
 * Sequences are time-major: ``(T, B, features)``, as torch's ``nn.GRU`` default.
 
 References: Cho et al. 2014 and PyTorch's ``nn.GRU`` documentation for the GRU equations
