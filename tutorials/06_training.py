@@ -139,7 +139,7 @@ for name in ("trajectories.png", "profiles.png"):
 # package was trained by `ugvlearn train` (laptop preset: 30k steps, about 25 minutes);
 # `ugvlearn demo` evaluates it. Its full results are in `benchmarks/RESULTS.md`: on 200 test
 # maps it is 53 % faster than the baseline at 97 % success (the baseline: 99.5 %), with a
-# success-weighted score just below the best fixed setting's; of three more seeds of the
+# success-weighted score just below the best fixed setting's; of four more seeds of the
 # same preset two beat that score but crash more often (RL runs vary a lot).
 #
 # Its observation has a third channel, the *probe* (`env.plan_probe`): the plan the planner
