@@ -181,6 +181,8 @@ def test_shared_patches_give_the_same_results_and_check_their_geometry():
         other.forward(obs, patches=pat)
     with pytest.raises(ValueError, match="n must be in"):
         pat.first(0)
+    with pytest.raises(ValueError, match="expected dtype float32"):
+        nets[0].forward(obs, patches=pat._replace(cols=pat.cols.astype(np.float64)))
 
 
 @pytest.mark.parametrize("layout", ["NHWC", "NCHW"])

@@ -681,6 +681,7 @@ class Conv2d(Module):
       "NCHW" (default): x (N, C, H, W) -> y (N, O, Ho, Wo), exactly as torch;
       "NHWC": x (N, H, W, C) -> y (N, Ho, Wo, O), the fast internal path;
       "NCHW->NHWC": x (N, C, H, W) -> y (N, Ho, Wo, O), the first layer of a fast stack.
+    The two fast layouts also take a :class:`Patches` of x (``patches(x)``) in place of x.
     Initialised as torch: W, b ~ U(+-1/sqrt(C*kh*kw)).
     """
 
@@ -714,10 +715,11 @@ class Conv2d(Module):
         if isinstance(x, Patches):
             if self.layout == "NCHW":
                 raise ValueError("Conv2d: the reference NCHW layer does not take Patches")
-            channels = x.x_shape[3 if x.layout == "NHWC" else 1]
+            channels = _spatial(x.x_shape, x.layout)[1]
             if channels != c:
                 raise ValueError(f"Conv2d: patches of {channels}-channel images, the layer "
                                  f"takes {c}")
+            _check(x.cols, (None, None), self.dtype, "Conv2d patches (N*Ho*Wo, kh*kw*C)")
             return conv2d_gemm_forward(x, self.params["weight"], self.params["bias"],
                                        self.stride, self.input_layout)
         if self.layout == "NHWC":
@@ -954,9 +956,10 @@ class RecurrentNet(Module):
         return None if self.gru is None else self.gru.initial_state(batch)
 
     def input_patches(self, obs) -> Patches | None:
-        """The first convolution's im2col of obs (T, B, *obs_shape), to share with other nets
-        that start with the same convolution (``forward(obs, patches=...)``); None when the
-        encoder does not start with a fast (NHWC-output) convolution."""
+        """The first convolution's im2col of obs (T, B, *obs_shape): a :class:`Patches` with
+        cols (T*B*Ho*Wo, kh*kw*C), to share with other nets that start with the same
+        convolution (``forward(obs, patches=...)``); None when the encoder does not start
+        with a fast (NHWC-output) convolution."""
         first = self.encoder.layers[0] if self.encoder.layers else None
         if not isinstance(first, Conv2d) or first.layout == "NCHW":
             return None
