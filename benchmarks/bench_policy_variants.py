@@ -1,0 +1,87 @@
+"""How much a trained policy leaves on the table (issue 6, criteria 2 and 3): its own actions
+against the same actions made more decisive, on the held-out maps.
+
+    python benchmarks/bench_policy_variants.py RUN [--maps 200] [--workers 2]
+        [--variants asis a-low snap a-low+snap] [--snap-at 3.5] [--snap-low 2.5]
+
+Runs the policy of ``RUN`` (``policy.npz`` and its ``config.json``) deterministically, as
+``ugvlearn evaluate`` does, and post-processes each action before the env sees it:
+
+* ``asis``: nothing (the figures of ``ugvlearn evaluate``);
+* ``a-low``: a_max pinned at the bottom of its range (6 m/s^2, what the probe assumes);
+* ``snap``: v_max set to the top of its range where the policy asks for at least
+  ``--snap-at`` m/s, and to ``--snap-low`` elsewhere: the policy's v_max read as a risk score
+  and turned into the two speeds of the probe-2.5 rule (``bench_adaptive.py``);
+* ``a-low+snap``: both.
+
+None of these is a policy the library ships: they measure whether the learned v_max ranks
+the situations well but is not decisive enough, and whether its a_max costs success. Prints
+success, mean travel time of the successes, the score of ``ugvlearn evaluate`` and the mean
+commanded limits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+from ugvlearn import env as E
+from ugvlearn import evaluate, train
+from ugvlearn import world as W
+from ugvlearn.sac import EpisodePolicy, SACAgent
+
+VARIANTS = ("asis", "a-low", "snap", "a-low+snap")
+
+
+def run_map(args) -> dict:
+    run, variant, seed, snap_at, snap_low = args
+    env_cfg = dataclasses.replace(train.load_run_config(run).env, info_timing=False)
+    env = E.ParamControlEnv(env_cfg)
+    policy = EpisodePolicy(SACAgent.load(os.path.join(run, "policy.npz")))
+    v_hi, a_lo = env_cfg.v_max_range[1], env_cfg.a_max_range[0]
+
+    def act(obs):
+        v, a = E.action_to_params(policy(obs), env_cfg)
+        if "snap" in variant:
+            v = v_hi if v >= snap_at else snap_low
+        if "a-low" in variant:
+            a = a_lo
+        return E.params_to_action(v, a, env_cfg)
+
+    result = E.run_episode(env, act, seed=int(seed) % 2**31,
+                           options={"map_seed": int(seed), "n_obstacles": 250})
+    return evaluate.episode_metrics(result, env.world.map, v_hi)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run")
+    ap.add_argument("--maps", type=int, default=200)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    ap.add_argument("--snap-at", type=float, default=3.5)
+    ap.add_argument("--snap-low", type=float, default=2.5)
+    args = ap.parse_args(argv)
+    seeds = W.evaluation_seeds("test", args.maps)
+    print(f"{args.run}, {args.maps} test maps; snap: v_max >= {args.snap_at:g} -> top, "
+          f"else {args.snap_low:g}")
+    print("| variant | success | travel s | score | mean v_max | mean a_max |")
+    print("|---|---|---|---|---|---|")
+    with ProcessPoolExecutor(args.workers) as pool:
+        for variant in args.variants:
+            jobs = [(args.run, variant, s, args.snap_at, args.snap_low) for s in seeds]
+            m = list(pool.map(run_map, jobs))
+            ok = [x for x in m if x["outcome"] == "goal"]
+            print(f"| {variant} | {100 * len(ok) / len(m):.1f} % | "
+                  f"{np.mean([x['time'] for x in ok]):.2f} | "
+                  f"{np.mean([x['score'] for x in m]):.3f} | "
+                  f"{np.mean([x['mean_v_max'] for x in m]):.2f} | "
+                  f"{np.mean([x['mean_a_max'] for x in m]):.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
