@@ -143,49 +143,6 @@ def test_backup_masks_terminated_only():
         sac.critic_backup(r[:, None], r, q1, q2, logp, 0.5, 0.9)
 
 
-def test_n_step_backup_stops_at_episode_and_window_ends():
-    g = 0.9
-    r = np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])[:, None]
-    v = 10.0 * np.arange(1, 7, dtype=float)[:, None]  # soft value after each transition
-    term, trunc = np.zeros((6, 1)), np.zeros((6, 1))
-    term[1], trunc[3] = 1.0, 1.0  # episode 1 ends at t=1, episode 2 is cut at t=3
-    b = sac.n_step_backup(r, term, trunc, v, g, n=3)
-    expected = [1 + g * 2,                  # its episode terminates one step on: no bootstrap
-                2.0,                        # terminated itself
-                3 + g * 4 + g**2 * 40,      # truncated at t=3: bootstraps from V_3
-                4 + g * 40,
-                5 + g * 6 + g**2 * 60,      # the window ends at t=5
-                6 + g * 60]
-    np.testing.assert_allclose(b[:, 0], expected, rtol=1e-12)
-    # n = 1 is Eq. 3's one-step target
-    rng = np.random.default_rng(3)
-    r, v = rng.normal(size=(2, 7, 4))
-    term = (rng.random((7, 4)) < 0.2).astype(float)
-    np.testing.assert_allclose(sac.n_step_backup(r, term, 0 * term, v, g, 1),
-                               r + g * (1 - term) * v, rtol=1e-12)
-    # beyond the window length, n changes nothing
-    np.testing.assert_array_equal(sac.n_step_backup(r, term, 0 * term, v, g, 7),
-                                  sac.n_step_backup(r, term, 0 * term, v, g, 30))
-    with pytest.raises(ValueError, match="at least 1"):
-        sac.n_step_backup(r, term, term, v, g, 0)
-
-
-def test_initial_action_sets_where_the_policy_mean_starts():
-    cfg = sac.SACConfig(fc=(8,), initial_action=(0.5, -0.9))
-    agent = sac.SACAgent((3,), [0.0, 6.0], [2.0, 10.0], cfg)
-    obs = np.random.default_rng(0).normal(size=(50, 3)).astype(np.float32)
-    a, _ = agent.act(obs, deterministic=True)
-    # tanh(mu) = (0.5, -0.9) on [-1, 1] is (1.5, 6.2) here, up to the last layer's weights
-    np.testing.assert_allclose(a.mean(axis=0), [1.5, 6.2], atol=0.15)
-    with pytest.raises(ValueError, match="initial_action"):
-        sac.SACAgent((3,), [0.0, 6.0], [2.0, 10.0], sac.SACConfig(initial_action=(1.0, 0.0)))
-
-
-def test_n_step_needs_a_recurrent_agent():
-    with pytest.raises(ValueError, match="n_step=3"):
-        sac.SACAgent((3,), [-1.0], [1.0], sac.SACConfig(n_step=3))
-
-
 def test_critic_and_actor_loss_gradients():
     rng = np.random.default_rng(4)
     q1, q2, y, logp = rng.normal(size=(4, 6, 5))
@@ -454,32 +411,6 @@ def test_every_loss_gradient_matches_finite_differences(kind):
         vals.append(agent.compute_losses(batch, eps)["loss_alpha"])
     agent.log_alpha[0] = old
     assert la_grad[0] == pytest.approx((vals[0] - vals[1]) / 2e-6, rel=1e-6)
-
-
-def test_n_step_critic_loss_uses_the_n_step_target():
-    """With n_step = 3 the critics regress on n_step_backup of the target critics' soft
-    values (recomputed here from the networks), which is not the one-step loss."""
-    rng = np.random.default_rng(13)
-    batch = _tiny_batch("gru", rng, 6, 3, (3,))
-    batch["truncated"] = np.zeros_like(batch["terminated"])
-    batch["truncated"][2, 0] = 1.0
-    eps = rng.normal(size=(6, 3, 2))
-    agent = sac.SACAgent((3,), [-1.0, 0.0], [1.0, 2.0], _tiny_config("gru", n_step=3))
-    out, _, _ = agent.actor.forward(batch["obs"], None, batch["starts"])
-    a, logp, _ = sac.squashed_gaussian_forward(out[..., :2], out[..., 2:], eps, agent.low,
-                                               agent.high)
-    q_targ = [net.q(net.features(batch["obs"], batch["starts"])[0][1:],
-                    agent.normalize(a[1:]))[0]
-              for net in (agent.critic1_targ, agent.critic2_targ)]
-    v = np.minimum(*q_targ) - agent.alpha * logp[1:]
-    y = sac.n_step_backup(batch["reward"], batch["terminated"], batch["truncated"], v,
-                          agent.config.gamma, 3)
-    q = [net.q(net.features(batch["obs"][:5], batch["starts"][:5])[0],
-               agent.normalize(batch["action"]))[0] for net in (agent.critic1, agent.critic2)]
-    expected = sac.critic_loss(q[0], q[1], y, batch["mask"])[0]
-    assert agent.compute_losses(batch, eps)["loss_q"] == pytest.approx(expected, rel=1e-12)
-    one_step = sac.SACAgent((3,), [-1.0, 0.0], [1.0, 2.0], _tiny_config("gru"))
-    assert abs(one_step.compute_losses(batch, eps)["loss_q"] - expected) > 1e-3
 
 
 def test_actor_gradient_flows_through_the_critics_action_input():

@@ -188,39 +188,6 @@ def critic_backup(reward, terminated, q1_targ, q2_targ, logp_a2, alpha, gamma):
     return reward + gamma * not_done * (q_pi_targ - alpha * logp_a2)
 
 
-def n_step_backup(reward, terminated, truncated, soft_value, gamma, n: int):
-    """The n-step version of the Eq. 3 target over a window of consecutive transitions.
-
-    For the transition at step t of a window of T (time-major, all arrays (T, B))::
-
-        backup_t = sum_{k=0}^{m} gamma^k r_{t+k} + gamma^(m+1) (1 - terminated_{t+m}) V_{t+m}
-
-    where ``V_j = min(Q'1, Q'2)(o_{j+1}, a') - alpha logp(a'|o_{j+1})`` is the soft value of the
-    observation after transition j (``soft_value``) and m < n is the first k at which the
-    episode ends (terminated or truncated), the window ends (t + k = T - 1), or k = n - 1.
-    So n = 1 is :func:`critic_backup`. As in R2D2 and Rainbow the rewards in between come from
-    the replayed actions, with no off-policy correction, and only the bootstrap carries the
-    entropy term. A reward is passed on for ``n - 1`` steps fewer, so a crash reaches the speed
-    choices that led to it n times sooner.
-    """
-    _same_shape(reward=reward, terminated=terminated, truncated=truncated,
-                soft_value=soft_value)
-    if n < 1:
-        raise ValueError(f"n must be at least 1, received {n}")
-    T = reward.shape[0]
-    terminated = np.asarray(terminated, dtype=bool)
-    ended = terminated | np.asarray(truncated, dtype=bool)
-    backup = np.zeros_like(soft_value)
-    running = np.ones(soft_value.shape, dtype=bool)  # t still adding rewards
-    for k in range(n):
-        j = np.minimum(np.arange(T) + k, T - 1)  # the step t + k (clamped: no longer running)
-        backup += np.where(running, gamma ** k * reward[j], 0.0)
-        stop = running & (ended[j] | (j == T - 1)[:, None] | (k == n - 1))
-        backup += np.where(stop & ~terminated[j], gamma ** (k + 1) * soft_value[j], 0.0)
-        running &= ~stop
-    return backup
-
-
 def critic_loss(q1, q2, backup, weight=None):
     """Eq. 3 for both critics: J_Q = sum_i mean_w 1/2 (Q_i(o, u) - backup)^2.
 
@@ -410,7 +377,7 @@ class ReplayBuffer:
         """A batch of transitions as a two-step window (T = 1), the layout ``update`` takes.
 
         Returns a dict: obs (2, N, *obs_shape) (obs[0] = o, obs[1] = o'), action (1, N, A),
-        reward, terminated and truncated (1, N), starts (2, N) bool, mask (1, N) and index (2, N).
+        reward (1, N), terminated (1, N), starts (2, N) bool, mask (1, N) and index (2, N).
         """
         idx = self._sample_valid(batch_size)
         return self._window(np.stack([idx, (idx + 1) % self.capacity]), 0, dtype)
@@ -425,8 +392,7 @@ class ReplayBuffer:
         starts[0] = True  # every window starts from a zero hidden state
         return {"obs": self.obs[index].astype(dtype), "action": self.action[tr].astype(dtype),
                 "reward": self.reward[tr].astype(dtype),
-                "terminated": self.terminated[tr].astype(dtype),
-                "truncated": self.truncated[tr].astype(dtype), "starts": starts,
+                "terminated": self.terminated[tr].astype(dtype), "starts": starts,
                 "mask": mask.reshape(T, -1), "index": index}
 
 
@@ -515,12 +481,6 @@ def build_networks(obs_shape, action_dim: int, cfg: "SACConfig", rng: np.random.
                           dtype=dtype)
 
     actor = trunk(2 * A, cfg.fc, cfg.gru_hidden, cfg.head)
-    if cfg.initial_action is not None:  # start the policy's mean tanh(mu) there
-        a0 = np.asarray(cfg.initial_action, dtype=float)
-        if a0.shape != (A,) or not np.all(np.abs(a0) < 1):
-            raise ValueError(f"initial_action must be {A} values in (-1, 1), received "
-                             f"{cfg.initial_action}")
-        actor.head.layers[-1].params["bias"][:A] = np.arctanh(a0)
     critics = []
     for _ in range(2):
         if cfg.gru_hidden:  # recurrent: body = encoder + fc + GRU, head on [h, a]
@@ -565,9 +525,6 @@ class SACConfig:
     """Widths of the fully connected layers after the GRU."""
     gamma: float = 0.99
     """Discount factor."""
-    n_step: int = 1
-    """Steps of replayed rewards in the critic target (:func:`n_step_backup`; 1: Eq. 3).
-    Recurrent agents only (they look ahead inside the sampled window)."""
     tau: float = 0.005
     """Polyak rate: target <- tau * online + (1 - tau) * target."""
     actor_lr: float = 1e-3
@@ -584,9 +541,6 @@ class SACConfig:
     """Temperature loss: 'log_alpha' (-log a (logp + H)) or 'alpha' (Eq. 5 as printed)."""
     learn_alpha: bool = True
     """Tune alpha by Eq. 5; False keeps alpha0."""
-    initial_action: tuple | None = None
-    """Where the untrained policy's mean action ``tanh(mu)`` starts, on the [-1, 1] scale of
-    each action (the bias of the actor's last layer); None: 0, the middle of the box."""
     log_std_min: float = -5.0
     """Lower bound of the policy's log-std (smooth tanh bound)."""
     log_std_max: float = 2.0
@@ -700,9 +654,6 @@ class SACAgent:
         self.high = np.asarray(action_high, dtype=self.dtype).reshape(-1)
         if not (np.all(np.isfinite(self.low)) and np.all(self.high > self.low)):
             raise ValueError("the action box needs finite bounds with high > low")
-        if cfg.n_step < 1 or (cfg.n_step > 1 and not cfg.recurrent):
-            raise ValueError(f"n_step={cfg.n_step}: it must be 1, or more for a recurrent "
-                             "agent (gru_hidden > 0), whose replay samples windows")
         self.action_dim = A = self.low.size
         self.scale = (self.high - self.low) / 2
         seeds = np.random.SeedSequence(cfg.seed).spawn(3)
@@ -787,7 +738,7 @@ class SACAgent:
         Fills ``actor.grads``, ``critic{1,2}.grads`` and ``log_alpha_grad``.
         Args:
             batch: dict from the replay (obs (W, B, ...), action/reward/terminated/mask (T, B),
-                truncated (T, B) when ``n_step > 1``, starts (W, B), with T = W - 1).
+                starts (W, B), with T = W - 1).
             eps: (W, B, A) the policy's reparameterisation noise.
         Returns: dict of scalars (losses, alpha, mean Q) for logging and checks.
         """
@@ -814,13 +765,8 @@ class SACAgent:
         for net in (self.critic1_targ, self.critic2_targ):
             f, _ = net.features(obs, starts, pat)
             q_targ.append(net.q(f[1:], self.normalize(a2))[0])
-        if cfg.n_step == 1:
-            backup = critic_backup(batch["reward"], batch["terminated"], q_targ[0],
-                                   q_targ[1], logp_a2, alpha, cfg.gamma)
-        else:
-            soft_value = np.minimum(q_targ[0], q_targ[1]) - alpha * logp_a2
-            backup = n_step_backup(batch["reward"], batch["terminated"], batch["truncated"],
-                                   soft_value, cfg.gamma, cfg.n_step)
+        backup = critic_backup(batch["reward"], batch["terminated"], q_targ[0], q_targ[1],
+                               logp_a2, alpha, cfg.gamma)
 
         # critic loss (Eq. 3) and the critics at the policy's action (for Eq. 4)
         feats, q, q_pi = [], [], []
