@@ -193,6 +193,16 @@ if shipped is not None:
 # settings cannot do this: a fast one slides in the sharp swerves, a slow one wastes the open
 # stretches. A hand-written rule that goes full speed unless the probe is marked, then 2.5 m/s,
 # still does better (RESULTS.md): the agent has not learned all there is to learn.
+#
+# What is missing? `python benchmarks/bench_policy_variants.py ugvlearn/data/laptop` runs the
+# shipped policy on the 200 test maps with its actions post-processed. Read its v_max as a risk
+# score and drive the rule's two speeds (4.5 m/s where it asks for 3.5 or more, else 2.5): the
+# score rises from 0.605 to 0.654 at the same 97 % success. Pin a_max at 6 as well: 97.5 % and
+# 0.659, better than every fixed setting. So the policy already tells the risky stretches from
+# the safe ones; it is just not decisive. A likely reason: a step at 4.5 m/s instead of 4.0
+# saves about 0.03 s, a return the critics cannot resolve, and the goal is rarely inside the
+# window, so the time saved shows only at the end of the episode, while the risk of speed is in
+# plain view.
 
 # %% [markdown]
 # ## Summary
@@ -209,6 +219,9 @@ if shipped is not None:
 #    an uninterrupted run's (the test suite does exactly this).
 # 2. Train with `env.control_period=0.6`: how does the number of decisions per episode change?
 # 3. Which fixed setting has the best score on your maps, and why not the fastest one?
+# 4. With `bench_policy_variants.py --variants snap --snap-at X`, find the threshold X that
+#    scores best for the shipped policy. Is its success rate still within 2 points of the
+#    baseline's?
 
 # %%
 resumed = os.path.join(workdir, "resumed")
