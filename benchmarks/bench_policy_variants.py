@@ -35,13 +35,23 @@ from ugvlearn import world as W
 from ugvlearn.sac import EpisodePolicy, SACAgent
 
 VARIANTS = ("asis", "a-low", "snap", "a-low+snap")
+EVAL = evaluate.EvalConfig()  # the maps' obstacle count and the score's v_limit
+
+
+_WORKER: dict = {}
+
+
+def init_worker(run: str) -> None:
+    """Read the run's env config and policy once per process."""
+    _WORKER["env_cfg"] = dataclasses.replace(train.load_run_config(run).env, info_timing=False)
+    _WORKER["agent"] = SACAgent.load(os.path.join(run, "policy.npz"))
 
 
 def run_map(args) -> dict:
-    run, variant, seed, snap_at, snap_low = args
-    env_cfg = dataclasses.replace(train.load_run_config(run).env, info_timing=False)
-    env = E.ParamControlEnv(env_cfg)
-    policy = EpisodePolicy(SACAgent.load(os.path.join(run, "policy.npz")))
+    """One test map with the policy's actions post-processed by ``variant``."""
+    variant, seed, snap_at, snap_low = args
+    env_cfg = _WORKER["env_cfg"]
+    env, policy = E.ParamControlEnv(env_cfg), EpisodePolicy(_WORKER["agent"])
     v_hi, a_lo = env_cfg.v_max_range[1], env_cfg.a_max_range[0]
 
     def act(obs):
@@ -53,8 +63,8 @@ def run_map(args) -> dict:
         return E.params_to_action(v, a, env_cfg)
 
     result = E.run_episode(env, act, seed=int(seed) % 2**31,
-                           options={"map_seed": int(seed), "n_obstacles": 250})
-    return evaluate.episode_metrics(result, env.world.map, v_hi)
+                           options={"map_seed": int(seed), "n_obstacles": EVAL.n_obstacles})
+    return evaluate.episode_metrics(result, env.world.map, EVAL.v_limit)
 
 
 def main(argv=None):
@@ -66,14 +76,15 @@ def main(argv=None):
     ap.add_argument("--snap-at", type=float, default=3.5)
     ap.add_argument("--snap-low", type=float, default=2.5)
     args = ap.parse_args(argv)
-    seeds = W.evaluation_seeds("test", args.maps)
+    seeds = W.evaluation_seeds(EVAL.eval_set, args.maps)
     print(f"{args.run}, {args.maps} test maps; snap: v_max >= {args.snap_at:g} -> top, "
           f"else {args.snap_low:g}")
     print("| variant | success | travel s | score | mean v_max | mean a_max |")
     print("|---|---|---|---|---|---|")
-    with ProcessPoolExecutor(args.workers) as pool:
+    with ProcessPoolExecutor(args.workers, initializer=init_worker,
+                             initargs=(args.run,)) as pool:
         for variant in args.variants:
-            jobs = [(args.run, variant, s, args.snap_at, args.snap_low) for s in seeds]
+            jobs = [(variant, s, args.snap_at, args.snap_low) for s in seeds]
             m = list(pool.map(run_map, jobs))
             ok = [x for x in m if x["outcome"] == "goal"]
             print(f"| {variant} | {100 * len(ok) / len(m):.1f} % | "
