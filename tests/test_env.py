@@ -233,6 +233,25 @@ def test_collision_reward_is_configurable():
     assert rewards[-1] == -5.0 and info["collided"]
 
 
+def test_progress_reward_adds_the_distance_made_good():
+    """Each step gains reward_progress per metre it brought the rover closer to the goal: the
+    shaping sums to reward_progress * (d_start - d_end), and a faster step earns more."""
+    cfg = E.EnvConfig(reward_progress=0.5)
+    per_step = {}
+    for v in (1.0, 2.0):
+        env = E.ParamControlEnv(cfg, replan=straight_planner)
+        wm = corridor_map()
+        rewards, flags, info = roll(env, E.params_to_action(v, 6.0, cfg), {"world_map": wm})
+        assert info["reached"]
+        plain = [E.REWARD_STEP] * (len(rewards) - 1) + [E.REWARD_GOAL]
+        shaping = np.array(rewards) - plain
+        made_good = np.linalg.norm(wm.goal - wm.start) - info["distance_to_goal"]
+        assert shaping.sum() == pytest.approx(0.5 * made_good, rel=1e-9)
+        assert np.all(shaping[1:-1] > 0)
+        per_step[v] = shaping[3]  # a step in full motion
+    assert per_step[2.0] > 1.6 * per_step[1.0]
+
+
 def test_score_reward_is_the_evaluation_score():
     env = E.ParamControlEnv(E.EnvConfig(reward="score"), replan=straight_planner)
     rewards, flags, info = roll(env, E.params_to_action(2.0, 6.0, env.config),

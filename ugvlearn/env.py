@@ -27,8 +27,9 @@ world-aligned (north up):
   along if the planner cannot make one that is "ok").
 
 Reward (Eq. 6): +1 goal reached, -1 collision, -1 step limit exceeded (``truncated``),
--0.1 otherwise; or, with ``EnvConfig.reward = "score"``, the evaluation's score at the goal
-and 0 otherwise.
+-0.1 otherwise, plus ``EnvConfig.reward_progress`` per metre made good toward the goal (0 by
+default); or, with ``EnvConfig.reward = "score"``, the evaluation's score at the goal and 0
+otherwise.
 """
 
 from __future__ import annotations
@@ -130,6 +131,15 @@ class EnvConfig:
     reward_collision: float = -1.0
     """Reward of a collision (Eq. 6: -1). Eq. 6 prices a crash like 20 steps of driving; a
     larger penalty makes the agent value safety more (see ``train.laptop_preset``)."""
+    reward_progress: float = 0.0
+    """Reward per metre the rover came closer to the goal during the step, added to Eq. 6's
+    (0: Eq. 6 alone). It is shaping by the potential ``-reward_progress * distance to goal``
+    (Ng et al. 1999, with gamma taken as 1): over an episode it adds ``reward_progress`` times
+    the distance made good, the same for every way of reaching the goal. What it changes is
+    *when* the agent is told that speed pays: the window rarely shows the goal, so without it
+    the time a faster step saves is invisible until the episode ends.
+    ``0.1 / (v_max_range[1] * control_period)`` (0.074) pays back the step cost at full speed
+    straight at the goal."""
     reward: str = "eq6"
     """Which reward: "eq6" (Eq. 6 with ``reward_collision``) or "score": the evaluation's
     score as a terminal reward, ``(d / v_hi) / t`` on reaching the goal (d the straight
@@ -369,6 +379,7 @@ class ParamControlEnv(_EnvBase):
         if self.world is None:
             raise RuntimeError("call reset() before step()")
         self.v_max, self.a_max = action_to_params(action, self.config)
+        d_before = self._distance_to_goal()
         self._replan_now()
         path = trajectory_to_path(self.plan.trajectory, self.config.path_sample_dt)
         drive = self.world.drive(path, self.config.control_period)
@@ -386,9 +397,14 @@ class ParamControlEnv(_EnvBase):
             reward = REWARD_TIMEOUT
         else:
             reward = REWARD_STEP
+        if self.config.reward == "eq6":
+            reward += self.config.reward_progress * (d_before - self._distance_to_goal())
         info = self._info()
         info.update(collided=drive.collided, reached=drive.reached, slid_steps=drive.slid)
         return self._observe(), reward, terminated, truncated, info
+
+    def _distance_to_goal(self) -> float:
+        return float(np.linalg.norm(self.world.map.goal - self.world.state.p))
 
     def score(self) -> float:
         """:func:`travel_score` of the time driven so far, with v_limit the top of
@@ -443,7 +459,7 @@ class ParamControlEnv(_EnvBase):
             "position": s.p.copy(), "velocity": s.velocity, "speed": s.v, "heading": s.yaw,
             "yaw_rate": s.yaw_rate, "time": w.time, "step": self.steps,
             "v_max": self.v_max, "a_max": self.a_max,
-            "goal": w.map.goal.copy(), "distance_to_goal": float(np.linalg.norm(w.map.goal - s.p)),
+            "goal": w.map.goal.copy(), "distance_to_goal": self._distance_to_goal(),
             "planner_status": None if res is None else res.status,
             "planner_reason": None if res is None else res.reason,
             "planner_time_s": None if res is None or not self.config.info_timing

@@ -170,7 +170,8 @@ def travel_time_reduction(a: list[dict], b: list[dict]) -> float:
 
 
 _IGNORED_BY_FIXED = ("obs_size", "obs_resolution", "heading_horizon", "plan_horizon",
-                       "plan_grip", "plan_probe", "reward", "reward_collision", "info_timing")
+                       "plan_grip", "plan_probe", "reward", "reward_collision", "reward_progress",
+                       "info_timing")
 """EnvConfig fields a fixed-setting episode does not depend on (it ignores observations and
 rewards): left out of the cache key, so policies with other observations share the cache."""
 
