@@ -203,6 +203,14 @@ if shipped is not None:
 # saves about 0.03 s, a return the critics cannot resolve, and the goal is rarely inside the
 # window, so the time saved shows only at the end of the episode, while the risk of speed is in
 # plain view.
+#
+# Make the saving visible and the agent does use it: with `--set env.reward_progress=0.074`
+# (a reward per metre made good toward the goal, which pays back the step cost at full speed)
+# and `--set sac.gamma=0.95`, one run scored 0.678 on the test maps, more than every fixed
+# setting with a confidence interval above zero, at 4.2 m/s where the probe is clear. But it
+# reached the goal on only 91 % of the maps: where the probe is marked it still asks for
+# 3.2 m/s on average, and most of its crashes come after several marked steps at 3.5 m/s or
+# more. Being fast where it is safe and slow where it is not, in one policy, is still open.
 
 # %% [markdown]
 # ## Summary
@@ -222,6 +230,8 @@ if shipped is not None:
 # 4. With `bench_policy_variants.py --variants snap --snap-at X`, find the threshold X that
 #    scores best for the shipped policy. Is its success rate still within 2 points of the
 #    baseline's?
+# 5. Train the tiny agent above with `env.reward_progress` at 0 and at 0.074: how do the
+#    episodes' mean v_max in the log compare?
 
 # %%
 resumed = os.path.join(workdir, "resumed")
