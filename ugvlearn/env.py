@@ -134,8 +134,9 @@ class EnvConfig:
     reward_progress: float = 0.0
     """Reward per metre the rover came closer to the goal during the step, added to Eq. 6's
     (0: Eq. 6 alone). It is shaping by the potential ``-reward_progress * distance to goal``
-    (Ng et al. 1999, with gamma taken as 1): over an episode it adds ``reward_progress`` times
-    the distance made good, the same for every way of reaching the goal. What it changes is
+    (Ng et al. 1999, with gamma taken as 1, so for gamma < 1 only nearly policy-invariant):
+    over an episode it adds ``reward_progress`` times the distance made good, the same for
+    every way of reaching the goal. What it changes is
     *when* the agent is told that speed pays: the window rarely shows the goal, so without it
     the time a faster step saves is invisible until the episode ends.
     ``0.1 / (v_max_range[1] * control_period)`` (0.074) pays back the step cost at full speed
