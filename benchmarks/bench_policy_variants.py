@@ -27,8 +27,6 @@ import dataclasses
 import os
 from concurrent.futures import ProcessPoolExecutor
 
-import numpy as np
-
 from ugvlearn import env as E
 from ugvlearn import evaluate, train
 from ugvlearn import world as W
@@ -85,13 +83,10 @@ def main(argv=None):
                              initargs=(args.run,)) as pool:
         for variant in args.variants:
             jobs = [(variant, s, args.snap_at, args.snap_low) for s in seeds]
-            m = list(pool.map(run_map, jobs))
-            ok = [x for x in m if x["outcome"] == "goal"]
-            print(f"| {variant} | {100 * len(ok) / len(m):.1f} % | "
-                  f"{np.mean([x['time'] for x in ok]):.2f} | "
-                  f"{np.mean([x['score'] for x in m]):.3f} | "
-                  f"{np.mean([x['mean_v_max'] for x in m]):.2f} | "
-                  f"{np.mean([x['mean_a_max'] for x in m]):.2f} |", flush=True)
+            r = evaluate.summarize(list(pool.map(run_map, jobs)))
+            print(f"| {variant} | {100 * r['success']:.1f} % | {r['travel_time']:.2f} | "
+                  f"{r['score']:.3f} | {r['mean_v_max']:.2f} | {r['mean_a_max']:.2f} |",
+                  flush=True)
 
 
 if __name__ == "__main__":

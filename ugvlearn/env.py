@@ -375,7 +375,9 @@ class ParamControlEnv(_EnvBase):
     def step(self, action):
         """Apply ``action`` (2,) in [-1, 1]: replan, drive ``control_period``, observe.
 
-        Returns ``(obs, reward, terminated, truncated, info)`` with Eq. 6's reward.
+        Returns ``(obs, reward, terminated, truncated, info)``: ``obs`` as
+        ``observation_space``, (C, S, S) float32; the reward of Eq. 6 (plus ``reward_progress``
+        times the metres made good toward the goal, if set).
         """
         if self.world is None:
             raise RuntimeError("call reset() before step()")
@@ -398,9 +400,9 @@ class ParamControlEnv(_EnvBase):
             reward = REWARD_TIMEOUT
         else:
             reward = REWARD_STEP
-        if self.config.reward == "eq6":
-            reward += self.config.reward_progress * (d_before - self._distance_to_goal())
         info = self._info()
+        if self.config.reward == "eq6":
+            reward += self.config.reward_progress * (d_before - info["distance_to_goal"])
         info.update(collided=drive.collided, reached=drive.reached, slid_steps=drive.slid)
         return self._observe(), reward, terminated, truncated, info
 
