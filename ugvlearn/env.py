@@ -87,6 +87,10 @@ class EnvConfig:
     """v_max in m/s reached at u_0 = -1 and u_0 = +1 (paper: [1.0, 4.5])."""
     a_max_range: tuple[float, float] = (6.0, 10.0)
     """a_max in m/s^2 reached at u_1 = -1 and u_1 = +1 (paper: [6.0, 10.0])."""
+    v_max_levels: tuple = ()
+    """If given, the speeds (m/s) v_max is snapped to, the nearest after the linear map of
+    ``v_max_range`` (empty: the paper's continuous v_max). With (2.5, 4.5) the agent
+    chooses between a careful and a full speed. Fixed settings are never snapped."""
     control_period: float = 0.3
     """Seconds the rover drives between two actions, a multiple of ``rover.dt`` (a baseline
     episode at 1.5 m/s over 30-35 m then takes about 80-110 steps)."""
@@ -161,7 +165,8 @@ REWARD_GOAL, REWARD_COLLISION, REWARD_TIMEOUT, REWARD_STEP = 1.0, -1.0, -1.0, -0
 def action_to_params(action, config: EnvConfig) -> tuple[float, float]:
     """Map ``u in [-1, 1]^2`` linearly to ``(v_max m/s, a_max m/s^2)``.
 
-    ``param = lo + (u + 1) / 2 * (hi - lo)``; ``u`` outside [-1, 1] is clipped. A NaN,
+    ``param = lo + (u + 1) / 2 * (hi - lo)``, then v_max snapped to the nearest of
+    ``config.v_max_levels`` if any; ``u`` outside [-1, 1] is clipped. A NaN,
     infinite or non-(2,) action raises ``ValueError``.
     """
     u = np.asarray(action, dtype=float)
@@ -171,7 +176,11 @@ def action_to_params(action, config: EnvConfig) -> tuple[float, float]:
         raise ValueError(f"action must be finite; got {u}")
     u = np.clip(u, -1.0, 1.0)
     (v0, v1), (a0, a1) = config.v_max_range, config.a_max_range
-    return float(v0 + 0.5 * (u[0] + 1) * (v1 - v0)), float(a0 + 0.5 * (u[1] + 1) * (a1 - a0))
+    v_max = v0 + 0.5 * (u[0] + 1) * (v1 - v0)
+    if config.v_max_levels:
+        levels = np.asarray(config.v_max_levels, float)
+        v_max = levels[np.argmin(np.abs(levels - v_max))]
+    return float(v_max), float(a0 + 0.5 * (u[1] + 1) * (a1 - a0))
 
 
 def params_to_action(v_max: float, a_max: float, config: EnvConfig) -> np.ndarray:

@@ -170,8 +170,8 @@ def travel_time_reduction(a: list[dict], b: list[dict]) -> float:
 
 
 _IGNORED_BY_FIXED = ("obs_size", "obs_resolution", "heading_horizon", "plan_horizon",
-                       "plan_grip", "plan_probe", "reward", "reward_collision", "reward_progress",
-                       "info_timing")
+                       "plan_grip", "plan_probe", "reward", "reward_collision",
+                       "reward_progress", "info_timing", "v_max_levels")
 """EnvConfig fields a fixed-setting episode does not depend on (it ignores observations and
 rewards): left out of the cache key, so policies with other observations share the cache."""
 
@@ -192,8 +192,8 @@ def fixed_results(env_config: EnvConfig, seeds, cfg: EvalConfig, cache_dir: str 
     if tuple(cfg.baseline) not in settings:
         settings.append(tuple(cfg.baseline))
     # a fixed setting reads no observation: drop the probe's extra planner call per step
-    # (it never changes the drive, see test_env)
-    fixed_env = dataclasses.replace(env_config, plan_probe=False)
+    # (it never changes the drive, see test_env); its v_max is never snapped
+    fixed_env = dataclasses.replace(env_config, plan_probe=False, v_max_levels=())
     out = {}
     for v, a in settings:
         method = ("fixed", float(v), float(a))
