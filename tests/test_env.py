@@ -59,6 +59,10 @@ def test_action_mapping_and_baseline():
     assert E.action_to_params(E.FixedParamPolicy()(None), c) == pytest.approx((1.5, 6.0))
     u = E.params_to_action(3.2, 7.1, c)
     assert E.action_to_params(u, c) == pytest.approx((3.2, 7.1), abs=1e-5)
+    levels = E.EnvConfig(v_max_levels=(2.5, 4.5))                # snapped to the nearest
+    assert E.action_to_params(E.params_to_action(3.4, 7.1, c), levels)[0] == 2.5
+    assert E.action_to_params(E.params_to_action(3.6, 7.1, c), levels)[0] == 4.5
+    assert E.action_to_params([-1, 0], levels) == (2.5, 8.0)
 
 
 @pytest.mark.parametrize("bad", [[np.nan, 0.0], [0.0, np.inf], [0.0], [0.0, 0.0, 0.0],
