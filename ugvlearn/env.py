@@ -2,7 +2,8 @@
 
 One step of :class:`ParamControlEnv`:
 
-1. map the agent's tanh output ``u in [-1, 1]^2`` linearly to ``(v_max, a_max)``;
+1. map the agent's tanh output ``u in [-1, 1]^2`` linearly to ``(v_max, a_max)`` (and v_max to
+   the nearest of ``EnvConfig.v_max_levels``, if given);
 2. replan from the rover's current state with those limits on the rover's *known* map
    inflated by its radius (``ugvlearn.planner.replan``);
 3. drive the rover along the new trajectory for a fixed ``control_period`` (``world.World``:
