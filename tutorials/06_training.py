@@ -138,14 +138,18 @@ for name in ("trajectories.png", "profiles.png"):
 # A tiny agent after a few hundred steps has learned little. The policy that ships with the
 # package was trained by `ugvlearn train` (laptop preset: 30k steps, about 25 minutes);
 # `ugvlearn demo` evaluates it. Its full results are in `benchmarks/RESULTS.md`: on 200 test
-# maps it is 53 % faster than the baseline at 97 % success (the baseline: 99.5 %), with a
-# success-weighted score just below the best fixed setting's; of four more seeds of the
-# same preset two beat that score but crash more often (RL runs vary a lot).
+# maps it is 57 % faster than the baseline at 97 % success (the baseline: 99.5 %), and its
+# success-weighted score (0.647) is above every fixed setting's (the best: 0.625), though not
+# yet by a significant margin; two more seeds of the same preset score 0.696 and 0.715 at
+# 94.5 and 93.5 % success
+# (RL runs vary a lot).
 #
 # Its observation has a third channel, the *probe* (`env.plan_probe`): the plan the planner
 # would make at full speed from the current state, drawn −1 where it needs more lateral grip
-# than 3 m/s² (the tyres give 3.4) or when the planner cannot make one. Below, the policy drives
-# one test map; at every step we also ask whether full speed is safe.
+# than 3 m/s² (the tyres give 3.4) or when the planner cannot make one. Its v_max is one of
+# two speeds, 2.5 or 4.5 m/s (`env.v_max_levels`: the env snaps the actor's continuous output
+# to the nearer one). Below, the policy drives one test map; at every step we also ask whether
+# full speed is safe.
 
 # %%
 from ugvlearn import demo  # noqa: E402
@@ -185,32 +189,23 @@ if shipped is not None:
     plt.show()
 
 # %% [markdown]
-# What it learned: it drives fast (about 3.6 m/s) while the full-speed plan is feasible for
-# the tyres, and lowers v_max when the probe shows a swerve that would make the rover slide.
-# On the first 50 test maps (`python benchmarks/bench_probe_usage.py ugvlearn/data/laptop`)
-# the probe is marked at 40 % of the steps; there the policy commands 2.8 m/s (and a higher
-# a_max: 8.3 against 7.5 m/s²), against 3.6 m/s where it is clear. Fixed
-# settings cannot do this: a fast one slides in the sharp swerves, a slow one wastes the open
-# stretches. A hand-written rule that goes full speed unless the probe is marked, then 2.5 m/s,
-# still does better (RESULTS.md): the agent has not learned all there is to learn.
+# What it learned: it drives at full speed while the full-speed plan is feasible for the
+# tyres, and takes the slow speed when the probe shows a swerve that would make the rover
+# slide. On the first 50 test maps (`python benchmarks/bench_probe_usage.py ugvlearn/data/laptop`)
+# the probe is marked at 39 % of the steps; there the policy's v_max averages 2.95 m/s (the
+# slow speed at about four steps in five), against 4.04 m/s where it is clear. Fixed settings
+# cannot do this: a fast one slides in the sharp swerves, a slow one wastes the open stretches.
+# A hand-written rule that goes full speed unless the probe is marked, then 2.5 m/s, still
+# reaches the goal more often (99 %, RESULTS.md): the agent has not learned all there is to learn.
 #
-# What is missing? `python benchmarks/bench_policy_variants.py ugvlearn/data/laptop` runs the
-# shipped policy on the 200 test maps with its actions post-processed. Read its v_max as a risk
-# score and drive the rule's two speeds (4.5 m/s where it asks for 3.5 or more, else 2.5): the
-# score rises from 0.605 to 0.654 at the same 97 % success. Pin a_max at 6 as well: 97.5 % and
-# 0.659, better than every fixed setting. So the policy already tells the risky stretches from
-# the safe ones; it is just not decisive. A likely reason: a step at 4.5 m/s instead of 4.0
-# saves about 0.03 s, a return the critics cannot resolve, and the goal is rarely inside the
-# window, so the time saved shows only at the end of the episode, while the risk of speed is in
-# plain view.
-#
-# Make the saving visible and the agent does use it: with `--set env.reward_progress=0.074`
-# (a reward per metre made good toward the goal, which pays back the step cost at full speed)
-# and `--set sac.gamma=0.95`, one run scored 0.678 on the test maps, more than every fixed
-# setting with a confidence interval above zero, at 4.2 m/s where the probe is clear. But it
-# reached the goal on only 91 % of the maps: where the probe is marked it still asks for
-# 3.2 m/s on average, and most of its crashes come after several marked steps at 3.5 m/s or
-# more. Being fast where it is safe and slow where it is not, in one policy, is still open.
+# Two changes from the paper made this policy (RESULTS.md, sessions 6-8). First, the time a
+# faster step saves was invisible to the critics: the goal is rarely inside the window, so it
+# showed only at the end of the episode. A reward per metre made good toward the goal
+# (`env.reward_progress=0.074`, which pays back the step cost at full speed) and a shorter
+# horizon (`sac.gamma=0.95`) make it visible at once. Second, agents that chose v_max freely
+# ranked the risky stretches well but were not decisive: where the probe was marked they asked
+# for about 3.2 m/s, where 2.5 was needed, and crashed after several such steps. With two
+# speeds to choose from, "slow down" is a whole step down.
 
 # %% [markdown]
 # ## Summary
@@ -227,9 +222,8 @@ if shipped is not None:
 #    an uninterrupted run's (the test suite does exactly this).
 # 2. Train with `env.control_period=0.6`: how does the number of decisions per episode change?
 # 3. Which fixed setting has the best score on your maps, and why not the fastest one?
-# 4. With `bench_policy_variants.py --variants snap --snap-at X`, find the threshold X that
-#    scores best for the shipped policy. Is its success rate still within 2 points of the
-#    baseline's?
+# 4. With `bench_policy_variants.py --variants a-low`, pin the shipped policy's a_max at
+#    6 m/s². Does its choice of a_max matter as much as its choice of v_max?
 # 5. Train the tiny agent above with `env.reward_progress` at 0 and at 0.074: how do the
 #    episodes' mean v_max in the log compare?
 
