@@ -141,8 +141,7 @@ for name in ("trajectories.png", "profiles.png"):
 # maps it is 57 % faster than the baseline at 97 % success (the baseline: 99.5 %), and its
 # success-weighted score (0.647) is above every fixed setting's (the best: 0.625), though not
 # yet by a significant margin; two more seeds of the same preset score 0.696 and 0.715 at
-# 94.5 and 93.5 % success
-# (RL runs vary a lot).
+# 94.5 and 93.5 % success (RL runs vary a lot).
 #
 # Its observation has a third channel, the *probe* (`env.plan_probe`): the plan the planner
 # would make at full speed from the current state, drawn −1 where it needs more lateral grip
