@@ -84,7 +84,7 @@ class TrainConfig:
 
 
 def laptop_preset() -> TrainConfig:
-    """Sized to train on a 2-core laptop in under 30 minutes (27.0 measured in all, selection
+    """Sized to train on a 2-core laptop in under 30 minutes (26.4 measured in all, selection
     and evaluation included, with another job on the second core; ``benchmarks/RESULTS.md``):
     ``sac.laptop_config`` on the paper's 8.4 m window at 0.2 m per cell (42 x 42), 30k env
     steps, one SAC update every other step.
@@ -106,16 +106,18 @@ def laptop_preset() -> TrainConfig:
     * a reward per metre made good toward the goal (``env.reward_progress``, 0.074: it pays
       back the step cost at full speed) and ``gamma = 0.95``: the time a faster step saves
       shows at once, not at a goal the window rarely holds;
-    * v_max is one of two speeds, 2.5 or 4.5 m/s (``env.v_max_levels``; a_max stays
+    * v_max is one of two speeds, 2.5 or 4.0 m/s (``env.v_max_levels``; a_max stays
       continuous): agents choosing it freely ranked the risky stretches well but were not
-      decisive, slowing to about 3.2 m/s where 2.5 was needed.
+      decisive, slowing to about 3.2 m/s where 2.5 was needed. The fast speed is 4.0, not the
+      top of the range: braking on the tyres' 3.4 m/s^2 plus one control period of reaction
+      takes 3.5 m at 4.0 m/s, inside the 4.2 m the observation shows ahead, but 4.3 m at 4.5.
 
     The evaluation always reports outcomes, never these rewards. The run ends with model
     selection: the actor of each of its 10 checkpoints is scored on 50 ``val`` maps and the
     best becomes ``policy.npz``. How it compares with the fixed settings, seed by seed, is in
     ``benchmarks/RESULTS.md``."""
     env = EnvConfig(obs_size=sac.LAPTOP_OBS_SHAPE[1], obs_resolution=0.2,
-                    reward_collision=-20.0, reward_progress=0.074, v_max_levels=(2.5, 4.5),
+                    reward_collision=-20.0, reward_progress=0.074, v_max_levels=(2.5, 4.0),
                     plan_horizon=2.0, plan_grip=3.0, plan_probe=True)
     agent = sac.laptop_config(actor_lr=3e-4, critic_lr=1e-3, updates_per_step=0.5, gamma=0.95)
     return TrainConfig(preset="laptop", total_steps=30_000, checkpoint_every=3_000,
