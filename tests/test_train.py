@@ -203,3 +203,14 @@ def test_fixed_settings_are_never_snapped_to_the_policys_levels():
                                     cfg, None)
     assert levels == plain
     assert plain["fixed 1.5,6"][0]["mean_v_max"] == pytest.approx(1.5)   # not 2.5
+
+
+def test_the_figures_baseline_is_never_snapped_either():
+    from ugvlearn import evaluate, figures
+    from ugvlearn import world as W
+    from ugvlearn.env import EnvConfig
+
+    seeds, cfg = W.evaluation_seeds("test", 1), evaluate.EvalConfig()
+    (_, _, res), = figures.drive_maps(EnvConfig(max_steps=10, v_max_levels=(2.5, 4.0)),
+                                      seeds, cfg)
+    assert np.allclose(res["baseline 1.5,6"].actions, (1.5, 6.0))

@@ -36,7 +36,7 @@ otherwise.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -309,6 +309,15 @@ def plan_trace(traj, t0: float, config: EnvConfig, dt: float = 0.1):
         over = lateral > config.plan_grip
         values[over[:-1] | over[1:]] = -1.0
     return traj.position(t), values
+
+
+def fixed_setting_config(config: EnvConfig) -> EnvConfig:
+    """The env a fixed (v_max, a_max) drives in: ``config`` without what only an agent uses.
+
+    A fixed setting reads no observation, so the probe's extra planner call per step goes
+    (it never changes the drive, see test_env), and its v_max is never snapped to
+    ``v_max_levels`` (the baseline's 1.5 m/s would become 2.5)."""
+    return replace(config, plan_probe=False, v_max_levels=())
 
 
 def probe_limits(config: EnvConfig) -> tuple[float, float]:

@@ -34,7 +34,14 @@ import numpy as np
 from scipy import stats
 
 from ugvlearn import world as W
-from ugvlearn.env import EnvConfig, FixedParamPolicy, ParamControlEnv, run_episode, travel_score
+from ugvlearn.env import (
+    EnvConfig,
+    FixedParamPolicy,
+    ParamControlEnv,
+    fixed_setting_config,
+    run_episode,
+    travel_score,
+)
 from ugvlearn.progress import progress_bar
 from ugvlearn.sac import EpisodePolicy, SACAgent
 
@@ -191,9 +198,7 @@ def fixed_results(env_config: EnvConfig, seeds, cfg: EvalConfig, cache_dir: str 
     settings = [(v, a) for v in cfg.grid_v for a in cfg.grid_a]
     if tuple(cfg.baseline) not in settings:
         settings.append(tuple(cfg.baseline))
-    # a fixed setting reads no observation: drop the probe's extra planner call per step
-    # (it never changes the drive, see test_env); its v_max is never snapped
-    fixed_env = dataclasses.replace(env_config, plan_probe=False, v_max_levels=())
+    fixed_env = fixed_setting_config(env_config)
     out = {}
     for v, a in settings:
         method = ("fixed", float(v), float(a))

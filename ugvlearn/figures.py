@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.ndimage import gaussian_filter1d  # noqa: E402
 
-from ugvlearn.env import FixedParamPolicy, ParamControlEnv, run_episode  # noqa: E402
+from ugvlearn import env as E  # noqa: E402
 from ugvlearn.sac import EpisodePolicy  # noqa: E402
 
 NEAR_OBSTACLE = 1.0
@@ -52,7 +52,7 @@ def plot_training_curve(episodes: dict, path: str) -> None:
 
 
 def _episode(env, policy, seed, n_obstacles):
-    r = run_episode(env, policy, seed=int(seed) % 2**31,
+    r = E.run_episode(env, policy, seed=int(seed) % 2**31,
                     options={"map_seed": int(seed), "n_obstacles": n_obstacles})
     return r, env.world.map
 
@@ -72,12 +72,34 @@ def _shade(ax, t, mask) -> None:
         ax.axvspan(t[a], t[min(b, len(t) - 1)], color="0.85", lw=0)
 
 
+def drive_maps(env_config, seeds, cfg, policy_path=None) -> list:
+    """Drive the baseline (and the policy) on ``seeds``: ``[(seed, world_map, {label:
+    EpisodeResult})]``. The baseline drives as in the table, in
+    :func:`~ugvlearn.env.fixed_setting_config` (its v_max never snapped to the policy's
+    levels)."""
+    fixed_env = E.ParamControlEnv(E.fixed_setting_config(env_config))
+    baseline = E.FixedParamPolicy(*cfg.baseline, fixed_env.config)
+    env, agent = E.ParamControlEnv(env_config), None
+    if policy_path is not None:
+        from ugvlearn.sac import SACAgent
+
+        agent = SACAgent.load(policy_path)
+    runs = []
+    for s in seeds:
+        r, wm = _episode(fixed_env, baseline, s, cfg.n_obstacles)
+        res = {f"baseline {cfg.baseline[0]:g},{cfg.baseline[1]:g}": r}
+        if agent is not None:
+            res["policy"] = _episode(env, EpisodePolicy(agent), s, cfg.n_obstacles)[0]
+        runs.append((s, wm, res))
+    return runs
+
+
 def write_all(out_dir, env_config, seeds, cfg, policy_path=None, episodes_csv=None) -> list:
     """Write every figure into ``out_dir``; returns their paths.
 
     The evaluation's worker processes return only per-map metrics (traces are large), so the
-    few maps drawn here are driven again; episodes are deterministic, so these are the same
-    runs the table counts."""
+    few maps drawn here are driven again (:func:`drive_maps`); episodes are deterministic, so
+    these are the same runs the table counts."""
     paths = []
     if episodes_csv is not None and os.path.exists(episodes_csv):
         from ugvlearn.train import read_csv
@@ -86,20 +108,7 @@ def write_all(out_dir, env_config, seeds, cfg, policy_path=None, episodes_csv=No
         if len(episodes.get("step", [])):
             paths.append(os.path.join(out_dir, "training_curve.png"))
             plot_training_curve(episodes, paths[-1])
-    env = ParamControlEnv(env_config)
-    runs = []  # (seed, world_map, {label: EpisodeResult})
-    agent = None
-    if policy_path is not None:
-        from ugvlearn.sac import SACAgent
-
-        agent = SACAgent.load(policy_path)
-    for s in seeds:
-        res = {}
-        r, wm = _episode(env, FixedParamPolicy(*cfg.baseline, env.config), s, cfg.n_obstacles)
-        res[f"baseline {cfg.baseline[0]:g},{cfg.baseline[1]:g}"] = r
-        if agent is not None:
-            res["policy"] = _episode(env, EpisodePolicy(agent), s, cfg.n_obstacles)[0]
-        runs.append((s, wm, res))
+    runs = drive_maps(env_config, seeds, cfg, policy_path)
     paths.append(os.path.join(out_dir, "trajectories.png"))
     plot_trajectories(runs, paths[-1])
     paths.append(os.path.join(out_dir, "profiles.png"))
