@@ -244,10 +244,10 @@ plt.show()
 # −0.1 per step, +1 at the goal, −1 for a collision or for exceeding the step limit.
 #
 # The action maps linearly onto `v_max_range` × `a_max_range`; with `v_max_levels` the env
-# snaps v_max to the nearest of a few speeds (the laptop preset: 2.5 or 4.5 m/s).
+# snaps v_max to the nearest of a few speeds (the laptop preset: 2.5 or 4.0 m/s).
 
 # %%
-levels = E.EnvConfig(v_max_levels=(2.5, 4.5))
+levels = E.EnvConfig(v_max_levels=(2.5, 4.0))
 for u in (-1.0, 0.3, 0.5, 1.0):
     print(f"u_0 = {u:+.1f}: continuous {E.action_to_params([u, 0.0], E.EnvConfig())[0]:.2f} m/s,"
           f" with levels {E.action_to_params([u, 0.0], levels)[0]:.1f} m/s")

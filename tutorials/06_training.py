@@ -138,15 +138,15 @@ for name in ("trajectories.png", "profiles.png"):
 # A tiny agent after a few hundred steps has learned little. The policy that ships with the
 # package was trained by `ugvlearn train` (laptop preset: 30k steps, about 25 minutes);
 # `ugvlearn demo` evaluates it. Its full results are in `benchmarks/RESULTS.md`: on 200 test
-# maps it is 57 % faster than the baseline at 97 % success (the baseline: 99.5 %), and its
-# success-weighted score (0.647) is above every fixed setting's (the best: 0.625), though not
-# yet by a significant margin; two more seeds of the same preset score 0.696 and 0.715 at
-# 94.5 and 93.5 % success (RL runs vary a lot).
+# maps it is 58 % faster than the baseline at 98 % success (the baseline: 99.5 %), and its
+# success-weighted score (0.663) is above every fixed setting's (the best: 0.625; paired
+# 95 % CI of the difference [+0.004, +0.071]). Three more seeds of the same preset also beat
+# every fixed setting's score, at 94, 94 and 98 % success (RL runs vary a lot; RESULTS.md).
 #
 # Its observation has a third channel, the *probe* (`env.plan_probe`): the plan the planner
 # would make at full speed from the current state, drawn −1 where it needs more lateral grip
 # than 3 m/s² (the tyres give 3.4) or when the planner cannot make one. Its v_max is one of
-# two speeds, 2.5 or 4.5 m/s (`env.v_max_levels`: the env snaps the actor's continuous output
+# two speeds, 2.5 or 4.0 m/s (`env.v_max_levels`: the env snaps the actor's continuous output
 # to the nearer one). Below, the policy drives one test map; at every step we also ask whether
 # full speed is safe.
 
@@ -188,23 +188,28 @@ if shipped is not None:
     plt.show()
 
 # %% [markdown]
-# What it learned: it drives at full speed while the full-speed plan is feasible for the
-# tyres, and takes the slow speed when the probe shows a swerve that would make the rover
-# slide. On the first 50 test maps (`python benchmarks/bench_probe_usage.py ugvlearn/data/laptop`)
-# the probe is marked at 39 % of the steps; there the policy's v_max averages 2.95 m/s (the
-# slow speed at about four steps in five), against 4.04 m/s where it is clear. Fixed settings
-# cannot do this: a fast one slides in the sharp swerves, a slow one wastes the open stretches.
-# A hand-written rule that goes full speed unless the probe is marked, then 2.5 m/s, still
-# reaches the goal more often (99 %, RESULTS.md): the agent has not learned all there is to learn.
+# What it learned: it drives at its fast speed, 4.0 m/s, most of the time, and takes the slow
+# one where the probe shows a swerve that full speed would make the rover slide through. On
+# the first 50 test maps (`python benchmarks/bench_probe_usage.py ugvlearn/data/laptop`) the
+# probe is marked at 33 % of the steps; there the policy's v_max averages 3.43 m/s (the slow
+# speed at about two steps in five), against 3.76 m/s (one in six) where it is clear. By the
+# rover's clearance to the nearest obstacle, v_max is 3.59 within 1 m, 3.66 at 1-2 m and 3.73
+# beyond, and a_max falls to about 6 m/s² (gentler plans) along obstacle-near stretches (the
+# profiles figure). Fixed settings cannot do this: a fast one slides in the sharp swerves, a
+# slow one wastes the open stretches. A hand-written rule that goes full speed unless the probe
+# is marked, then 2.5 m/s, reaches the goal more often (99 %, RESULTS.md): the agent has not
+# learned all there is to learn.
 #
-# Two changes from the paper made this policy (RESULTS.md, sessions 6-8). First, the time a
+# Three changes from the paper made this policy (RESULTS.md, sessions 6-9). First, the time a
 # faster step saves was invisible to the critics: the goal is rarely inside the window, so it
 # showed only at the end of the episode. A reward per metre made good toward the goal
 # (`env.reward_progress=0.074`, which pays back the step cost at full speed) and a shorter
 # horizon (`sac.gamma=0.95`) make it visible at once. Second, agents that chose v_max freely
 # ranked the risky stretches well but were not decisive: where the probe was marked they asked
 # for about 3.2 m/s, where 2.5 was needed, and crashed after several such steps. With two
-# speeds to choose from, "slow down" is a whole step down.
+# speeds to choose from, "slow down" is a whole step down. Third, the fast speed is 4.0 m/s,
+# not the range's 4.5: braking at the tyres' 3.4 m/s² after one 0.3 s control period takes 3.5 m from
+# 4.0 m/s, inside the 4.2 m of map the observation shows ahead, but 4.3 m from 4.5 m/s.
 
 # %% [markdown]
 # ## Summary
