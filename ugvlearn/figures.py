@@ -53,7 +53,7 @@ def plot_training_curve(episodes: dict, path: str) -> None:
 
 def _episode(env, policy, seed, n_obstacles):
     r = E.run_episode(env, policy, seed=int(seed) % 2**31,
-                    options={"map_seed": int(seed), "n_obstacles": n_obstacles})
+                      options={"map_seed": int(seed), "n_obstacles": n_obstacles})
     return r, env.world.map
 
 
@@ -74,8 +74,8 @@ def _shade(ax, t, mask) -> None:
 
 def drive_maps(env_config, seeds, cfg, policy_path=None) -> list:
     """Drive the baseline (and the policy) on ``seeds``: ``[(seed, world_map, {label:
-    EpisodeResult})]``. The baseline drives as in the table, in
-    :func:`~ugvlearn.env.fixed_setting_config` (its v_max never snapped to the policy's
+    EpisodeResult})]``. The baseline drives as in the table, in the env of
+    :func:`~ugvlearn.env.fixed_setting_config` (its v_max is never snapped to the policy's
     levels)."""
     fixed_env = E.ParamControlEnv(E.fixed_setting_config(env_config))
     baseline = E.FixedParamPolicy(*cfg.baseline, fixed_env.config)
