@@ -194,8 +194,8 @@ if shipped is not None:
 # probe is marked at 33 % of the steps; there the policy's v_max averages 3.43 m/s (the slow
 # speed at about two steps in five), against 3.76 m/s (one in six) where it is clear. By the
 # rover's clearance to the nearest obstacle, v_max is 3.59 within 1 m, 3.66 at 1-2 m and 3.73
-# beyond, and a_max falls to about 6 m/s² (gentler plans) along obstacle-near stretches (the
-# profiles figure). Fixed settings cannot do this: a fast one slides in the sharp swerves, a
+# beyond; in the profiles figure's three maps its a_max falls to about 6 m/s² (gentler plans)
+# along the obstacle-near stretches. Fixed settings cannot do this: a fast one slides in the sharp swerves, a
 # slow one wastes the open stretches. A hand-written rule that goes full speed unless the probe
 # is marked, then 2.5 m/s, reaches the goal more often (99 %, RESULTS.md): the agent has not
 # learned all there is to learn.
@@ -208,8 +208,8 @@ if shipped is not None:
 # ranked the risky stretches well but were not decisive: where the probe was marked they asked
 # for about 3.2 m/s, where 2.5 was needed, and crashed after several such steps. With two
 # speeds to choose from, "slow down" is a whole step down. Third, the fast speed is 4.0 m/s,
-# not the range's 4.5: braking at the tyres' 3.4 m/s² after one 0.3 s control period takes 3.5 m from
-# 4.0 m/s, inside the 4.2 m of map the observation shows ahead, but 4.3 m from 4.5 m/s.
+# not the range's 4.5: braking at the tyres' 3.4 m/s² after one 0.3 s control period takes
+# 3.5 m from 4.0 m/s, inside the 4.2 m of map the observation shows ahead, but 4.3 m from 4.5.
 
 # %% [markdown]
 # ## Summary
