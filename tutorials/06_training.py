@@ -195,10 +195,10 @@ if shipped is not None:
 # speed at about two steps in five), against 3.76 m/s (one in six) where it is clear. By the
 # rover's clearance to the nearest obstacle, v_max is 3.59 within 1 m, 3.66 at 1-2 m and 3.73
 # beyond; in the profiles figure's three maps its a_max falls to about 6 m/s² (gentler plans)
-# along the obstacle-near stretches. Fixed settings cannot do this: a fast one slides in the sharp swerves, a
-# slow one wastes the open stretches. A hand-written rule that goes full speed unless the probe
-# is marked, then 2.5 m/s, reaches the goal more often (99 %, RESULTS.md): the agent has not
-# learned all there is to learn.
+# along the obstacle-near stretches. Fixed settings cannot do this: a fast one slides in the
+# sharp swerves, a slow one wastes the open stretches. A hand-written rule that goes full speed
+# unless the probe is marked, then 2.5 m/s, reaches the goal more often (99 %, RESULTS.md): the
+# agent has not learned all there is to learn.
 #
 # Three changes from the paper made this policy (RESULTS.md, sessions 6-9). First, the time a
 # faster step saves was invisible to the critics: the goal is rarely inside the window, so it
