@@ -46,9 +46,10 @@ from ugvlearn import train
 from ugvlearn import world as W
 from ugvlearn.grid import OccupancyGrid
 
-# the laptop preset's world; the rules choose v_max themselves (never snapped to its levels)
-ENV = dataclasses.replace(train.make_config("laptop").env, info_timing=False,
-                          n_obstacles=250, v_max_levels=())
+# the laptop preset's world. The rules read no observation (they call env.probe() themselves)
+# and choose v_max themselves, so they drive in the env of a fixed setting (no levels)
+ENV = dataclasses.replace(E.fixed_setting_config(train.make_config("laptop").env),
+                          info_timing=False, n_obstacles=250)
 #: ``--camera``: a forward depth camera (87 deg, line of sight) instead of the paper's
 #: all-around 5 m perception, the world of sessions 1-3.
 CAMERA = dataclasses.replace(ENV, world=dataclasses.replace(

@@ -90,8 +90,9 @@ class EnvConfig:
     """a_max in m/s^2 reached at u_1 = -1 and u_1 = +1 (paper: [6.0, 10.0])."""
     v_max_levels: tuple = ()
     """If given, the speeds (m/s) v_max is snapped to, the nearest after the linear map of
-    ``v_max_range`` (empty: the paper's continuous v_max). With (2.5, 4.5) the agent
-    chooses between a careful and a full speed. Fixed settings are never snapped."""
+    ``v_max_range`` (empty: the paper's continuous v_max). With the laptop preset's
+    (2.5, 4.0) the agent chooses between a careful and a fast speed. Fixed settings are
+    never snapped (:func:`fixed_setting_config`)."""
     control_period: float = 0.3
     """Seconds the rover drives between two actions, a multiple of ``rover.dt`` (a baseline
     episode at 1.5 m/s over 30-35 m then takes about 80-110 steps)."""
@@ -179,8 +180,7 @@ def action_to_params(action, config: EnvConfig) -> tuple[float, float]:
     (v0, v1), (a0, a1) = config.v_max_range, config.a_max_range
     v_max = v0 + 0.5 * (u[0] + 1) * (v1 - v0)
     if config.v_max_levels:
-        levels = np.asarray(config.v_max_levels, float)
-        v_max = levels[np.argmin(np.abs(levels - v_max))]
+        v_max = min(config.v_max_levels, key=lambda level: abs(level - v_max))
     return float(v_max), float(a0 + 0.5 * (u[1] + 1) * (a1 - a0))
 
 
