@@ -42,7 +42,7 @@ def test_the_shipped_run_is_the_laptop_preset_and_the_demo_evaluates_it(tmp_path
     import os
 
     from ugvlearn import demo, train
-    from ugvlearn.drive import env_config_for, load_policy
+    from ugvlearn.drive import env_config_for, load_policy, load_run_env
 
     run = demo.shipped_run()
     assert run is not None, "no trained policy ships with the package"
@@ -51,7 +51,7 @@ def test_the_shipped_run_is_the_laptop_preset_and_the_demo_evaluates_it(tmp_path
     log = train.read_csv(os.path.join(run, "episodes.csv"))
     assert int(log["step"][-1]) >= shipped.total_steps
     policy = load_policy(run)
-    assert policy.agent.obs_shape == (3, 42, 42)
+    assert policy.agent.obs_shape == (3, 42, 42) and load_run_env(run) == shipped.env
     assert env_config_for(policy, shipped.env) == shipped.env
     assert demo.run(out=str(tmp_path / "demo"), maps=2, workers=1, progress=False) == 0
     out = capsys.readouterr().out

@@ -79,26 +79,63 @@ def test_frames_are_one_consistent_conversion():
 
 
 def test_masks_and_mode_numbers_match_the_mavlink_spec():
-    assert (M.MASK_POS, M.MASK_POS_VEL, M.MASK_POS_VEL_ACC, M.MASK_VEL) == (3576, 3520, 3072,
-                                                                            3527)
+    assert (M.MASK_POS, M.MASK_POS_VEL, M.MASK_POS_VEL_ACC, M.MASK_VEL, M.MASK_VEL_YAW) == (
+        3576, 3520, 3072, 3527, 2503)
     assert M.custom_mode_for(M.AUTOPILOT_PX4, "offboard") == 393216
     assert M.custom_mode_for(M.AUTOPILOT_ARDUPILOT, "guided") == 15
     assert M.mode_name(M.AUTOPILOT_PX4, 393216) == "offboard"
 
 
+class Arc:
+    """A quarter circle of radius 5 m from (0, 0) heading east, turning left, at 2 m/s."""
+
+    duration = 0.5 * math.pi * 5.0 / 2.0
+
+    def position(self, t):
+        a = 2.0 * np.asarray(t, float) / 5.0
+        return np.stack([5.0 * np.sin(a), 5.0 * (1 - np.cos(a))], axis=-1)
+
+    def velocity(self, t):
+        a = 2.0 * np.asarray(t, float) / 5.0
+        return 2.0 * np.stack([np.cos(a), np.sin(a)], axis=-1)
+
+
+def rover_at(p, yaw=0.0, speed=0.0):
+    return M.VehicleState(0.0, np.asarray(p, float), speed * np.array([math.cos(yaw),
+                                                                        math.sin(yaw)]),
+                          yaw, 0.0, 0.0)
+
+
 def test_setpoint_form_per_autopilot():
     traj = M.LineTrajectory((0.0, 0.0), (10.0, 0.0), speed=2.0, accel=1.0)
     cfg = M.ClientConfig()
-    px4 = M.trajectory_setpoint(M.AUTOPILOT_PX4, traj, 1.0, np.zeros(2), cfg)
     lead = cfg.velocity_lead                    # speed read lead s ahead, position at t
+    px4 = M.trajectory_setpoint(M.AUTOPILOT_PX4, traj, 1.0, rover_at([0.5, 0.0], 0.0, 1.0), cfg)
     assert px4.type_mask == 3072 and np.allclose(px4.position, [0.5, 0])
     assert np.allclose(px4.velocity, [1.0 + lead, 0]) and np.allclose(px4.acceleration, [1, 0])
-    ap = M.trajectory_setpoint(M.AUTOPILOT_ARDUPILOT, traj, 1.0, np.array([0.0, 0.3]), cfg)
-    assert ap.type_mask & M.IGNORE_ACC == M.IGNORE_ACC                # ArduPilot's rule
-    assert ap.type_mask & M.IGNORE_POS == M.IGNORE_POS                # velocity only
-    assert np.allclose(ap.velocity, [1.0 + lead + 0.5, -0.3])         # lead + feedback k = 1
-    end = M.trajectory_setpoint(M.AUTOPILOT_ARDUPILOT, traj, 99.0, np.zeros(2), cfg)
-    assert end.type_mask == M.MASK_POS and np.allclose(end.position, [10, 0])
+    ap = M.trajectory_setpoint(M.AUTOPILOT_ARDUPILOT, traj, 1.0, rover_at([0.5, 0.3], 0, 0.8),
+                               cfg)
+    assert ap.type_mask == M.MASK_VEL                               # heading + speed target
+    speed = 1.0 + lead + cfg.speed_gain * (1.0 - 0.8)               # lead + speed feedback
+    assert math.isclose(np.hypot(*ap.velocity), speed)
+    aim = M.aim_point(traj, 1.0, np.array([0.5, 0.3]), cfg)
+    assert np.allclose(aim, traj.position(1.0 + cfg.aim_time))      # 1 s ahead on the plan
+    assert np.allclose(ap.velocity / speed, (aim - [0.5, 0.3]) / np.hypot(*(aim - [0.5, 0.3])))
+    for t, rover in ((99.0, rover_at([10.0, 0.0], 0.2)), (9.9, rover_at([10.4, 0.0], 0.2))):
+        end = M.trajectory_setpoint(M.AUTOPILOT_ARDUPILOT, traj, t, rover, cfg)
+        assert end.type_mask == M.MASK_VEL_YAW and not end.velocity.any()   # a stop, not a
+        assert end.yaw == 0.2                                               # position
+
+
+def test_ardupilot_heading_aims_ahead_not_along_the_plan_now():
+    """Issue 18: a replan starts at the rover's pose, so the plan's direction "now" is where
+    the rover already points: a plan turning left must turn the commanded heading left."""
+    cfg = M.ClientConfig()
+    sp = M.trajectory_setpoint(M.AUTOPILOT_ARDUPILOT, Arc(), 0.0, rover_at([0, 0], 0, 2.0), cfg)
+    heading = math.degrees(math.atan2(sp.velocity[1], sp.velocity[0]))
+    assert math.isclose(heading, math.degrees(0.2))   # the chord to the point 1 s (2 m) ahead
+    sp = M.trajectory_setpoint(M.AUTOPILOT_PX4, Arc(), 0.0, rover_at([0, 0], 0, 2.0), cfg)
+    assert abs(sp.velocity[1]) < 1e-9           # PX4 gets the plan itself (position + v)
 
 
 def test_speed_clamp_and_geofence_on_every_setpoint():
@@ -109,6 +146,9 @@ def test_speed_clamp_and_geofence_on_every_setpoint():
                                     np.array([1.0, 0.0])), cfg)
     assert np.allclose(out.position, [10, 2]) and not out.velocity.any()
     assert M.inside_fence([5, 2], cfg.geofence) and not M.inside_fence([5, 6], cfg.geofence)
+    vel = M.apply_limits(M.Setpoint(M.MASK_VEL, np.array([12.0, 2.0]), np.array([0.0, 1.0])),
+                         cfg)                   # ArduPilot: a stop that keeps the heading
+    assert vel.type_mask == M.MASK_VEL_YAW and math.isclose(vel.yaw, math.pi / 2)
 
 
 def test_ardupilot_rules_in_the_simulated_vehicle():
@@ -140,7 +180,7 @@ def test_lidar_and_obstacle_distance_round_trip():
 
 def test_map_file_round_trip(tmp_path):
     wm = W.map_from_seed(3, 20, W.MapConfig(width=20, height=20, goal_distance=(8, 10)))
-    S.save_map(tmp_path / "m.npz", wm)
+    W.save_map(tmp_path / "m.npz", wm)
     back = S.map_from_arg(str(tmp_path / "m.npz"))
     assert np.array_equal(back.grid.occupied, wm.grid.occupied)
     assert np.allclose(back.goal, wm.goal) and back.start_yaw == wm.start_yaw
@@ -171,7 +211,7 @@ def test_drive_ten_metres_around_an_obstacle(autopilot, map_source, tmp_path):
         assert not sim.armed and sim.mode == "hold" and sim.world.state.v < 0.05
         assert sim.collisions == 0
         ys = rep.track[:, 2]
-        assert ys.min() < 5.4                                        # went round (south)
+        assert ys.min() < 5.65               # went round south of the inflated cylinder (5.65)
         clear = [sim.world.clearance(p) for p in rep.track[:, 1:3]]
         assert min(clear) > 0.25
         assert rep.travel_time < 15.0
@@ -186,7 +226,7 @@ def test_drive_ten_metres_around_an_obstacle(autopilot, map_source, tmp_path):
 def test_cli_functions_drive_a_subprocess_simrover(tmp_path):
     """``simrover.run`` in a subprocess (listening), ``drive.run`` here (udpout)."""
     port = free_port()
-    S.save_map(tmp_path / "demo.npz", S.demo_map())
+    W.save_map(tmp_path / "demo.npz", S.demo_map())
     sim = subprocess.Popen([sys.executable, "-m", "ugvlearn.simrover", "--listen",
                             f"127.0.0.1:{port}", "--autopilot", "ardupilot", "--map",
                             str(tmp_path / "demo.npz"), "--duration", "40"],
@@ -233,7 +273,8 @@ def test_killed_client_rover_stops_within_failsafe_timeout(autopilot, limit):
         t_kill, sim_kill = time.monotonic(), sim.now
         wall = wait_until(lambda: sim.world.state.v < 0.05, limit + 3.0)
         stopped = sim.now - sim_kill                                 # on the vehicle's clock
-        braking = 1.5 / min(sim.world.rover.max_brake, sim.world.rover.mu * W.GRAVITY)
+        braking = (1.5 / sim.config.ardupilot.ATC_ACCEL_MAX + 0.5 if autopilot == "ardupilot"
+                   else 1.5 / min(sim.world.rover.max_brake, sim.world.rover.mu * W.GRAVITY))
         print(f"{autopilot}: stopped {stopped:.2f} s (vehicle clock; wall {wall:.2f} s) after "
               f"the kill (timeout {limit} s, braking {braking:.2f} s)")
         assert limit - 0.1 <= stopped <= limit + braking + 0.4
@@ -241,7 +282,7 @@ def test_killed_client_rover_stops_within_failsafe_timeout(autopilot, limit):
             assert sim.mode == "hold"
             assert any("offboard lost" in e for _, e in sim.events)
         else:
-            assert any("timed out" in e for _, e in sim.events)
+            assert any("target not received last 3secs" in e for _, e in sim.events)
         assert time.monotonic() - t_kill < limit + 3.0
     finally:
         proc.kill()
@@ -297,13 +338,16 @@ def test_stale_telemetry_stops_the_rover_and_reports():
         print(f"stale telemetry detected after {latency:.2f} s")
         assert "telemetry stale" in client.fault
         assert 0.45 <= latency <= 0.8
-        wait_until(lambda: sim.mode == "hold", 2.0)                  # HOLD from the client
-        wait_until(lambda: sim.world.state.v < 0.05, 2.0)
+        wait_until(lambda: sim.world.state.v < 0.05, 2.0)           # the zero velocity stops it
         print(f"rover stopped {time.monotonic() - t_mute:.2f} s after telemetry stopped")
         with pytest.raises(M.SafetyStop, match="telemetry stale"):
             client.follow(M.LineTrajectory((0, 0), (1, 0)))
-        client.stop_and_disarm(timeout=1.0)
-        wait_until(lambda: not sim.armed, 2.0)
+        time.sleep(1.0)
+        assert sim.armed and sim.mode == "offboard"      # no blind HOLD while it cannot see
+        sim.mute_telemetry = False                       # telemetry back: stopped -> HOLD, disarm
+        report = client.stop_and_disarm()
+        assert report.confirmed and report.stopped and report.reason.startswith("telemetry")
+        assert not sim.armed and sim.mode == "hold"
 
 
 def test_lost_heartbeat_stops_the_rover():
@@ -395,7 +439,7 @@ def test_px4_refuses_offboard_without_a_stream_and_arducopter_style_masks():
         wait_until(lambda: any(t[2] == "set ACC_IGNORE in mask" for t in client.statustext),
                    2.0)
         assert sim.world.state.v == 0.0 and sim.target is None       # ignored
-        client.stop_and_disarm(timeout=0.5)
+        client.stop_and_disarm()
 
 
 def test_message_interval_request_is_honoured():
@@ -511,6 +555,7 @@ def test_same_policy_env_vs_mavlink_and_the_policy_path(tmp_path, channels, prob
     (tmp_path / "run").mkdir()
     agent.save(tmp_path / "run" / "policy.npz")  # the layout `ugvlearn train` writes
     runner = D.load_policy(str(tmp_path / "run"))
+    assert D.load_run_env(str(tmp_path / "run")) is None    # no config.json: guessed below
     env_cfg = D.env_config_for(runner, E.EnvConfig(plan_probe=probe))
     assert env_cfg.obs_size == 42 and math.isclose(env_cfg.obs_resolution, 0.2)
     assert env_cfg.plan_horizon == (0.0 if channels == 2 else E.PLAN_HORIZON)

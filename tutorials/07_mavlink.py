@@ -25,10 +25,13 @@
 # * `ugvlearn.simrover` — a simulated vehicle that speaks the same MAVLink, backed by the very
 #   `world.World` the agent was trained in;
 # * `ugvlearn.drive` — the deploy loop: telemetry → known map → observation → policy →
-#   (v_max, a_max) → planner → setpoints, every 0.25 s, as in `ParamControlEnv.step`.
+#   (v_max, a_max) → planner → setpoints, every 0.3 s, with the env's own step functions
+#   (`env.o_plan`, `env.render_observation`, `env.plan_from`).
 #
-# The client knows nothing of the simulator, so the same loop drives a real rover: this is
-# our version of the paper's zero-shot sim-to-real path.
+# The client knows nothing of the simulator, so the same loop drives a real autopilot: it is
+# checked against ArduPilot Rover SITL (section 9), the simulator's ArduPilot flavour
+# reproduces what that check found (`ugvlearn.ardurover`), and this is our version of the
+# paper's zero-shot sim-to-real path.
 
 # %%
 import os
@@ -71,24 +74,50 @@ assert np.isclose(M.ned_yaw_to_world(M.world_yaw_to_ned(0.7)), 0.7)
 # | autopilot | what we send | mask |
 # |---|---|---|
 # | PX4 | position + velocity + acceleration | 3072 |
-# | ArduPilot Rover | velocity only, `v_lead + k (p_ref - p)` | 3527 |
+# | ArduPilot Rover | velocity only: a heading + speed target | 3527 |
+# | both, to stop | zero velocity (ArduPilot: + the heading in the yaw field) | 3527 / 2503 |
 #
 # PX4 takes the triple, and the position keeps the rover on the curve. ArduPilot rejects any
-# mask that uses the acceleration, and a position would override the velocity (the rover
-# would drive to the point at its own WP_SPEED, losing the planned speed profile).
+# mask that uses the acceleration, and a position *overrides* the velocity: the rover would
+# drive to the point at its own `WP_SPEED`. For the same reason a position is never used to
+# stop: a rover already past the point would turn round and speed up.
 #
-# For both, the velocity's *magnitude* is read 0.33 s ahead on the trajectory: a rover's
-# speed loop takes no acceleration, and the env's tracker reads its speed setpoint just as far
-# ahead, so the rover gets the feed-forward it was trained with.
+# ArduPilot's heading cannot be the plan's direction "now": every replan starts at the
+# rover's pose, so that direction is where the rover already points, and a rover asked for a
+# goal at 90° would never turn. We aim instead at the plan point `aim_time` = 1 s ahead (a
+# pure pursuit on the plan). The speed is the plan's, read 0.33 s ahead (the env's tracker
+# reads its speed setpoint just as far ahead, so the rover gets the feed-forward it was
+# trained with), plus `speed_gain` × (planned − measured speed), which holds back ArduPilot's
+# speed loop (it overshoots a ramp by ~20 %).
 
 # %%
-line = M.LineTrajectory((0.0, 0.0), (10.0, 0.0), speed=2.0, accel=1.0)
+class Arc:
+    """A plan: a quarter circle of radius 5 m from (0, 0) heading east, turning left, 2 m/s."""
+
+    duration = 0.5 * np.pi * 5.0 / 2.0
+
+    def position(self, t):
+        a = 2.0 * np.asarray(t, float) / 5.0
+        return np.stack([5.0 * np.sin(a), 5.0 * (1 - np.cos(a))], axis=-1)
+
+    def velocity(self, t):
+        a = 2.0 * np.asarray(t, float) / 5.0
+        return 2.0 * np.stack([np.cos(a), np.sin(a)], axis=-1)
+
+
 cfg = M.ClientConfig()
+rover = M.VehicleState(0.0, np.zeros(2), np.array([2.0, 0.0]), 0.0, 0.0, 0.0)
 for ap in (M.AUTOPILOT_PX4, M.AUTOPILOT_ARDUPILOT):
-    sp = M.trajectory_setpoint(ap, line, 1.0, np.array([0.4, 0.1]), cfg)
-    print(M.AUTOPILOT_NAMES[ap], "mask", sp.type_mask, "p", sp.position, "v", sp.velocity.round(2))
-assert M.trajectory_setpoint(M.AUTOPILOT_ARDUPILOT, line, 1.0, np.zeros(2), cfg).type_mask \
-    & M.IGNORE_ACC == M.IGNORE_ACC
+    sp = M.trajectory_setpoint(ap, Arc(), 0.0, rover, cfg)
+    heading = np.degrees(np.arctan2(sp.velocity[1], sp.velocity[0]))
+    print(f"{M.AUTOPILOT_NAMES[ap]:9s} mask {sp.type_mask}  v {sp.velocity.round(2)}  "
+          f"heading {heading:5.1f} deg")
+ap = M.trajectory_setpoint(M.AUTOPILOT_ARDUPILOT, Arc(), 0.0, rover, cfg)
+assert ap.type_mask & M.IGNORE_ACC == M.IGNORE_ACC and ap.type_mask & M.IGNORE_POS
+assert np.degrees(np.arctan2(ap.velocity[1], ap.velocity[0])) > 5      # it turns with the plan
+stop = M.trajectory_setpoint(M.AUTOPILOT_ARDUPILOT, Arc(), Arc.duration, rover, cfg)
+print("at the end:", stop.type_mask, stop.velocity, "yaw", stop.yaw)
+assert stop.type_mask == M.MASK_VEL_YAW and not stop.velocity.any()
 
 # %% [markdown]
 # ## 3. Start a simulated rover and connect
@@ -140,9 +169,11 @@ assert on_cylinder.any()
 # %% [markdown]
 # ## 4. Drive with the fixed baseline, then in the env directly
 #
-# `drive.drive` arms, enters OFFBOARD (after streaming hold setpoints for 1.2 s: PX4 refuses
-# OFFBOARD without a stream), replans every 0.25 s with (v_max, a_max) = (1.5, 6.0) — the
-# paper's baseline — on the map seen by the lidar, and at the goal holds and disarms.
+# `drive.drive` enters OFFBOARD (after streaming a stop for 1.2 s: PX4 refuses OFFBOARD
+# without a stream), arms, replans every 0.3 s with (v_max, a_max) = (1.5, 6.0) — the
+# paper's baseline — on the map seen by the lidar, stops inside the goal radius, and ends with
+# the client's *stop sequence*: zero velocity until stopped, then HOLD, then disarm, each
+# confirmed by the vehicle's heartbeat (`rep.stop`).
 
 # %%
 rep_fixed = D.drive(client, wm.goal, fixed=(1.5, 6.0), csv_path="track_fixed.csv")
@@ -152,13 +183,16 @@ ref_fixed = E.run_episode(E.ParamControlEnv(), E.FixedParamPolicy(1.5, 6.0),
                           options={"world_map": wm})
 print(f"MAVLink {rep_fixed.travel_time:.2f} s, env {ref_fixed.time:.2f} s, "
       f"final error {rep_fixed.final_error:.2f} m")
+print(rep_fixed.stop.describe())
 assert rep_fixed.outcome == "goal" and rep_fixed.final_error <= 0.5
-assert not sim.armed and sim.mode == "hold"
+assert rep_fixed.stop.confirmed and not sim.armed and sim.mode == "hold"
 
 # %% [markdown]
 # ## 5. Drive with a policy
 #
-# `ugvlearn drive --policy RUN` loads a SAC checkpoint and keeps its GRU state along the drive.
+# `ugvlearn drive --policy RUN` (a run directory or its `policy.npz`) loads a SAC checkpoint,
+# keeps its GRU state along the drive, and reads the run's `config.json` for the env it was
+# trained in (`drive.load_run_env`: observation channels, probe, v_max levels).
 # The policy shipped with the package is used when there is one (or set `UGVLEARN_POLICY` to a
 # trained run); otherwise we deploy an *untrained*
 # laptop-preset actor (random weights: it just picks some fixed-ish limits) — enough to show
@@ -171,11 +205,12 @@ trained = os.environ.get("UGVLEARN_POLICY") or demo.shipped_run()
 if trained:
     print("deploying the trained policy in", trained)
     make_policy = lambda: D.load_policy(trained)  # noqa: E731
+    env_cfg = D.load_run_env(trained)
 else:
     agent = sac.SACAgent(sac.LAPTOP_OBS_SHAPE, [-1, -1], [1, 1],
                          sac.laptop_config(buffer_size=10, seed=3))
     make_policy = lambda: sac.EpisodePolicy(agent)  # noqa: E731
-env_cfg = D.env_config_for(make_policy())
+    env_cfg = D.env_config_for(make_policy())
 port = free_port()
 sim = S.SimRover(f"udpout:127.0.0.1:{port}", wm).start()
 with M.RoverClient(f"udpin:127.0.0.1:{port}") as client:
@@ -185,7 +220,7 @@ with M.RoverClient(f"udpin:127.0.0.1:{port}") as client:
 sim.stop()
 ref_pol = E.run_episode(E.ParamControlEnv(env_cfg), make_policy(), options={"world_map": wm})
 print(f"policy: MAVLink {rep_pol.travel_time:.2f} s, env {ref_pol.time:.2f} s, "
-      f"mean v_max {np.nanmean(rep_pol.track[:, 8]):.2f} m/s")
+      f"mean v_max {np.nanmean(rep_pol.track[:, D.TRACK_COLUMNS.index('v_max')]):.2f} m/s")
 assert rep_pol.outcome == "goal"
 
 # %% [markdown]
@@ -221,12 +256,83 @@ fig.tight_layout()
 plt.show()
 
 # %% [markdown]
-# ## 7. The failsafe: what happens when the client dies
+# ## 7. ArduPilot: what a real autopilot does with a setpoint
+#
+# `simrover --autopilot ardupilot` runs a model of ArduPilot Rover's GUIDED mode
+# (`ugvlearn.ardurover`), built from ArduPilot's source and checked against its SITL: the
+# desired speed ramps at `ATC_ACCEL_MAX` (1 m/s² by default), the speed loop overshoots a
+# ramp, a heading + speed target is dropped after 3 s, HOLD cuts the throttle (the rover
+# coasts), and a position target is driven to at `WP_SPEED`. Three ways to "stop" a rover
+# that drives at 2 m/s, in the model:
+
+# %%
+from ugvlearn import ardurover as AR  # noqa: E402
+
+
+def model_run(target, v0=2.0, seconds=6.0):
+    ctl, body = AR.GuidedController(), S.sitl_rover_config(AR.SitlRover())
+    ctl.desired_speed, ctl.throttle = v0, 0.05 * v0            # cruising at v0
+    st, speeds = W.RoverState(p=np.zeros(2), yaw=0.0, v=v0), []
+    for _ in range(int(seconds / 0.02)):
+        steer, accel = ctl.command(target, st.p, st.yaw, st.v, 0.02)
+        st = W.bicycle_step(st, steer, accel, body)
+        speeds.append(st.v)
+    return np.array(speeds)
+
+
+t = np.arange(1, 301) * 0.02
+runs = {"zero velocity (our stop)": model_run(AR.GuidedTarget("stop")),
+        "HOLD mode (coasts)": model_run(AR.GuidedTarget("coast")),
+        "position 1 m behind (the old stop)": model_run(AR.GuidedTarget("position",
+                                                                        position=(-1.0, 0.0)))}
+for name, v in runs.items():
+    plt.plot(t, v, label=name)
+    print(f"{name:36s} speed after 3 s: {v[149]:.2f} m/s, top {v.max():.2f} m/s")
+plt.xlabel("s")
+plt.ylabel("speed m/s")
+plt.legend()
+plt.show()
+assert runs["zero velocity (our stop)"][149] < 0.2
+assert runs["position 1 m behind (the old stop)"].max() > 2.5     # it speeds up
+
+# %% [markdown]
+# The client therefore stops with a zero velocity until the speed is below 0.1 m/s, and only
+# then commands HOLD and disarm. It also reads the limits the autopilot imposes and plans
+# within them: at 75 % of `ATC_ACCEL_MAX` (the autopilot's ramp is exactly the limit and its
+# loop lags, so a plan at the limit arrives too fast), no faster than `WP_SPEED` and
+# `--max-speed`, and slow enough to stop for an obstacle first seen at the edge of the 5 m
+# sensing range. ArduPilot also sends no `OBSTACLE_DISTANCE`: give it the map (`--map`).
+# Here is a drive over TCP, exactly as against ArduPilot SITL:
+
+# %%
+course = S.course_map(np.zeros(2), np.radians(95), np.radians(90), 10.0 if SMALL else 15.0,
+                      seed=1)
+W.save_map("course.npz", course)
+port = free_port()
+with S.SimRover(f"tcpin:127.0.0.1:{port}", course,
+                S.SimRoverConfig(autopilot="ardupilot")) as sim:
+    with M.RoverClient(f"tcp:127.0.0.1:{port}") as client:
+        rep_ap = D.drive(client, course.goal, fixed=(1.5, 6.0),
+                         known=D.FileMap(course.grid, 5.0, D.DriveConfig().inflation),
+                         print_fn=lambda line: None if line.startswith("t ") else print(line))
+print(rep_ap.outcome, f"travel {rep_ap.travel_time:.1f} s,", rep_ap.stop.describe())
+assert rep_ap.outcome == "goal" and rep_ap.stop.confirmed and rep_ap.final_error <= 0.5
+xt = rep_ap.track[:, D.TRACK_COLUMNS.index("cross_track")]
+print(f"cross-track error to the plan: median {np.nanmedian(xt):.3f} m")
+plt.imshow(course.grid.occupied, origin="lower", extent=course.grid.extent, cmap="Greys")
+plt.plot(rep_ap.track[:, 1], rep_ap.track[:, 2], label="rover")
+plt.plot(*course.goal, "r*", ms=12, label="goal")
+plt.legend()
+plt.show()
+
+# %% [markdown]
+# ## 8. The failsafe: what happens when the client dies
 #
 # We start a drive on an empty map and then close the client in the middle (as if the
 # companion computer crashed). The setpoints stop; after `COM_OF_LOSS_T` = 1 s the PX4-style
 # simrover switches to Hold and brakes. (The ArduPilot flavour stops after its 3 s GUIDED
-# timeout; run it with `autopilot="ardupilot"` below when not in small mode.)
+# timeout, braking at `ATC_ACCEL_MAX`; run it with `autopilot="ardupilot"` below when not in
+# small mode.)
 
 # %%
 empty = W.WorldMap(OccupancyGrid(np.zeros((120, 600), dtype=bool)), np.array([5.0, 6.0]),
@@ -244,14 +350,15 @@ for flavour in flavours:
         time.sleep(0.01)
     client.close()                                     # the "crash": no more setpoints
     t_crash, speeds = sim.now, []
-    while sim.world.state.v > 0.05 and sim.now - t_crash < 6.0:
+    while sim.world.state.v > 0.05 and sim.now - t_crash < 8.0:
         speeds.append((sim.now - t_crash, sim.world.state.v))
         time.sleep(0.02)
     stop = sim.now - t_crash
     sim.stop()
     print(f"{flavour}: stopped {stop:.2f} s after the client died; last event: {sim.events[-1]}")
     limit = sim.config.offboard_loss_timeout if flavour == "px4" else sim.config.guided_timeout
-    assert limit - 0.1 <= stop <= limit + 0.8
+    braking = 0.8 if flavour == "px4" else 1.5 / sim.config.ardupilot.ATC_ACCEL_MAX + 0.5
+    assert limit - 0.1 <= stop <= limit + braking
     plt.plot(*np.array(speeds).T, label=flavour)
 plt.xlabel("s since the client died")
 plt.ylabel("speed m/s")
@@ -259,7 +366,59 @@ plt.legend()
 plt.show()
 
 # %% [markdown]
-# ## 8. What changes on a real rover
+# ## 9. Driving ArduPilot Rover SITL end to end
+#
+# ArduPilot's software-in-the-loop build runs the real autopilot code against a simulated
+# rover. Build it from ArduPilot's source (outside this repository: `./waf configure --board
+# sitl && ./waf rover`). **Its TCP ports listen on every interface** unless you change
+# that: make them loopback-only before running it (the listen socket in
+# `libraries/AP_HAL_SITL/UARTDriver.cpp` binds `INADDR_ANY`), or run it where no network can
+# reach it. Then, from a scratch directory:
+#
+# ```bash
+# ardurover --model rover --defaults Tools/autotest/default_params/rover.parm -I0   # TCP 5760
+# ugvlearn drive --connect tcp:127.0.0.1:5760 --wait-ready 90 --goal=-10,12 --fixed 1.5,6
+# ```
+#
+# * **Wait for the EKF.** SITL starts its main loop only when a client connects to 5760; its
+#   EKF has an origin ~20 s later and accepts arming ~30-60 s after boot. Before that,
+#   arming is refused with ArduPilot's reason ("Arm: Accels inconsistent", ...), which the
+#   client prints on one line (exit 4). `--wait-ready 90` waits and retries instead.
+# * **Positions** are relative to the EKF origin (where the rover booted), x east / y north
+#   in our frame. A map file is placed with `--map-offset DX,DY` (where its (0, 0) lies) or
+#   `--map-at-rover` (its start where the rover stands); `--goal` is in the autopilot's frame.
+# * **Read the track.** `drive_track.csv` has time, position, velocity, yaw, yaw rate, the
+#   chosen v_max / a_max, the cross-track error to the plan and the commanded speed.
+# * **Exit status** (`drive.EXIT_CODES`): 0 stopped inside the goal radius, 1 not reached in
+#   `--max-time`, 2 bad arguments, 3 no link, 4 arming or mode refused, 5 a fault stopped the
+#   drive, 6 the stop was not confirmed, 130 Ctrl-C.
+#
+# Parameters that matter (rover.parm values): `WP_SPEED` 5 m/s (caps GUIDED speed),
+# `ATC_ACCEL_MAX` 1 m/s² (and `ATC_DECEL_MAX` 0 = the same: the speed ramp the plans respect),
+# `ATC_STR_RAT_MAX` 120 °/s and `ATC_TURN_MAX_G` 0.6 (turns), `CRUISE_SPEED` 5 /
+# `CRUISE_THROTTLE` 30 % (the throttle feed-forward: too much for SITL's rover, hence the
+# overshoot), `FS_GCS_ENABLE` 0 (the GCS failsafe is *off*). With `UGVLEARN_ARDUPILOT_SITL`
+# set, `tests/test_ardupilot_sitl.py` drives it through the scenarios of
+# `benchmarks/RESULTS.md`; the cell below drives a running SITL once.
+
+# %%
+sitl = os.environ.get("UGVLEARN_ARDUPILOT_SITL")
+if sitl:
+    client = M.RoverClient(sitl, M.ClientConfig(connect_timeout=20)).connect(ready_timeout=90)
+    try:
+        st = client.state()
+        goal = st.position + 10.0 * np.array([np.cos(st.yaw + 1.57), np.sin(st.yaw + 1.57)])
+        rep_sitl = D.drive(client, goal, fixed=(1.5, 6.0),
+                           config=D.DriveConfig(ready_timeout=90), print_fn=None)
+    finally:
+        client.close()
+    print("ArduPilot SITL:", rep_sitl.outcome, f"{rep_sitl.travel_time:.1f} s,",
+          rep_sitl.stop.describe())
+else:
+    print("UGVLEARN_ARDUPILOT_SITL is not set: no SITL drive here")
+
+# %% [markdown]
+# ## 10. What changes on a real rover
 #
 # **PX4 parameters** (``paper.txt`` Table 1, legacy `rover_pos_control`): `GND_L1_PERIOD 1.0`,
 # `GND_L1_DAMPING 0.75`, `GND_MAX_ANG 0.7854`, `GND_WHEEL_BASE 0.31`, `GND_SP_CTRL_MODE 1`
@@ -274,9 +433,9 @@ plt.show()
 #   kill switch anyway); `NAV_DLL_ACT` for the data link.
 # * ArduPilot Rover: GUIDED speed/heading targets time out after 3 s; set `FS_GCS_ENABLE = 1`,
 #   `FS_GCS_TIMEOUT`, `FS_ACTION = 2` (Hold) — GCS failsafe is *off* by default.
-# * Client side: telemetry older than 0.5 s or a lost heartbeat → zero-velocity hold + HOLD
-#   mode + a clear error; a geofence and a speed clamp on every setpoint; Ctrl-C → stop, hold,
-#   disarm.
+# * Client side: telemetry older than 0.5 s, a lost heartbeat or TCP link → a clear error and
+#   the stop sequence (zero velocity until stopped, HOLD, disarm, retried until confirmed or
+#   `--stop-deadline`); a geofence and a speed clamp on every setpoint; Ctrl-C → the same.
 #
 # **Checklist before the first real drive**
 #
@@ -296,8 +455,9 @@ plt.show()
 #   changes.
 # * NED ↔ world is one swap of axes plus `yaw_world = pi/2 - yaw_ned`, done in one place.
 # * PX4 gets position + velocity + acceleration (3072); ArduPilot gets velocity only (3527)
-#   with position feedback, because it refuses acceleration and lets a position override a
-#   velocity.
+#   aimed 1 s ahead on the plan, because it refuses acceleration and lets a position override
+#   a velocity; a stop is a zero velocity, never a position.
+# * The autopilot's limits (`WP_SPEED`, `ATC_ACCEL_MAX`) are read and planned within.
 # * Travel time and speed profile through MAVLink match the direct simulation (within a few
 #   per cent, correlation ≈ 0.99 here).
 # * Safety is layered: client watchdog, then the vehicle's own failsafes.
@@ -308,6 +468,8 @@ plt.show()
 #    hand, then check with `M.px4_custom_mode`.
 # 2. Set `ClientConfig(velocity_lead=0.0)` and drive again: how much does the speed
 #    correlation with the env drop, and why?
+# 5. In section 7, give the ArduPilot drive `ClientConfig(aim_time=0.1, aim_distance=0.1)`:
+#    what happens to the turn towards the goal, and why?
 # 3. Give the simrover `SimRoverConfig(offboard_loss_action="disarm")` and repeat section 7.
 # 4. Drive the ArduPilot flavour with a PX4-style mask (3072) and read the STATUSTEXT.
 

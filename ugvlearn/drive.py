@@ -1,20 +1,26 @@
 """The deploy loop behind ``ugvlearn drive``: the trained policy (or fixed limits) on a rover.
 
-Every ``control_period`` (the env's step, 0.25 s), exactly as in ``ParamControlEnv.step``:
+Read :func:`drive` first. Every ``control_period`` (the env's step, 0.3 s), with the env's own
+step functions (:func:`env.o_plan`, :func:`env.render_observation`,
+:func:`env.action_to_params`, :func:`env.plan_from`):
 
 1. telemetry -> :class:`~ugvlearn.mavlink.VehicleState` (world frame);
 2. known map: a given map file revealed within ``sensing_range`` (like ``world.KnownMap``),
    or the obstacles seen in OBSTACLE_DISTANCE accumulated on a grid (:class:`ScanMap`);
-3. observation (``env.render_observation``) -> policy -> (v_max, a_max) (``--fixed`` skips
-   the policy);
-4. ``planner.replan`` from the rover's (p, v, a) on the known map inflated by the rover
-   radius -> trajectory -> :meth:`RoverClient.follow` (streamed at 20 Hz by the client; the
-   trajectory's time 0 is the instant of the telemetry sample it was planned from).
+3. observation -> policy -> (v_max, a_max) (``--fixed`` skips the policy), then capped by
+   what the autopilot allows (:func:`plan_limits`);
+4. replan from the rover's (p, v) and the previous plan's acceleration on the known map
+   inflated by the rover radius -> trajectory -> :meth:`RoverClient.follow` (streamed at
+   20 Hz by the client; the trajectory's time 0 is the instant of the telemetry sample it
+   was planned from).
 
-It stops at the goal (within ``goal_radius``), holds and disarms; Ctrl-C, a planner error or a
-watchdog stop also end in stop + hold + disarm. A CSV track (time, position, velocity, yaw
-rate, v_max, a_max) is written at the telemetry rate. The same loop drives ``ugvlearn
-simrover`` and a real rover: that is the project's form of the paper's zero-shot sim-to-real.
+Inside ``goal_radius`` it stops; the drive has reached the goal only once the rover stands
+still inside the radius (if it stops outside, it plans on). Every way out -- the goal, the
+time limit, a planner error, a watchdog stop, Ctrl-C -- ends in the client's stop sequence
+(zero velocity, HOLD, disarm). A CSV track (:data:`TRACK_COLUMNS`) is written at the
+telemetry rate. The same loop drives ``ugvlearn simrover`` and a real rover.
+
+``ugvlearn drive`` exits with one of :data:`EXIT_CODES`, and prints one line for each error.
 """
 
 from __future__ import annotations
@@ -22,6 +28,8 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import json
+import logging
 import math
 import os
 import time
@@ -35,6 +43,16 @@ from ugvlearn import planner as P
 from ugvlearn import world as W
 from ugvlearn.grid import OccupancyGrid
 
+EXIT_CODES = {0: "goal reached, rover stopped inside the goal radius",
+              1: "goal not reached in --max-time (rover stopped)",
+              2: "bad arguments or unreadable files",
+              3: "no link: connection refused, no heartbeat, no position, or not a rover",
+              4: "the vehicle refused to arm or to change mode",
+              5: "stopped by a fault during the drive (stale telemetry, lost link, geofence)",
+              6: "the stop could not be confirmed: HOLD or disarm not acknowledged",
+              130: "interrupted (Ctrl-C); rover stopped"}
+"""What each exit status of ``ugvlearn drive`` means."""
+
 
 @dataclass(frozen=True)
 class DriveConfig:
@@ -43,17 +61,30 @@ class DriveConfig:
     env: E.EnvConfig = field(default_factory=E.EnvConfig)
     """Observation size / resolution and the action -> (v_max, a_max) ranges."""
     control_period: float | None = None
-    """Seconds between two replans (None: ``env.control_period``, 0.25 s)."""
+    """Seconds between two replans (None: ``env.control_period``, 0.3 s)."""
     goal_radius: float | None = None
     """The goal counts as reached within this many metres (None: the env's, 0.5 m)."""
     max_time: float = 120.0
     """Give up (stop, hold, disarm) after this many seconds of driving."""
-    settle_time: float = 3.0
-    """After reaching the goal, seconds allowed to come to a stop before hold + disarm."""
     scan_margin: float = 15.0
     """A :class:`ScanMap` covers the start-goal bounding box grown by this many metres."""
     planner: P.PlannerConfig | None = None
     """Planner parameters (None: the planner's own, as in the env)."""
+    accel_share: float = 0.75
+    """Plans use this share of the autopilot's acceleration limit: its speed target ramps at
+    exactly the limit and its speed loop lags behind, so a plan at the limit arrives too fast
+    (on ArduPilot SITL a 1 m/s^2 plan entered the goal at 1.5 m/s and overshot by 0.6 m)."""
+    clearance_margin: float = 0.1
+    """The planner's map is inflated by the rover's radius plus this many metres: on a real
+    autopilot the rover tracks its plan only to a few centimetres, and plans may skim the
+    inflated obstacles."""
+    sensing_margin: float = 1.5
+    """Plans stop this many metres short of the sensing range: v_max <= sqrt(2 d (range -
+    margin)) at the autopilot's deceleration d, so that an obstacle seen at the edge of the
+    range can still be stopped for."""
+    ready_timeout: float = 0.0
+    """Seconds to keep waiting for position telemetry and retrying a refused arming (an
+    ArduPilot EKF settles ~20-60 s after boot)."""
     progress_period: float = 1.0
     """Seconds between two progress lines (0: silent)."""
 
@@ -61,6 +92,11 @@ class DriveConfig:
     def period(self) -> float:
         """The control period in seconds."""
         return self.env.control_period if self.control_period is None else self.control_period
+
+    @property
+    def inflation(self) -> float:
+        """Metres the planner's map is inflated by: the rover's radius + ``clearance_margin``."""
+        return self.env.rover.radius + self.clearance_margin
 
     @property
     def radius(self) -> float:
@@ -77,7 +113,8 @@ class FileMap:
     def __init__(self, grid: OccupancyGrid, sensing_range: float, rover_radius: float,
                  fov: float = 2 * math.pi, line_of_sight: bool = False):
         self.known = W.KnownMap(grid, sensing_range, rover_radius, fov, line_of_sight)
-        self.grid_like = grid
+        self.grid = grid
+        self.sensing_range = sensing_range
 
     @classmethod
     def for_world(cls, grid: OccupancyGrid, world: W.WorldConfig, rover_radius: float):
@@ -92,14 +129,6 @@ class FileMap:
     @property
     def occupied(self) -> np.ndarray:
         return self.known.occupied
-
-    @property
-    def origin(self) -> np.ndarray:
-        return np.asarray(self.grid_like.origin)
-
-    @property
-    def resolution(self) -> float:
-        return self.grid_like.resolution
 
     def inflated_grid(self) -> OccupancyGrid:
         return self.known.inflated_grid
@@ -118,6 +147,7 @@ class ScanMap:
         nx, ny = int(math.ceil((x1 - x0) / resolution)), int(math.ceil((y1 - y0) / resolution))
         self.grid = OccupancyGrid(np.zeros((ny, nx), dtype=bool), resolution, (x0, y0))
         self.rover_radius = rover_radius
+        self.sensing_range: float | None = None        # the scans' range, once one arrives
         self._inflated = None
         self._last_scan = None
 
@@ -133,7 +163,7 @@ class ScanMap:
         """Mark the cells of the scan's hits (each scan once)."""
         if scan is None or scan is self._last_scan:
             return
-        self._last_scan = scan
+        self._last_scan, self.sensing_range = scan, scan.max_distance
         hits = scan.hits_world(state.position, state.yaw)
         cells = self.grid.to_cell(hits)
         cells = cells[self.grid.in_bounds(cells)]
@@ -146,36 +176,63 @@ class ScanMap:
     def occupied(self) -> np.ndarray:
         return self.grid.occupied
 
-    @property
-    def origin(self) -> np.ndarray:
-        return np.asarray(self.grid.origin)
-
-    @property
-    def resolution(self) -> float:
-        return self.grid.resolution
-
     def inflated_grid(self) -> OccupancyGrid:
         if self._inflated is None:
             self._inflated = self.grid.inflate(self.rover_radius)
         return self._inflated
 
 
+def shift_map(world_map: W.WorldMap, offset) -> W.WorldMap:
+    """``world_map`` moved by ``offset`` (2,) metres: its grid origin, start, goal and
+    obstacle centres (to place a map file in the autopilot's local frame)."""
+    offset = np.asarray(offset, dtype=float).reshape(2)
+    g = world_map.grid
+    obstacles = np.array(world_map.obstacles, dtype=float, copy=True)
+    if len(obstacles):
+        obstacles[:, 1:3] += offset
+    return W.WorldMap(grid=OccupancyGrid(g.occupied, g.resolution,
+                                         tuple(np.asarray(g.origin) + offset)),
+                      start=world_map.start + offset, goal=world_map.goal + offset,
+                      start_yaw=world_map.start_yaw, obstacles=obstacles)
+
+
 # ------------------------------------------------------------------------------- policies
-def load_policy(run: str):
-    """An :class:`sac.EpisodePolicy` (deterministic) from a run directory written by
-    ``ugvlearn train`` (its ``policy.npz``) or from a checkpoint ``.npz``."""
+def policy_file(path: str) -> str:
+    """The ``.npz`` of a run directory written by ``ugvlearn train`` (its ``policy.npz``), or
+    ``path`` itself."""
+    return os.path.join(path, "policy.npz") if os.path.isdir(path) else path
+
+
+def load_policy(path: str):
+    """An :class:`sac.EpisodePolicy` (deterministic) from a run directory or a ``.npz`` in
+    one (see :func:`load_run_env` for the env it was trained in)."""
     from ugvlearn.sac import EpisodePolicy, SACAgent
 
-    path = os.path.join(run, "policy.npz") if os.path.isdir(run) else run
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"no trained policy at {path!r} (is the run finished?)")
-    return EpisodePolicy(SACAgent.load(path))
+    npz = policy_file(path)
+    if not os.path.isfile(npz):
+        raise FileNotFoundError(f"no trained policy at {npz!r} (is the run finished?)")
+    return EpisodePolicy(SACAgent.load(npz))
+
+
+def load_run_env(path: str) -> E.EnvConfig | None:
+    """The env config of the run whose policy is at ``path`` (a run directory or a ``.npz``
+    in one), read from the ``config.json`` beside the weights: the observation (channels,
+    probe) and action mapping (v_max levels) the policy was trained with. None without one."""
+    run_config = os.path.join(os.path.dirname(os.path.abspath(policy_file(path))),
+                              "config.json")
+    if not os.path.isfile(run_config):
+        return None
+    from ugvlearn.train import config_from_dict
+
+    with open(run_config, encoding="utf-8") as f:
+        return config_from_dict(json.load(f)).env
 
 
 def env_config_for(policy, base: E.EnvConfig | None = None) -> E.EnvConfig:
     """The env config whose observation matches the policy's input (C, S, S): the paper's
     8.4 m window at 8.4 / S metres per cell (S = 84: 0.1 m; the laptop preset's 42: 0.2 m),
-    and the ``o_plan`` channel if C = 3 (``base.plan_horizon``, else ``env.PLAN_HORIZON``)."""
+    and the ``o_plan`` channel if C = 3 (``base.plan_horizon``, else ``env.PLAN_HORIZON``).
+    Used when a policy comes without its run's config."""
     base = base or E.EnvConfig()
     c, s = int(policy.agent.obs_shape[0]), int(policy.agent.obs_shape[-1])
     if c not in (2, 3):
@@ -186,27 +243,25 @@ def env_config_for(policy, base: E.EnvConfig | None = None) -> E.EnvConfig:
                                plan_horizon=horizon)
 
 
-def choose_limits(policy, known, state: M.VehicleState, goal: np.ndarray,
-                  fixed: tuple[float, float], config: DriveConfig,
-                  plan: tuple | None = None) -> tuple[float, float]:
-    """(v_max m/s, a_max m/s^2): from ``policy(observation)`` or the fixed pair.
-    ``plan``: what ``o_plan`` draws (world metres): ``env.plan_trace`` of the plan being
-    followed, or ``env.probe_trace`` of the full-speed probe when ``config.env.plan_probe``."""
-    if policy is None:
-        return float(fixed[0]), float(fixed[1])
-    o = known.origin
-    plan = None if plan is None else (plan[0] - o, plan[1])
-    obs = E.render_observation(known.occupied, known.resolution, state.position - o,
-                               state.velocity, goal - o, config.env, plan)
-    return E.action_to_params(policy(obs), config.env)
+def plan_limits(v_max: float, a_max: float, client: M.RoverClient, sensing_range: float | None,
+                config: DriveConfig) -> tuple[float, float]:
+    """(v, a) the planner gets for the chosen (v_max, a_max): no faster than the client's
+    ``max_speed`` and the autopilot's speed limit, no harder than its acceleration limit, and
+    slow enough to stop within the sensing range at its deceleration (``sensing_margin``),
+    both at ``accel_share`` of the autopilot's limits."""
+    lim = client.limits
+    v = min(v_max, client.config.max_speed, lim.speed or math.inf)
+    a = min(a_max, config.accel_share * lim.accel if lim.accel else math.inf)
+    if lim.decel and sensing_range:
+        decel = config.accel_share * lim.decel
+        v = min(v, math.sqrt(2 * decel * max(sensing_range - config.sensing_margin, 0.5)))
+    return v, a
 
 
-def plan_state(state: M.VehicleState, a_lon: float) -> P.PlanState:
-    """The planner's (p, v, a) from telemetry: a = a_lon along the heading + v * yaw_rate to
-    its left (as ``world.RoverState.acceleration``)."""
-    h = np.array([math.cos(state.yaw), math.sin(state.yaw)])
-    a = a_lon * h + state.speed * state.yaw_rate * np.array([-h[1], h[0]])
-    return P.PlanState(p=state.position, v=state.velocity, a=a)
+def distance_to_curve(traj, p: np.ndarray, dt: float = 0.05) -> float:
+    """Metres from ``p`` (2,) to the trajectory's curve (sampled every ``dt`` s)."""
+    t = np.append(np.arange(0.0, traj.duration, dt), traj.duration)
+    return float(np.min(np.hypot(*(traj.position(t) - p).T)))
 
 
 # ------------------------------------------------------------------------------ the loop
@@ -215,12 +270,14 @@ class DriveReport:
     """What a drive did.
 
     Attributes:
-        outcome: "goal", "timeout", "fault" or "interrupted".
-        travel_time: seconds from the first setpoint until within ``goal_radius`` (nan if not).
+        outcome: "goal" (stopped inside ``goal_radius``), "timeout", "fault" or "interrupted".
+        travel_time: seconds from the first setpoint until first within ``goal_radius``
+            (nan if never).
         final_error: metres from the goal after stopping.
-        track: (k, 10) rows of :data:`TRACK_COLUMNS`.
+        track: (k, len(TRACK_COLUMNS)) rows of :data:`TRACK_COLUMNS`.
         steps: number of replans. statuses: planner status -> count.
         fault: the watchdog's message, if any.
+        stop: the client's :class:`~ugvlearn.mavlink.StopReport` of the final stop.
     """
 
     outcome: str
@@ -230,10 +287,13 @@ class DriveReport:
     steps: int
     statuses: dict
     fault: str | None = None
+    stop: M.StopReport | None = None
 
 
-TRACK_COLUMNS = ("time", "x", "y", "vx", "vy", "speed", "yaw", "yaw_rate", "v_max", "a_max")
-"""Columns of the CSV track: s since start, world m, m/s, m/s, rad, rad/s, m/s, m/s^2."""
+TRACK_COLUMNS = ("time", "x", "y", "vx", "vy", "speed", "yaw", "yaw_rate", "v_max", "a_max",
+                 "cross_track", "cmd_speed")
+"""Columns of the CSV track: s since start, world m, m/s, m/s, rad, rad/s, the policy's (or
+fixed) m/s and m/s^2, metres to the plan being followed, the last commanded speed in m/s."""
 
 
 def drive(client: M.RoverClient, goal, policy=None, fixed=(1.5, 6.0), known=None,
@@ -243,95 +303,136 @@ def drive(client: M.RoverClient, goal, policy=None, fixed=(1.5, 6.0), known=None
 
     Args:
         client: a connected :class:`~ugvlearn.mavlink.RoverClient` (not yet armed).
-        policy: ``obs (2, S, S) -> action (2,) in [-1, 1]`` (e.g. :class:`sac.EpisodePolicy`), or
-            None for the ``fixed`` (v_max, a_max).
+        policy: ``obs (C, S, S) -> action (2,) in [-1, 1]`` (e.g. :class:`sac.EpisodePolicy`),
+            or None for the ``fixed`` (v_max, a_max).
         known: a :class:`FileMap` or :class:`ScanMap` (None: a ScanMap around start and goal).
         csv_path: write the track there.
-    Returns a :class:`DriveReport`. The rover is stopped, in HOLD and disarmed on return;
-    ``KeyboardInterrupt`` is re-raised after that.
+    Returns a :class:`DriveReport`; the rover has been through the stop sequence. Errors
+    before the drive (arming or mode refused) raise :class:`~ugvlearn.mavlink.CommandError`
+    and ``KeyboardInterrupt`` is re-raised, both after the stop sequence.
     """
     config = config or DriveConfig()
+    say = print_fn or (lambda *_: None)
     goal = np.asarray(goal, dtype=float).reshape(2)
     # the speed feed-forward the rover was trained with (see mavlink.trajectory_setpoint)
-    lead = getattr(config.env.controller, "speed_lookahead", client.config.velocity_lead)
-    client.config = dataclasses.replace(client.config, velocity_lead=float(lead))
-    start = client.state()
+    client.config = dataclasses.replace(client.config,
+                                        velocity_lead=config.env.controller.speed_lookahead)
     if known is None:
-        known = ScanMap.around(start.position, goal, config.scan_margin,
-                               config.env.map.resolution, config.env.rover.radius)
+        known = ScanMap.around(client.state().position, goal, config.scan_margin,
+                               config.env.map.resolution, config.inflation)
     rows, statuses, steps = [], {}, 0
-    outcome, fault, travel = "timeout", None, math.nan
+    outcome, fault, travel, plan = "timeout", None, math.nan, None
     v_max = a_max = math.nan
     try:
-        for w in client.check_failsafes():
-            if print_fn is not None:
-                print_fn(f"warning: {w}")
+        _announce(client, known, config, say)
         client.start_offboard()
-        client.arm()
+        client.arm(config.ready_timeout)
         t_start = time.monotonic()
-        next_step, next_print, last, prev = t_start, t_start, t_start, None
-        plan, plan_t0 = None, 0.0
+        next_step, next_print, last, plan_t0, braking = t_start, t_start, t_start, 0.0, False
         while True:
             st = client.wait_state(after=last, timeout=2 * client.config.telemetry_timeout)
             last = st.time
             known.update(st, client.scan())
+            xt = math.nan if plan is None else distance_to_curve(plan.trajectory, st.position)
+            cmd = client.sent_speeds[-1] if client.sent_speeds else 0.0
             rows.append((st.time - t_start, *st.position, *st.velocity, st.speed, st.yaw,
-                         st.yaw_rate, v_max, a_max))
+                         st.yaw_rate, v_max, a_max, xt, cmd))
             d = float(np.hypot(*(goal - st.position)))
-            if d <= config.radius:
-                outcome, travel = "goal", st.time - t_start
-                break
+            if d <= config.radius and math.isnan(travel):
+                travel = st.time - t_start
+            if d <= config.radius and not braking:
+                client.stop()                     # brake inside the goal radius
+                braking = True
+            if braking and st.speed < client.config.stop_speed:
+                if d <= config.radius:
+                    outcome = "goal"
+                    break
+                braking = False                   # stopped outside: plan on
             if st.time - t_start > config.max_time:
                 break
-            if st.time >= next_step:
-                a_lon = 0.0 if prev is None else (st.speed - prev.speed) / max(
-                    st.time - prev.time, 1e-3)
-                prev = st
-                trace, grid, start = None, known.inflated_grid(), plan_state(st, a_lon)
-                if policy is not None and config.env.plan_horizon > 0:    # o_plan
-                    if config.env.plan_probe:
-                        probe = P.replan(start, goal, grid, *E.probe_limits(config.env),
-                                         previous=plan, config=config.planner)
-                        trace = E.probe_trace(probe, config.env)
-                    elif plan is not None:
-                        trace = E.plan_trace(plan.trajectory, st.time - plan_t0, config.env)
-                v_max, a_max = choose_limits(policy, known, st, goal, fixed, config, trace)
+            if st.time >= next_step and not braking:
+                plan = _step(client, known, st, goal, policy, fixed, plan, st.time - plan_t0,
+                             config)
+                v_max, a_max = plan.limits
                 plan_t0 = st.time
-                plan = P.replan(start, goal, grid, v_max, a_max, previous=plan,
-                                config=config.planner)
                 statuses[plan.status] = statuses.get(plan.status, 0) + 1
                 client.follow(plan.trajectory, t0=st.time)
                 steps += 1
                 next_step = max(next_step + config.period, st.time)
-            if print_fn and config.progress_period and st.time >= next_print:
+            if config.progress_period and st.time >= next_print:
                 next_print += config.progress_period
-                print_fn(f"t {st.time - t_start:6.2f} s  pos ({st.position[0]:6.2f}, "
-                         f"{st.position[1]:6.2f})  speed {st.speed:4.2f}  v_max {v_max:4.2f}  "
-                         f"a_max {a_max:4.2f}  to goal {d:6.2f} m")
-        if outcome == "goal":
-            client.wait_stopped(config.settle_time)       # the last plan ends at the goal
+                say(f"t {st.time - t_start:6.2f} s  pos ({st.position[0]:6.2f}, "
+                    f"{st.position[1]:6.2f})  speed {st.speed:4.2f}  v_max {v_max:4.2f}  "
+                    f"a_max {a_max:4.2f}  to goal {d:6.2f} m")
     except M.SafetyStop as e:
         outcome, fault = "fault", str(e)
     except KeyboardInterrupt:
         outcome = "interrupted"
         raise
     finally:
-        client.stop_and_disarm()
+        stop = client.stop_and_disarm("goal" if outcome == "goal" else outcome)
         track = np.array(rows, dtype=float).reshape(-1, len(TRACK_COLUMNS))
         if csv_path:
             write_csv(csv_path, track)
-        st = client._state
-        err = float(np.hypot(*(goal - st.position))) if st is not None else math.nan
-        report = DriveReport(outcome, travel, err, track, steps, statuses, fault or client.fault)
-        if print_fn is not None and config.progress_period:
-            print_fn(f"{outcome}: travel time {travel:.2f} s, final error {err:.2f} m, "
-                     f"{steps} replans {statuses}" + (f", fault: {report.fault}"
-                                                      if report.fault else ""))
+        try:
+            err = float(np.hypot(*(goal - client.state().position)))
+        except M.MavlinkError:
+            err = math.nan
+        report = DriveReport(outcome, travel, err, track, steps, statuses,
+                             fault or client.fault, stop)
+        if config.progress_period and rows:
+            say(f"{outcome}: travel time {travel:.2f} s, final error {err:.2f} m, "
+                f"{steps} replans {statuses}")
     return report
 
 
+class _Plan:
+    """A planner result with the (v_max, a_max) the policy (or the fixed pair) chose."""
+
+    def __init__(self, result, limits):
+        self.trajectory, self.status, self.limits = result.trajectory, result.status, limits
+        self.result = result
+
+
+def _step(client, known, st: M.VehicleState, goal, policy, fixed, plan, t_plan: float,
+          config: DriveConfig) -> _Plan:
+    """One control step, the env's: observe -> act -> replan (module docstring)."""
+    grid, cfg = known.inflated_grid(), config.env
+    previous = None if plan is None else plan.result
+    if policy is None:
+        v_max, a_max = float(fixed[0]), float(fixed[1])
+    else:
+        origin = np.asarray(known.grid.origin, dtype=float)
+        trace = E.o_plan(cfg, lambda: E.plan_from(
+            st.position, st.velocity, goal, grid, *E.probe_limits(cfg), previous, t_plan,
+            config.planner), previous, t_plan)
+        if trace is not None:
+            trace = (trace[0] - origin, trace[1])
+        obs = E.render_observation(known.occupied, known.grid.resolution, st.position - origin,
+                                   st.velocity, goal - origin, cfg, trace)
+        v_max, a_max = E.action_to_params(policy(obs), cfg)
+    v, a = plan_limits(v_max, a_max, client, known.sensing_range, config)
+    result = E.plan_from(st.position, st.velocity, goal, grid, v, a, previous, t_plan,
+                         config.planner)
+    return _Plan(result, (v_max, a_max))
+
+
+def _announce(client: M.RoverClient, known, config: DriveConfig, say) -> None:
+    """Read the autopilot's limits and failsafes and say what the drive will respect."""
+    for w in client.check_failsafes():
+        say(f"warning: {w}")
+    lim = client.read_limits()
+    if lim.params:
+        v, a = plan_limits(math.inf, math.inf, client, known.sensing_range, config)
+        say(f"autopilot limits: {lim.describe()}; planning with v_max <= {v:.2f} m/s "
+            f"and a_max <= {a:.2f} m/s^2")
+    if isinstance(known, ScanMap) and client.obstacle_distance:
+        say(f"warning: no OBSTACLE_DISTANCE ({client.obstacle_distance}): without --map "
+            "the planner sees no obstacles")
+
+
 def write_csv(path: str, track: np.ndarray) -> None:
-    """Write a track (k, 10) with a :data:`TRACK_COLUMNS` header."""
+    """Write a track (k, len(TRACK_COLUMNS)) with a :data:`TRACK_COLUMNS` header."""
     with open(path, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
         w.writerow(TRACK_COLUMNS)
@@ -339,89 +440,163 @@ def write_csv(path: str, track: np.ndarray) -> None:
 
 
 # ------------------------------------------------------------------------------- the cli
-def _pair(text: str) -> tuple[float, float]:
-    parts = [float(x) for x in text.split(",")]
-    if len(parts) != 2:
-        raise argparse.ArgumentTypeError(f"expected X,Y; got {text!r}")
-    return parts[0], parts[1]
-
-
-def _four(text: str) -> tuple[float, float, float, float]:
-    parts = [float(x) for x in text.split(",")]
-    if len(parts) != 4:
-        raise argparse.ArgumentTypeError(f"expected X0,X1,Y0,Y1; got {text!r}")
-    return tuple(parts)
+def _numbers(n: int, what: str):
+    def parse(text: str) -> tuple[float, ...]:
+        try:
+            parts = tuple(float(x) for x in text.split(","))
+        except ValueError:
+            parts = ()
+        if len(parts) != n or not all(map(math.isfinite, parts)):
+            raise argparse.ArgumentTypeError(f"expected {what}; got {text!r}")
+        return parts
+    return parse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``ugvlearn drive``."""
     parser.add_argument("--connect", required=True,
-                        help="pymavlink URL, e.g. udpin:127.0.0.1:14550 or /dev/ttyUSB0")
-    parser.add_argument("--goal", type=_pair, default=None,
-                        help="X,Y in world metres (x east, y north; default: the map's goal)")
+                        help="pymavlink URL: tcp:127.0.0.1:5760 (ArduPilot SITL), "
+                             "udpin:127.0.0.1:14550 (PX4 SITL, simrover), /dev/ttyUSB0")
+    parser.add_argument("--goal", type=_numbers(2, "X,Y"), default=None, metavar="X,Y",
+                        help="goal in the autopilot's local frame, metres (x east, y north; "
+                             "default: the map's goal)")
     g = parser.add_mutually_exclusive_group()
-    g.add_argument("--policy", default=None, help="trained run directory or checkpoint .npz")
-    g.add_argument("--fixed", type=_pair, default=None, metavar="V,A",
+    g.add_argument("--policy", default=None,
+                   help="a trained run directory, or its policy.npz (its config.json is read)")
+    g.add_argument("--fixed", type=_numbers(2, "V,A"), default=None, metavar="V,A",
                    help="fixed v_max,a_max (default 1.5,6.0: the paper's baseline)")
     parser.add_argument("--map", default=None,
                         help="map .npz (as simrover --save-map); default: OBSTACLE_DISTANCE")
+    m = parser.add_mutually_exclusive_group()
+    m.add_argument("--map-offset", type=_numbers(2, "DX,DY"), default=None, metavar="DX,DY",
+                   help="where the map's (0, 0) lies in the autopilot's local frame, metres")
+    m.add_argument("--map-at-rover", action="store_true",
+                   help="place the map so that its start is where the rover is")
     parser.add_argument("--csv", default="drive_track.csv", help="track CSV path")
     parser.add_argument("--max-time", type=float, default=120.0)
     parser.add_argument("--max-speed", type=float, default=4.5, help="setpoint clamp, m/s")
-    parser.add_argument("--geofence", type=_four, default=None, metavar="X0,X1,Y0,Y1",
+    parser.add_argument("--geofence", type=_numbers(4, "X0,X1,Y0,Y1"), default=None,
+                        metavar="X0,X1,Y0,Y1",
                         help="world metres (default: the known map's extent)")
+    parser.add_argument("--wait-ready", type=float, default=0.0, metavar="S",
+                        help="keep waiting up to S s for position telemetry and retry a "
+                             "refused arming (ArduPilot's EKF settles 20-60 s after boot)")
+    parser.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
+                        help="seconds to wait for the vehicle's heartbeat (default 10)")
+    parser.add_argument("--stop-deadline", type=float, default=15.0, metavar="S",
+                        help="seconds the stop sequence keeps trying to get HOLD and disarm "
+                             "confirmed, also over a lost link (default 15)")
     parser.add_argument("--baud", type=int, default=57600)
     parser.add_argument("--signing-key", default=None, help="file with a MAVLink 2 key")
 
 
 def run(args: argparse.Namespace) -> int:
-    """``ugvlearn drive``. Returns 0 at the goal, 1 otherwise."""
-    from ugvlearn.simrover import load_map
-
-    wm = load_map(args.map) if args.map else None
-    goal = args.goal if args.goal is not None else (None if wm is None else tuple(wm.goal))
-    if goal is None:
-        raise SystemExit("ugvlearn drive: --goal X,Y is needed without a --map")
-    policy = load_policy(args.policy) if args.policy else None
-    config = DriveConfig(max_time=args.max_time)
+    """``ugvlearn drive``: one line per error, an exit status of :data:`EXIT_CODES`."""
+    try:
+        wm = W.load_map(args.map) if args.map else None
+        policy = load_policy(args.policy) if args.policy else None
+        run_env = load_run_env(args.policy) if args.policy else None
+        key = M.load_signing_key(args.signing_key)
+    except (OSError, ValueError, KeyError) as e:
+        print(f"ugvlearn drive: error: {e}")
+        return 2
+    if args.goal is None and wm is None:
+        print("ugvlearn drive: error: --goal X,Y is needed without a --map")
+        return 2
+    config = DriveConfig(max_time=args.max_time, ready_timeout=args.wait_ready)
     if policy is not None:
-        base = None
-        if os.path.isfile(os.path.join(args.policy, "config.json")):   # a run directory
-            from ugvlearn.train import load_run_config
-            base = load_run_config(args.policy).env
-        config = dataclasses.replace(config, env=env_config_for(policy, base))
-    cc = M.ClientConfig(baud=args.baud, max_speed=args.max_speed)
-    client = M.RoverClient(args.connect, cc, signing_key=M.load_signing_key(args.signing_key))
+        if run_env is None:
+            print(f"warning: no config.json beside {args.policy!r}: the env config is guessed "
+                  "from the policy's input shape (give the run directory)")
+        env = run_env or env_config_for(policy)
+        config = dataclasses.replace(config, env=env)
+    cc = M.ClientConfig(baud=args.baud, max_speed=args.max_speed,
+                        connect_timeout=args.connect_timeout, stop_deadline=args.stop_deadline)
+    if not logging.getLogger().handlers:           # the watchdog's alarms, one line each
+        logging.basicConfig(level=logging.WARNING, format="ugvlearn drive: %(message)s")
+    client = M.RoverClient(args.connect, cc, signing_key=key)
+    try:
+        client.connect(config.ready_timeout)
+    except M.MavlinkError as e:
+        print(f"ugvlearn drive: {e}")
+        return 3
     try:
         with client:
-            report = _run_connected(client, args, wm, goal, policy, config)
+            report = _run_connected(client, args, wm, policy, config)
     except KeyboardInterrupt:
-        print("interrupted: the rover was stopped, put in HOLD and disarmed")
+        print("interrupted: " + (client.stop_report.describe() if client.stop_report
+                                 else "stopped"))
         return 130
+    except M.CommandError as e:
+        print(f"ugvlearn drive: {e}")
+        return 4
+    except M.MavlinkError as e:
+        print(f"ugvlearn drive: {e}")
+        return 5
     print(f"track written to {args.csv}")
+    if report.stop is not None:
+        print(report.stop.describe())
+    if report.stop is not None and not report.stop.confirmed:
+        return 6
+    if report.outcome == "fault":
+        return 5
     return 0 if report.outcome == "goal" else 1
 
 
-def _run_connected(client, args, wm, goal, policy, config) -> DriveReport:
-    """The known map and geofence (default: the map's extent) for ``run``, then ``drive``."""
+def _run_connected(client: M.RoverClient, args, wm, policy, config) -> DriveReport:
+    """Place the map, choose the goal, known map and geofence for :func:`run`; then drive."""
     st = client.state()
+    known = None
     if wm is not None:
-        known = FileMap.for_world(wm.grid, config.env.world, config.env.rover.radius)
-    else:
-        known = ScanMap.around(st.position, np.asarray(goal), config.scan_margin,
-                               config.env.map.resolution, config.env.rover.radius)
-    fence = args.geofence
-    if fence is None:
-        fence = (known.grid_like if wm is not None else known.grid).extent
+        if args.map_at_rover:
+            wm = shift_map(wm, st.position - wm.start)
+        elif args.map_offset is not None:
+            wm = shift_map(wm, args.map_offset)
+        known = FileMap.for_world(wm.grid, config.env.world, config.inflation)
+    goal = np.asarray(args.goal if args.goal is not None else wm.goal, dtype=float)
+    if known is None:
+        known = ScanMap.around(st.position, goal, config.scan_margin,
+                               config.env.map.resolution, config.inflation)
+    fence = args.geofence or known.grid.extent
+    if not M.inside_fence(st.position, fence) or not M.inside_fence(goal, fence):
+        raise M.MavlinkError(f"the rover {np.round(st.position, 2)} or the goal "
+                             f"{np.round(goal, 2)} is outside the geofence / map {fence} "
+                             "(place the map with --map-offset or --map-at-rover)")
     client.config = dataclasses.replace(client.config, geofence=tuple(fence))
     return drive(client, goal, policy, args.fixed or (1.5, 6.0), known, config, args.csv)
 
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m ugvlearn.drive ...`` (the same as ``ugvlearn drive``)."""
+    import sys
+
     p = argparse.ArgumentParser(prog="ugvlearn drive", description=__doc__.splitlines()[0])
     add_arguments(p)
-    return run(p.parse_args(argv))
+    return run(p.parse_args(join_negative_values(sys.argv[1:] if argv is None else argv)))
+
+
+def join_negative_values(argv: list[str]) -> list[str]:
+    """``--goal -10,3`` -> ``--goal=-10,3``: argparse takes a value that starts with '-'
+    and is not a plain number for an option, so numeric lists are joined to their flag."""
+    out, i = [], 0
+    while i < len(argv):
+        a = argv[i]
+        if (a.startswith("--") and "=" not in a and i + 1 < len(argv)
+                and argv[i + 1][:1] == "-" and _is_number_list(argv[i + 1])):
+            out.append(f"{a}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(a)
+        i += 1
+    return out
+
+
+def _is_number_list(text: str) -> bool:
+    try:
+        [float(x) for x in text.split(",")]
+    except ValueError:
+        return False
+    return True
 
 
 if __name__ == "__main__":

@@ -333,6 +333,38 @@ def probe_trace(result, config: EnvConfig):
     return points, values if result.status == "ok" else -np.ones_like(values)
 
 
+def plan_from(p: np.ndarray, v: np.ndarray, goal: np.ndarray, grid, v_max: float, a_max: float,
+              previous=None, t_previous: float = 0.0, planner_config=None, replan=None):
+    """One replan of the POMDP's step (Algorithm 1 line 9), shared by :class:`ParamControlEnv`
+    and the deploy loop (``ugvlearn.drive``): from the rover's measured position ``p`` (2,)
+    and velocity ``v`` (2,), with the *planned* acceleration of ``previous`` at its time
+    ``t_previous`` (clipped to ``a_max``; zero without one), as EGO-Planner continues its
+    previous command -- the measured acceleration lags the plan, and planning from it makes
+    every new plan start too slowly. ``grid``: the known map inflated by the rover's radius.
+    Returns the planner's ``PlanResult``."""
+    a = np.zeros(2)
+    if previous is not None:
+        a = np.asarray(previous.trajectory.acceleration(t_previous), dtype=float).reshape(2)
+        norm = float(np.linalg.norm(a))
+        if norm > a_max:
+            a = a * (a_max / norm)
+    state = P.PlanState(p=np.array(p, dtype=float), v=np.asarray(v, dtype=float), a=a)
+    return (replan or P.replan)(state, goal, grid, v_max, a_max, previous=previous,
+                                config=planner_config)
+
+
+def o_plan(config: EnvConfig, probe, plan=None, clock: float = 0.0):
+    """What the third channel draws, shared by :class:`ParamControlEnv` and the deploy loop:
+    None without ``plan_horizon``; with ``plan_probe`` the :func:`probe_trace` of ``probe()``
+    (a callable that plans at :func:`probe_limits` from here); else the :func:`plan_trace`
+    of the followed ``plan`` from its time ``clock`` (None before the first plan)."""
+    if config.plan_horizon <= 0:
+        return None
+    if config.plan_probe:
+        return probe_trace(probe(), config)
+    return None if plan is None else plan_trace(plan.trajectory, clock, config)
+
+
 class ParamControlEnv(_EnvBase):
     """The POMDP of ``paper.txt`` IV-B-1: choose (v_max, a_max) every ``control_period``.
 
@@ -446,18 +478,11 @@ class ParamControlEnv(_EnvBase):
 
         The start state is the rover's measured position and velocity and the *planned*
         acceleration of the previous trajectory at the current time (zero at the first step),
-        as EGO-Planner continues its previous command: the measured acceleration lags the
-        plan, and planning from it makes every new plan start too slowly."""
+        as EGO-Planner continues its previous command (:func:`plan_from`)."""
         s = self.world.state
-        a = np.zeros(2)
-        if self.plan is not None:
-            a = self.plan.trajectory.acceleration(self.world.tracker.clock)
-            norm = float(np.linalg.norm(a))
-            if norm > a_max:
-                a = a * (a_max / norm)
-        state = P.PlanState(p=s.p.copy(), v=s.velocity, a=a)
-        return self._replan(state, self.world.map.goal, self.world.known.inflated_grid,
-                            v_max, a_max, previous=self.plan, config=self.config.planner)
+        return plan_from(s.p, s.velocity, self.world.map.goal, self.world.known.inflated_grid,
+                         v_max, a_max, self.plan, self.world.tracker.clock,
+                         self.config.planner, self._replan)
 
     def probe(self):
         """The ``plan_probe`` of ``o_plan``: the planner result at :func:`probe_limits` from
@@ -466,11 +491,7 @@ class ParamControlEnv(_EnvBase):
 
     def _observe(self) -> np.ndarray:
         s = self.world.state
-        plan = None
-        if self.config.plan_horizon > 0 and self.config.plan_probe:
-            plan = probe_trace(self.probe(), self.config)
-        elif self.config.plan_horizon > 0 and self.plan is not None:
-            plan = plan_trace(self.plan.trajectory, self.world.tracker.clock, self.config)
+        plan = o_plan(self.config, self.probe, self.plan, self.world.tracker.clock)
         return render_observation(self.world.known.occupied, self.world.map.grid.resolution,
                                   s.p, s.velocity, self.world.map.goal, self.config, plan)
 

@@ -4,7 +4,9 @@ This replaces the paper's PX4-ROS2 / XRCE-DDS bridge (``paper.txt`` IV-C). It kn
 the world, the planner or the policy: it takes any trajectory object with ``.position(t)``,
 ``.velocity(t)`` (each (2,) or (k, 2) in the world frame, metres and m/s), optionally
 ``.acceleration(t)``, and ``.duration`` (s), and streams it as SET_POSITION_TARGET_LOCAL_NED.
-The same client drives ``ugvlearn simrover`` and a real rover.
+The same client drives ``ugvlearn simrover`` and a real autopilot (it is checked against
+ArduPilot Rover SITL: ``tests/test_ardupilot_sitl.py``). Read first: :func:`trajectory_setpoint`
+(what is sent), then :class:`RoverClient` (how, and how it stops).
 
 Frames -- the one place where NED and the world frame meet
 ----------------------------------------------------------
@@ -23,46 +25,52 @@ Setpoint form per autopilot (and why)
 -------------------------------------
 * **PX4** (autopilot 12) -- position + velocity + acceleration, type_mask 3072 (yaw and yaw
   rate ignored). PX4 accepts the full triple; the position keeps the rover on the planned
-  curve and the velocity / acceleration are feed-forward, so the trajectory's timing (the
-  speed profile the policy asked for) is kept. Hold = position + zero velocity (3520).
-* **ArduPilot Rover** (autopilot 3) -- velocity only, type_mask 3527. ArduPilot rejects every
-  mask that does not ignore acceleration, and a position would *override* the velocity (the
-  rover would then drive to the point at WP_SPEED and lose the planned speed profile). So we
-  send ``v = v_lead + k * (p_ref(t) - p_measured)``: the planned velocity (its speed read
-  ``velocity_lead`` s ahead, see below; ArduPilot takes no acceleration), plus a small
-  position feedback (``ClientConfig.velocity_gain``). A velocity target is a speed/heading
-  target, which ArduPilot drops after 3 s -- a vehicle-side failsafe for free. Hold =
-  position only at the hold point (3576).
-* For both, the velocity's magnitude is read ``velocity_lead`` (0.33 s) ahead on the
-  trajectory (its direction is today's): that is the speed feed-forward the env's tracker
-  gives the rover in training.
+  curve and the velocity / acceleration are feed-forward.
+* **ArduPilot Rover** (autopilot 3) -- velocity only, type_mask 3527, which ArduPilot reads as
+  a *heading + speed* target. It rejects every mask that uses the acceleration, and a position
+  would override the velocity (the rover would drive to the point at ``WP_SPEED``). The
+  heading points from the measured position to the plan ``aim_time`` (1 s) ahead -- a pure
+  pursuit; the plan's own direction "now" would be useless, because every replan starts at
+  the rover's pose and so points where the rover already points. The speed is the plan's,
+  read ``velocity_lead`` s ahead, corrected by ``speed_gain`` times the speed error: the
+  correction holds back ArduPilot's speed loop, which overshoots a ramp by ~20 %.
+* **Stop** (both) -- a zero velocity (ArduPilot: with the current heading in the yaw field,
+  mask 2503; a zero velocity alone means "heading north"). Never a position: ArduPilot drives
+  to a position at ``WP_SPEED``, so a rover past it would turn round and speed up.
+
+Limits the autopilot imposes
+----------------------------
+ArduPilot caps GUIDED speed at ``WP_SPEED`` and ramps its speed target at ``ATC_ACCEL_MAX``
+(1 m/s^2 by default; ``ATC_DECEL_MAX`` when slowing, if set), turns at most
+``ATC_STR_RAT_MAX`` and ``ATC_TURN_MAX_G``. :meth:`RoverClient.read_limits` reads them; the
+deploy loop plans within them.
 
 Safety (client side)
 --------------------
 * every setpoint goes through :func:`apply_limits`: speed clamp to ``max_speed`` and a
-  rectangular geofence (a setpoint outside is moved onto the fence with zero velocity);
+  rectangular geofence;
 * a watchdog in the I/O thread: LOCAL_POSITION_NED / ATTITUDE older than
-  ``telemetry_timeout`` (0.5 s), no vehicle HEARTBEAT for ``heartbeat_timeout``, or the rover
-  outside the geofence -> stop (hold setpoint at the last known position, then HOLD mode) and
-  :attr:`RoverClient.fault` holds a clear message; every blocking call then raises
-  :class:`SafetyStop`;
-* leaving a ``with RoverClient(...)`` block by an exception (including Ctrl-C, i.e.
-  ``KeyboardInterrupt``) runs :meth:`RoverClient.stop_and_disarm`: stop, HOLD, disarm.
+  ``telemetry_timeout`` (0.5 s), no vehicle HEARTBEAT for ``heartbeat_timeout``, a TCP link
+  closed by the vehicle, or the rover outside the geofence -> :attr:`RoverClient.fault` holds
+  a clear message, every blocking call raises :class:`SafetyStop`, and the stop sequence
+  starts;
+* the **stop sequence** (:meth:`RoverClient.stop_and_disarm`, also what the watchdog runs), in
+  the I/O thread so that it goes on whatever the caller does: stream a zero velocity until the
+  rover is below ``stop_speed`` (or for the braking time at the autopilot's deceleration), then
+  command HOLD until the heartbeat shows it, then disarm until the heartbeat shows it --
+  retrying (and reconnecting a lost TCP link) until ``stop_deadline``. Its
+  :class:`StopReport` says what was confirmed;
+* leaving a ``with RoverClient(...)`` block by an exception (including Ctrl-C) runs it.
 
 Vehicle-side failsafes that back the client up (set them before a real drive)
 -----------------------------------------------------------------------------
 * PX4: ``COM_OF_LOSS_T`` (1 s) without setpoints in OFFBOARD -> ``COM_OBL_RC_ACT``
-  (5 = Hold, 7 = Disarm); ``COM_RCL_EXCEPT = 4`` lets OFFBOARD run without an RC link (then
-  the offboard-loss failsafe is the only one, so keep COM_OF_LOSS_T small); the GCS-link loss
-  failsafe ``NAV_DLL_ACT``.
-* ArduPilot Rover: speed/heading and speed/turn-rate GUIDED targets time out after 3 s and the
-  rover stops; ``FS_GCS_ENABLE = 1`` (default 0!) with ``FS_GCS_TIMEOUT`` (5 s) and
-  ``FS_ACTION = 2`` (Hold) stops it when our heartbeat disappears.
+  (5 = Hold, 7 = Disarm); ``COM_RCL_EXCEPT = 4`` lets OFFBOARD run without an RC link.
+* ArduPilot Rover: heading + speed GUIDED targets time out after 3 s and the rover stops (but
+  stays GUIDED and armed); ``FS_GCS_ENABLE = 1`` (default 0!) with ``FS_GCS_TIMEOUT`` (5 s)
+  and ``FS_ACTION = 2`` (Hold) stops it when our heartbeat disappears.
 
-The client never leaves a rover driving on its own: if the process dies, the vehicle stops
-within COM_OF_LOSS_T (PX4) or the 3 s GUIDED timeout (ArduPilot).
-:meth:`RoverClient.check_failsafes` reads these parameters and warns about weak settings
-(``ugvlearn drive`` prints its warnings before arming).
+:meth:`RoverClient.check_failsafes` reads these parameters and warns about weak settings.
 """
 
 from __future__ import annotations
@@ -71,6 +79,7 @@ import hashlib
 import logging
 import math
 import os
+import socket
 import threading
 import time
 from collections import deque
@@ -119,6 +128,7 @@ MASK_POS_VEL_ACC = IGNORE_YAW | IGNORE_YAW_RATE                              # 3
 MASK_POS_VEL = MASK_POS_VEL_ACC | IGNORE_ACC                                 # 3520
 MASK_POS = MASK_POS_VEL | IGNORE_VEL                                         # 3576
 MASK_VEL = IGNORE_POS | IGNORE_ACC | IGNORE_YAW | IGNORE_YAW_RATE            # 3527
+MASK_VEL_YAW = IGNORE_POS | IGNORE_ACC | IGNORE_YAW_RATE                     # 2503
 
 PX4_MODES: dict[str, tuple[int, int]] = {"manual": (1, 0), "hold": (4, 3), "offboard": (6, 0)}
 """PX4 (main mode, sub mode): MANUAL, AUTO.LOITER (hold), OFFBOARD."""
@@ -179,8 +189,12 @@ class MavlinkError(RuntimeError):
     """Anything that went wrong talking to the vehicle."""
 
 
-class NoHeartbeatError(MavlinkError):
-    """No vehicle HEARTBEAT arrived within the timeout."""
+class LinkError(MavlinkError):
+    """The link could not be opened (refused, no such device, address in use) or was lost."""
+
+
+class NoHeartbeatError(LinkError):
+    """No vehicle HEARTBEAT (or no position telemetry) arrived within the timeout."""
 
 
 class NotARoverError(MavlinkError):
@@ -188,11 +202,20 @@ class NotARoverError(MavlinkError):
 
 
 class CommandError(MavlinkError):
-    """A command was not acknowledged, was refused, or its effect was not confirmed."""
+    """A command was not acknowledged, was refused, or its effect was not confirmed.
+
+    Attributes: ``result`` the MAV_RESULT name (None: no answer), ``reason`` what the vehicle
+    said in STATUSTEXT around the refusal (e.g. "PreArm: AHRS: not using configured AHRS
+    type"), or "".
+    """
+
+    def __init__(self, message: str, result: str | None = None, reason: str = ""):
+        super().__init__(message + (f": {reason}" if reason else ""))
+        self.result, self.reason = result, reason
 
 
 class SafetyStop(MavlinkError):
-    """The watchdog stopped the rover (stale telemetry, lost heartbeat, geofence)."""
+    """The watchdog stopped the rover (stale telemetry, lost heartbeat or link, geofence)."""
 
 
 @dataclass(frozen=True)
@@ -233,14 +256,79 @@ class ClientConfig:
     """Speed clamp on every setpoint in m/s (the paper's largest v_max)."""
     geofence: tuple[float, float, float, float] | None = None
     """(x_min, x_max, y_min, y_max) world metres; setpoints are kept inside; None: no fence."""
-    velocity_gain: float = 1.0
-    """ArduPilot: position feedback k (1/s) in ``v = v_lead + k (p_ref(t) - p)``."""
     velocity_lead: float = 0.33
-    """Seconds ahead at which v_ref is read (feed-forward; the env tracker's speed look-ahead)."""
-    hold_radius: float = 0.5
-    """Switch to a hold when the planned speed is ~0 this close (m) to the trajectory's end."""
+    """Seconds ahead at which the plan's speed is read (feed-forward; the env tracker's)."""
+    aim_time: float = 1.0
+    """ArduPilot: seconds ahead on the plan of the point the heading aims at."""
+    aim_distance: float = 1.0
+    """ArduPilot: the aim point is at least this far (m) ahead, unless the plan ends first."""
+    speed_gain: float = 2.0
+    """ArduPilot: commanded speed += speed_gain * (planned speed - measured speed)."""
     stop_speed: float = 0.1
     """The rover counts as stopped below this speed in m/s."""
+    brake_decel: float = 1.0
+    """Deceleration (m/s^2) assumed for the braking time when the autopilot gives none."""
+    stop_deadline: float = 15.0
+    """Seconds the stop sequence keeps trying to get HOLD and disarm confirmed."""
+
+
+@dataclass(frozen=True)
+class AutopilotLimits:
+    """Limits the autopilot puts on what it is asked (None: not known).
+
+    Attributes:
+        speed: m/s (ArduPilot WP_SPEED). accel: m/s^2 (ATC_ACCEL_MAX). decel: m/s^2
+        (ATC_DECEL_MAX, or ATC_ACCEL_MAX when that is 0). turn_rate: rad/s (ATC_STR_RAT_MAX).
+        lateral: m/s^2 (ATC_TURN_MAX_G * g). params: the raw values read, by name.
+    """
+
+    speed: float | None = None
+    accel: float | None = None
+    decel: float | None = None
+    turn_rate: float | None = None
+    lateral: float | None = None
+    params: dict = field(default_factory=dict)
+
+    def describe(self) -> str:
+        """One line: what was read."""
+        if not self.params:
+            return "no limits read"
+        unit = {"WP_SPEED": " m/s", "ATC_ACCEL_MAX": " m/s^2", "ATC_DECEL_MAX": " m/s^2",
+                "ATC_STR_RAT_MAX": " deg/s", "ATC_TURN_MAX_G": " g"}
+        return ", ".join(f"{k} {'?' if v is None else f'{v:g}'}{unit.get(k, '')}"
+                         for k, v in self.params.items())
+
+
+@dataclass
+class StopReport:
+    """What the stop sequence achieved.
+
+    Attributes:
+        reason: why it began ("requested", or the watchdog's fault).
+        stopped: the speed was seen below ``stop_speed`` (None: no telemetry to tell).
+        hold: the heartbeat showed HOLD. disarmed: the heartbeat showed disarmed.
+        seconds: from its start to its end.
+    """
+
+    reason: str
+    stopped: bool | None = None
+    hold: bool = False
+    disarmed: bool = False
+    seconds: float = 0.0
+
+    @property
+    def confirmed(self) -> bool:
+        """HOLD and disarm both confirmed by the vehicle."""
+        return self.hold and self.disarmed
+
+    def describe(self) -> str:
+        """One line for a user."""
+        if self.confirmed:
+            return f"stopped, HOLD and disarm confirmed by the vehicle after {self.seconds:.1f} s"
+        missing = [w for w, ok in (("HOLD", self.hold), ("disarm", self.disarmed)) if not ok]
+        return (f"{' and '.join(missing)} NOT confirmed within {self.seconds:.1f} s: the rover "
+                "may still be armed (ArduPilot stops by itself 3 s after the last target; "
+                "PX4 after COM_OF_LOSS_T)")
 
 
 @dataclass(frozen=True)
@@ -316,60 +404,78 @@ class Setpoint:
     Attributes:
         type_mask: the MAVLink ignore mask (see the module docstring).
         position: (2,) world metres. velocity: (2,) m/s. acceleration: (2,) m/s^2.
+        yaw: world heading in radians (sent only when the mask uses it).
     """
 
     type_mask: int
     position: np.ndarray
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(2))
     acceleration: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    yaw: float = 0.0
 
 
-def trajectory_setpoint(autopilot: int, traj, t: float, position: np.ndarray,
-                        config: ClientConfig) -> Setpoint:
-    """The setpoint at time ``t`` (s since the trajectory's start) for ``autopilot``.
+def stop_setpoint(autopilot: int, position, yaw: float) -> Setpoint:
+    """Stop where you are: a zero velocity. ArduPilot: with ``yaw`` (the rover's heading, rad)
+    in the yaw field (mask 2503); PX4: velocity only (3527). ``position`` (2,) is carried for
+    the geofence only."""
+    mask = MASK_VEL_YAW if autopilot == AUTOPILOT_ARDUPILOT else MASK_VEL
+    return Setpoint(mask, np.asarray(position, dtype=float).reshape(2).copy(), yaw=float(yaw))
 
-    Both autopilots get the velocity ``v_lead = |v_ref(t + lead)| * v_ref(t) / |v_ref(t)|``:
-    today's direction with the speed read ``lead = velocity_lead`` s ahead. A rover's speed
-    loop has no acceleration input, and the env's tracker reads its speed setpoint just as far
-    ahead on the trajectory (``world.ControllerConfig.speed_lookahead``), so the rover gets the
-    feed-forward it was trained with (the direction is not led: that would cut corners).
 
-    PX4: position ``p_ref(t)`` + that velocity + the acceleration ``a_ref(t)`` (mask 3072).
+def aim_point(traj, t: float, position: np.ndarray, config: ClientConfig) -> np.ndarray:
+    """(2,) the point of ``traj`` the heading aims at: ``aim_time`` s after ``t``, moved on in
+    0.1 s steps until it is ``aim_distance`` m from ``position`` (or the trajectory ends)."""
+    T = float(traj.duration)
+    tau = min(t + config.aim_time, T)
+    q = np.asarray(traj.position(tau), dtype=float).reshape(2)
+    while tau < T and np.hypot(*(q - position)) < config.aim_distance:
+        tau = min(tau + 0.1, T)
+        q = np.asarray(traj.position(tau), dtype=float).reshape(2)
+    return q
 
-    ArduPilot: velocity only (mask 3527), ``v = v_lead + k (p_ref(t) - position)``
-    with ``position`` (2,) the measured world position and ``k = velocity_gain``; the feedback
-    is dropped when it would point the rover backwards (it would turn round to chase a point
-    behind it).
 
-    At the end of the trajectory (``t >= duration``, or nearly stopped within ``hold_radius``
-    of its end) :func:`hold_setpoint` at the end.
+def trajectory_setpoint(autopilot: int, traj, t: float, state, config: ClientConfig
+                        ) -> Setpoint:
+    """The setpoint at time ``t`` (s since the trajectory's start) for ``autopilot``, with
+    ``state`` the rover's measured :class:`VehicleState` (``position``, ``speed``, ``yaw``).
+
+    The planned speed is read ``lead = velocity_lead`` s ahead, ``s_lead = |v_ref(t + lead)|``:
+    a rover's speed loop has no acceleration input, and the env's tracker reads its speed
+    setpoint just as far ahead (``world.ControllerConfig.speed_lookahead``), so the rover gets
+    the feed-forward it was trained with.
+
+    PX4: position ``p_ref(t)``, velocity ``s_lead`` along ``v_ref(t)``, acceleration
+    ``a_ref(t)`` (mask 3072).
+
+    ArduPilot: velocity only (mask 3527), a heading + speed target. Heading: from the measured
+    position to :func:`aim_point`. Speed: ``s_lead + speed_gain (|v_ref(t)| - speed)``, at
+    least 0.
+
+    At the end of the trajectory, or where the speed to send is below 0.05 m/s,
+    :func:`stop_setpoint` with the rover's heading.
     """
     T = float(traj.duration)
     t = min(max(float(t), 0.0), T)
+    position = np.asarray(state.position, dtype=float)
     p = np.asarray(traj.position(t), dtype=float).reshape(2)
-    end = np.asarray(traj.position(T), dtype=float).reshape(2)
     v_now = np.asarray(traj.velocity(t), dtype=float).reshape(2)
-    v_ahead = np.asarray(traj.velocity(min(t + config.velocity_lead, T)), float).reshape(2)
-    speed_now, speed_ahead = float(np.hypot(*v_now)), float(np.hypot(*v_ahead))
-    direction = v_now / speed_now if speed_now > 1e-3 else v_ahead / max(speed_ahead, 1e-9)
-    v_lead = direction * speed_ahead                # direction now, speed from ahead
-    if t >= T or (np.hypot(*v_lead) < 0.05 and np.hypot(*(end - p)) < config.hold_radius):
-        return hold_setpoint(autopilot, end)
+    s_now = float(np.hypot(*v_now))
+    s_lead = float(np.hypot(*np.asarray(traj.velocity(min(t + config.velocity_lead, T)))))
     if autopilot == AUTOPILOT_ARDUPILOT:
-        cmd = v_lead + config.velocity_gain * (p - position)
-        if cmd @ v_lead < 0:
-            cmd = v_lead
-        return Setpoint(MASK_VEL, p, cmd)
+        speed = max(s_lead + config.speed_gain * (s_now - state.speed), 0.0)
+        to_aim = aim_point(traj, t, position, config) - position
+        dist = float(np.hypot(*to_aim))
+        heading = np.array([math.cos(state.yaw), math.sin(state.yaw)])
+        past_end = dist < config.aim_distance and to_aim @ heading < 0   # end behind us
+        if t >= T or speed < 0.05 or dist < 1e-3 or past_end:
+            return stop_setpoint(autopilot, position, state.yaw)
+        return Setpoint(MASK_VEL, p, to_aim / dist * speed)
+    if t >= T or s_lead < 0.05:
+        return stop_setpoint(autopilot, position, state.yaw)
+    direction = v_now / s_now if s_now > 1e-3 else np.zeros(2)
     acc = getattr(traj, "acceleration", None)
     a = np.zeros(2) if acc is None else np.asarray(acc(t), dtype=float).reshape(2)
-    return Setpoint(MASK_POS_VEL_ACC, p, v_lead, a)
-
-
-def hold_setpoint(autopilot: int, position: np.ndarray) -> Setpoint:
-    """Stop and stay at ``position`` (2,): PX4 position + zero velocity (3520), ArduPilot
-    position only (3576; it drives there and stops)."""
-    mask = MASK_POS if autopilot == AUTOPILOT_ARDUPILOT else MASK_POS_VEL
-    return Setpoint(mask, np.asarray(position, dtype=float).reshape(2).copy())
+    return Setpoint(MASK_POS_VEL_ACC, p, direction * s_lead, a)
 
 
 def apply_limits(sp: Setpoint, config: ClientConfig) -> Setpoint:
@@ -377,20 +483,24 @@ def apply_limits(sp: Setpoint, config: ClientConfig) -> Setpoint:
 
     The velocity is scaled down to ``max_speed`` (m/s) if faster, the acceleration is left as
     it is; with a geofence, a reference position outside is moved onto the fence and the
-    velocity and acceleration are zeroed (the rover stops at the fence). This holds for
-    velocity-only setpoints too, whose ``position`` is the trajectory's reference point.
+    velocity and acceleration are zeroed (the rover stops at the fence; a velocity-only
+    setpoint becomes a stop that keeps its heading). This holds for velocity-only setpoints
+    too, whose ``position`` is the trajectory's reference point.
     """
     v = np.asarray(sp.velocity, dtype=float)
     speed = float(np.hypot(*v))
     if speed > config.max_speed:
         v = v * (config.max_speed / speed)
     p, a = np.asarray(sp.position, dtype=float), np.asarray(sp.acceleration, dtype=float)
+    mask, yaw = sp.type_mask, sp.yaw
     if config.geofence is not None:
         x0, x1, y0, y1 = config.geofence
         q = np.array([min(max(p[0], x0), x1), min(max(p[1], y0), y1)])
         if not np.allclose(q, p):
+            if mask == MASK_VEL:                  # keep the heading (ArduPilot reads v's)
+                mask, yaw = MASK_VEL_YAW, math.atan2(v[1], v[0]) if speed > 0 else yaw
             p, v, a = q, np.zeros(2), np.zeros(2)
-    return Setpoint(sp.type_mask, p, v, a)
+    return Setpoint(mask, p, v, a, yaw)
 
 
 def inside_fence(p: np.ndarray, fence) -> bool:
@@ -486,19 +596,21 @@ def load_signing_key(path: str | None = None, env_var: str = "UGVLEARN_MAVLINK_K
 class RoverClient:
     """Connects to one rover and drives it. Use as a context manager::
 
-        with RoverClient("udpin:127.0.0.1:14550") as rover:    # connect() on entry
+        with RoverClient("tcp:127.0.0.1:5760") as rover:     # connect() on entry
             rover.start_offboard()        # PX4: pre-stream + OFFBOARD; ArduPilot: GUIDED
             rover.arm()
             rover.follow(trajectory)      # streamed at setpoint_rate until replaced
             ...
-            rover.stop_and_disarm()       # also runs on an exception or Ctrl-C
+            report = rover.stop_and_disarm()   # also runs on an exception or Ctrl-C
 
     One background I/O thread receives every message, sends our HEARTBEAT at 1 Hz, streams
-    the current setpoint and runs the watchdog. The public methods run in the caller's thread.
+    the current setpoint, runs the watchdog and the stop sequence. The public methods run in
+    the caller's thread.
 
     Args:
-        url: a pymavlink connection string (``udpin:HOST:PORT``, ``udpout:HOST:PORT``,
-            ``tcp:HOST:PORT``, or a serial device such as ``/dev/ttyUSB0``).
+        url: a pymavlink connection string (``tcp:HOST:PORT`` as ArduPilot SITL offers,
+            ``udpin:HOST:PORT``, ``udpout:HOST:PORT``, or a serial device such as
+            ``/dev/ttyUSB0``).
         config: :class:`ClientConfig`.
         signing_key: optional 32-byte MAVLink 2 signing key (see :func:`load_signing_key`).
     """
@@ -515,8 +627,11 @@ class RoverClient:
         self.vehicle_type: int | None = None
         self.fault: str | None = None
         self.stop_time: float | None = None          # monotonic s of the watchdog stop
+        self.limits = AutopilotLimits()
+        self.obstacle_distance: str | None = None     # why OBSTACLE_DISTANCE is unavailable
         self.statustext: deque[tuple[float, int, str]] = deque(maxlen=200)
         self.ignored = {"bad_data": 0, "foreign": 0}
+        self.sent_speeds: deque[float] = deque(maxlen=100_000)   # |v| of every setpoint sent
         self._cv = threading.Condition()
         self._send_lock = threading.Lock()
         self._stop = threading.Event()
@@ -530,36 +645,52 @@ class RoverClient:
         self._scan: ObstacleScan | None = None
         self._acks: dict[int, object] = {}
         self.params: dict[str, float] = {}          # PARAM_VALUEs heard, by name
-        self._target = None                         # ("hold", Setpoint) or ("traj", traj, t0)
+        self._target = None                         # ("stop", Setpoint) or ("traj", traj, t0)
         self._streaming = False
         self._guarding = False
+        self._link_lost: str | None = None          # a TCP link the vehicle closed
+        self._next_reconnect = 0.0
+        self._stopping: dict | None = None          # the stop sequence's state
+        self._report: StopReport | None = None
         self._t_start = time.monotonic()
         self.setpoints_sent = 0
 
     # ------------------------------------------------------------------ life cycle
     def __enter__(self) -> RoverClient:
-        self.connect()
+        if self._thread is None:                       # not yet connected
+            self.connect()
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
         try:
             if exc_type is not None and self.target_system is not None:
-                log.warning("leaving on %s: stop, hold, disarm", exc_type.__name__)
+                log.info("leaving on %s: stop, hold, disarm", exc_type.__name__)
                 self.stop_and_disarm()
         finally:
             self.close()
 
-    def connect(self) -> RoverClient:
+    def connect(self, ready_timeout: float = 0.0) -> RoverClient:
         """Open the link, start the I/O thread, wait for a rover's HEARTBEAT, request the
-        telemetry streams and wait for the first position and attitude.
+        telemetry streams and wait for the first position and attitude (up to
+        ``max(connect_timeout, ready_timeout)`` s: ArduPilot sends no position until its EKF
+        has an origin, ~20 s after boot).
 
-        Raises :class:`NoHeartbeatError` after ``connect_timeout`` without a vehicle heartbeat
-        and :class:`NotARoverError` for a vehicle that is not a PX4 / ArduPilot ground rover.
+        Raises :class:`LinkError` if the link cannot be opened, :class:`NoHeartbeatError`
+        after ``connect_timeout`` without a vehicle heartbeat (or without telemetry), and
+        :class:`NotARoverError` for a vehicle that is not a PX4 / ArduPilot ground rover.
         """
         c = self.config
-        self.conn = mavutil.mavlink_connection(
-            self.url, baud=c.baud, source_system=c.source_system,
-            source_component=c.source_component, autoreconnect=self.url.startswith("tcp"))
+        try:
+            self.conn = mavutil.mavlink_connection(
+                self.url, baud=c.baud, source_system=c.source_system,
+                source_component=c.source_component, retries=0)
+        except OSError as e:
+            why = "connection refused" if isinstance(e, ConnectionRefusedError) else str(e)
+            raise LinkError(f"cannot open {self.url!r}: {why} (is the autopilot running, "
+                            "and is this its address and port?)") from None
+        if hasattr(self.conn, "handle_eof"):                 # TCP: hear the peer go away
+            self.conn.handle_eof = lambda: self._lose_link("the vehicle closed the TCP link")
+            self.conn.handle_disconnect = lambda: self._lose_link("the TCP link was reset")
         if self.signing_key is not None:
             self.conn.setup_signing(self.signing_key, sign_outgoing=True)
         self._stop.clear()
@@ -568,7 +699,7 @@ class RoverClient:
         try:
             self._wait_for_vehicle(c.connect_timeout)
             self._request_streams()
-            self._wait_for_telemetry(c.connect_timeout)
+            self._wait_for_telemetry(max(c.connect_timeout, ready_timeout))
         except BaseException:
             self.close()
             raise
@@ -580,10 +711,10 @@ class RoverClient:
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=2.0)
         self._thread = None
-        if self.conn is not None:
+        if self.conn is not None and getattr(self.conn, "port", True) is not None:
             try:
                 self.conn.close()
-            except OSError:
+            except (OSError, AttributeError):
                 pass
 
     # ------------------------------------------------------------------ state access
@@ -641,52 +772,74 @@ class RoverClient:
         """Send COMMAND_LONG ``command`` with up to 7 params; wait for its COMMAND_ACK.
 
         Retries ``command_retries`` times (confirmation 0, 1, ...). Returns MAV_RESULT_ACCEPTED
-        (0); raises :class:`CommandError` for any other result or no ack at all.
+        (0); raises :class:`CommandError` for any other result (with what the vehicle said in
+        STATUSTEXT meanwhile) or no ack at all.
         """
         c = self.config
         p = list(params) + [0.0] * (7 - len(params))
         timeout = c.ack_timeout if timeout is None else timeout
+        sent = time.monotonic()
         for attempt in range(c.command_retries):
+            self.check_link()
             with self._cv:
                 self._acks.pop(command, None)
-            with self._send_lock:
-                self.conn.mav.command_long_send(self.target_system, self.target_component,
-                                                command, attempt, *p)
+            self._send_command(command, p, attempt)
             ack = self._wait_ack(command, timeout)
             if ack is None:
                 continue
             if ack.result != 0:
                 name = mavlink.enums["MAV_RESULT"][ack.result].name \
                     if ack.result in mavlink.enums["MAV_RESULT"] else str(ack.result)
-                raise CommandError(f"command {command} refused: {name}")
+                time.sleep(0.2)                      # the reason may follow the ack
+                raise CommandError(f"command {command} refused ({name})", name,
+                                   self._texts_since(sent))
             return 0
         raise CommandError(f"no COMMAND_ACK for command {command} after "
                            f"{c.command_retries} attempts of {timeout:.1f} s")
 
-    def arm(self) -> None:
-        """MAV_CMD_COMPONENT_ARM_DISARM(1), ack, then wait for the heartbeat's armed bit."""
-        self.command(CMD_ARM_DISARM, 1)
-        self._wait_heartbeat(lambda: self._base_mode & ARMED_FLAG, "armed")
+    def check_link(self) -> None:
+        """Raise :class:`LinkError` while a TCP link is down."""
+        if self._link_lost is not None:
+            raise LinkError(f"link lost: {self._link_lost}")
+
+    def arm(self, ready_timeout: float = 0.0) -> None:
+        """MAV_CMD_COMPONENT_ARM_DISARM(1), ack, then wait for the heartbeat's armed bit.
+
+        A refusal (ArduPilot refuses while its EKF settles) is retried every 2 s for up to
+        ``ready_timeout`` s; after that :class:`CommandError` carries the vehicle's reason.
+        """
+        deadline = time.monotonic() + ready_timeout
+        while True:
+            sent = time.monotonic()
+            try:
+                self.command(CMD_ARM_DISARM, 1)
+                break
+            except CommandError as e:
+                if e.result is None or time.monotonic() + 2.0 > deadline:
+                    raise CommandError(f"arming refused by the vehicle ({e.result})", e.result,
+                                       e.reason) from None
+                log.info("arming refused (%s); retrying", e.reason or e.result)
+                self._sleep(2.0)
+        self._wait_heartbeat(lambda: self._base_mode & ARMED_FLAG, "armed", sent)
 
     def disarm(self, force: bool = False) -> None:
         """MAV_CMD_COMPONENT_ARM_DISARM(0) (21196 forces it), ack, then the heartbeat."""
+        sent = time.monotonic()
         self.command(CMD_ARM_DISARM, 0, 21196 if force else 0)
-        self._wait_heartbeat(lambda: not self._base_mode & ARMED_FLAG, "disarmed")
+        self._wait_heartbeat(lambda: not self._base_mode & ARMED_FLAG, "disarmed", sent)
 
     def set_mode(self, mode: str) -> None:
         """MAV_CMD_DO_SET_MODE to ``mode`` ("hold", "offboard" (PX4), "guided" (ArduPilot),
         "manual"); ack, then confirmed from the heartbeat's custom_mode."""
-        if self.autopilot == AUTOPILOT_PX4:
-            if mode not in PX4_MODES:
-                raise ValueError(f"PX4 mode must be one of {sorted(PX4_MODES)}; got {mode!r}")
-            main, sub = PX4_MODES[mode]
-        else:
-            if mode not in ARDUPILOT_MODES:
-                raise ValueError(f"ArduPilot mode must be one of {sorted(ARDUPILOT_MODES)}")
-            main, sub = ARDUPILOT_MODES[mode], 0
-        self.command(CMD_DO_SET_MODE, CUSTOM_MODE_FLAG, main, sub)
+        main, sub = self._mode_numbers(mode)
+        sent = time.monotonic()
+        try:
+            self.command(CMD_DO_SET_MODE, CUSTOM_MODE_FLAG, main, sub)
+        except CommandError as e:
+            raise CommandError(f"mode {mode.upper()} refused by the vehicle ({e.result})",
+                               e.result, e.reason) from None
         want = custom_mode_for(self.autopilot, mode)
-        self._wait_heartbeat(lambda: self._custom_mode == want, f"mode {mode}")
+        self._wait_heartbeat(lambda: self._custom_mode == want, f"mode {mode}", sent)
 
     def set_message_interval(self, message_id: int, rate_hz: float) -> None:
         """MAV_CMD_SET_MESSAGE_INTERVAL: ``rate_hz`` > 0, or 0 to stop the message."""
@@ -719,6 +872,28 @@ class RoverClient:
             raise CommandError(f"parameter {name} = {value} not confirmed (vehicle says {got})")
         return got
 
+    def read_limits(self) -> AutopilotLimits:
+        """Read the speed, acceleration and turn limits the autopilot imposes (ArduPilot:
+        WP_SPEED, ATC_ACCEL_MAX, ATC_DECEL_MAX, ATC_STR_RAT_MAX, ATC_TURN_MAX_G; PX4: none
+        are read), keep them in :attr:`limits` and return them."""
+        if self.autopilot != AUTOPILOT_ARDUPILOT:
+            self.limits = AutopilotLimits()
+            return self.limits
+        names = ("WP_SPEED", "ATC_ACCEL_MAX", "ATC_DECEL_MAX", "ATC_STR_RAT_MAX",
+                 "ATC_TURN_MAX_G")
+        got = {n: self.read_param(n) for n in names}
+        accel, decel = got["ATC_ACCEL_MAX"], got["ATC_DECEL_MAX"]
+        if accel is not None and accel <= 0:
+            accel = None                               # 0: ArduPilot does not ramp
+        self.limits = AutopilotLimits(
+            speed=got["WP_SPEED"], accel=accel,
+            decel=decel if decel is not None and decel > 0 else accel,
+            turn_rate=None if got["ATC_STR_RAT_MAX"] is None or got["ATC_STR_RAT_MAX"] <= 0
+            else math.radians(got["ATC_STR_RAT_MAX"]),
+            lateral=None if got["ATC_TURN_MAX_G"] is None else got["ATC_TURN_MAX_G"] * 9.80665,
+            params=got)
+        return self.limits
+
     def check_failsafes(self) -> list[str]:
         """Read the vehicle-side failsafe parameters that back this client up; returns a list
         of warnings (empty: all set). PX4: COM_OF_LOSS_T <= 2 s and COM_OBL_RC_ACT Hold (5) or
@@ -736,18 +911,18 @@ class RoverClient:
                 warn.append(f"FS_GCS_ENABLE = {fs}: the GCS failsafe is off; only the 3 s "
                             "GUIDED timeout stops the rover if this client dies")
         for w in warn:
-            log.warning("failsafe check: %s", w)
+            log.info("failsafe check: %s", w)
         return warn
 
     # ------------------------------------------------------------------ driving
     def start_offboard(self) -> None:
-        """Enter the mode that follows our setpoints, holding the current position.
+        """Enter the mode that follows our setpoints, streaming a stop.
 
-        PX4: stream hold setpoints for ``offboard_prestream`` s (PX4 refuses OFFBOARD
-        without a stream), then OFFBOARD. ArduPilot: GUIDED, then stream. From here on the
-        watchdog guards the stream.
+        PX4: stream for ``offboard_prestream`` s (PX4 refuses OFFBOARD without a stream),
+        then OFFBOARD. ArduPilot: GUIDED, then stream. From here on the watchdog guards.
         """
-        self.hold()
+        self._report = None
+        self.stop()
         self._streaming = True
         if self.autopilot == AUTOPILOT_PX4:
             self._sleep(self.config.offboard_prestream)
@@ -761,14 +936,15 @@ class RoverClient:
         now; pass the time of the state the plan started from)."""
         self.check()
         with self._cv:
-            self._target = ("traj", traj, time.monotonic() if t0 is None else float(t0))
+            if self._stopping is None:
+                self._target = ("traj", traj, time.monotonic() if t0 is None else float(t0))
 
-    def hold(self, position=None) -> None:
-        """Stream a hold setpoint at ``position`` (2,) world (default: where the rover is)."""
-        if position is None:
-            position = self._state.position if self._state is not None else np.zeros(2)
+    def stop(self) -> None:
+        """Stream :func:`stop_setpoint` (a zero velocity) at the rover's heading."""
         with self._cv:
-            self._target = ("hold", hold_setpoint(self.autopilot, position))
+            st = self._state
+            p, yaw = (st.position, st.yaw) if st is not None else (np.zeros(2), 0.0)
+            self._target = ("stop", stop_setpoint(self.autopilot, p, yaw))
 
     def wait_stopped(self, timeout: float = 5.0) -> bool:
         """Block until the speed is below ``stop_speed`` (True) or the timeout (False).
@@ -783,22 +959,50 @@ class RoverClient:
             time.sleep(0.02)
         return False
 
-    def stop_and_disarm(self, timeout: float = 5.0) -> None:
-        """The safe way out: hold here, wait until stopped, HOLD mode, disarm, stop streaming.
-
-        Best effort: every step runs even if an earlier one failed; errors are logged.
-        """
-        self.hold()
-        self.wait_stopped(timeout)
-        for step in (lambda: self.set_mode("hold"), lambda: self.disarm()):
+    def stop_and_disarm(self, reason: str = "requested") -> StopReport:
+        """The safe way out: run the stop sequence (module docstring) and wait for its
+        :class:`StopReport` (at most ``stop_deadline`` s). Never raises for the vehicle's
+        sake: what could not be confirmed is in the report."""
+        with self._cv:
+            if self._stopping is None and self._report is None:
+                self._begin_stop(reason)
+        while True:                           # a second Ctrl-C must not cut the sequence
             try:
-                step()
-            except MavlinkError as e:
-                log.warning("stop_and_disarm: %s", e)
-        self._guarding = False
-        self._streaming = False
+                with self._cv:
+                    while self._report is None and self._thread is not None:
+                        self._cv.wait(0.1)
+                    break
+            except KeyboardInterrupt:
+                log.warning("still stopping the rover (at most %.0f s)", self.config.stop_deadline)
+        self._streaming = self._guarding = False
+        return self._report or StopReport(reason)
+
+    @property
+    def stop_report(self) -> StopReport | None:
+        """The :class:`StopReport` of the last stop sequence (None: none has finished)."""
+        return self._report
 
     # ------------------------------------------------------------------ internals
+    def _mode_numbers(self, mode: str) -> tuple[int, int]:
+        if self.autopilot == AUTOPILOT_PX4:
+            if mode not in PX4_MODES:
+                raise ValueError(f"PX4 mode must be one of {sorted(PX4_MODES)}; got {mode!r}")
+            return PX4_MODES[mode]
+        if mode not in ARDUPILOT_MODES:
+            raise ValueError(f"ArduPilot mode must be one of {sorted(ARDUPILOT_MODES)}")
+        return ARDUPILOT_MODES[mode], 0
+
+    def _send_command(self, command: int, p: list, confirmation: int = 0) -> None:
+        with self._send_lock:
+            self.conn.mav.command_long_send(self.target_system, self.target_component,
+                                            command, confirmation, *p)
+
+    def _texts_since(self, t: float) -> str:
+        """What the vehicle said in STATUSTEXT since monotonic ``t``, joined."""
+        with self._cv:
+            texts = [text for when, _, text in self.statustext if when >= t]
+        return "; ".join(dict.fromkeys(texts))
+
     def _sleep(self, seconds: float) -> None:
         deadline = time.monotonic() + seconds
         while time.monotonic() < deadline:
@@ -828,8 +1032,10 @@ class RoverClient:
                 continue
             try:
                 self.set_message_interval(msg_id, rate)
-            except CommandError as e:              # OBSTACLE_DISTANCE may be unavailable
-                log.warning("message interval for %d: %s", msg_id, e)
+            except CommandError as e:
+                if msg_id == MSG_OBSTACLE_DISTANCE:   # ArduPilot Rover has none to send
+                    self.obstacle_distance = f"the vehicle refused to send it ({e.result})"
+                log.info("message interval for %d: %s", msg_id, e)
 
     def _wait_for_telemetry(self, timeout: float) -> None:
         deadline = time.monotonic() + timeout
@@ -837,8 +1043,10 @@ class RoverClient:
             while self._state is None:
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    raise MavlinkError(f"no LOCAL_POSITION_NED + ATTITUDE within {timeout:.1f}"
-                                       " s after the heartbeat (no position estimate?)")
+                    raise NoHeartbeatError(
+                        f"no LOCAL_POSITION_NED + ATTITUDE within {timeout:.1f} s after the "
+                        "heartbeat: the vehicle has no position estimate yet (ArduPilot: "
+                        "its EKF needs ~20-60 s after boot; try --wait-ready 90)")
                 self._cv.wait(left)
 
     def _wait_ack(self, command: int, timeout: float):
@@ -849,7 +1057,7 @@ class RoverClient:
                 if ack is not None and ack.result != mavlink.MAV_RESULT_IN_PROGRESS:
                     return ack
                 left = deadline - time.monotonic()
-                if left <= 0:
+                if left <= 0 or self._link_lost is not None:
                     return None
                 self._cv.wait(left)
 
@@ -863,14 +1071,17 @@ class RoverClient:
                 self._cv.wait(left)
             return self.params[name]
 
-    def _wait_heartbeat(self, predicate, what: str) -> None:
+    def _wait_heartbeat(self, predicate, what: str, since: float) -> None:
+        """Wait for the heartbeat to show ``what``; a timeout names what the vehicle said in
+        STATUSTEXT since the command was sent (monotonic ``since``)."""
         deadline = time.monotonic() + self.config.mode_timeout
         with self._cv:
             while not predicate():
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise CommandError(f"vehicle acknowledged but its heartbeat does not show "
-                                       f"{what} after {self.config.mode_timeout:.1f} s")
+                                       f"{what} after {self.config.mode_timeout:.1f} s",
+                                       reason=self._texts_since(since))
                 self._cv.wait(left)
 
     # ------------------------------------------------------------------ the I/O thread
@@ -878,14 +1089,18 @@ class RoverClient:
         c = self.config
         next_hb = next_sp = time.monotonic()
         while not self._stop.is_set():
-            try:
-                msg = self.conn.recv_match(blocking=True, timeout=0.01)
-            except (OSError, ValueError) as e:     # closed socket, EOF on TCP, ...
-                if self._stop.is_set():
-                    break
-                log.debug("recv: %s", e)
+            msg = None
+            if self._link_lost is None:
+                try:
+                    msg = self.conn.recv_match(blocking=True, timeout=0.01)
+                except (OSError, ValueError, AttributeError) as e:   # closed socket, ...
+                    if self._stop.is_set():
+                        break
+                    log.debug("recv: %s", e)
+                    time.sleep(0.01)
+            else:
                 time.sleep(0.01)
-                msg = None
+                self._reconnect()
             if msg is not None:
                 self._handle(msg)
             now = time.monotonic()
@@ -897,6 +1112,37 @@ class RoverClient:
                 next_sp = now + 1.0 / c.setpoint_rate
             if self._guarding:
                 self._watchdog(now)
+            if self._stopping is not None:
+                self._advance_stop(now)
+
+    def _lose_link(self, reason: str) -> None:
+        """pymavlink's TCP hook: the vehicle closed or reset the link. Remember why, drop the
+        socket (writes are then skipped) and let the I/O loop reconnect."""
+        if self._link_lost is None:
+            log.info("link lost: %s", reason)
+        self._link_lost = reason
+        port, self.conn.port = self.conn.port, None
+        if port is not None:
+            try:
+                port.close()
+            except OSError:
+                pass
+
+    def _reconnect(self) -> None:
+        """Every 0.5 s while a TCP link is down: one connection attempt (0.5 s timeout)."""
+        now = time.monotonic()
+        if now < self._next_reconnect:
+            return
+        self._next_reconnect = now + 0.5
+        try:
+            sock = socket.create_connection(self.conn.destination_addr, timeout=0.5)
+        except OSError:
+            return
+        sock.setblocking(False)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.conn.port, self.conn.fd = sock, sock.fileno()
+        log.warning("link back: reconnected to %s", self.url)
+        self._link_lost = None
 
     def _handle(self, msg) -> None:
         kind = msg.get_type()
@@ -972,11 +1218,12 @@ class RoverClient:
             target, st = self._target, self._state
         if target is None:
             return None
-        if target[0] == "hold":
+        if target[0] == "stop":
             return target[1]
         _, traj, t0 = target
-        pos = st.position if st is not None else np.asarray(traj.position(0.0), float)
-        return trajectory_setpoint(self.autopilot, traj, now - t0, pos, self.config)
+        if st is None:
+            return None
+        return trajectory_setpoint(self.autopilot, traj, now - t0, st, self.config)
 
     def _send_setpoint(self, now: float) -> None:
         sp = self._current_setpoint(now)
@@ -989,8 +1236,10 @@ class RoverClient:
         with self._send_lock:
             self.conn.mav.set_position_target_local_ned_send(
                 boot_ms, self.target_system, self.target_component, FRAME_LOCAL_NED,
-                sp.type_mask, pn, pe, 0.0, vn, ve, 0.0, an, ae, 0.0, 0.0, 0.0)
+                sp.type_mask, pn, pe, 0.0, vn, ve, 0.0, an, ae, 0.0, world_yaw_to_ned(sp.yaw),
+                0.0)
         self.setpoints_sent += 1
+        self.sent_speeds.append(float(np.hypot(*sp.velocity)))
 
     def _watchdog(self, now: float) -> None:
         if self.fault is not None:
@@ -999,7 +1248,9 @@ class RoverClient:
         with self._cv:
             st, hb = self._state, self._hb_time
         reason = None
-        if now - hb > c.heartbeat_timeout:
+        if self._link_lost is not None:
+            reason = f"link lost: {self._link_lost}"
+        elif now - hb > c.heartbeat_timeout:
             reason = f"vehicle HEARTBEAT lost: none for {now - hb:.2f} s"
         elif st is None or now - st.time > c.telemetry_timeout:
             age = math.inf if st is None else now - st.time
@@ -1011,20 +1262,79 @@ class RoverClient:
         elif not inside_fence(st.position, c.geofence):
             reason = f"geofence: rover at {np.round(st.position, 2)} outside {c.geofence}"
         if reason is not None:
-            self._trip(reason)
+            self.fault = reason
+            self.stop_time = now
+            log.error("SAFETY STOP: %s; stopping the rover", reason)
+            with self._cv:
+                if self._stopping is None and self._report is None:
+                    self._begin_stop(reason)
+                self._cv.notify_all()
 
-    def _trip(self, reason: str) -> None:
-        """Watchdog action: hold at the last known position, ask for HOLD mode (no wait: we
-        are the receiving thread), remember the reason."""
-        self.fault = reason
-        self.stop_time = time.monotonic()
-        log.error("SAFETY STOP: %s", reason)
-        self.hold()
-        main, sub = (PX4_MODES["hold"] if self.autopilot == AUTOPILOT_PX4
-                     else (ARDUPILOT_MODES["hold"], 0))
-        with self._send_lock:
-            self.conn.mav.command_long_send(self.target_system, self.target_component,
-                                            CMD_DO_SET_MODE, 0, CUSTOM_MODE_FLAG, main, sub,
-                                            0, 0, 0, 0)
+    # ------------------------------------------------------------------ the stop sequence
+    def _begin_stop(self, reason: str) -> None:
+        """Start the stop sequence (call with ``_cv`` held): brake now, HOLD and disarm next."""
+        now = time.monotonic()
+        st = self._state
+        speed = 0.0 if st is None else st.speed
+        decel = self.limits.decel or self.config.brake_decel
+        self.stop()
+        self._streaming = True
+        braking = speed / decel + 1.5
+        self._stopping = {"reason": reason, "start": now, "phase": "brake", "next": now,
+                          "brake_until": now + braking, "decel": decel, "stopped": None,
+                          "blind_after": now + max(braking, 0.5 * self.config.stop_deadline),
+                          "was_fresh": True}
+
+    def _advance_stop(self, now: float) -> None:
+        """One step of the stop sequence (I/O thread): brake -> hold -> disarm -> done.
+
+        Brake: stream a zero velocity until the speed is below ``stop_speed``, or for the
+        braking time. While telemetry is stale nothing else is sent until half the
+        ``stop_deadline`` has passed: commands to a frozen vehicle wait in its socket, and a
+        HOLD processed on waking would let it coast; when telemetry returns the braking time
+        starts again from the speed then."""
+        s, c = self._stopping, self.config
         with self._cv:
+            st, hb_time = self._state, self._hb_time
+            in_hold = self._custom_mode == custom_mode_for(self.autopilot, "hold")
+            disarmed = not self._base_mode & ARMED_FLAG
+        fresh = st is not None and now - st.time <= c.telemetry_timeout
+        if s["phase"] == "brake":
+            if fresh and not s["was_fresh"]:                  # telemetry is back
+                s["brake_until"] = now + st.speed / s["decel"] + 1.5
+            s["was_fresh"] = fresh
+            if fresh and st.speed < c.stop_speed:
+                s["stopped"] = True
+            elif fresh and now >= s["brake_until"]:
+                s["stopped"] = False
+            elif not fresh and now >= s["blind_after"]:
+                s["stopped"] = None
+            else:
+                return
+            s["phase"], s["sent"] = "hold", now
+        heard = hb_time > s.get("sent", now)             # a heartbeat after our first command
+        if s["phase"] == "hold" and (in_hold or disarmed) and heard:
+            s["phase"], s["sent"], s["hold"] = "disarm", now, True
+        elif s["phase"] == "disarm" and disarmed and heard:
+            self._finish_stop(now, s.get("hold", False), True)
+            return
+        if now - s["start"] > c.stop_deadline:
+            self._finish_stop(now, s.get("hold", False), False)
+            return
+        if now >= s["next"] and self._link_lost is None and self.target_system is not None:
+            s["next"] = now + 0.5
+            if s["phase"] == "hold":
+                self._send_command(CMD_DO_SET_MODE, [CUSTOM_MODE_FLAG,
+                                                     *self._mode_numbers("hold"), 0, 0, 0, 0])
+            else:
+                self._send_command(CMD_ARM_DISARM, [0, 0, 0, 0, 0, 0, 0])
+
+    def _finish_stop(self, now: float, hold: bool, disarmed: bool) -> None:
+        s = self._stopping
+        with self._cv:
+            self._report = StopReport(s["reason"], s["stopped"], hold, disarmed,
+                                      now - s["start"])
+            self._stopping = None
+            self._streaming = self._guarding = False
             self._cv.notify_all()
+        log.info("stop sequence: %s", self._report.describe())

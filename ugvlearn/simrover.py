@@ -41,6 +41,7 @@ Setpoint following (how a setpoint becomes a :class:`world.Path` for the L1 trac
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import threading
 import time
@@ -48,6 +49,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ugvlearn import ardurover as AR
 from ugvlearn import mavlink as M
 from ugvlearn import world as W
 from ugvlearn.grid import OccupancyGrid
@@ -55,6 +57,8 @@ from ugvlearn.grid import OccupancyGrid
 mavutil, mavlink = M.mavutil, M.mavlink
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
+ARM_REFUSED_TEXT = "Arm: AHRS: not using configured AHRS type"
+"""What ArduPilot Rover says when asked to arm while its EKF settles (SITL, ~40 s after boot)."""
 EARTH_RADIUS = 6_378_137.0
 """WGS-84 equatorial radius in metres (flat-earth GLOBAL_POSITION_INT)."""
 
@@ -70,34 +74,45 @@ def demo_map() -> W.WorldMap:
                       goal=np.array([15.0, 6.0]), start_yaw=0.0, obstacles=obstacles)
 
 
-def save_map(path, world_map: W.WorldMap) -> None:
-    """Write a :class:`world.WorldMap` to an ``.npz`` (occupied, resolution, origin, start,
-    goal, start_yaw, obstacles)."""
-    g = world_map.grid
-    np.savez_compressed(path, occupied=g.occupied, resolution=g.resolution,
-                        origin=np.asarray(g.origin), start=world_map.start, goal=world_map.goal,
-                        start_yaw=world_map.start_yaw, obstacles=world_map.obstacles)
-
-
-def load_map(path) -> W.WorldMap:
-    """Read a map written by :func:`save_map` (``allow_pickle=False``)."""
-    with np.load(path, allow_pickle=False) as z:
-        grid = OccupancyGrid(z["occupied"].astype(bool), float(z["resolution"]),
-                             tuple(z["origin"]))
-        return W.WorldMap(grid=grid, start=z["start"].astype(float),
-                          goal=z["goal"].astype(float), start_yaw=float(z["start_yaw"]),
-                          obstacles=z["obstacles"])
+def course_map(start, yaw: float, angle: float, distance: float, density: float = 0.06,
+               seed: int = 0, margin: float = 8.0) -> W.WorldMap:
+    """A test course around a rover at ``start`` (2,) heading ``yaw`` (world, rad): the goal
+    ``distance`` m away at ``angle`` rad to the heading (counter-clockwise), cylinders of
+    0.4-1.0 m at ``density`` per m^2 around both, none within 2.5 m of the start or 1.5 m of
+    the goal, and (if ``density > 0``) one 1 m cylinder 0.3 m beside the straight line half
+    way, so that the straight line is blocked. The map covers both points with ``margin`` m
+    around them (its edge is a wall). Same arguments -> same map."""
+    start = np.asarray(start, dtype=float).reshape(2)
+    goal = start + distance * np.array([math.cos(yaw + angle), math.sin(yaw + angle)])
+    origin = np.floor((np.minimum(start, goal) - margin) * 10) / 10
+    size = np.maximum(start, goal) + margin - origin
+    cfg = W.MapConfig(width=float(size[0]), height=float(size[1]), cylinder_fraction=1.0,
+                      cylinder_diameter=(0.4, 1.0), clear_radius=1.5)
+    rng = np.random.default_rng(seed)
+    n = int(density * size[0] * size[1])
+    obstacles = W.sample_obstacles(rng, n, cfg, np.stack([start, goal]) - origin)
+    obstacles[:, 1:3] += origin
+    clear = np.hypot(*(obstacles[:, 1:3] - start).T) - 0.5 * obstacles[:, 3] > 2.5
+    side = np.array([-math.sin(yaw + angle), math.cos(yaw + angle)])
+    blocker = np.array([[W.CYLINDER, *(0.5 * (start + goal) + 0.3 * side), 1.0, 0.0, 0.0]])
+    obstacles = np.vstack([obstacles[clear], blocker if density > 0 else blocker[:0]])
+    local = obstacles.copy()
+    local[:, 1:3] -= origin
+    g = W.rasterise(local, cfg)
+    grid = OccupancyGrid(g.occupied, g.resolution, (float(origin[0]), float(origin[1])))
+    return W.WorldMap(grid=grid, start=start, goal=goal, start_yaw=float(yaw),
+                      obstacles=obstacles)
 
 
 def map_from_arg(spec: str | None, n_obstacles: int = 50) -> W.WorldMap:
     """``--map``: None or "demo" -> :func:`demo_map`; an integer -> the random map of that seed
-    with ``n_obstacles``; anything else -> a file read by :func:`load_map`."""
+    with ``n_obstacles``; anything else -> a file read by :func:`world.load_map`."""
     if spec is None or spec == "demo":
         return demo_map()
     try:
         seed = int(spec)
     except ValueError:
-        return load_map(spec)
+        return W.load_map(spec)
     return W.map_from_seed(seed, n_obstacles)
 
 
@@ -161,19 +176,32 @@ def interpret(msg, autopilot: int, now: float) -> tuple[Target | None, str | Non
     if not (np.all(np.isfinite(p)) or not use_pos) or not np.all(np.isfinite(v)):
         return None, "setpoint with NaN fields"
     if autopilot == M.AUTOPILOT_ARDUPILOT:
-        if (m & M.IGNORE_ACC) != M.IGNORE_ACC:
-            return None, "set ACC_IGNORE in mask"
-        if use_pos:
-            return Target("position", p, np.zeros(2), np.zeros(2), now), None
-        if use_vel:
-            return Target("velocity", np.zeros(2), v, np.zeros(2), now), None
-        return None, "setpoint with neither position nor velocity"
+        return guided_target(m, p, v, msg.yaw, now)
     if use_pos and use_vel:
         return Target("track", p, v, a, now), None
     if use_pos:
         return Target("position", p, np.zeros(2), np.zeros(2), now), None
     if use_vel:
         return Target("velocity", np.zeros(2), v, np.zeros(2), now), None
+    return None, "setpoint with neither position nor velocity"
+
+
+def guided_target(mask: int, p: np.ndarray, v: np.ndarray, yaw_ned: float, now: float
+                  ) -> tuple[AR.GuidedTarget | None, str | None]:
+    """ArduPilot Rover's reading of one SET_POSITION_TARGET_LOCAL_NED (``p``, ``v`` (2,)
+    world): a mask that does not ignore the acceleration is refused ("set ACC_IGNORE in
+    mask"); a position overrides the velocity; a velocity is a heading + speed target whose
+    heading is the velocity's direction, or the yaw field if the mask uses it (a zero velocity
+    alone points north)."""
+    use_pos, use_vel = not mask & M.IGNORE_POS, not mask & M.IGNORE_VEL
+    if (mask & M.IGNORE_ACC) != M.IGNORE_ACC:
+        return None, "set ACC_IGNORE in mask"
+    if use_pos:
+        return AR.GuidedTarget("position", position=(float(p[0]), float(p[1])), time=now), None
+    if use_vel:
+        yaw = (M.ned_yaw_to_world(yaw_ned) if not mask & M.IGNORE_YAW
+               else math.atan2(v[1], v[0]) if np.any(v) else math.pi / 2)
+        return AR.GuidedTarget("heading", yaw=yaw, speed=float(np.hypot(*v)), time=now), None
     return None, "setpoint with neither position nor velocity"
 
 
@@ -214,8 +242,9 @@ def target_path(target: Target, rover_p: np.ndarray, config: SimRoverConfig,
 
 # ---------------------------------------------------------------------------- parameters
 SETTABLE_PARAMS = ("COM_OF_LOSS_T", "COM_OBL_RC_ACT", "FS_GCS_ENABLE", "FS_GCS_TIMEOUT",
-                   "FS_ACTION")
-"""Parameters a GCS may change (the failsafes); the rest describe the simulated rover."""
+                   "FS_ACTION", *(f.name for f in dataclasses.fields(AR.ArduRoverParams)))
+"""Parameters a GCS may change (the failsafes, ArduPilot's controller limits); the rest
+describe the simulated rover."""
 INT_PARAMS = ("COM_OBL_RC_ACT", "COM_RCL_EXCEPT", "GND_SP_CTRL_MODE", "FS_GCS_ENABLE",
               "FS_ACTION")
 
@@ -225,8 +254,9 @@ def vehicle_params(autopilot: int, config: SimRoverConfig, world: W.World) -> di
 
     PX4: the offboard-loss failsafe (COM_OF_LOSS_T, COM_OBL_RC_ACT 5 = Hold / 7 = Disarm,
     COM_RCL_EXCEPT 4) and ``paper.txt`` Table 1's GND_* values of the simulated rover.
-    ArduPilot: the GCS failsafe (FS_GCS_ENABLE, FS_GCS_TIMEOUT, FS_ACTION 2 = Hold), WP_SPEED.
-    The failsafe values are live: the vehicle reads them every step.
+    ArduPilot: the GCS failsafe (FS_GCS_ENABLE, FS_GCS_TIMEOUT, FS_ACTION 2 = Hold) and every
+    field of :class:`ardurover.ArduRoverParams` (WP_SPEED, ATC_ACCEL_MAX, ...).
+    The values are live: the vehicle reads them every step.
     """
     if autopilot == M.AUTOPILOT_PX4:
         r, c = world.rover, world.tracker.config
@@ -236,10 +266,20 @@ def vehicle_params(autopilot: int, config: SimRoverConfig, world: W.World) -> di
                 "GND_L1_DAMPING": c.l1_damping, "GND_MAX_ANG": r.max_steer,
                 "GND_WHEEL_BASE": r.wheel_base, "GND_SP_CTRL_MODE": 1}
     return {"FS_GCS_ENABLE": int(config.gcs_failsafe), "FS_GCS_TIMEOUT": config.gcs_timeout,
-            "FS_ACTION": 2, "WP_SPEED": config.wp_speed}
+            "FS_ACTION": 2, **dataclasses.asdict(config.ardupilot)}
 
 
 # ---------------------------------------------------------------------------- the vehicle
+def sitl_rover_config(vehicle: AR.SitlRover, radius: float = 0.25) -> W.RoverConfig:
+    """The :class:`world.RoverConfig` of ArduPilot SITL's rover: its turning circle, a motor
+    whose acceleration :class:`ardurover.GuidedController` computes, instant steering and no
+    grip limit (SITL's rover never slides); ``radius`` is the footprint on the map."""
+    return W.RoverConfig(wheel_base=vehicle.wheel_base, max_steer=vehicle.max_wheel_turn,
+                         max_steer_rate=100.0, max_accel=vehicle.max_accel,
+                         max_brake=2 * vehicle.max_accel, max_speed=vehicle.max_speed,
+                         mu=100.0, radius=radius)
+
+
 @dataclass(frozen=True)
 class SimRoverConfig:
     """The simulated vehicle's identity, link and failsafe parameters."""
@@ -261,13 +301,24 @@ class SimRoverConfig:
     offboard_prestream: float = 1.0
     """PX4 refuses OFFBOARD unless setpoints have streamed for this long (s)."""
     guided_timeout: float = 3.0
-    """ArduPilot: a velocity (speed/heading) target older than this (s) stops the rover."""
+    """ArduPilot: a heading + speed target older than this (s) stops the rover."""
+    ardupilot: AR.ArduRoverParams = field(default_factory=AR.ArduRoverParams)
+    """ArduPilot: the GUIDED controllers' parameters (WP_SPEED, ATC_ACCEL_MAX, ...; rover.parm)."""
+    arm_delay: float = 0.0
+    """Seconds (vehicle clock) after start during which arming is refused as ArduPilot refuses
+    it while its EKF settles ("PreArm: AHRS: not using configured AHRS type")."""
+    guided_delay: float = 0.0
+    """Seconds (vehicle clock) after start during which GUIDED is refused as ArduPilot refuses
+    it before it has a position: acknowledged, then "Flight mode change failed"."""
+    obstacle_distance: bool | None = None
+    """Whether OBSTACLE_DISTANCE can be requested (None: the flavour's default, PX4 yes,
+    ArduPilot no: ArduPilot Rover does not send it)."""
     gcs_failsafe: bool = False
     """ArduPilot FS_GCS_ENABLE: hold when the GCS heartbeat stops (default off, as in AP)."""
     gcs_timeout: float = 5.0
     """ArduPilot FS_GCS_TIMEOUT in seconds."""
     wp_speed: float = 2.0
-    """Speed (m/s) for position-only targets (ArduPilot WP_SPEED)."""
+    """PX4: speed (m/s) for position-only targets (ArduPilot: ``ardupilot.WP_SPEED``)."""
     lookahead: float = 1.0
     """Seconds of a position + velocity setpoint extrapolated into the tracked path."""
     along_track_gain: float = 1.0
@@ -310,18 +361,24 @@ class SimRover:
         if self.config.autopilot not in ("px4", "ardupilot"):
             raise ValueError(f"autopilot must be 'px4' or 'ardupilot'; got {self.config.autopilot}")
         host = url.split(":")[1] if url.count(":") >= 2 else ""
+        if url.startswith("tcp:"):
+            raise ValueError(f"simrover listens for a TCP client: use tcpin:HOST:PORT, not {url!r}")
         if url.startswith(("udp", "tcp")) and host not in LOOPBACK and not allow_remote:
             raise ValueError(f"simrover binds to loopback only; {url!r} needs allow_remote=True")
         self.url = url
         self.autopilot = (M.AUTOPILOT_PX4 if self.config.autopilot == "px4"
                           else M.AUTOPILOT_ARDUPILOT)
+        ardupilot = self.autopilot == M.AUTOPILOT_ARDUPILOT
+        if ardupilot and rover is None:
+            rover = sitl_rover_config(AR.SitlRover())
         self.world = W.World(world_map or demo_map(), rover, controller)
+        self.guided = AR.GuidedController(self.config.ardupilot) if ardupilot else None
         self.signing_key = signing_key
         self.conn = None
         self.lock = threading.Lock()
         self.armed = False
-        self.mode = "hold"
-        self.target: Target | None = None
+        self.mode = "manual" if ardupilot else "hold"          # ArduPilot boots in MANUAL
+        self.target: Target | AR.GuidedTarget | None = None
         self.stream_start = None            # vehicle time the current setpoint stream began
         self.last_setpoint = -math.inf      # vehicle time of the last accepted setpoint
         self.last_gcs_heartbeat = -math.inf
@@ -334,6 +391,7 @@ class SimRover:
         self.setpoints_received = 0
         self.mute_telemetry = False
         self.mute_heartbeat = False
+        self.frozen = False                 # test hook: like SIGSTOP, nothing runs or is read
         self._path_dirty = False
         self._stop = threading.Event()
         self._thread = None
@@ -395,6 +453,10 @@ class SimRover:
             if duration is not None and wall >= duration:
                 break
             goal = sim0 + wall * self.config.speedup
+            if self.frozen:                          # the vehicle's clock stops with it
+                sim0 -= dt / self.config.speedup
+                time.sleep(dt)
+                continue
             n = 0
             while self.now + 0.5 * dt < goal and n < 10:
                 with self.lock:
@@ -408,6 +470,32 @@ class SimRover:
     def _step(self) -> None:
         """One physics step plus the failsafes."""
         self._failsafes()
+        if self.guided is not None:
+            self._guided_step()
+        else:
+            self._px4_step()
+        if self.world.in_collision(self.world.state.p):
+            self.collisions += 1
+            s = self.world.state
+            self.world.state = W.RoverState(p=s.p, yaw=s.yaw)     # stuck against it
+            if self.collisions == 1:
+                self.event("collision", 2)
+
+    def _guided_step(self) -> None:
+        """ArduPilot: GUIDED follows its target (none: stop); HOLD, MANUAL and disarmed
+        coast with the throttle at zero (:mod:`ugvlearn.ardurover`)."""
+        w, dt = self.world, self.world.rover.dt
+        if not (self.armed and self.mode == "guided"):
+            target = AR.GuidedTarget("coast")
+        else:
+            target = self.target or AR.GuidedTarget("stop")
+        s = w.state
+        steer, accel = self.guided.command(target, s.p, s.yaw, s.v, dt)
+        w.state = W.bicycle_step(s, steer, accel, w.rover)
+        w.time += dt
+
+    def _px4_step(self) -> None:
+        """PX4: OFFBOARD follows the setpoint with the env's L1 / speed PI tracker."""
         w, dt = self.world, self.world.rover.dt
         active = self.armed and self._following() and self.target is not None
         path = None
@@ -419,12 +507,6 @@ class SimRover:
         if not active:
             w.tracker.path = None                        # brake, wheels straight
         w.drive(path, dt)
-        if self.world.in_collision(self.world.state.p):
-            self.collisions += 1
-            s = self.world.state
-            self.world.state = W.RoverState(p=s.p, yaw=s.yaw)     # stuck against it
-            if self.collisions == 1:
-                self.event("collision", 2)
 
     def _following(self) -> bool:
         return self.mode == ("offboard" if self.autopilot == M.AUTOPILOT_PX4 else "guided")
@@ -441,10 +523,10 @@ class SimRover:
                 self.armed = self.armed and action != "disarm"
                 self.event(f"Failsafe: offboard lost, {action}", 4)
         if self.autopilot == M.AUTOPILOT_ARDUPILOT and self.mode == "guided":
-            if (self.target is not None and self.target.kind == "velocity"
+            if (self.target is not None and self.target.kind == "heading"
                     and t - self.target.time > c.guided_timeout):
                 self.target = None
-                self.event("Guided: velocity target timed out, stopping", 4)
+                self.event("target not received last 3secs, stopping", 4)
             if p["FS_GCS_ENABLE"] >= 1 and t - self.last_gcs_heartbeat > p["FS_GCS_TIMEOUT"]:
                 self.mode = "hold"
                 self.event("Failsafe: GCS lost, hold", 4)
@@ -492,6 +574,9 @@ class SimRover:
             if msg.param_id in SETTABLE_PARAMS and msg.param_id in self.params:
                 self.params[msg.param_id] = float(msg.param_value)
                 self.event(f"{msg.param_id} = {msg.param_value:g}")
+                if self.guided is not None and msg.param_id in AR.ArduRoverParams.__annotations__:
+                    self.guided.params = dataclasses.replace(
+                        self.guided.params, **{msg.param_id: float(msg.param_value)})
             if msg.param_id in self.params:
                 self._param_value(msg.param_id)              # the echo confirms the value
         elif kind == "MISSION_REQUEST_LIST":                 # GCSs ask; we have no mission
@@ -507,13 +592,13 @@ class SimRover:
 
     def _setpoint(self, msg) -> None:
         t = self.now
+        if self.autopilot == M.AUTOPILOT_ARDUPILOT and self.mode != "guided":
+            return                                   # ArduPilot ignores targets outside GUIDED
         tgt, reason = interpret(msg, self.autopilot, t)
         if tgt is None:
             if not self.events or self.events[-1][1] != reason:
                 self.event(reason, 4)
             return
-        if self.autopilot == M.AUTOPILOT_ARDUPILOT and self.mode != "guided":
-            return                                   # ArduPilot ignores targets outside GUIDED
         if t - self.last_setpoint > self.params.get("COM_OF_LOSS_T", 1.0):
             self.stream_start = t                    # a new stream begins
         self.last_setpoint = t
@@ -525,6 +610,9 @@ class SimRover:
         """Execute one COMMAND_LONG; returns the MAV_RESULT."""
         cmd = msg.command
         if cmd == M.CMD_ARM_DISARM:
+            if msg.param1 > 0.5 and not self.armed and self.now < self.config.arm_delay:
+                self.event(ARM_REFUSED_TEXT, 3)              # ArduPilot's EKF is settling
+                return mavlink.MAV_RESULT_FAILED
             self.armed = msg.param1 > 0.5
             self.event("Armed" if self.armed else "Disarmed")
             self._next_hb = self.now                 # announce the change at once
@@ -533,6 +621,9 @@ class SimRover:
             return self._set_mode(int(msg.param1), int(msg.param2), int(msg.param3))
         if cmd == M.CMD_SET_MESSAGE_INTERVAL:
             msg_id, interval = int(msg.param1), msg.param2
+            if msg_id == M.MSG_OBSTACLE_DISTANCE and not self.sends_obstacle_distance:
+                self.event(f"No ap_message for mavlink id ({msg_id})", 6)
+                return mavlink.MAV_RESULT_DENIED             # as ArduPilot Rover answers
             if msg_id not in self.rates:
                 return mavlink.MAV_RESULT_UNSUPPORTED
             if interval < 0:
@@ -556,6 +647,13 @@ class SimRover:
             return mavlink.MAV_RESULT_ACCEPTED
         return mavlink.MAV_RESULT_UNSUPPORTED
 
+    @property
+    def sends_obstacle_distance(self) -> bool:
+        """Whether OBSTACLE_DISTANCE can be requested (``SimRoverConfig.obstacle_distance``)."""
+        if self.config.obstacle_distance is not None:
+            return self.config.obstacle_distance
+        return self.autopilot == M.AUTOPILOT_PX4
+
     def _set_mode(self, base: int, main: int, sub: int) -> int:
         if not base & M.CUSTOM_MODE_FLAG:
             return mavlink.MAV_RESULT_UNSUPPORTED
@@ -566,6 +664,9 @@ class SimRover:
             name = {v: k for k, v in M.ARDUPILOT_MODES.items()}.get(main)
         if name is None:
             return mavlink.MAV_RESULT_UNSUPPORTED
+        if name == "guided" and self.now < self.config.guided_delay:
+            self.event("Flight mode change failed", 4)        # ArduPilot acks, then says so
+            return mavlink.MAV_RESULT_ACCEPTED
         if name == "offboard":
             t = self.now
             streaming = (t - self.last_setpoint <= self.params["COM_OF_LOSS_T"]
@@ -642,8 +743,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--connect", default="udpout:127.0.0.1:14550",
                         help="pymavlink URL to talk to (default: a GCS/client listening on "
                              "127.0.0.1:14550, like PX4 SITL)")
-    parser.add_argument("--listen", metavar="HOST:PORT", default=None,
-                        help="instead wait for a client on this UDP address (udpin)")
+    parser.add_argument("--listen", metavar="[tcp:]HOST:PORT", default=None,
+                        help="instead wait for a client on this UDP address (udpin), or with "
+                             "tcp: for a TCP client, as ArduPilot SITL does on 5760")
     parser.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
     parser.add_argument("--map", default=None,
                         help="'demo' (default), a seed (int) or a map .npz file")
@@ -652,6 +754,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speedup", type=float, default=1.0, help="vehicle clock / wall clock")
     parser.add_argument("--duration", type=float, default=None, help="stop after N wall s")
     parser.add_argument("--system-id", type=int, default=1)
+    parser.add_argument("--arm-delay", type=float, default=0.0,
+                        help="refuse arming for the first N s, as ArduPilot does while its EKF "
+                             "settles")
+    parser.add_argument("--guided-delay", type=float, default=0.0,
+                        help="refuse GUIDED for the first N s, as ArduPilot does before it has "
+                             "a position")
+    parser.add_argument("--obstacle-distance", choices=("on", "off"), default=None,
+                        help="whether OBSTACLE_DISTANCE can be requested (default: PX4 on, "
+                             "ArduPilot off, as the real ones)")
+    parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                        help="an ArduPilot parameter of the model, e.g. WP_SPEED=2 "
+                             "(repeatable; default: SITL's rover.parm)")
     parser.add_argument("--signing-key", default=None, help="file with a MAVLink 2 key")
     parser.add_argument("--allow-remote", action="store_true",
                         help="allow a non-loopback address (default: loopback only)")
@@ -661,10 +775,24 @@ def run(args: argparse.Namespace) -> int:
     """``ugvlearn simrover``: run the simulated rover until Ctrl-C or ``--duration``."""
     wm = map_from_arg(args.map, args.obstacles)
     if args.save_map:
-        save_map(args.save_map, wm)
-    url = f"udpin:{args.listen}" if args.listen else args.connect
+        W.save_map(args.save_map, wm)
+    url = args.connect
+    if args.listen:
+        url = (f"tcpin:{args.listen[4:]}" if args.listen.startswith("tcp:")
+               else f"udpin:{args.listen}")
+    params = {}
+    for item in args.param:
+        name, _, value = item.partition("=")
+        if name not in AR.ArduRoverParams.__annotations__:
+            raise SystemExit(f"ugvlearn simrover: unknown --param {name!r}; one of "
+                             + ", ".join(AR.ArduRoverParams.__annotations__))
+        params[name] = float(value)
     cfg = SimRoverConfig(autopilot=args.autopilot, speedup=args.speedup,
-                         system_id=args.system_id)
+                         system_id=args.system_id, arm_delay=args.arm_delay,
+                         guided_delay=args.guided_delay,
+                         obstacle_distance=None if args.obstacle_distance is None
+                         else args.obstacle_distance == "on",
+                         ardupilot=AR.ArduRoverParams(**params))
     sim = SimRover(url, wm, cfg, signing_key=M.load_signing_key(args.signing_key),
                    allow_remote=args.allow_remote)
     print(f"simrover ({args.autopilot}) on {url}: start {wm.start.round(2)}, "

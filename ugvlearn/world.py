@@ -565,6 +565,32 @@ class PathTracker:
                                       "a_lat_cmd": a_lat, "ref": ref}
 
 
+def save_map(path, world_map: WorldMap) -> None:
+    """Write a :class:`world.WorldMap` to an ``.npz`` (occupied, resolution, origin, start,
+    goal, start_yaw, obstacles)."""
+    g = world_map.grid
+    np.savez_compressed(path, occupied=g.occupied, resolution=g.resolution,
+                        origin=np.asarray(g.origin), start=world_map.start, goal=world_map.goal,
+                        start_yaw=world_map.start_yaw, obstacles=world_map.obstacles)
+
+
+def load_map(path) -> WorldMap:
+    """Read a map written by :func:`save_map` (``allow_pickle=False``); a file that is not one
+    raises ``ValueError`` naming the path and what is wrong."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            grid = OccupancyGrid(z["occupied"].astype(bool), float(z["resolution"]),
+                                 tuple(z["origin"]))
+            return WorldMap(grid=grid, start=z["start"].astype(float),
+                            goal=z["goal"].astype(float), start_yaw=float(z["start_yaw"]),
+                            obstacles=z["obstacles"])
+    except FileNotFoundError:
+        raise ValueError(f"no map file {str(path)!r}") from None
+    except (OSError, ValueError, KeyError, EOFError) as e:
+        raise ValueError(f"{str(path)!r} is not a map written by `ugvlearn simrover "
+                         f"--save-map` ({type(e).__name__}: {e})") from None
+
+
 # =============================================================================================
 # 4. Sensing and the simulated world
 # =============================================================================================

@@ -1,0 +1,94 @@
+"""Issue 18's scenario table: ``ugvlearn drive`` on an autopilot, and the paper's Fig. 11 check.
+
+For goals at 0, 45, 90, 135 and 180 degrees to the rover's heading (15 m away), in open space
+and through a course of cylinders (``simrover.course_map``), with ``--fixed 1.5,6``,
+``--fixed 3,6`` and the shipped policy, it runs ``ugvlearn drive`` as a user does and prints
+what a user checks: the exit status, the travel time, where and how fast the rover is
+afterwards (read back from the autopilot), the top speed, the median cross-track error to the
+plan and the least clearance to the map. With ``--twin`` each course is also driven on
+``simrover --autopilot ardupilot`` from the same pose (sim against real: travel times within
+10 %, speed profiles correlated >= 0.9).
+
+    # ArduPilot Rover SITL running (loopback only) on tcp:127.0.0.1:5760, its EKF settled:
+    python benchmarks/bench_ardupilot.py --connect tcp:127.0.0.1:5760 --twin
+    # the same against the simulator alone:
+    python benchmarks/bench_ardupilot.py --simrover
+
+Each drive runs in real time (20-30 s): the whole table takes about 15 minutes (30 with
+``--twin``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import tempfile
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, "..", "tests"))
+
+from rover_helpers import read_pose, run_course, speed_correlation, tcp_simrover  # noqa: E402
+
+from ugvlearn import drive as D  # noqa: E402
+from ugvlearn import simrover as S  # noqa: E402
+
+SHIPPED = os.path.join(os.path.dirname(D.__file__), "data", "laptop")
+MODES = ("fixed 1.5,6", "fixed 3,6", f"policy {SHIPPED}")
+
+
+def twin_run(row: dict, pose, angle, mode, use_map, workdir) -> dict:
+    """The same course on an ArduPilot-flavoured simrover that starts at ``pose``."""
+    p, yaw, _ = pose
+    with tcp_simrover(S.course_map(p, yaw, math.radians(angle), 15.0,
+                                   0.06 if use_map else 0.0, int(angle))) as (_, url):
+        return run_course(url, angle, mode, use_map, workdir, pose=pose)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--connect", help="the autopilot, e.g. tcp:127.0.0.1:5760")
+    ap.add_argument("--simrover", action="store_true", help="drive simrover alone")
+    ap.add_argument("--twin", action="store_true", help="also drive each course on simrover")
+    ap.add_argument("--angles", default="0,45,90,135,180")
+    ap.add_argument("--modes", default="0,1,2", help="indices into fixed 1.5,6 / 3,6 / policy")
+    args = ap.parse_args(argv)
+    if not args.connect and not args.simrover:
+        ap.error("give --connect URL or --simrover")
+    angles = [float(a) for a in args.angles.split(",")]
+    modes = [MODES[int(i)] for i in args.modes.split(",")]
+    print("| angle | mode | map | exit | travel s | end error m | end speed | top speed | "
+          "cross-track m | clearance m |" + (" twin travel s | time diff | speed corr |"
+                                              if args.twin else ""))
+    print("|---" * (13 if args.twin else 10) + "|")
+    with tempfile.TemporaryDirectory() as work:
+        for use_map in (False, True):
+            for mode in modes:
+                for angle in angles:
+                    if args.simrover:
+                        wm_pose = ((0.0, 0.0), math.radians(95), 0.0)
+                        with tcp_simrover(S.course_map((0.0, 0.0), wm_pose[1],
+                                                       math.radians(angle), 15.0,
+                                                       0.06 if use_map else 0.0,
+                                                       int(angle))) as (_, url):
+                            row = run_course(url, angle, mode, use_map, work, pose=wm_pose)
+                    else:
+                        pose = read_pose(args.connect)
+                        row = run_course(args.connect, angle, mode, use_map, work, pose=pose)
+                    name = "policy" if mode.startswith("policy") else mode[6:]
+                    line = (f"| {angle:.0f} | {name} | {'map' if use_map else 'open'} | "
+                            f"{row['exit']} | {row['travel']:.2f} | {row['end_error']:.2f} | "
+                            f"{row['end_speed']:.2f} | {row['top_speed']:.2f} | "
+                            f"{row['cross_track']:.3f} | {row['clearance']:.2f} |")
+                    if args.twin and not args.simrover:
+                        twin = twin_run(row, pose, angle, mode, use_map, work)
+                        diff = (twin["travel"] - row["travel"]) / row["travel"]
+                        corr = speed_correlation(row["track"], twin["track"])
+                        line += f" {twin['travel']:.2f} | {diff:+.1%} | {corr:.3f} |"
+                    print(line, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,208 @@
+"""``ugvlearn drive`` against the real autopilot: ArduPilot Rover SITL.
+
+Skipped unless the machine has one (CI has none; ``tests/test_ardupilot_flavour.py`` checks
+the same against ``simrover --autopilot ardupilot`` there). Two ways to give it one:
+
+* ``UGVLEARN_ARDUPILOT_SITL=tcp:127.0.0.1:5760``: a running SITL (its EKF settled). The
+  arrival scenarios (issue 18 criterion 1) and stopping (2) run against it.
+* ``UGVLEARN_ARDUROVER=/path/to/ardurover`` (and ``UGVLEARN_ARDUPILOT_DEFAULTS=.../rover.parm``):
+  the tests start their own instance (``-I 7``, TCP port 5830) to also check arming refused
+  right after boot, a frozen (SIGSTOP / SIGCONT) and a killed autopilot (4; a refused
+  connection and a silent port need no autopilot: ``test_ardupilot_flavour.py``). The
+  binary must bind loopback only (ArduPilot's TCP ports listen on every interface unless
+  built otherwise): the fixture refuses to go on if port 5830 is bound to anything but
+  127.0.0.1.
+
+Build and run notes, and the scenario table these tests print, are in
+``benchmarks/RESULTS.md``. Each drive runs in real time (20-30 s).
+"""
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from rover_helpers import (
+    course,
+    drive_cli,
+    read_pose,
+    run_course,
+    speed_correlation,
+    tcp_simrover,
+    wait_until,
+)
+
+from ugvlearn import mavlink as M
+
+SITL_URL = os.environ.get("UGVLEARN_ARDUPILOT_SITL")
+ARDUROVER = os.environ.get("UGVLEARN_ARDUROVER")
+SHIPPED = os.path.join(os.path.dirname(M.__file__), "data", "laptop")
+
+needs_sitl = pytest.mark.skipif(not SITL_URL, reason="set UGVLEARN_ARDUPILOT_SITL=tcp:HOST:PORT "
+                                "to a running ArduPilot Rover SITL")
+needs_binary = pytest.mark.skipif(not ARDUROVER, reason="set UGVLEARN_ARDUROVER to an "
+                                  "ardurover SITL binary (built to bind loopback only)")
+
+
+def report(row: dict) -> None:
+    print(f"\n| {row['angle']:>3} | {row['mode']:<14} | {'map' if row['map'] else 'open':<4} | "
+          f"{row['exit']} | {row['travel']:6.2f} | {row['end_error']:.2f} | "
+          f"{row['end_speed']:.2f} | {row['top_speed']:.2f} | {row['cross_track']:.3f} | "
+          f"{row['clearance']:.2f} |")
+
+
+def check(row: dict, max_speed: float = 4.5) -> None:
+    assert row["exit"] == 0, row["output"][-1500:]
+    assert "Traceback" not in row["output"]
+    assert row["end_error"] <= 0.5 and row["end_speed"] < 0.2       # stopped inside
+    assert row["top_speed"] <= max_speed + 0.3
+    assert row["clearance"] > 0.25                                   # never in an obstacle
+
+
+# ------------------------------------------------------------------- a running SITL
+@needs_sitl
+@pytest.mark.parametrize("angle,mode,use_map", [
+    (90, "fixed 1.5,6", False), (180, "fixed 1.5,6", False), (45, "fixed 3,6", True),
+    (135, "fixed 3,6", True), (0, f"policy {SHIPPED}", True), (90, f"policy {SHIPPED}", True)])
+def test_sitl_arrives(tmp_path, angle, mode, use_map):
+    row = run_course(SITL_URL, angle, mode, use_map, tmp_path)
+    report(row)
+    check(row)
+    if mode == "fixed 1.5,6":
+        assert row["cross_track"] <= 0.5
+
+
+@needs_sitl
+@pytest.mark.parametrize("angle,mode,use_map", [(90, "fixed 1.5,6", False),
+                                                (45, f"policy {SHIPPED}", True)])
+def test_sitl_and_simrover_agree(tmp_path, angle, mode, use_map):
+    """The paper's Fig. 11 check, sim against real: the same course from the same pose on
+    SITL and on ``simrover --autopilot ardupilot``: travel times within 10 %, speed
+    profiles correlated >= 0.9."""
+    pose = read_pose(SITL_URL)
+    real = run_course(SITL_URL, angle, mode, use_map, tmp_path, pose=pose)
+    p, yaw, _ = pose
+    with tcp_simrover(course(p, yaw, angle, 15.0, 0.06 if use_map else 0.0, int(angle))
+                      ) as (_, url):
+        sim = run_course(url, angle, mode, use_map, tmp_path, pose=pose)
+    diff = (sim["travel"] - real["travel"]) / real["travel"]
+    corr = speed_correlation(real["track"], sim["track"])
+    print(f"\n{angle} deg {mode}: SITL {real['travel']:.2f} s, simrover {sim['travel']:.2f} s "
+          f"({diff:+.1%}), speed correlation {corr:.3f}")
+    check(real)
+    check(sim)
+    assert abs(diff) <= 0.10 and corr >= 0.9
+
+
+@needs_sitl
+def test_sitl_max_speed_and_goal_means_stopped(tmp_path):
+    row = run_course(SITL_URL, 0, "fixed 4,6", False, tmp_path, distance=20.0, max_speed=2.0)
+    report(row)
+    check(row, max_speed=2.0)
+
+
+@needs_sitl
+def test_sitl_ctrl_c_stops_holds_and_disarms(tmp_path):
+    p, yaw, _ = read_pose(SITL_URL)
+    goal = p + 40.0 * np.array([math.cos(yaw), math.sin(yaw)])
+    proc = subprocess.Popen([sys.executable, "-m", "ugvlearn.drive", "--connect", SITL_URL,
+                             "--goal", f"{goal[0]:.2f},{goal[1]:.2f}", "--fixed", "3,6",
+                             "--csv", str(tmp_path / "t.csv")], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    time.sleep(9.0)
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 130 and "Traceback" not in out, out
+    assert "HOLD and disarm confirmed" in out
+    client = M.RoverClient(SITL_URL).connect()
+    try:
+        assert client.state().speed < 0.2 and not client.armed and client.mode == "hold"
+    finally:
+        client.close()
+
+
+# ------------------------------------------------------------- an instance of our own
+def listeners(port: int) -> set[str]:
+    """Local addresses bound to TCP ``port`` (from /proc/net/tcp)."""
+    found = set()
+    with open("/proc/net/tcp", encoding="ascii") as f:
+        for line in f.readlines()[1:]:
+            local = line.split()[1]
+            host, p = local.split(":")
+            if int(p, 16) == port:
+                found.add(".".join(str(int(host[i:i + 2], 16)) for i in (6, 4, 2, 0)))
+    return found
+
+
+@pytest.fixture
+def own_sitl(tmp_path):
+    """A fresh ArduPilot Rover SITL (instance 7: TCP 5830), parameters wiped; yields
+    (process, url). It waits for its first client, so this fixture does not wait for it."""
+    defaults = os.environ.get("UGVLEARN_ARDUPILOT_DEFAULTS")
+    cmd = [ARDUROVER, "--model", "rover", "-I", "7", "-w"]
+    if defaults:
+        cmd += ["--defaults", defaults]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        wait_until(lambda: listeners(5830), 10.0, step=0.1)
+        if listeners(5830) != {"127.0.0.1"}:
+            pytest.fail(f"SITL listens on {listeners(5830)}: build it to bind 127.0.0.1 only")
+        yield proc, "tcp:127.0.0.1:5830"
+    finally:
+        for sig in (signal.SIGCONT, signal.SIGKILL):
+            if proc.poll() is None:
+                proc.send_signal(sig)
+        proc.wait(timeout=10)
+
+
+@needs_binary
+def test_own_sitl_boot_refusal_freeze_and_kill(own_sitl, tmp_path):
+    """Right after boot: arming refused with ArduPilot's own reason (exit 4). Once settled:
+    a drive whose autopilot is frozen for 4 s is held and disarmed when it wakes (exit 5);
+    one whose autopilot is killed is reported at once and ends unconfirmed (exit 6)."""
+    proc, url = own_sitl
+    r = drive_cli(["--connect", url, "--goal", "0,10", "--fixed", "1.5,6", "--connect-timeout",
+                   "30", "--wait-ready", "30", "--csv", str(tmp_path / "a.csv")], timeout=120)
+    out = r.stdout + r.stderr
+    print(out[-600:])
+    assert "Traceback" not in out
+    assert r.returncode in (3, 4), out            # no position yet (3) or arming refused (4)
+    if r.returncode == 4:
+        assert "arming refused by the vehicle (MAV_RESULT_FAILED): " in out
+    read_pose(url, ready=120)                     # wait for its EKF
+    time.sleep(40.0)                              # arming checks settle ~30-60 s after boot
+
+    def drive(*extra):
+        return subprocess.Popen([sys.executable, "-m", "ugvlearn.drive", "--connect", url,
+                                 "--goal", "0,40", "--fixed", "2,6", "--wait-ready", "60",
+                                 "--csv", str(tmp_path / "b.csv"), *extra],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+    d = drive()
+    time.sleep(12.0)
+    proc.send_signal(signal.SIGSTOP)
+    time.sleep(4.0)
+    proc.send_signal(signal.SIGCONT)
+    out, _ = d.communicate(timeout=40)
+    print(out[-600:])
+    assert d.returncode == 5 and "Traceback" not in out, out
+    assert "SAFETY STOP: telemetry stale" in out and "HOLD and disarm confirmed" in out
+    client = M.RoverClient(url).connect()
+    assert not client.armed and client.mode == "hold" and client.state().speed < 0.2
+    client.close()
+    time.sleep(0.5)
+
+    d = drive("--stop-deadline", "4")
+    time.sleep(12.0)
+    proc.kill()
+    t_kill = time.monotonic()
+    out, _ = d.communicate(timeout=30)
+    print(out[-600:])
+    assert d.returncode == 6 and "Traceback" not in out, out
+    assert "SAFETY STOP: link lost" in out and "NOT confirmed" in out
+    assert time.monotonic() - t_kill < 4 + 4
