@@ -110,10 +110,10 @@ def test_setpoint_form_per_autopilot():
     traj = M.LineTrajectory((0.0, 0.0), (10.0, 0.0), speed=2.0, accel=1.0)
     cfg = M.ClientConfig()
     lead = cfg.velocity_lead                    # speed read lead s ahead, position at t
-    px4 = M.trajectory_setpoint(M.AUTOPILOT_PX4, traj, 1.0, rover_at([0.5, 0.0], 0.0, 1.0), cfg)
+    px4 = M.trajectory_setpoint(M.FORM_TRAJECTORY, traj, 1.0, rover_at([0.5, 0.0], 0.0, 1.0), cfg)
     assert px4.type_mask == 3072 and np.allclose(px4.position, [0.5, 0])
     assert np.allclose(px4.velocity, [1.0 + lead, 0]) and np.allclose(px4.acceleration, [1, 0])
-    ap = M.trajectory_setpoint(M.AUTOPILOT_ARDUPILOT, traj, 1.0, rover_at([0.5, 0.3], 0, 0.8),
+    ap = M.trajectory_setpoint(M.FORM_HEADING, traj, 1.0, rover_at([0.5, 0.3], 0, 0.8),
                                cfg)
     assert ap.type_mask == M.MASK_VEL                               # heading + speed target
     speed = 1.0 + lead + cfg.speed_gain * (1.0 - 0.8)               # lead + speed feedback
@@ -122,7 +122,7 @@ def test_setpoint_form_per_autopilot():
     assert np.allclose(aim, traj.position(1.0 + cfg.aim_time))      # 1 s ahead on the plan
     assert np.allclose(ap.velocity / speed, (aim - [0.5, 0.3]) / np.hypot(*(aim - [0.5, 0.3])))
     for t, rover in ((99.0, rover_at([10.0, 0.0], 0.2)), (9.9, rover_at([10.4, 0.0], 0.2))):
-        end = M.trajectory_setpoint(M.AUTOPILOT_ARDUPILOT, traj, t, rover, cfg)
+        end = M.trajectory_setpoint(M.FORM_HEADING, traj, t, rover, cfg)
         assert end.type_mask == M.MASK_VEL_YAW and not end.velocity.any()   # a stop, not a
         assert end.yaw == 0.2                                               # position
 
@@ -131,10 +131,10 @@ def test_ardupilot_heading_aims_ahead_not_along_the_plan_now():
     """Issue 18: a replan starts at the rover's pose, so the plan's direction "now" is where
     the rover already points: a plan turning left must turn the commanded heading left."""
     cfg = M.ClientConfig()
-    sp = M.trajectory_setpoint(M.AUTOPILOT_ARDUPILOT, Arc(), 0.0, rover_at([0, 0], 0, 2.0), cfg)
+    sp = M.trajectory_setpoint(M.FORM_HEADING, Arc(), 0.0, rover_at([0, 0], 0, 2.0), cfg)
     heading = math.degrees(math.atan2(sp.velocity[1], sp.velocity[0]))
     assert math.isclose(heading, math.degrees(0.2))   # the chord to the point 1 s (2 m) ahead
-    sp = M.trajectory_setpoint(M.AUTOPILOT_PX4, Arc(), 0.0, rover_at([0, 0], 0, 2.0), cfg)
+    sp = M.trajectory_setpoint(M.FORM_TRAJECTORY, Arc(), 0.0, rover_at([0, 0], 0, 2.0), cfg)
     assert abs(sp.velocity[1]) < 1e-9           # PX4 gets the plan itself (position + v)
 
 

@@ -73,18 +73,23 @@ assert np.isclose(M.ned_yaw_to_world(M.world_yaw_to_ned(0.7)), 0.7)
 #
 # | autopilot | what we send | mask |
 # |---|---|---|
-# | PX4 | position + velocity + acceleration | 3072 |
-# | ArduPilot Rover | velocity only: a heading + speed target | 3527 |
-# | both, to stop | zero velocity (ArduPilot: + the heading in the yaw field) | 3527 / 2503 |
+# | PX4's legacy rover control (the paper's; `simrover`) | position + velocity + accel. | 3072 |
+# | ArduPilot Rover; PX4's rover modules (v1.15 on) | a heading + speed (velocity only) | 3527 |
+# | both, to stop | zero velocity with the heading in the yaw field | 2503 |
 #
-# PX4 takes the triple, and the position keeps the rover on the curve. ArduPilot rejects any
-# mask that uses the acceleration, and a position *overrides* the velocity: the rover would
-# drive to the point at its own `WP_SPEED`. For the same reason a position is never used to
-# stop: a rover already past the point would turn round and speed up.
+# We call the first the *trajectory form*, the second the *heading form*.
 #
-# ArduPilot's heading cannot be the plan's direction "now": every replan starts at the
-# rover's pose, so that direction is where the rover already points, and a rover asked for a
-# goal at 90° would never turn. We aim instead at the plan point `aim_time` = 1 s ahead (a
+# The legacy PX4 rover control takes the triple, and the position keeps the rover on the
+# curve. ArduPilot rejects any mask that uses the acceleration, and a position *overrides*
+# the velocity: the rover would drive to the point at its own `WP_SPEED`; PX4's newer rover
+# modules follow only the position, which a plan that starts at the rover puts under its
+# wheels (the client tells them apart by their `RO_SPEED_LIM` parameter). For the same reason
+# a position is never used to stop: a rover already past the point would turn round and speed
+# up; and a zero velocity alone reads as "heading north" on both, so the stop sends the yaw.
+#
+# The heading cannot be the plan's direction "now": every replan starts at the rover's pose,
+# so that direction is where the rover already points, and a rover asked for a goal at 90°
+# would never turn. We aim instead at the plan point `aim_time` = 1 s ahead (a
 # pure pursuit on the plan). The speed is the plan's, read 0.33 s ahead (the env's tracker
 # reads its speed setpoint just as far ahead, so the rover gets the feed-forward it was
 # trained with), plus `speed_gain` × (planned − measured speed), which holds back ArduPilot's
@@ -107,15 +112,14 @@ class Arc:
 
 cfg = M.ClientConfig()
 rover = M.VehicleState(0.0, np.zeros(2), np.array([2.0, 0.0]), 0.0, 0.0, 0.0)
-for ap in (M.AUTOPILOT_PX4, M.AUTOPILOT_ARDUPILOT):
-    sp = M.trajectory_setpoint(ap, Arc(), 0.0, rover, cfg)
+for form in (M.FORM_TRAJECTORY, M.FORM_HEADING):
+    sp = M.trajectory_setpoint(form, Arc(), 0.0, rover, cfg)
     heading = np.degrees(np.arctan2(sp.velocity[1], sp.velocity[0]))
-    print(f"{M.AUTOPILOT_NAMES[ap]:9s} mask {sp.type_mask}  v {sp.velocity.round(2)}  "
-          f"heading {heading:5.1f} deg")
-ap = M.trajectory_setpoint(M.AUTOPILOT_ARDUPILOT, Arc(), 0.0, rover, cfg)
+    print(f"{form:10s} mask {sp.type_mask}  v {sp.velocity.round(2)}  heading {heading:5.1f} deg")
+ap = M.trajectory_setpoint(M.FORM_HEADING, Arc(), 0.0, rover, cfg)
 assert ap.type_mask & M.IGNORE_ACC == M.IGNORE_ACC and ap.type_mask & M.IGNORE_POS
 assert np.degrees(np.arctan2(ap.velocity[1], ap.velocity[0])) > 5      # it turns with the plan
-stop = M.trajectory_setpoint(M.AUTOPILOT_ARDUPILOT, Arc(), Arc.duration, rover, cfg)
+stop = M.trajectory_setpoint(M.FORM_HEADING, Arc(), Arc.duration, rover, cfg)
 print("at the end:", stop.type_mask, stop.velocity, "yaw", stop.yaw)
 assert stop.type_mask == M.MASK_VEL_YAW and not stop.velocity.any()
 

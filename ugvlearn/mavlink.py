@@ -23,27 +23,34 @@ and accelerations alike: a swap of the two axes) and :func:`ned_yaw_to_world` /
 
 Setpoint form per autopilot (and why)
 -------------------------------------
-* **PX4** (autopilot 12) -- position + velocity + acceleration, type_mask 3072 (yaw and yaw
-  rate ignored). PX4 accepts the full triple; the position keeps the rover on the planned
-  curve and the velocity / acceleration are feed-forward.
+* **PX4, legacy rover position control** (the paper's GND_* parameters; ``simrover``'s PX4
+  flavour) -- position + velocity + acceleration, type_mask 3072 (the *trajectory form*):
+  the position keeps the rover on the planned curve, the rest is feed-forward.
+* **PX4 rover modules** (v1.15 on, found by their RO_SPEED_LIM parameter) follow only the
+  position of that triple, and a plan that starts at the rover puts it under the wheels: they
+  get the heading form below (checked on PX4's SIH rover).
 * **ArduPilot Rover** (autopilot 3) -- velocity only, type_mask 3527, which ArduPilot reads as
-  a *heading + speed* target. It rejects every mask that uses the acceleration, and a position
-  would override the velocity (the rover would drive to the point at ``WP_SPEED``). The
-  heading points from the measured position to the plan ``aim_time`` (1 s) ahead -- a pure
-  pursuit; the plan's own direction "now" would be useless, because every replan starts at
-  the rover's pose and so points where the rover already points. The speed is the plan's,
-  read ``velocity_lead`` s ahead, corrected by ``speed_gain`` times the speed error: the
-  correction holds back ArduPilot's speed loop, which overshoots a ramp by ~20 %.
-* **Stop** (both) -- a zero velocity (ArduPilot: with the current heading in the yaw field,
-  mask 2503; a zero velocity alone means "heading north"). Never a position: ArduPilot drives
-  to a position at ``WP_SPEED``, so a rover past it would turn round and speed up.
+  a heading + speed target (the *heading form*). It rejects every mask that uses the
+  acceleration, and a position would override the velocity (the rover would drive to the
+  point at ``WP_SPEED``).
+* The heading form's heading points from the measured position to the plan ``aim_time``
+  (1 s) ahead -- a pure pursuit; the plan's own direction "now" would be useless, because
+  every replan starts at the rover's pose and so points where the rover already points. Its
+  speed is the plan's, read ``velocity_lead`` s ahead, corrected by ``speed_gain`` times the
+  speed error: the correction holds back ArduPilot's speed loop, which overshoots a ramp by
+  ~20 % (and PX4's SIH rover, which runs ~25 % fast).
+* **Stop** (both) -- a zero velocity with the current heading in the yaw field (mask 2503):
+  both autopilots read a zero velocity alone as "heading north". Never a position: both drive
+  to a position (ArduPilot at ``WP_SPEED``), so a rover past it would turn round and speed
+  up; nor HOLD while moving (ArduPilot then coasts, PX4 loops back to where HOLD began).
 
 Limits the autopilot imposes
 ----------------------------
 ArduPilot caps GUIDED speed at ``WP_SPEED`` and ramps its speed target at ``ATC_ACCEL_MAX``
 (1 m/s^2 by default; ``ATC_DECEL_MAX`` when slowing, if set), turns at most
-``ATC_STR_RAT_MAX`` and ``ATC_TURN_MAX_G``. :meth:`RoverClient.read_limits` reads them; the
-deploy loop plans within them.
+``ATC_STR_RAT_MAX`` and ``ATC_TURN_MAX_G``; PX4's rover modules have ``RO_SPEED_LIM``,
+``RO_ACCEL_LIM``, ``RO_DECEL_LIM`` and ``RO_YAW_RATE_LIM``. :meth:`RoverClient.read_limits`
+reads them; the deploy loop plans within them.
 
 Safety (client side)
 --------------------
@@ -80,6 +87,7 @@ import logging
 import math
 import os
 import socket
+import struct
 import threading
 import time
 from collections import deque
@@ -135,6 +143,15 @@ PX4_MODES: dict[str, tuple[int, int]] = {"manual": (1, 0), "hold": (4, 3), "offb
 ARDUPILOT_MODES: dict[str, int] = {"manual": 0, "hold": 4, "auto": 10, "rtl": 11, "guided": 15}
 """ArduPilot Rover custom mode numbers."""
 AUTOPILOT_NAMES = {AUTOPILOT_PX4: "px4", AUTOPILOT_ARDUPILOT: "ardupilot"}
+LIMIT_PARAMS_ARDUPILOT = ("WP_SPEED", "ATC_ACCEL_MAX", "ATC_DECEL_MAX", "ATC_STR_RAT_MAX",
+                          "ATC_TURN_MAX_G")
+"""ArduPilot Rover's speed (m/s), acceleration, deceleration (m/s^2), turn-rate (deg/s) and
+lateral-acceleration (g) limits, in that order (:meth:`RoverClient.read_limits`)."""
+LIMIT_PARAMS_PX4 = ("RO_SPEED_LIM", "RO_ACCEL_LIM", "RO_DECEL_LIM", "RO_YAW_RATE_LIM")
+"""PX4's rover modules' (v1.15 and later) speed, acceleration, deceleration and yaw-rate
+limits, in the same units."""
+INT_PARAM_TYPES = (1, 2, 3, 4, 5, 6)
+"""MAV_PARAM_TYPE_UINT8 ... INT32: PX4 sends these bytewise in PARAM_VALUE's float."""
 
 
 def px4_custom_mode(main: int, sub: int = 0) -> int:
@@ -293,8 +310,8 @@ class AutopilotLimits:
         """One line: what was read."""
         if not self.params:
             return "no limits read"
-        unit = {"WP_SPEED": " m/s", "ATC_ACCEL_MAX": " m/s^2", "ATC_DECEL_MAX": " m/s^2",
-                "ATC_STR_RAT_MAX": " deg/s", "ATC_TURN_MAX_G": " g"}
+        unit = dict(zip(LIMIT_PARAMS_ARDUPILOT, (" m/s", " m/s^2", " m/s^2", " deg/s", " g")))
+        unit.update(zip(LIMIT_PARAMS_PX4, (" m/s", " m/s^2", " m/s^2", " deg/s")))
         return ", ".join(f"{k} {'?' if v is None else f'{v:g}'}{unit.get(k, '')}"
                          for k, v in self.params.items())
 
@@ -414,12 +431,29 @@ class Setpoint:
     yaw: float = 0.0
 
 
-def stop_setpoint(autopilot: int, position, yaw: float) -> Setpoint:
-    """Stop where you are: a zero velocity. ArduPilot: with ``yaw`` (the rover's heading, rad)
-    in the yaw field (mask 2503); PX4: velocity only (3527). ``position`` (2,) is carried for
-    the geofence only."""
-    mask = MASK_VEL_YAW if autopilot == AUTOPILOT_ARDUPILOT else MASK_VEL
-    return Setpoint(mask, np.asarray(position, dtype=float).reshape(2).copy(), yaw=float(yaw))
+FORM_TRAJECTORY, FORM_HEADING = "trajectory", "heading"
+"""The two setpoint forms of :func:`trajectory_setpoint`: position + velocity + acceleration,
+or a heading + speed (a velocity only)."""
+
+
+def setpoint_form(autopilot: int, rover_modules: bool) -> str:
+    """Which form an autopilot follows well. ArduPilot: the heading form (it refuses the
+    acceleration and drives to a position at WP_SPEED). PX4 with its rover modules (v1.15 on,
+    ``rover_modules``): the heading form too -- they follow a position setpoint's position
+    only, and a plan that starts at the rover puts that point under its wheels. The legacy PX4
+    rover position control (``paper.txt``'s GND_* parameters, and ``simrover``'s PX4
+    flavour): the trajectory form, its position on the curve and the rest feed-forward."""
+    if autopilot == AUTOPILOT_ARDUPILOT or rover_modules:
+        return FORM_HEADING
+    return FORM_TRAJECTORY
+
+
+def stop_setpoint(position, yaw: float) -> Setpoint:
+    """Stop where you are, for either autopilot: a zero velocity with ``yaw`` (the rover's
+    heading, rad) in the yaw field (mask 2503). ``position`` (2,) is carried for the geofence
+    only."""
+    return Setpoint(MASK_VEL_YAW, np.asarray(position, dtype=float).reshape(2).copy(),
+                    yaw=float(yaw))
 
 
 def aim_point(traj, t: float, position: np.ndarray, config: ClientConfig) -> np.ndarray:
@@ -434,9 +468,9 @@ def aim_point(traj, t: float, position: np.ndarray, config: ClientConfig) -> np.
     return q
 
 
-def trajectory_setpoint(autopilot: int, traj, t: float, state, config: ClientConfig
-                        ) -> Setpoint:
-    """The setpoint at time ``t`` (s since the trajectory's start) for ``autopilot``, with
+def trajectory_setpoint(form: str, traj, t: float, state, config: ClientConfig) -> Setpoint:
+    """The setpoint at time ``t`` (s since the trajectory's start) in ``form``
+    (:data:`FORM_TRAJECTORY` or :data:`FORM_HEADING`, see :func:`setpoint_form`), with
     ``state`` the rover's measured :class:`VehicleState` (``position``, ``speed``, ``yaw``).
 
     The planned speed is read ``lead = velocity_lead`` s ahead, ``s_lead = |v_ref(t + lead)|``:
@@ -444,12 +478,12 @@ def trajectory_setpoint(autopilot: int, traj, t: float, state, config: ClientCon
     setpoint just as far ahead (``world.ControllerConfig.speed_lookahead``), so the rover gets
     the feed-forward it was trained with.
 
-    PX4: position ``p_ref(t)``, velocity ``s_lead`` along ``v_ref(t)``, acceleration
-    ``a_ref(t)`` (mask 3072).
+    Trajectory form: position ``p_ref(t)``, velocity ``s_lead`` along ``v_ref(t)``,
+    acceleration ``a_ref(t)`` (mask 3072).
 
-    ArduPilot: velocity only (mask 3527), a heading + speed target. Heading: from the measured
-    position to :func:`aim_point`. Speed: ``s_lead + speed_gain (|v_ref(t)| - speed)``, at
-    least 0.
+    Heading form: velocity only (mask 3527), a heading + speed target. Heading: from the
+    measured position to :func:`aim_point`. Speed: ``s_lead + speed_gain (|v_ref(t)| -
+    speed)``, at least 0.
 
     At the end of the trajectory, or where the speed to send is below 0.05 m/s,
     :func:`stop_setpoint` with the rover's heading.
@@ -461,17 +495,17 @@ def trajectory_setpoint(autopilot: int, traj, t: float, state, config: ClientCon
     v_now = np.asarray(traj.velocity(t), dtype=float).reshape(2)
     s_now = float(np.hypot(*v_now))
     s_lead = float(np.hypot(*np.asarray(traj.velocity(min(t + config.velocity_lead, T)))))
-    if autopilot == AUTOPILOT_ARDUPILOT:
+    if form == FORM_HEADING:
         speed = max(s_lead + config.speed_gain * (s_now - state.speed), 0.0)
         to_aim = aim_point(traj, t, position, config) - position
         dist = float(np.hypot(*to_aim))
         heading = np.array([math.cos(state.yaw), math.sin(state.yaw)])
         past_end = dist < config.aim_distance and to_aim @ heading < 0   # end behind us
         if t >= T or speed < 0.05 or dist < 1e-3 or past_end:
-            return stop_setpoint(autopilot, position, state.yaw)
+            return stop_setpoint(position, state.yaw)
         return Setpoint(MASK_VEL, p, to_aim / dist * speed)
     if t >= T or s_lead < 0.05:
-        return stop_setpoint(autopilot, position, state.yaw)
+        return stop_setpoint(position, state.yaw)
     direction = v_now / s_now if s_now > 1e-3 else np.zeros(2)
     acc = getattr(traj, "acceleration", None)
     a = np.zeros(2) if acc is None else np.asarray(acc(t), dtype=float).reshape(2)
@@ -592,6 +626,24 @@ def load_signing_key(path: str | None = None, env_var: str = "UGVLEARN_MAVLINK_K
     return hashlib.sha256(text.encode()).digest()
 
 
+def param_value(msg, autopilot: int) -> float:
+    """The value of a PARAM_VALUE: PX4 sends integer parameters *bytewise* (the int's four
+    bytes in the float field), ArduPilot as a float that holds the integer."""
+    if autopilot == AUTOPILOT_PX4 and msg.param_type in INT_PARAM_TYPES:
+        return float(struct.unpack("<i", struct.pack("<f", msg.param_value))[0])
+    return float(msg.param_value)
+
+
+def encode_param(value: float, autopilot: int) -> tuple[float, int]:
+    """(float field, MAV_PARAM_TYPE) to send ``value`` in PARAM_SET (or PARAM_VALUE): an
+    integer bytewise for PX4 (see :func:`param_value`), else as a float."""
+    if not float(value).is_integer():
+        return float(value), mavlink.MAV_PARAM_TYPE_REAL32
+    if autopilot == AUTOPILOT_PX4:
+        return struct.unpack("<f", struct.pack("<i", int(value)))[0], mavlink.MAV_PARAM_TYPE_INT32
+    return float(value), mavlink.MAV_PARAM_TYPE_INT32
+
+
 # ------------------------------------------------------------------------------- client
 class RoverClient:
     """Connects to one rover and drives it. Use as a context manager::
@@ -625,11 +677,13 @@ class RoverClient:
         self.target_component: int = 1
         self.autopilot: int | None = None
         self.vehicle_type: int | None = None
+        self.form = FORM_TRAJECTORY                   # of the setpoints (setpoint_form)
         self.fault: str | None = None
         self.stop_time: float | None = None          # monotonic s of the watchdog stop
         self.limits = AutopilotLimits()
         self.obstacle_distance: str | None = None     # why OBSTACLE_DISTANCE is unavailable
         self.statustext: deque[tuple[float, int, str]] = deque(maxlen=200)
+        self._chunks: dict[int, str] = {}            # STATUSTEXT id -> text so far
         self.ignored = {"bad_data": 0, "foreign": 0}
         self.sent_speeds: deque[float] = deque(maxlen=100_000)   # |v| of every setpoint sent
         self._cv = threading.Condition()
@@ -699,6 +753,9 @@ class RoverClient:
         try:
             self._wait_for_vehicle(c.connect_timeout)
             self._request_streams()
+            modules = (self.autopilot == AUTOPILOT_PX4
+                       and self.read_param("RO_SPEED_LIM", timeout=0.5) is not None)
+            self.form = setpoint_form(self.autopilot, modules)
             self._wait_for_telemetry(max(c.connect_timeout, ready_timeout))
         except BaseException:
             self.close()
@@ -860,38 +917,33 @@ class RoverClient:
         """PARAM_SET; returns the value the vehicle echoes (raises :class:`CommandError` if
         it does not echo ``value``)."""
         timeout = self.config.ack_timeout if timeout is None else timeout
-        ptype = (mavlink.MAV_PARAM_TYPE_INT32 if float(value).is_integer()
-                 else mavlink.MAV_PARAM_TYPE_REAL32)
+        field_value, ptype = encode_param(value, self.autopilot)
         with self._cv:
             self.params.pop(name, None)
         with self._send_lock:
             self.conn.mav.param_set_send(self.target_system, self.target_component,
-                                         name.encode(), float(value), ptype)
+                                         name.encode(), field_value, ptype)
         got = self._wait_param(name, timeout)
         if got is None or not math.isclose(got, float(value), rel_tol=1e-6):
             raise CommandError(f"parameter {name} = {value} not confirmed (vehicle says {got})")
         return got
 
     def read_limits(self) -> AutopilotLimits:
-        """Read the speed, acceleration and turn limits the autopilot imposes (ArduPilot:
-        WP_SPEED, ATC_ACCEL_MAX, ATC_DECEL_MAX, ATC_STR_RAT_MAX, ATC_TURN_MAX_G; PX4: none
-        are read), keep them in :attr:`limits` and return them."""
-        if self.autopilot != AUTOPILOT_ARDUPILOT:
-            self.limits = AutopilotLimits()
-            return self.limits
-        names = ("WP_SPEED", "ATC_ACCEL_MAX", "ATC_DECEL_MAX", "ATC_STR_RAT_MAX",
-                 "ATC_TURN_MAX_G")
+        """Read the speed, acceleration and turn limits the autopilot imposes, keep them in
+        :attr:`limits` and return them. ArduPilot: WP_SPEED, ATC_ACCEL_MAX, ATC_DECEL_MAX
+        (0: the same as ATC_ACCEL_MAX), ATC_STR_RAT_MAX, ATC_TURN_MAX_G. PX4's rover modules:
+        RO_SPEED_LIM, RO_ACCEL_LIM, RO_DECEL_LIM, RO_YAW_RATE_LIM. A limit that is missing
+        (an older PX4 has none of these) or not positive counts as unknown (None)."""
+        names = (LIMIT_PARAMS_PX4 if self.autopilot == AUTOPILOT_PX4
+                 else LIMIT_PARAMS_ARDUPILOT)
         got = {n: self.read_param(n) for n in names}
-        accel, decel = got["ATC_ACCEL_MAX"], got["ATC_DECEL_MAX"]
-        if accel is not None and accel <= 0:
-            accel = None                               # 0: ArduPilot does not ramp
+        values = [got[n] for n in names] + [None] * (5 - len(names))     # PX4: no lateral
+        speed, accel, decel, rate, lateral = (v if v is not None and v > 0 else None
+                                              for v in values)
         self.limits = AutopilotLimits(
-            speed=got["WP_SPEED"], accel=accel,
-            decel=decel if decel is not None and decel > 0 else accel,
-            turn_rate=None if got["ATC_STR_RAT_MAX"] is None or got["ATC_STR_RAT_MAX"] <= 0
-            else math.radians(got["ATC_STR_RAT_MAX"]),
-            lateral=None if got["ATC_TURN_MAX_G"] is None else got["ATC_TURN_MAX_G"] * 9.80665,
-            params=got)
+            speed=speed, accel=accel, decel=decel or accel,
+            turn_rate=None if rate is None else math.radians(rate),
+            lateral=None if lateral is None else lateral * 9.80665, params=got)
         return self.limits
 
     def check_failsafes(self) -> list[str]:
@@ -944,7 +996,7 @@ class RoverClient:
         with self._cv:
             st = self._state
             p, yaw = (st.position, st.yaw) if st is not None else (np.zeros(2), 0.0)
-            self._target = ("stop", stop_setpoint(self.autopilot, p, yaw))
+            self._target = ("stop", stop_setpoint(p, yaw))
 
     def wait_stopped(self, timeout: float = 5.0) -> bool:
         """Block until the speed is below ``stop_speed`` (True) or the timeout (False).
@@ -1171,15 +1223,30 @@ class RoverClient:
             elif kind == "COMMAND_ACK":
                 self._acks[msg.command] = msg
             elif kind == "PARAM_VALUE":
-                self.params[msg.param_id] = float(msg.param_value)
+                self.params[msg.param_id] = param_value(msg, self.autopilot)
             elif kind == "OBSTACLE_DISTANCE":
                 self._scan = parse_obstacle_distance(msg, now)
             elif kind == "STATUSTEXT":
-                self.statustext.append((now, msg.severity, msg.text))
-                log.info("vehicle says: %s", msg.text)
+                text = self._statustext(msg)
+                if text is None:
+                    return
+                self.statustext.append((now, msg.severity, text))
+                log.info("vehicle says: %s", text)
             else:
                 return
             self._cv.notify_all()
+
+    def _statustext(self, msg) -> str | None:
+        """The text of a STATUSTEXT, its chunks joined (MAVLink 2 sends a long text as
+        50-character chunks with one ``id``; PX4 ends its texts with a tab); None while a
+        text is incomplete."""
+        text, sid = msg.text, getattr(msg, "id", 0)
+        if sid:
+            text = self._chunks.pop(sid, "") + text
+            if len(msg.text) == 50:
+                self._chunks[sid] = text
+                return None
+        return text.rstrip("\t")
 
     def _consider_vehicle(self, msg, src: int) -> None:
         """First heartbeat of a vehicle: accept a PX4 / ArduPilot ground rover, refuse others.
@@ -1223,7 +1290,7 @@ class RoverClient:
         _, traj, t0 = target
         if st is None:
             return None
-        return trajectory_setpoint(self.autopilot, traj, now - t0, st, self.config)
+        return trajectory_setpoint(self.form, traj, now - t0, st, self.config)
 
     def _send_setpoint(self, now: float) -> None:
         sp = self._current_setpoint(now)

@@ -572,11 +572,12 @@ class SimRover:
                 self._param_value(name)
         elif kind == "PARAM_SET":
             if msg.param_id in SETTABLE_PARAMS and msg.param_id in self.params:
-                self.params[msg.param_id] = float(msg.param_value)
-                self.event(f"{msg.param_id} = {msg.param_value:g}")
+                value = M.param_value(msg, self.autopilot)
+                self.params[msg.param_id] = value
+                self.event(f"{msg.param_id} = {value:g}")
                 if self.guided is not None and msg.param_id in AR.ArduRoverParams.__annotations__:
-                    self.guided.params = dataclasses.replace(
-                        self.guided.params, **{msg.param_id: float(msg.param_value)})
+                    self.guided.params = dataclasses.replace(self.guided.params,
+                                                             **{msg.param_id: value})
             if msg.param_id in self.params:
                 self._param_value(msg.param_id)              # the echo confirms the value
         elif kind == "MISSION_REQUEST_LIST":                 # GCSs ask; we have no mission
@@ -584,11 +585,15 @@ class SimRover:
                                              msg.mission_type)
 
     def _param_value(self, name: str) -> None:
+        """PARAM_VALUE of ``name``: integers as each autopilot encodes them (PX4 bytewise)."""
         names = list(self.params)
-        ptype = mavlink.MAV_PARAM_TYPE_INT32 if name in INT_PARAMS else \
-            mavlink.MAV_PARAM_TYPE_REAL32
-        self.conn.mav.param_value_send(name.encode(), float(self.params[name]), ptype,
-                                       len(names), names.index(name))
+        value = self.params[name]
+        if name in INT_PARAMS:
+            field_value, ptype = M.encode_param(int(value), self.autopilot)
+        else:
+            field_value, ptype = float(value), mavlink.MAV_PARAM_TYPE_REAL32
+        self.conn.mav.param_value_send(name.encode(), field_value, ptype, len(names),
+                                       names.index(name))
 
     def _setpoint(self, msg) -> None:
         t = self.now

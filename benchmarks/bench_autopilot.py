@@ -10,9 +10,9 @@ plan and the least clearance to the map. With ``--twin`` each course is also dri
 10 %, speed profiles correlated >= 0.9).
 
     # ArduPilot Rover SITL running (loopback only) on tcp:127.0.0.1:5760, its EKF settled:
-    python benchmarks/bench_ardupilot.py --connect tcp:127.0.0.1:5760 --twin
+    python benchmarks/bench_autopilot.py --connect tcp:127.0.0.1:5760 --twin
     # the same against the simulator alone:
-    python benchmarks/bench_ardupilot.py --simrover
+    python benchmarks/bench_autopilot.py --simrover
 
 Each drive runs in real time (20-30 s): the whole table takes about 15 minutes (30 with
 ``--twin``).
