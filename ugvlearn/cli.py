@@ -2,7 +2,9 @@
 
     ugvlearn demo                      the shipped policy vs the baseline on 20 held-out maps
     ugvlearn train [--preset laptop] [--set key=value ...] [--run DIR] [--resume DIR]
-    ugvlearn evaluate RUN [--maps 200] [--workers 2] [--grid]
+    ugvlearn evaluate RUN [--maps 200] [--workers 2] [--grid] [--backend process|ray]
+    ugvlearn sweep [--preset laptop] --seeds 0-3 [--set key=v1,v2 ...] [--address ADDR]
+                   [--cpus-per-run 1] [--grid] [--out DIR] [--resume DIR]
     ugvlearn simrover [--autopilot px4|ardupilot] [--map SEED|FILE] [--listen HOST:PORT]
     ugvlearn drive --connect URL --goal X,Y [--policy RUN | --fixed V,A] [--map FILE]
 
@@ -14,6 +16,7 @@ exit with status 2.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -53,14 +56,21 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from ugvlearn import evaluate, train
+    from ugvlearn import evaluate, sweep, train
 
+    if args.backend == "ray":
+        try:
+            sweep.import_ray("ugvlearn evaluate --backend ray")
+        except sweep.RayMissing as e:
+            print(e, file=sys.stderr)
+            return 2
     cfg = train.load_run_config(args.run)
     policy = os.path.join(args.run, "policy.npz")
     if not os.path.exists(policy):
         raise ValueError(f"'{args.run}' has no policy.npz yet (is the run finished? "
                          f"`ugvlearn train --resume {args.run}` completes it)")
-    ecfg = evaluate.EvalConfig(maps=args.maps, workers=args.workers, eval_set=args.set_name)
+    ecfg = evaluate.EvalConfig(maps=args.maps, workers=args.workers, eval_set=args.set_name,
+                               backend=args.backend)
     out = args.out or os.path.join(args.run, "eval")
     report = evaluate.evaluate(policy, cfg.env, ecfg, out,
                                cache_dir=os.path.join("runs", ".cache"),
@@ -69,6 +79,35 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     print(evaluate.format_table(report))
     print(f"table and figures: {out}")
     return 0
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from ugvlearn import sweep
+
+    try:
+        sweep.import_ray()
+    except sweep.RayMissing as e:
+        print(e, file=sys.stderr)
+        return 2
+    where = {k: v for k, v in (("cpus_per_run", args.cpus_per_run),
+                               ("max_retries", args.max_retries)) if v is not None}
+    if args.resume:
+        out = args.resume
+        sc = dataclasses.replace(sweep.load_sweep_config(out), **where)
+    else:
+        sc = sweep.SweepConfig(preset=args.preset, seeds=sweep.parse_seeds(args.seeds),
+                               sets=tuple(args.set), grid=args.grid,
+                               cache_dir=os.path.abspath(os.path.join("runs", ".cache")),
+                               **where)
+        out = args.out or os.path.join(
+            "runs", f"sweep-{sc.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
+        print(f"sweep: {out}")
+    summary = sweep.run_sweep(out, sc, resume=bool(args.resume), address=args.address,
+                              progress=not args.quiet)
+    with open(os.path.join(out, "sweep.md")) as f:
+        print(f.read())
+    status = {r["status"] for r in summary["runs"]}
+    return 130 if status & {"interrupted", "pending"} else 1 if "failed" in status else 0
 
 
 def _cmd_simrover(args: argparse.Namespace) -> int:
@@ -120,8 +159,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grid", action="store_true",
                    help="also the 8 x 3 grid of fixed (v_max, a_max) (default: the baseline)")
     p.add_argument("--out", help="output directory (default: RUN/eval)")
+    p.add_argument("--backend", choices=("process", "ray"), default="process",
+                   help="run the episodes in a local process pool (default) or as Ray tasks "
+                        "(a local Ray, or the cluster at RAY_ADDRESS; same results)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("sweep", help="train and evaluate seeds x settings as Ray tasks")
+    p.add_argument("--preset", default="laptop", help="laptop (default), paper or tiny")
+    p.add_argument("--seeds", default="0", help="seeds of every configuration: 0-3, 0,2,5 "
+                                                "(default 0)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=V1[,V2...]",
+                   help="override a config field; several values make an axis of the sweep, "
+                        "axes combine into every configuration (repeatable)")
+    p.add_argument("--address", help="Ray cluster to join (default: RAY_ADDRESS, else a local "
+                                     "Ray with every CPU)")
+    p.add_argument("--cpus-per-run", type=int, help="CPUs each run reserves (default 1)")
+    p.add_argument("--max-retries", type=int,
+                   help="re-runs of a run whose worker was lost (default 3)")
+    p.add_argument("--grid", action="store_true",
+                   help="evaluate every run against the 8 x 3 fixed grid (default: baseline)")
+    p.add_argument("--out", help="sweep directory (default: runs/sweep-<preset>-<date>)")
+    p.add_argument("--resume", metavar="DIR", help="continue the sweep in DIR")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_sweep)
 
     p = sub.add_parser("simrover", help="a simulated rover that speaks MAVLink (loopback)")
     simrover.add_arguments(p)

@@ -27,6 +27,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import uuid
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
@@ -63,7 +64,10 @@ class EvalConfig:
     baseline: tuple = (1.5, 6.0)
     """The paper's baseline (v_max, a_max)."""
     workers: int = 2
-    """Processes running episodes in parallel."""
+    """Processes running episodes in parallel (``backend`` 'process')."""
+    backend: str = "process"
+    """Where episodes run: 'process' (a local process pool of ``workers``) or 'ray' (Ray
+    tasks on the cluster ``ugvlearn.sweep.connect_ray`` joins; the same results)."""
     v_limit: float = 4.5
     """Speed defining score 1.0 (the top of the v_max range)."""
     figure_maps: int = 3
@@ -115,8 +119,12 @@ def run_method(env_config: EnvConfig, method: tuple, seeds, cfg: EvalConfig,
                policy_path: str | None = None, progress=None) -> list[dict]:
     """Metrics of ``method`` (("fixed", v, a) or ("policy",)) on every map seed, in order."""
     jobs = [(method, int(s), cfg.n_obstacles, cfg.v_limit) for s in seeds]
-    if policy_path is not None and cfg.workers > 1:
+    if cfg.backend not in ("process", "ray"):
+        raise ValueError(f"unknown evaluation backend {cfg.backend!r}; known: process, ray")
+    if policy_path is not None and (cfg.workers > 1 or cfg.backend == "ray"):
         SACAgent.load(policy_path)  # an unreadable file: a clear error here, not in a worker
+    if cfg.backend == "ray":
+        return _run_on_ray(env_config, jobs, policy_path, progress)
     if cfg.workers <= 1:
         _init_worker(env_config, policy_path)
         out = []
@@ -133,6 +141,44 @@ def run_method(env_config: EnvConfig, method: tuple, seeds, cfg: EvalConfig,
             if progress is not None:
                 progress.update(1)
         return out
+
+
+def _episode_chunk(env_config: EnvConfig, policy_bytes: bytes | None, jobs: list) -> list:
+    """A Ray task: the episodes ``jobs`` in one worker, as ``_init_worker`` + ``_job`` do in
+    the process pool. The policy comes as the bytes of its ``.npz`` (no shared filesystem
+    needed)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        policy_path = None
+        if policy_bytes is not None:
+            policy_path = os.path.join(tmp, "policy.npz")
+            with open(policy_path, "wb") as f:
+                f.write(policy_bytes)
+        _init_worker(env_config, policy_path)
+        return [_job(j) for j in jobs]
+
+
+def _run_on_ray(env_config: EnvConfig, jobs: list, policy_path: str | None, progress) -> list:
+    """``run_method``'s episodes as Ray tasks, about four chunks per CPU of the cluster."""
+    from ugvlearn import sweep
+
+    ray = sweep.connect_ray()
+    policy_bytes = None
+    if policy_path is not None:
+        with open(policy_path, "rb") as f:
+            policy_bytes = ray.put(f.read())
+    size = max(1, len(jobs) // (4 * int(ray.cluster_resources().get("CPU", 1))))
+    chunks = [jobs[i:i + size] for i in range(0, len(jobs), size)]
+    task = ray.remote(_episode_chunk).options(num_cpus=1, max_retries=3,
+                                              runtime_env=sweep.worker_runtime_env())
+    refs = [task.remote(env_config, policy_bytes, c) for c in chunks]
+    pending = list(refs)
+    while pending:
+        ready, pending = ray.wait(pending, num_returns=1)
+        if progress is not None:
+            progress.update(len(ray.get(ready[0])))
+    return [m for chunk in ray.get(refs) for m in chunk]
 
 
 # ============================================================================ statistics
@@ -156,7 +202,12 @@ def summarize(metrics: list[dict]) -> dict:
 
 def paired_ci(a, b, level: float = 0.95) -> tuple[float, float, float]:
     """Mean of the paired differences a - b and its Student-t ``level`` interval."""
-    d = np.asarray(a, float) - np.asarray(b, float)
+    return mean_ci(np.asarray(a, float) - np.asarray(b, float), level)
+
+
+def mean_ci(x, level: float = 0.95) -> tuple[float, float, float]:
+    """Mean of the samples ``x`` and its Student-t ``level`` interval (nan with < 2)."""
+    d = np.asarray(x, float)
     if d.size < 2:
         return float(d.mean()) if d.size else float("nan"), float("nan"), float("nan")
     half = stats.t.ppf(0.5 + level / 2, d.size - 1) * d.std(ddof=1) / np.sqrt(d.size)
@@ -214,7 +265,7 @@ def fixed_results(env_config: EnvConfig, seeds, cfg: EvalConfig, cache_dir: str 
         out[fixed_name(v, a)] = run_method(fixed_env, method, seeds, cfg, progress=progress)
         if path is not None:
             os.makedirs(cache_dir, exist_ok=True)
-            tmp = path + ".tmp"
+            tmp = f"{path}.{uuid.uuid4().hex}.tmp"   # runs of a sweep may write one key at once
             with open(tmp, "w") as f:
                 json.dump(out[fixed_name(v, a)], f)
             os.replace(tmp, path)

@@ -1,0 +1,673 @@
+"""``ugvlearn sweep``: every (seed x setting) of a preset as its own ``ugvlearn train`` run, each
+a Ray task, and the table of their evaluations (``sweep.md``, ``sweep.json``).
+
+Read ``train.py`` first (one run, its atomic checkpoints, Ctrl-C and ``--resume``), then
+``evaluate.py`` (one run's report and its confidence intervals): this module only schedules
+runs of ``train.train`` on Ray, evaluates each with ``evaluate.evaluate`` and tabulates the
+reports. It and ``evaluate``'s ``backend='ray'`` are the only code that imports Ray, an
+optional extra (``pip install -e '.[cluster]'``)::
+
+    ugvlearn sweep --preset laptop --seeds 0-3 --set sac.gamma=0.95,0.99 [--address ADDR]
+
+Settings: ``--set key=v1,v2`` with several values is one axis of the sweep (commas inside
+brackets do not split: ``--set env.v_max_levels=[2.5,4.0],[2.5,4.5]``); the configurations
+are every combination of the axes, the first key varying slowest; a ``--set`` with one value
+applies to every configuration. Every configuration runs every seed (``--seeds 0-3``,
+``0,2,5``). The run ``(c, seed)`` is exactly ``ugvlearn train --preset P --set ... --set
+seed=N``: trained with ``OPENBLAS_NUM_THREADS=1`` it is that run bit for bit.
+
+A sweep directory::
+
+    SWEEP/sweep-config.json            the SweepConfig (what --resume reads)
+    SWEEP/sweep.md, sweep.json         the summary, rewritten whenever a run ends: every run's
+                                       status and figures; per configuration the mean and
+                                       95 % CI over seeds and how many seeds meet each
+                                       criterion. sweep.json's finished runs are what
+                                       --resume skips.
+    SWEEP/c00-<setting>/seed-0/        a run directory as `ugvlearn train` writes it, with its
+                                       evaluation in eval/ (as `ugvlearn train`'s: the
+                                       baseline, or with --grid the whole fixed grid)
+    SWEEP/c00-<setting>/seed-0.attempts.jsonl   one line per start of the run's task
+
+Where it runs: with no address, a local Ray instance with every CPU of the machine; with
+``--address`` (or ``RAY_ADDRESS``) the cluster there (``ray start --head`` on one machine,
+``ray start --address HEAD:6379`` on the others). Each run is one task of ``--cpus-per-run``
+CPUs; its evaluation's episodes are Ray tasks too.
+
+Filesystem: the sweep directory is meant to be on a filesystem that the driver and every
+worker share (one machine, or NFS on a cluster): a task writes its run where the driver reads
+it, and a retried or resumed task continues from the checkpoint it finds there. A task checks
+that it sees the driver's sweep directory (``.sweep-token``). Where it does not, it writes the
+run under the same path on its own node and sends the run directory back through Ray's object
+store when it ends (without its checkpoints), so that the driver's copy and sweep.md are
+complete; but then a run retried on another node starts again from scratch, and the driver
+prints no "started" lines (it reads them from the attempts files).
+
+Faults: a run that raises is reported with its error and not retried (``retry_exceptions``
+off); the others go on. A worker lost mid-run is retried by Ray (``max_retries``) and resumes
+from its last checkpoint. Ctrl-C cancels the tasks: a queued run never starts, a training run
+takes its own Ctrl-C path (finishes its episode, checkpoints, stops); a second Ctrl-C stops at
+once, which leaves every run at its last complete checkpoint (train's are atomic). ``ugvlearn
+sweep --resume SWEEP`` then skips the finished runs and resumes the others.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import itertools
+import json
+import logging
+import os
+import re
+import secrets
+import shutil
+import tarfile
+import time
+import typing
+from dataclasses import dataclass
+
+import numpy as np
+
+from ugvlearn import evaluate, train
+from ugvlearn.progress import progress_bar
+
+
+@dataclass
+class SweepConfig:
+    """One sweep: which runs, how each is evaluated, and how much of the cluster each takes."""
+
+    preset: str = "laptop"
+    """The preset every run starts from (``train.PRESETS``)."""
+    seeds: tuple = (0,)
+    """The seeds every configuration runs."""
+    sets: tuple = ()
+    """The ``key=v1,v2,...`` overrides; one with several values is an axis of the sweep."""
+    grid: bool = False
+    """Evaluate every run against the 8 x 3 fixed grid too (else against the baseline only)."""
+    cache_dir: str = os.path.join("runs", ".cache")
+    """Where the fixed settings' evaluation results are cached (as for ``ugvlearn train``)."""
+    cpus_per_run: int = 1
+    """CPUs that each run's task reserves (Ray's ``num_cpus``)."""
+    max_retries: int = 3
+    """How often Ray re-runs a task whose worker was lost (a run's own errors: never)."""
+
+
+@dataclass(frozen=True)
+class SweepRun:
+    """One run of a sweep: a configuration and a seed."""
+
+    name: str
+    """``c00-<setting>/seed-0``: its place in the sweep directory."""
+    setting: str
+    """The configuration's overrides ('preset' when the sweep has no axis)."""
+    seed: int
+    """The run's seed."""
+    run_dir: str
+    """Its run directory (absolute)."""
+    config: train.TrainConfig
+    """Its resolved TrainConfig."""
+
+
+class RayMissing(Exception):
+    """Ray is not installed."""
+
+
+# ============================================================================ the plan
+
+
+def parse_seeds(text: str) -> tuple:
+    """``'0-3'`` -> (0, 1, 2, 3); ``'0,2,5'``; ``'0-1,7'``."""
+    seeds = []
+    for part in text.split(","):
+        m = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", part)
+        if m is None or (m[2] is not None and int(m[2]) < int(m[1])):
+            raise ValueError(f"--seeds {text!r}: expected seeds like 0-3 or 0,2,5")
+        seeds += range(int(m[1]), int(m[2] or m[1]) + 1)
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"--seeds {text!r} names a seed twice")
+    return tuple(seeds)
+
+
+def split_values(text: str) -> list:
+    """The values of ``v1,v2,...``, split at the commas outside brackets and quotes."""
+    values, depth, quote, start = [], 0, None, 0
+    for i, ch in enumerate(text):
+        if quote:
+            quote = None if ch == quote else quote
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{(":
+            depth += 1
+        elif ch in "]})":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            values.append(text[start:i])
+            start = i + 1
+    return values + [text[start:]]
+
+
+def setting_axes(sets: typing.Sequence[str]) -> tuple[list, list]:
+    """The overrides common to every run, and the axes: [(key, [value, ...]), ...]."""
+    common, axes = [], []
+    for item in sets:
+        if "=" not in item:
+            raise ValueError(f"--set {item!r} is not of the form key=value[,value...]")
+        key, text = (s.strip() for s in item.split("=", 1))
+        if key == "seed":
+            raise ValueError("--set seed=...: give the seeds with --seeds")
+        values = split_values(text)
+        if len(values) == 1:
+            common.append(f"{key}={text}")
+        else:
+            axes.append((key, values))
+    return common, axes
+
+
+def plan_runs(sweep_dir: str, sc: SweepConfig) -> list[SweepRun]:
+    """Every run of the sweep, configuration by configuration, each with its TrainConfig
+    (a bad override raises ValueError here, before anything runs)."""
+    common, axes = setting_axes(sc.sets)
+    combos = itertools.product(*[[f"{k}={v}" for v in values] for k, values in axes])
+    runs = []
+    for i, combo in enumerate(combos):
+        setting = " ".join(combo) or "preset"
+        folder = f"c{i:02d}-" + re.sub(r"[^A-Za-z0-9._=,+-]+", "_", "+".join(combo) or
+                                         "preset")[:80]
+        for seed in sc.seeds:
+            cfg = train.make_config(sc.preset, [*common, *combo, f"seed={seed}"])
+            runs.append(SweepRun(f"{folder}/seed-{seed}", setting, seed,
+                                 os.path.join(sweep_dir, folder, f"seed-{seed}"), cfg))
+    return runs
+
+
+# ============================================================================ Ray
+
+
+def import_ray(command: str = "ugvlearn sweep"):
+    """The ``ray`` module, or RayMissing saying how to install it."""
+    try:
+        import ray
+    except ImportError:
+        raise RayMissing(f"{command} needs Ray: pip install -e '.[cluster]'") from None
+    return ray
+
+
+def connect_ray(address: str | None = None):
+    """Ray, initialised once: the cluster at ``address`` (or ``RAY_ADDRESS``), else a local
+    instance with every CPU of this machine; quiet, no dashboard."""
+    ray = import_ray()
+    if ray.is_initialized():               # a test's instance, or inside a task
+        return ray
+    quiet = {"include_dashboard": False, "logging_level": logging.WARNING,
+             "log_to_driver": False}
+    address = address or os.environ.get("RAY_ADDRESS")
+    if address:
+        ray.init(address=address, **quiet)
+    else:
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        ray.init(num_cpus=os.cpu_count(), **quiet)
+    return ray
+
+
+def worker_runtime_env() -> dict:
+    """The environment of every task: one BLAS thread, and this process's ``ugvlearn`` on the
+    path first when it comes from a source tree (not site-packages), so that the workers run
+    the same code as the driver."""
+    import ugvlearn
+
+    env = {"OPENBLAS_NUM_THREADS": "1"}
+    source = os.path.dirname(os.path.dirname(os.path.abspath(ugvlearn.__file__)))
+    if os.path.basename(source) not in ("site-packages", "dist-packages"):
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (source, os.environ.get("PYTHONPATH"))
+                                            if p)
+    return {"env_vars": env}
+
+
+def worker_info() -> dict:
+    """What a task sees: its ``ugvlearn``, BLAS threads and environment (for checks)."""
+    import ugvlearn
+
+    info = {"ugvlearn": ugvlearn.__file__, "pid": os.getpid(),
+            "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS")}
+    try:
+        from threadpoolctl import threadpool_info
+    except ImportError:  # pragma: no cover
+        return info
+    info["blas_threads"] = [p["num_threads"] for p in threadpool_info()
+                            if p["user_api"] == "blas"]
+    return info
+
+
+# ============================================================================ one run (a task)
+
+
+def run_task(run: SweepRun, sc: SweepConfig, sweep_dir: str, token: str) -> dict:
+    """The body of a run's Ray task: train the run (or resume it from its checkpoint),
+    evaluate it, and return its figures (and its files when the driver cannot see them)."""
+    t0 = time.perf_counter()
+    shared = _sees_driver(sweep_dir, token)
+    attempt = _record_attempt(run)
+    policy = _train_or_resume(run)
+    out = {"status": "interrupted", "attempt": attempt, "node": _node()}
+    if os.path.exists(policy):
+        out.update(status="finished", report=_evaluate_run(run, sc, policy),
+                   **_train_figures(run.run_dir))
+    out["task_wall"] = time.perf_counter() - t0
+    if not shared:
+        out["files"] = pack_run(run.run_dir)
+    return out
+
+
+def _sees_driver(sweep_dir: str, token: str) -> bool:
+    try:
+        with open(os.path.join(sweep_dir, ".sweep-token")) as f:
+            return f.read().strip() == token
+    except OSError:
+        return False
+
+
+def _node() -> str:
+    import ray
+
+    return ray.util.get_node_ip_address()
+
+
+def _record_attempt(run: SweepRun) -> int:
+    """Append this start of the run's task to its attempts file; returns its number."""
+    path = run.run_dir + ".attempts.jsonl"
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    n = 1
+    if os.path.exists(path):
+        with open(path) as f:
+            n += sum(1 for _ in f)
+    with open(path, "a") as f:
+        f.write(json.dumps({"attempt": n, "node": _node(), "pid": os.getpid(),
+                            "from_step": checkpoint_step(run.run_dir),
+                            "time": time.time()}) + "\n")
+    return n
+
+
+def checkpoint_step(run_dir: str) -> int:
+    """The step of the run's newest complete checkpoint (0: none)."""
+    try:
+        with open(os.path.join(run_dir, "LATEST")) as f:
+            folder = os.path.join(run_dir, f.read().strip())
+        with open(os.path.join(folder, "state.json")) as f:
+            return int(json.load(f)["run"]["step"])
+    except (OSError, KeyError, ValueError):
+        return 0
+
+
+def _train_or_resume(run: SweepRun) -> str:
+    """Train the run, or continue it: from its checkpoint if it has one (a retried task, or
+    --resume), not at all if it has its final policy; returns the policy's path."""
+    d, cfg = run.run_dir, run.config
+    policy = os.path.join(d, "policy.npz")
+    if os.path.exists(os.path.join(d, "config.json")) and train.load_run_config(d) != cfg:
+        raise ValueError(f"'{d}' holds another run than this sweep's {run.name}")
+    selected = cfg.select_maps == 0 or os.path.exists(os.path.join(d, "selection.csv"))
+    if os.path.exists(policy) and selected:
+        return policy
+    if os.path.exists(os.path.join(d, "LATEST")):
+        return train.train(d, resume=True, progress=False)
+    shutil.rmtree(d, ignore_errors=True)       # started, never checkpointed: nothing to keep
+    return train.train(d, cfg, progress=False)
+
+
+def _evaluate_run(run: SweepRun, sc: SweepConfig, policy: str) -> dict | None:
+    """The run's evaluation, as ``ugvlearn train`` runs it, its episodes as Ray tasks."""
+    cfg = run.config
+    if cfg.eval_maps <= 0:
+        return None
+    ecfg = evaluate.EvalConfig(maps=cfg.eval_maps, backend="ray")
+    return evaluate.evaluate(policy, cfg.env, ecfg, os.path.join(run.run_dir, "eval"),
+                             cache_dir=sc.cache_dir,
+                             episodes_csv=os.path.join(run.run_dir, "episodes.csv"),
+                             include_grid=sc.grid, progress=False)
+
+
+def _train_figures(run_dir: str) -> dict:
+    log = train.read_csv(os.path.join(run_dir, "episodes.csv"))
+    return {"steps": int(log["step"][-1]), "episodes": len(log["step"]),
+            "train_wall": float(log["wall_time"][-1])}
+
+
+def pack_run(run_dir: str) -> bytes:
+    """The run directory as a .tar.gz in memory, without its checkpoint folders."""
+    def keep(info):
+        top = info.name.split("/")[1] if "/" in info.name else ""
+        return None if top.startswith("ckpt-") or top == "LATEST" else info
+
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:gz") as tar:
+        tar.add(run_dir, arcname=".", filter=keep)
+    return buf.getvalue()
+
+
+def unpack_run(blob: bytes, run_dir: str) -> None:
+    """Write a run directory packed by :func:`pack_run` to ``run_dir``."""
+    os.makedirs(run_dir, exist_ok=True)
+    with tarfile.open(fileobj=io.BytesIO(blob)) as tar:
+        safe = {"filter": "data"} if hasattr(tarfile, "data_filter") else {}  # Python 3.11.4+
+        tar.extractall(run_dir, **safe)
+
+
+# ============================================================================ the driver
+
+
+def run_sweep(sweep_dir: str, sc: SweepConfig | None = None, *, resume: bool = False,
+              address: str | None = None, progress: bool = True, say=None) -> dict:
+    """Run (or with ``resume`` continue) the sweep in ``sweep_dir``; returns its summary.
+
+    Args:
+        sweep_dir: the sweep's folder (must not hold a sweep unless ``resume``).
+        sc: what to run (with ``resume``: None for the sweep's own; its ``cpus_per_run`` and
+            ``max_retries`` may differ, the rest must not).
+        address: the Ray cluster to join (None: ``RAY_ADDRESS``, else a local instance).
+        progress: the overall bar.  say: where the one-line messages go (``tqdm.write``).
+    """
+    sweep_dir = os.path.abspath(sweep_dir)
+    sc, results = _start_or_resume(sweep_dir, sc, resume)
+    runs = plan_runs(sweep_dir, sc)
+    say = say or _tqdm_write
+    ray = connect_ray(address)
+    token = _token(sweep_dir)
+    todo = [r for r in runs if results.get(r.name, {}).get("status") != "finished"]
+    for r in runs:
+        if r not in todo:
+            say(f"skipped  {r.name} (finished)")
+    task = ray.remote(run_task).options(num_cpus=sc.cpus_per_run, max_retries=sc.max_retries,
+                                        retry_exceptions=False,
+                                        runtime_env=worker_runtime_env())
+    refs = {task.remote(r, sc, sweep_dir, token): r for r in todo}
+    pending, watch = list(refs), _StartWatch(todo, say)
+    bar = progress_bar(len(runs), progress, initial=len(runs) - len(todo), unit="run",
+                       desc="sweep")
+    t0, interrupted = time.perf_counter(), False
+    try:
+        try:
+            _collect(ray, pending, refs, results, bar, watch, say, sweep_dir, sc, runs)
+        except KeyboardInterrupt:
+            interrupted = True
+            _stop(ray, pending, refs, results, bar, watch, say, sweep_dir, sc, runs)
+    finally:
+        bar.close()
+    summary = write_summary(sweep_dir, sc, runs, results,
+                            wall_time=time.perf_counter() - t0)
+    if interrupted:
+        say(f"stopped; continue with `ugvlearn sweep --resume {sweep_dir}`")
+    say(f"summary: {os.path.join(sweep_dir, 'sweep.md')}")
+    return summary
+
+
+def _tqdm_write(msg: str) -> None:
+    from tqdm.auto import tqdm
+
+    tqdm.write(msg)
+
+
+def load_sweep_config(sweep_dir: str) -> SweepConfig:
+    """The SweepConfig saved in ``sweep_dir``."""
+    path = os.path.join(sweep_dir, "sweep-config.json")
+    if not os.path.exists(path):
+        raise ValueError(f"'{sweep_dir}' holds no sweep (no sweep-config.json)")
+    with open(path) as f:
+        return SweepConfig(**{k: tuple(v) if isinstance(v, list) else v
+                              for k, v in json.load(f).items()})
+
+
+def _start_or_resume(sweep_dir: str, sc: SweepConfig | None, resume: bool):
+    """The sweep's config (saved, or read back) and the results it has so far."""
+    path = os.path.join(sweep_dir, "sweep-config.json")
+    if not resume:
+        if os.path.exists(path):
+            raise ValueError(f"'{sweep_dir}' already holds a sweep; use --resume to continue it")
+        os.makedirs(sweep_dir, exist_ok=True)
+        train._write_json(path, dataclasses.asdict(sc))
+        return sc, {}
+    saved = load_sweep_config(sweep_dir)
+    where = {"cpus_per_run": saved.cpus_per_run, "max_retries": saved.max_retries}
+    if sc is not None and dataclasses.replace(sc, **where) != saved:
+        raise ValueError(f"'{sweep_dir}': a resumed sweep runs the runs it planned (only "
+                         f"cpus_per_run and max_retries may change)")
+    results = {}
+    if os.path.exists(os.path.join(sweep_dir, "sweep.json")):
+        with open(os.path.join(sweep_dir, "sweep.json")) as f:
+            results = {r["name"]: r["result"] for r in json.load(f)["runs"]}
+    return sc or saved, results
+
+
+def _token(sweep_dir: str) -> str:
+    path = os.path.join(sweep_dir, ".sweep-token")
+    if not os.path.exists(path):
+        train._write_text_atomic(path, secrets.token_hex(16) + "\n")
+    with open(path) as f:
+        return f.read().strip()
+
+
+class _StartWatch:
+    """Says when a run's task starts, from the lines it appends to its attempts file."""
+
+    def __init__(self, runs: list, say):
+        self.runs, self.say = runs, say
+        self.seen = {r.name: len(self._lines(r)) for r in runs}   # earlier sweeps' starts
+
+    @staticmethod
+    def _lines(run: SweepRun) -> list:
+        try:
+            with open(run.run_dir + ".attempts.jsonl") as f:
+                return [line for line in f if line.endswith("\n")]
+        except OSError:
+            return []
+
+    def poll(self) -> None:
+        for run in self.runs:
+            lines = self._lines(run)
+            for line in lines[self.seen[run.name]:]:
+                a = json.loads(line)
+                start = f"from step {a['from_step']}" if a["from_step"] else "from scratch"
+                self.say(f"started  {run.name} {start} (attempt {a['attempt']}, "
+                         f"node {a['node']})")
+            self.seen[run.name] = len(lines)
+
+
+def _collect(ray, pending: list, refs: dict, results: dict, bar, watch, say, *summary_args):
+    """Wait for the runs in ``pending`` (emptied as they end): a line and the summary each."""
+    while pending:
+        ready, pending[:] = ray.wait(pending, num_returns=1, timeout=1.0)
+        watch.poll()
+        for ref in ready:
+            run = refs[ref]
+            results[run.name] = _result_of(ray, ref, run)
+            say(_end_line(run, results[run.name]))
+            bar.update(1)
+            write_summary(*summary_args, results)
+
+
+def _stop(ray, pending: list, refs: dict, results: dict, bar, watch, say, *summary_args):
+    """Ctrl-C: cancel every task (a training run checkpoints at the end of its episode) and
+    wait for them; a second Ctrl-C stops them at once."""
+    say("Ctrl-C: stopping the runs; each saves a checkpoint at the end of its episode "
+        "(Ctrl-C again to stop at once)")
+    for ref in pending:
+        ray.cancel(ref)
+    try:
+        _collect(ray, pending, refs, results, bar, watch, say, *summary_args)
+    except KeyboardInterrupt:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        for ref in pending:
+            results[refs[ref].name] = {"status": "interrupted"}
+
+
+def _result_of(ray, ref, run: SweepRun) -> dict:
+    """The task's result, or what became of it: failed (with its error) or interrupted."""
+    try:
+        result = ray.get(ref)
+    except ray.exceptions.TaskCancelledError:
+        return {"status": "interrupted"}
+    except ray.exceptions.RayTaskError as e:      # the run's own error: its traceback
+        cause = e.cause
+        return {"status": "failed", "error": f"{type(cause).__name__}: {cause}",
+                "traceback": str(e)}
+    except ray.exceptions.RayError as e:     # e.g. the worker was lost more than max_retries
+        return {"status": "failed", "error": f"{type(e).__name__}: {str(e).splitlines()[0]}"}
+    if "files" in result:
+        unpack_run(result.pop("files"), run.run_dir)
+    elif not os.path.isdir(run.run_dir):
+        say_missing = f"'{run.run_dir}' is not on this machine: is the filesystem shared?"
+        result.setdefault("warning", say_missing)
+    return result
+
+
+def _end_line(run: SweepRun, result: dict) -> str:
+    status = result["status"]
+    if status == "failed":
+        return f"FAILED   {run.name}: {result['error']}"
+    if status == "interrupted":
+        return f"stopped  {run.name} (resumable)"
+    line = f"finished {run.name} in {result['task_wall']:.0f} s, {result['steps']} steps"
+    figures = run_figures(result)
+    if figures is not None:
+        line += (f": success {figures['success']:.1%}, score {figures['score']:.3f}, "
+                 f"{figures['time_reduction']:.1%} shorter than the baseline")
+    return line
+
+
+# ============================================================================ the summary
+
+
+@dataclass(frozen=True)
+class Criterion:
+    """One of the results' criteria, as it can be checked on one run's evaluation."""
+
+    key: str
+    """Its name in sweep.json."""
+    text: str
+    """What it asks."""
+    needs_grid: bool
+    """Whether it needs the evaluation against the whole fixed grid (``--grid``)."""
+    holds: typing.Callable
+    """figures -> bool."""
+
+
+CRITERIA = (
+    Criterion("success", "success within 2 points of the baseline's", False,
+              lambda f: f["success_gap"] >= -0.02 - 1e-9),
+    Criterion("faster", "travel time >= 28 % shorter than the baseline's", False,
+              lambda f: f["time_reduction"] >= 0.28),
+    Criterion("beats_fixed", "score above every fixed setting, paired 95 % CI above zero",
+              True, lambda f: f["vs_best_fixed"][1] > 0),
+)
+"""The laptop preset's criteria (README, ``benchmarks/RESULTS.md``), per seed."""
+
+
+def run_figures(result: dict) -> dict | None:
+    """A finished run's figures from its evaluation report (None: it was not evaluated)."""
+    r = result.get("report")
+    if r is None:
+        return None
+    s, base = r["summary"]["policy"], r["summary"][r["baseline"]]
+    grid = r["best_fixed"] != r["baseline"]     # as format_table tells a grid
+    return {"success": s["success"], "travel_time": s["travel_time"], "score": s["score"],
+            "baseline_success": base["success"], "success_gap": r["success_gap_vs_baseline"],
+            "time_reduction": r["time_reduction_vs_baseline"],
+            "vs_baseline": list(r["policy_vs_baseline"]),
+            "best_fixed": r["best_fixed"] if grid else None,
+            "vs_best_fixed": list(r["policy_vs_best_fixed"]) if grid else None}
+
+
+def criteria_of(figures: dict | None, grid: bool) -> dict:
+    """{criterion: True / False, or None where this evaluation cannot tell}."""
+    return {c.key: None if figures is None or (c.needs_grid and not grid)
+            else bool(c.holds(figures)) for c in CRITERIA}
+
+
+def summarize_sweep(sc: SweepConfig, runs: list, results: dict) -> dict:
+    """Every run's status and figures, and per configuration the mean and 95 % CI over its
+    finished seeds and the number of seeds meeting each criterion."""
+    rows = []
+    for run in runs:
+        result = results.get(run.name, {"status": "pending"})
+        figures = run_figures(result) if result["status"] == "finished" else None
+        rows.append({"name": run.name, "setting": run.setting, "seed": run.seed,
+                     "status": result["status"], "figures": figures,
+                     "criteria": criteria_of(figures, sc.grid), "result": result})
+    configs = []
+    for setting in dict.fromkeys(r["setting"] for r in rows):
+        mine = [r for r in rows if r["setting"] == setting]
+        done = [r["figures"] for r in mine if r["figures"] is not None]
+        stats = {k: evaluate.mean_ci([f[k] for f in done])
+                 for k in ("success", "travel_time", "score", "time_reduction")}
+        meeting = {c.key: sum(bool(r["criteria"][c.key]) for r in mine) for c in CRITERIA}
+        configs.append({"setting": setting, "runs": len(mine), "evaluated": len(done),
+                        "failed": sum(r["status"] == "failed" for r in mine),
+                        **stats, "meeting": meeting})
+    computable = [c.key for c in CRITERIA if not (c.needs_grid and not sc.grid)]
+    return {"sweep": dataclasses.asdict(sc), "runs": rows, "configurations": configs,
+            "criteria": [{"key": c.key, "text": c.text, "computable": c.key in computable}
+                         for c in CRITERIA]}
+
+
+def _ci(stat) -> str:
+    m, lo, hi = stat
+    return "-" if np.isnan(m) else f"{m:.3f}" if np.isnan(lo) else \
+        f"{m:.3f} [{lo:.3f}, {hi:.3f}]"
+
+
+def format_summary(summary: dict) -> str:
+    """sweep.md: the runs, the configurations and the criteria, as Markdown."""
+    sc = summary["sweep"]
+    crit = summary["criteria"]
+    yes = [c for c in crit if c["computable"]]
+    lines = [f"# Sweep: preset {sc['preset']}, seeds {', '.join(map(str, sc['seeds']))}",
+             "", "Each run evaluated as `ugvlearn train` does (its `eval_maps` `test` maps), "
+             "against " + ("the whole fixed grid." if sc["grid"] else "the baseline only."),
+             "Criteria, per seed: " + "; ".join(f"**{c['key']}**: {c['text']}" for c in crit)
+             + ". Computable here: " + ", ".join(c["key"] for c in yes)
+             + ("" if len(yes) == len(crit) else " (beats_fixed needs `--grid`)") + ".",
+             "", "## Configurations (mean [95 % CI] over the evaluated seeds)", "",
+             "| configuration | runs | evaluated | failed | success | travel time (s) | score "
+             "| shorter than baseline | seeds meeting " + " / ".join(c["key"] for c in yes)
+             + " |", "|---" * 9 + "|"]
+    for c in summary["configurations"]:
+        meet = " / ".join(str(c["meeting"][k["key"]]) for k in yes)
+        lines.append(f"| {c['setting']} | {c['runs']} | {c['evaluated']} | {c['failed']} | "
+                     f"{_ci(c['success'])} | {_ci(c['travel_time'])} | {_ci(c['score'])} | "
+                     f"{_ci(c['time_reduction'])} | {meet} |")
+    lines += ["", "## Runs", "", "| run | status | steps | train wall (s) | success | "
+              "travel time (s) | score | vs baseline | vs best fixed | criteria met |",
+              "|---" * 10 + "|"]
+    for r in summary["runs"]:
+        lines.append(_run_row(r))
+    failed = [r for r in summary["runs"] if r["status"] == "failed"]
+    if failed:
+        lines += ["", "## Failed runs", ""]
+        lines += [f"- {r['name']}: {r['result']['error']}" for r in failed]
+    return "\n".join(lines) + "\n"
+
+
+def _run_row(row: dict) -> str:
+    res, f = row["result"], row["figures"]
+    train_part = f"{res.get('steps', '')} | " + \
+        (f"{res['train_wall']:.0f}" if "train_wall" in res else "")
+    if f is None:
+        return f"| {row['name']} | {row['status']} | {train_part} |" + " |" * 6
+    ci = lambda d: f"{d[0]:+.3f} [{d[1]:+.3f}, {d[2]:+.3f}]"  # noqa: E731
+    met = ", ".join(k for k, v in row["criteria"].items() if v) or "none"
+    best = ci(f["vs_best_fixed"]) if f["vs_best_fixed"] else "-"
+    return (f"| {row['name']} | {row['status']} | {train_part} | {f['success']:.1%} | "
+            f"{f['travel_time']:.2f} | {f['score']:.3f} | {ci(f['vs_baseline'])} | {best} | "
+            f"{met} |")
+
+
+def write_summary(sweep_dir: str, sc: SweepConfig, runs: list, results: dict,
+                  wall_time: float | None = None) -> dict:
+    """Write sweep.json and sweep.md (atomically); returns the summary."""
+    summary = summarize_sweep(sc, runs, results)
+    if wall_time is not None:
+        summary["wall_time"] = wall_time
+    train._write_json(os.path.join(sweep_dir, "sweep.json"), summary)
+    train._write_text_atomic(os.path.join(sweep_dir, "sweep.md"), format_summary(summary))
+    return summary
