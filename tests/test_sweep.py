@@ -1,0 +1,317 @@
+"""``ugvlearn sweep`` and ``evaluate``'s Ray backend: the plan, the summary, and on a local Ray
+of 2 CPUs a 2 x 2 sweep, runs equal to the same runs trained alone, a failing run, an
+interrupted and resumed sweep, a lost worker, and Ray episodes equal to the process pool's.
+
+Every run is the tiny preset with a few dozen to 300 steps; one Ray instance serves the module.
+"""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import ugvlearn
+from ugvlearn import cli, evaluate, nn, sweep, train
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(ugvlearn.__file__)))
+LONG = ["total_steps=300", "checkpoint_every=20", "eval_maps=0"]
+"""A run long enough to be caught between its first checkpoint and its end."""
+
+
+def rows(path, drop=("wall_time",)):
+    with open(path, newline="") as f:
+        return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(f)]
+
+
+def assert_same_training(run_a, run_b):
+    """Bit for bit: every array of policy.npz, and both logs but for their wall times."""
+    a, b = nn.load_npz(os.path.join(run_a, "policy.npz")), \
+        nn.load_npz(os.path.join(run_b, "policy.npz"))
+    assert a.keys() == b.keys()
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+    for log in ("episodes.csv", "updates.csv"):
+        assert rows(os.path.join(run_a, log)) == rows(os.path.join(run_b, log)), log
+
+
+def attempts(run_dir):
+    with open(run_dir + ".attempts.jsonl") as f:
+        return [json.loads(line) for line in f]
+
+
+def wait_for(condition, seconds, what):
+    deadline = time.monotonic() + seconds
+    while not condition():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+# ============================================================================ without Ray
+
+
+def test_seeds_values_and_the_plan(tmp_path):
+    assert sweep.parse_seeds("0-3") == (0, 1, 2, 3)
+    assert sweep.parse_seeds("0,2,5") == (0, 2, 5)
+    assert sweep.parse_seeds("1-2,7") == (1, 2, 7)
+    for bad in ("3-1", "a", "1,1", ""):
+        with pytest.raises(ValueError, match="--seeds"):
+            sweep.parse_seeds(bad)
+    assert sweep.split_values("[2.5,4.0],[2.5,4.5]") == ["[2.5,4.0]", "[2.5,4.5]"]
+    assert sweep.split_values('"a,b",c') == ['"a,b"', "c"]
+    sc = sweep.SweepConfig(preset="tiny", seeds=(0, 1),
+                           sets=("total_steps=60", "sac.gamma=0.99,0.9",
+                                 "env.v_max_levels=[2.5,4.0],[2.5,4.5]"))
+    runs = sweep.plan_runs(str(tmp_path), sc)
+    assert len(runs) == 8 and len({r.run_dir for r in runs}) == 8
+    assert [r.seed for r in runs] == [0, 1] * 4
+    assert runs[0].setting == "sac.gamma=0.99 env.v_max_levels=[2.5,4.0]"     # first key slowest
+    assert runs[2].setting == "sac.gamma=0.99 env.v_max_levels=[2.5,4.5]"
+    assert runs[7].name.startswith("c03-") and runs[7].name.endswith("/seed-1")
+    assert runs[7].config == train.make_config(
+        "tiny", ["total_steps=60", "sac.gamma=0.9", "env.v_max_levels=[2.5,4.5]", "seed=1"])
+    with pytest.raises(ValueError, match="--seeds"):
+        sweep.plan_runs(str(tmp_path), sweep.SweepConfig(sets=("seed=1,2",)))
+    with pytest.raises(ValueError, match="has no field 'gama'"):     # before anything runs
+        sweep.plan_runs(str(tmp_path), sweep.SweepConfig(sets=("sac.gama=0.9,0.99",)))
+
+
+def _result(success, base_success, time_reduction, vs_best=None):
+    summary = {"policy": {"success": success, "travel_time": 10.0, "score": success / 2},
+               "fixed 1.5,6": {"success": base_success}}
+    report = {"summary": summary, "baseline": "fixed 1.5,6",
+              "best_fixed": "fixed 4,6" if vs_best else "fixed 1.5,6",
+              "success_gap_vs_baseline": success - base_success,
+              "time_reduction_vs_baseline": time_reduction,
+              "policy_vs_baseline": (0.2, 0.1, 0.3), "policy_vs_best_fixed": vs_best}
+    return {"status": "finished", "report": report, "steps": 60, "train_wall": 1.0,
+            "task_wall": 2.0}
+
+
+def test_summary_means_intervals_and_criteria(tmp_path):
+    sc = sweep.SweepConfig(preset="tiny", seeds=(0, 1, 2), sets=("sac.gamma=0.99,0.9",))
+    runs = sweep.plan_runs(str(tmp_path), sc)
+    results = {runs[0].name: _result(0.98, 0.995, 0.5),        # within 2 points, faster
+               runs[1].name: _result(0.975, 0.995, 0.2),       # exactly 2 points, not faster
+               runs[2].name: _result(0.90, 0.995, 0.6),
+               runs[3].name: {"status": "failed", "error": "ValueError: boom"}}
+    s = sweep.summarize_sweep(sc, runs, results)
+    assert len(s["runs"]) == 6 and len(s["configurations"]) == 2
+    first, second = s["configurations"]
+    assert first["evaluated"] == 3 and second["failed"] == 1 and second["evaluated"] == 0
+    m, lo, hi = first["success"]
+    assert m == pytest.approx(np.mean([0.98, 0.975, 0.90])) and lo < m < hi
+    assert (m, lo, hi) == evaluate.mean_ci([0.98, 0.975, 0.90])
+    assert first["meeting"] == {"success": 2, "faster": 2, "beats_fixed": 0}
+    assert s["runs"][0]["criteria"] == {"success": True, "faster": True, "beats_fixed": None}
+    assert [c["computable"] for c in s["criteria"]] == [True, True, False]
+    assert [r["status"] for r in s["runs"][3:]] == ["failed", "pending", "pending"]
+    md = sweep.format_summary(s)
+    assert "beats_fixed needs `--grid`" in md and "ValueError: boom" in md
+    assert md.count("| c0") == 6
+    graded = dict(sc.__dict__, grid=True)
+    s = sweep.summarize_sweep(sweep.SweepConfig(**graded), runs[:1],
+                              {runs[0].name: _result(0.98, 0.995, 0.5, (0.03, 0.01, 0.05))})
+    assert s["runs"][0]["criteria"]["beats_fixed"] is True
+    assert all(c["computable"] for c in s["criteria"])
+
+
+def test_a_run_comes_back_without_its_checkpoints(tmp_path):
+    run = tmp_path / "run"
+    (run / "ckpt-00000100").mkdir(parents=True)
+    (run / "ckpt-00000100" / "replay.npz").write_bytes(b"big")
+    (run / "LATEST").write_text("ckpt-00000100\n")
+    (run / "eval").mkdir()
+    (run / "eval" / "table.md").write_text("| policy |")
+    (run / "policy.npz").write_bytes(b"weights")
+    back = tmp_path / "back"
+    sweep.unpack_run(sweep.pack_run(str(run)), str(back))
+    assert sorted(p.relative_to(back).as_posix() for p in back.rglob("*")) == \
+        ["eval", "eval/table.md", "policy.npz"]
+    assert (back / "policy.npz").read_bytes() == b"weights"
+
+
+def test_without_ray_the_commands_say_how_to_install_it(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "ray", None)          # `import ray` raises ImportError
+    assert cli.main(["sweep", "--preset", "tiny", "--out", str(tmp_path / "s")]) == 2
+    assert capsys.readouterr().err == "ugvlearn sweep needs Ray: pip install -e '.[cluster]'\n"
+    assert cli.main(["evaluate", str(tmp_path), "--backend", "ray"]) == 2
+    assert "ugvlearn evaluate --backend ray needs Ray" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
+
+
+# ============================================================================ on Ray
+
+
+@pytest.fixture(scope="module")
+def ray_local():
+    """A local Ray of 2 CPUs whose workers would inherit 2 BLAS threads: the tasks' runtime
+    env must bring them down to one."""
+    ray = pytest.importorskip("ray")
+    inherited = os.environ.get("OPENBLAS_NUM_THREADS")
+    os.environ["OPENBLAS_NUM_THREADS"] = "2"
+    try:
+        ray.init(num_cpus=2, include_dashboard=False, logging_level="ERROR",
+                 log_to_driver=False)
+    finally:
+        if inherited is None:
+            del os.environ["OPENBLAS_NUM_THREADS"]
+        else:
+            os.environ["OPENBLAS_NUM_THREADS"] = inherited
+    yield ray
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def alone(tmp_path_factory, one_blas_thread):
+    """Runs trained alone in this process, with one BLAS thread: the short one the 2 x 2
+    sweep has, and the long one the interrupted and the killed sweeps have."""
+    root = tmp_path_factory.mktemp("alone")
+    short = train.make_config("tiny", ["total_steps=60", "eval_maps=1", "sac.gamma=0.99",
+                                       "seed=1"])
+    train.train(str(root / "short"), short, progress=False)
+    train.train(str(root / "long"), train.make_config("tiny", LONG + ["seed=1"]),
+                progress=False)
+    return {"short": str(root / "short"), "long": str(root / "long")}
+
+
+def test_workers_run_this_tree_with_one_blas_thread(ray_local):
+    info = ray_local.get(ray_local.remote(sweep.worker_info).options(
+        runtime_env=sweep.worker_runtime_env()).remote())
+    assert info["ugvlearn"] == ugvlearn.__file__
+    assert info["OPENBLAS_NUM_THREADS"] == "1" and set(info["blas_threads"]) == {1}
+    plain = ray_local.get(ray_local.remote(sweep.worker_info).remote())
+    assert set(plain["blas_threads"]) == {2}         # what the runtime env changed
+
+
+def test_two_seeds_by_two_settings(ray_local, alone, tmp_path):
+    lines = []
+    sc = sweep.SweepConfig(preset="tiny", seeds=(0, 1),
+                           sets=("total_steps=60", "eval_maps=1", "sac.gamma=0.99,0.9"),
+                           cache_dir=str(tmp_path / "cache"))
+    summary = sweep.run_sweep(str(tmp_path / "s"), sc, progress=False, say=lines.append)
+    assert [r["status"] for r in summary["runs"]] == ["finished"] * 4
+    assert [c["setting"] for c in summary["configurations"]] == \
+        ["sac.gamma=0.99", "sac.gamma=0.9"]
+    assert all(c["evaluated"] == 2 for c in summary["configurations"])
+    assert sum(line.startswith("started  ") for line in lines) == 4
+    assert sum(line.startswith("finished ") for line in lines) == 4
+    on_disk = json.loads((tmp_path / "s" / "sweep.json").read_text())
+    assert [r["name"] for r in on_disk["runs"]] == [r["name"] for r in summary["runs"]]
+    for r in summary["runs"]:
+        report = json.loads((tmp_path / "s" / r["name"] / "eval" / "results.json")
+                            .read_text())["report"]
+        assert r["figures"]["score"] == report["summary"]["policy"]["score"]
+    for c in summary["configurations"]:
+        scores = [r["figures"]["score"] for r in summary["runs"] if r["setting"] == c["setting"]]
+        assert c["score"][0] == pytest.approx(np.mean(scores))
+    md = (tmp_path / "s" / "sweep.md").read_text()
+    assert md.count("| c00-sac.gamma=0.99/seed-") == 2 and "| sac.gamma=0.9 | 2 | 2 | 0 |" in md
+    # the run inside the sweep is the same run trained alone
+    run = tmp_path / "s" / "c00-sac.gamma=0.99" / "seed-1"
+    assert train.load_run_config(str(run)) == train.load_run_config(alone["short"])
+    assert_same_training(str(run), alone["short"])
+
+
+def test_a_failing_run_is_reported_and_the_others_finish(ray_local, tmp_path):
+    lines = []
+    sc = sweep.SweepConfig(preset="tiny", sets=("total_steps=60", "eval_maps=0",
+                                                "env.obs_size=4,42"))
+    summary = sweep.run_sweep(str(tmp_path / "s"), sc, progress=False, say=lines.append)
+    bad, good = summary["runs"]
+    assert bad["status"] == "failed" and good["status"] == "finished"
+    assert "ValueError: observation (2, 4, 4) is too small" in bad["result"]["error"]
+    assert any(line.startswith("FAILED   c00-env.obs_size=4/seed-0: ValueError")
+               for line in lines)
+    assert len(attempts(str(tmp_path / "s" / bad["name"]))) == 1       # not retried
+    assert (tmp_path / "s" / good["name"] / "policy.npz").exists()
+    assert "## Failed runs" in (tmp_path / "s" / "sweep.md").read_text()
+
+
+def test_an_interrupted_sweep_resumes(ray_local, alone, tmp_path):
+    """SIGINT to a sweep (a second Ray driver, joining this cluster with --address) once its
+    short run has finished and its long run has a checkpoint; --resume skips the first and
+    continues the second from its checkpoint, to the result of an uninterrupted run."""
+    out = tmp_path / "s"
+    address = ray_local.get_runtime_context().gcs_address
+    env = dict(os.environ, PYTHONPATH=REPO, OPENBLAS_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "ugvlearn", "sweep", "--preset", "tiny", "--seeds", "1",
+           "--set", "checkpoint_every=20", "--set", "eval_maps=0", "--set",
+           "total_steps=60,300", "--address", address, "--out", str(out), "--quiet"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    short, long_ = out / "c00-total_steps=60" / "seed-1", out / "c01-total_steps=300" / "seed-1"
+
+    def short_done_long_mid():
+        try:
+            done = json.loads((out / "sweep.json").read_text())["runs"][0]["status"]
+        except (OSError, ValueError, KeyError):
+            return False
+        return done == "finished" and sweep.checkpoint_step(str(long_)) > 0
+
+    try:
+        wait_for(short_done_long_mid, 120, "the short run to finish and the long one to "
+                                           "checkpoint")
+        assert not (long_ / "policy.npz").exists(), "the long run ended before the Ctrl-C"
+        proc.send_signal(signal.SIGINT)
+        text, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, text
+    assert "Ctrl-C: stopping the runs" in text and f"--resume {out}" in text
+    assert not (long_ / "policy.npz").exists()
+    stopped_at = sweep.checkpoint_step(str(long_))
+    assert 0 < stopped_at < 300
+    short_policy = (short / "policy.npz").stat().st_mtime_ns
+
+    lines = []
+    summary = sweep.run_sweep(str(out), resume=True, progress=False, say=lines.append)
+    assert [r["status"] for r in summary["runs"]] == ["finished", "finished"]
+    assert f"skipped  {summary['runs'][0]['name']} (finished)" in lines
+    assert (short / "policy.npz").stat().st_mtime_ns == short_policy and \
+        len(attempts(str(short))) == 1                                   # not retrained
+    assert [a["from_step"] for a in attempts(str(long_))] == [0, stopped_at]
+    assert_same_training(str(long_), alone["long"])
+
+
+def test_a_lost_worker_is_retried_and_resumes_from_its_checkpoint(ray_local, alone, tmp_path):
+    run = tmp_path / "s" / "c00-preset" / "seed-1"
+    killed = []
+
+    def kill_after_first_checkpoint():
+        wait_for(lambda: sweep.checkpoint_step(str(run)) > 0, 120, "a checkpoint")
+        pid = attempts(str(run))[0]["pid"]
+        os.kill(pid, signal.SIGKILL)                   # the worker this test's Ray started
+        killed.append(sweep.checkpoint_step(str(run)))
+
+    killer = threading.Thread(target=kill_after_first_checkpoint, daemon=True)
+    killer.start()
+    sc = sweep.SweepConfig(preset="tiny", seeds=(1,), sets=tuple(LONG))
+    summary = sweep.run_sweep(str(tmp_path / "s"), sc, progress=False, say=lambda s: None)
+    killer.join(timeout=5)
+    assert killed and summary["runs"][0]["status"] == "finished"
+    tries = attempts(str(run))
+    assert len(tries) == 2 and tries[1]["from_step"] >= killed[0] > 0
+    assert summary["runs"][0]["result"]["attempt"] == 2
+    assert_same_training(str(run), alone["long"])
+
+
+def test_ray_episodes_give_the_process_pools_table(ray_local, alone, monkeypatch, tmp_path):
+    """`ugvlearn evaluate RUN --backend ray` writes the table and per-map results of the
+    process pool, to the byte (each in its own folder, so that neither reads a cache)."""
+    for backend in ("process", "ray"):
+        (tmp_path / backend).mkdir()
+        monkeypatch.chdir(tmp_path / backend)
+        assert cli.main(["evaluate", alone["short"], "--maps", "3", "--backend", backend,
+                         "--out", "eval", "--quiet"]) == 0
+    process, ray_ = tmp_path / "process" / "eval", tmp_path / "ray" / "eval"
+    assert "| policy |" in (ray_ / "table.md").read_text()
+    assert (ray_ / "table.md").read_text() == (process / "table.md").read_text()
+    assert (ray_ / "results.json").read_text() == (process / "results.json").read_text()
