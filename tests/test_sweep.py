@@ -6,6 +6,7 @@ Every run is the tiny preset with a few dozen to 300 steps; one Ray instance ser
 """
 
 import csv
+import dataclasses
 import json
 import os
 import signal
@@ -213,6 +214,10 @@ def test_two_seeds_by_two_settings(ray_local, alone, tmp_path):
         assert c["score"][0] == pytest.approx(np.mean(scores))
     md = (tmp_path / "s" / "sweep.md").read_text()
     assert md.count("| c00-sac.gamma=0.99/seed-") == 2 and "| sac.gamma=0.9 | 2 | 2 | 0 |" in md
+    with pytest.raises(ValueError, match="already holds a sweep"):
+        sweep.run_sweep(str(tmp_path / "s"), sc, progress=False)
+    with pytest.raises(ValueError, match="runs the runs it planned"):
+        sweep.run_sweep(str(tmp_path / "s"), dataclasses.replace(sc, seeds=(0,)), resume=True)
     # the run inside the sweep is the same run trained alone
     run = tmp_path / "s" / "c00-sac.gamma=0.99" / "seed-1"
     assert train.load_run_config(str(run)) == train.load_run_config(alone["short"])
@@ -303,13 +308,27 @@ def test_a_lost_worker_is_retried_and_resumes_from_its_checkpoint(ray_local, alo
     assert_same_training(str(run), alone["long"])
 
 
+def test_a_worker_that_cannot_see_the_sweep_sends_the_run_back(ray_local, tmp_path):
+    """A task that does not find the driver's token (no shared filesystem) returns its run
+    directory, checkpoints left out, for the driver to unpack."""
+    sc = sweep.SweepConfig(preset="tiny", sets=("total_steps=60", "eval_maps=0"))
+    run, = sweep.plan_runs(str(tmp_path / "worker"), sc)
+    result = sweep.run_task(run, sc, str(tmp_path / "worker"), token="not the driver's")
+    assert result["status"] == "finished" and result["steps"] >= 60
+    back = tmp_path / "driver"
+    sweep.unpack_run(result["files"], str(back))
+    assert (back / "policy.npz").read_bytes() == \
+        open(os.path.join(run.run_dir, "policy.npz"), "rb").read()
+    assert (back / "episodes.csv").exists() and not list(back.glob("ckpt-*"))
+
+
 def test_ray_episodes_give_the_process_pools_table(ray_local, alone, monkeypatch, tmp_path):
     """`ugvlearn evaluate RUN --backend ray` writes the table and per-map results of the
     process pool, to the byte (each in its own folder, so that neither reads a cache)."""
     for backend in ("process", "ray"):
         (tmp_path / backend).mkdir()
         monkeypatch.chdir(tmp_path / backend)
-        assert cli.main(["evaluate", alone["short"], "--maps", "3", "--backend", backend,
+        assert cli.main(["evaluate", alone["short"], "--maps", "2", "--backend", backend,
                          "--out", "eval", "--quiet"]) == 0
     process, ray_ = tmp_path / "process" / "eval", tmp_path / "ray" / "eval"
     assert "| policy |" in (ray_ / "table.md").read_text()

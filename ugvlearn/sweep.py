@@ -206,7 +206,9 @@ def connect_ray(address: str | None = None):
         ray.init(address=address, **quiet)
     else:
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-        ray.init(num_cpus=os.cpu_count(), **quiet)
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else \
+            os.cpu_count()
+        ray.init(num_cpus=cpus, **quiet)
     return ray
 
 
@@ -375,7 +377,9 @@ def run_sweep(sweep_dir: str, sc: SweepConfig | None = None, *, resume: bool = F
     token = _token(sweep_dir)
     todo = [r for r in runs if results.get(r.name, {}).get("status") != "finished"]
     for r in runs:
-        if r not in todo:
+        if r in todo:
+            results[r.name] = {"status": "pending"}
+        else:
             say(f"skipped  {r.name} (finished)")
     task = ray.remote(run_task).options(num_cpus=sc.cpus_per_run, max_retries=sc.max_retries,
                                         retry_exceptions=False,
@@ -513,11 +517,8 @@ def _result_of(ray, ref, run: SweepRun) -> dict:
                 "traceback": str(e)}
     except ray.exceptions.RayError as e:     # e.g. the worker was lost more than max_retries
         return {"status": "failed", "error": f"{type(e).__name__}: {str(e).splitlines()[0]}"}
-    if "files" in result:
+    if "files" in result:                    # the worker did not see the sweep directory
         unpack_run(result.pop("files"), run.run_dir)
-    elif not os.path.isdir(run.run_dir):
-        say_missing = f"'{run.run_dir}' is not on this machine: is the filesystem shared?"
-        result.setdefault("warning", say_missing)
     return result
 
 
@@ -530,8 +531,9 @@ def _end_line(run: SweepRun, result: dict) -> str:
     line = f"finished {run.name} in {result['task_wall']:.0f} s, {result['steps']} steps"
     figures = run_figures(result)
     if figures is not None:
-        line += (f": success {figures['success']:.1%}, score {figures['score']:.3f}, "
-                 f"{figures['time_reduction']:.1%} shorter than the baseline")
+        line += f": success {figures['success']:.1%}, score {figures['score']:.3f}"
+        if not np.isnan(figures["time_reduction"]):
+            line += f", {figures['time_reduction']:.1%} shorter than the baseline"
     return line
 
 
