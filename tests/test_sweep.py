@@ -145,6 +145,20 @@ def test_without_ray_the_commands_say_how_to_install_it(tmp_path, monkeypatch, c
     assert cli.main(["evaluate", str(tmp_path), "--backend", "ray"]) == 2
     assert "ugvlearn evaluate --backend ray needs Ray" in capsys.readouterr().err
     assert not (tmp_path / "s").exists()
+    imported = subprocess.run(
+        [sys.executable, "-c", "import sys, ugvlearn.cli, ugvlearn.sweep, ugvlearn.evaluate; "
+         "print('ray' in sys.modules)"], capture_output=True, text=True, timeout=60,
+        env=dict(os.environ, PYTHONPATH=REPO))
+    assert imported.stdout.strip() == "False"          # only the Ray code paths import it
+
+
+def test_a_bad_override_stops_the_sweep_before_it_starts(tmp_path, capsys):
+    pytest.importorskip("ray")
+    out = tmp_path / "s"
+    assert cli.main(["sweep", "--preset", "tiny", "--set", "sac.gama=0.9,0.99",
+                     "--out", str(out), "--quiet"]) == 2
+    assert "has no field 'gama'" in capsys.readouterr().err
+    assert not out.exists()                   # so the corrected command can use the same --out
 
 
 # ============================================================================ on Ray

@@ -96,9 +96,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         sc = dataclasses.replace(sweep.load_sweep_config(out), **where)
     else:
         sc = sweep.SweepConfig(preset=args.preset, seeds=sweep.parse_seeds(args.seeds),
-                               sets=tuple(args.set), grid=args.grid,
-                               cache_dir=os.path.abspath(os.path.join("runs", ".cache")),
-                               **where)
+                               sets=tuple(args.set), grid=args.grid, **where)
         out = args.out or os.path.join(
             "runs", f"sweep-{sc.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
         print(f"sweep: {out}")

@@ -370,8 +370,18 @@ def run_sweep(sweep_dir: str, sc: SweepConfig | None = None, *, resume: bool = F
         progress: the overall bar.  say: where the one-line messages go (``tqdm.write``).
     """
     sweep_dir = os.path.abspath(sweep_dir)
-    sc, results = _start_or_resume(sweep_dir, sc, resume)
-    runs = plan_runs(sweep_dir, sc)
+    config_path = os.path.join(sweep_dir, "sweep-config.json")
+    if resume:
+        sc = _resumed_config(sweep_dir, sc)
+    elif os.path.exists(config_path):
+        raise ValueError(f"'{sweep_dir}' already holds a sweep; use --resume to continue it")
+    else:
+        sc = dataclasses.replace(sc, cache_dir=os.path.abspath(sc.cache_dir))
+    runs = plan_runs(sweep_dir, sc)            # a bad override stops here, nothing written
+    results = _results_so_far(sweep_dir) if resume else {}
+    if not resume:
+        os.makedirs(sweep_dir, exist_ok=True)
+        train._write_json(config_path, dataclasses.asdict(sc))
     say = say or _tqdm_write
     ray = connect_ray(address)
     token = _token(sweep_dir)
@@ -421,25 +431,23 @@ def load_sweep_config(sweep_dir: str) -> SweepConfig:
                               for k, v in json.load(f).items()})
 
 
-def _start_or_resume(sweep_dir: str, sc: SweepConfig | None, resume: bool):
-    """The sweep's config (saved, or read back) and the results it has so far."""
-    path = os.path.join(sweep_dir, "sweep-config.json")
-    if not resume:
-        if os.path.exists(path):
-            raise ValueError(f"'{sweep_dir}' already holds a sweep; use --resume to continue it")
-        os.makedirs(sweep_dir, exist_ok=True)
-        train._write_json(path, dataclasses.asdict(sc))
-        return sc, {}
+def _resumed_config(sweep_dir: str, sc: SweepConfig | None) -> SweepConfig:
+    """The sweep's saved config; ``sc`` may change only where the runs run."""
     saved = load_sweep_config(sweep_dir)
     where = {"cpus_per_run": saved.cpus_per_run, "max_retries": saved.max_retries}
     if sc is not None and dataclasses.replace(sc, **where) != saved:
         raise ValueError(f"'{sweep_dir}': a resumed sweep runs the runs it planned (only "
                          f"cpus_per_run and max_retries may change)")
-    results = {}
-    if os.path.exists(os.path.join(sweep_dir, "sweep.json")):
-        with open(os.path.join(sweep_dir, "sweep.json")) as f:
-            results = {r["name"]: r["result"] for r in json.load(f)["runs"]}
-    return sc or saved, results
+    return sc or saved
+
+
+def _results_so_far(sweep_dir: str) -> dict:
+    """{run name: result} from the sweep's sweep.json (finished runs are not run again)."""
+    path = os.path.join(sweep_dir, "sweep.json")
+    if not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        return {r["name"]: r["result"] for r in json.load(f)["runs"]}
 
 
 def _token(sweep_dir: str) -> str:
