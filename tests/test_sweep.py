@@ -79,6 +79,8 @@ def test_seeds_values_and_the_plan(tmp_path):
         "tiny", ["total_steps=60", "sac.gamma=0.9", "env.v_max_levels=[2.5,4.5]", "seed=1"])
     with pytest.raises(ValueError, match="--seeds"):
         sweep.plan_runs(str(tmp_path), sweep.SweepConfig(sets=("seed=1,2",)))
+    with pytest.raises(ValueError, match="names a value twice"):
+        sweep.plan_runs(str(tmp_path), sweep.SweepConfig(sets=("sac.gamma=0.9,0.9",)))
     with pytest.raises(ValueError, match="has no field 'gama'"):     # before anything runs
         sweep.plan_runs(str(tmp_path), sweep.SweepConfig(sets=("sac.gama=0.9,0.99",)))
 

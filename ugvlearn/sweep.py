@@ -157,6 +157,8 @@ def setting_axes(sets: typing.Sequence[str]) -> tuple[list, list]:
         if key == "seed":
             raise ValueError("--set seed=...: give the seeds with --seeds")
         values = split_values(text)
+        if len(set(values)) != len(values):
+            raise ValueError(f"--set {item!r} names a value twice")
         if len(values) == 1:
             common.append(f"{key}={text}")
         else:
