@@ -32,7 +32,8 @@ A sweep directory::
 Where it runs: with no address, a local Ray instance with every CPU of the machine; with
 ``--address`` (or ``RAY_ADDRESS``) the cluster there (``ray start --head`` on one machine,
 ``ray start --address HEAD:6379`` on the others). Each run is one task of ``--cpus-per-run``
-CPUs; its evaluation's episodes are Ray tasks too.
+CPUs; its evaluation's episodes are Ray tasks too, and while a run waits for them Ray lends its
+CPU to them or to the next run (so a run's "finished" line may come after later runs').
 
 Filesystem: the sweep directory is meant to be on a filesystem that the driver and every
 worker share (one machine, or NFS on a cluster): a task writes its run where the driver reads
