@@ -168,7 +168,8 @@ def _run_on_ray(env_config: EnvConfig, jobs: list, policy_path: str | None, prog
     if policy_path is not None:
         with open(policy_path, "rb") as f:
             policy_bytes = ray.put(f.read())
-    size = max(1, len(jobs) // (4 * int(ray.cluster_resources().get("CPU", 1))))
+    cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
+    size = max(1, len(jobs) // (4 * cpus))
     chunks = [jobs[i:i + size] for i in range(0, len(jobs), size)]
     task = ray.remote(_episode_chunk).options(num_cpus=1, max_retries=3,
                                               runtime_env=sweep.worker_runtime_env())

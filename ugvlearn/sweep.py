@@ -430,8 +430,7 @@ def load_sweep_config(sweep_dir: str) -> SweepConfig:
     if not os.path.exists(path):
         raise ValueError(f"'{sweep_dir}' holds no sweep (no sweep-config.json)")
     with open(path) as f:
-        return SweepConfig(**{k: tuple(v) if isinstance(v, list) else v
-                              for k, v in json.load(f).items()})
+        return train._from_dict(SweepConfig, json.load(f))    # as train reads its config
 
 
 def _resumed_config(sweep_dir: str, sc: SweepConfig | None) -> SweepConfig:
