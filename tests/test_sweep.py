@@ -20,6 +20,7 @@ import pytest
 
 import ugvlearn
 from ugvlearn import cli, evaluate, nn, sweep, train
+from ugvlearn import world as W
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(ugvlearn.__file__)))
 LONG = ["total_steps=300", "checkpoint_every=20", "eval_maps=0"]
@@ -338,15 +339,27 @@ def test_a_worker_that_cannot_see_the_sweep_sends_the_run_back(ray_local, tmp_pa
     assert (back / "episodes.csv").exists() and not list(back.glob("ckpt-*"))
 
 
-def test_ray_episodes_give_the_process_pools_table(ray_local, alone, monkeypatch, tmp_path):
-    """`ugvlearn evaluate RUN --backend ray` writes the table and per-map results of the
-    process pool, to the byte (each in its own folder, so that neither reads a cache)."""
+def test_ray_episodes_give_the_process_pools_table(ray_local, alone, monkeypatch, capsys):
+    """Episodes as Ray tasks give the process pool's per-map results, report and table to the
+    byte (two fixed settings and the policy on 3 maps); `ugvlearn evaluate --backend ray` hands
+    that backend to the evaluation."""
+    cfg = train.load_run_config(alone["short"])
+    policy = os.path.join(alone["short"], "policy.npz")
+    env = dataclasses.replace(cfg.env, info_timing=False, n_obstacles=250)
+    seeds = W.evaluation_seeds("test", 3)
+    per_map, reports = {}, {}
     for backend in ("process", "ray"):
-        (tmp_path / backend).mkdir()
-        monkeypatch.chdir(tmp_path / backend)
-        assert cli.main(["evaluate", alone["short"], "--maps", "2", "--backend", backend,
-                         "--out", "eval", "--quiet"]) == 0
-    process, ray_ = tmp_path / "process" / "eval", tmp_path / "ray" / "eval"
-    assert "| policy |" in (ray_ / "table.md").read_text()
-    assert (ray_ / "table.md").read_text() == (process / "table.md").read_text()
-    assert (ray_ / "results.json").read_text() == (process / "results.json").read_text()
+        ecfg = evaluate.EvalConfig(grid_v=(4.5,), grid_a=(6.0,), workers=2, backend=backend)
+        results = evaluate.fixed_results(env, seeds, ecfg, None)
+        results["policy"] = evaluate.run_method(env, ("policy",), seeds, ecfg, policy)
+        per_map[backend] = json.dumps(results, sort_keys=True)
+        reports[backend] = evaluate.compare(results, ecfg)
+    assert per_map["ray"] == per_map["process"]
+    assert json.dumps(reports["ray"]) == json.dumps(reports["process"])
+    table = evaluate.format_table(reports["ray"])
+    assert table == evaluate.format_table(reports["process"]) and "| policy |" in table
+    seen = []
+    monkeypatch.setattr(evaluate, "evaluate", lambda policy, env, ecfg, out, **kw:
+                        seen.append(ecfg) or reports["ray"])
+    assert cli.main(["evaluate", alone["short"], "--maps", "3", "--backend", "ray"]) == 0
+    assert [c.backend for c in seen] == ["ray"] and table in capsys.readouterr().out
