@@ -112,7 +112,7 @@ def test_summary_means_intervals_and_criteria(tmp_path):
     m, lo, hi = first["success"]
     assert m == pytest.approx(np.mean([0.98, 0.975, 0.90])) and lo < m < hi
     assert (m, lo, hi) == evaluate.mean_ci([0.98, 0.975, 0.90])
-    assert first["meeting"] == {"success": 2, "faster": 2, "beats_fixed": 0}
+    assert first["meeting"] == {"success": 2, "faster": 2, "beats_fixed": None}
     assert s["runs"][0]["criteria"] == {"success": True, "faster": True, "beats_fixed": None}
     assert [c["computable"] for c in s["criteria"]] == [True, True, False]
     assert [r["status"] for r in s["runs"][3:]] == ["failed", "pending", "pending"]

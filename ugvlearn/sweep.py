@@ -606,17 +606,18 @@ def summarize_sweep(sc: SweepConfig, runs: list, results: dict) -> dict:
         rows.append({"name": run.name, "setting": run.setting, "seed": run.seed,
                      "status": result["status"], "figures": figures,
                      "criteria": criteria_of(figures, sc.grid), "result": result})
+    computable = [c.key for c in CRITERIA if not (c.needs_grid and not sc.grid)]
     configs = []
     for setting in dict.fromkeys(r["setting"] for r in rows):
         mine = [r for r in rows if r["setting"] == setting]
         done = [r["figures"] for r in mine if r["figures"] is not None]
         stats = {k: evaluate.mean_ci([f[k] for f in done])
                  for k in ("success", "travel_time", "score", "time_reduction")}
-        meeting = {c.key: sum(bool(r["criteria"][c.key]) for r in mine) for c in CRITERIA}
+        meeting = {k: sum(bool(r["criteria"][k]) for r in mine) if k in computable else None
+                   for k in (c.key for c in CRITERIA)}
         configs.append({"setting": setting, "runs": len(mine), "evaluated": len(done),
                         "failed": sum(r["status"] == "failed" for r in mine),
                         **stats, "meeting": meeting})
-    computable = [c.key for c in CRITERIA if not (c.needs_grid and not sc.grid)]
     return {"sweep": dataclasses.asdict(sc), "runs": rows, "configurations": configs,
             "criteria": [{"key": c.key, "text": c.text, "computable": c.key in computable}
                          for c in CRITERIA]}
@@ -657,6 +658,9 @@ def format_summary(summary: dict) -> str:
     if failed:
         lines += ["", "## Failed runs", ""]
         lines += [f"- {r['name']}: {r['result']['error']}" for r in failed]
+    if "wall_time" in summary:
+        lines += ["", f"Wall time of the last `ugvlearn sweep` on it: "
+                      f"{summary['wall_time']:.0f} s."]
     return "\n".join(lines) + "\n"
 
 
