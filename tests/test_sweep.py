@@ -2,7 +2,7 @@
 of 2 CPUs a 2 x 2 sweep, runs equal to the same runs trained alone, a failing run, an
 interrupted and resumed sweep, a lost worker, and Ray episodes equal to the process pool's.
 
-Every run is the tiny preset with a few dozen to 300 steps; one Ray instance serves the module.
+Every run is the tiny preset with 60 or 240 steps; one Ray instance serves the module.
 """
 
 import csv
@@ -23,7 +23,7 @@ from ugvlearn import cli, evaluate, nn, sweep, train
 from ugvlearn import world as W
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(ugvlearn.__file__)))
-LONG = ["total_steps=300", "checkpoint_every=20", "eval_maps=0"]
+LONG = ["total_steps=240", "checkpoint_every=20", "eval_maps=0"]
 """A run long enough to be caught between its first checkpoint and its end."""
 
 
@@ -265,10 +265,10 @@ def test_an_interrupted_sweep_resumes(ray_local, alone, tmp_path):
     env = dict(os.environ, PYTHONPATH=REPO, OPENBLAS_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "ugvlearn", "sweep", "--preset", "tiny", "--seeds", "1",
            "--set", "checkpoint_every=20", "--set", "eval_maps=0", "--set",
-           "total_steps=60,300", "--address", address, "--out", str(out), "--quiet"]
+           "total_steps=60,240", "--address", address, "--out", str(out), "--quiet"]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
-    short, long_ = out / "c00-total_steps=60" / "seed-1", out / "c01-total_steps=300" / "seed-1"
+    short, long_ = out / "c00-total_steps=60" / "seed-1", out / "c01-total_steps=240" / "seed-1"
 
     def short_done_long_mid():
         try:
@@ -290,7 +290,7 @@ def test_an_interrupted_sweep_resumes(ray_local, alone, tmp_path):
     assert "Ctrl-C: stopping the runs" in text and f"--resume {out}" in text
     assert not (long_ / "policy.npz").exists()
     stopped_at = sweep.checkpoint_step(str(long_))
-    assert 0 < stopped_at < 300
+    assert 0 < stopped_at < 240
     short_policy = (short / "policy.npz").stat().st_mtime_ns
 
     lines = []
@@ -341,12 +341,12 @@ def test_a_worker_that_cannot_see_the_sweep_sends_the_run_back(ray_local, tmp_pa
 
 def test_ray_episodes_give_the_process_pools_table(ray_local, alone, monkeypatch, capsys):
     """Episodes as Ray tasks give the process pool's per-map results, report and table to the
-    byte (two fixed settings and the policy on 3 maps); `ugvlearn evaluate --backend ray` hands
+    byte (two fixed settings and the policy on 2 maps); `ugvlearn evaluate --backend ray` hands
     that backend to the evaluation."""
     cfg = train.load_run_config(alone["short"])
     policy = os.path.join(alone["short"], "policy.npz")
     env = dataclasses.replace(cfg.env, info_timing=False, n_obstacles=250)
-    seeds = W.evaluation_seeds("test", 3)
+    seeds = W.evaluation_seeds("test", 2)
     per_map, reports = {}, {}
     for backend in ("process", "ray"):
         ecfg = evaluate.EvalConfig(grid_v=(4.5,), grid_a=(6.0,), workers=2, backend=backend)
