@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import ugvlearn
-from ugvlearn import cli, evaluate, nn, sweep, train
+from ugvlearn import cli, evaluate, nn, raycluster, sweep, train
 from ugvlearn import world as W
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(ugvlearn.__file__)))
@@ -200,11 +200,11 @@ def alone(tmp_path_factory, one_blas_thread):
 
 
 def test_workers_run_this_tree_with_one_blas_thread(ray_local):
-    info = ray_local.get(ray_local.remote(sweep.worker_info).options(
-        runtime_env=sweep.worker_runtime_env()).remote())
+    info = ray_local.get(ray_local.remote(raycluster.worker_info).options(
+        runtime_env=raycluster.worker_runtime_env()).remote())
     assert info["ugvlearn"] == ugvlearn.__file__
     assert info["OPENBLAS_NUM_THREADS"] == "1" and set(info["blas_threads"]) == {1}
-    plain = ray_local.get(ray_local.remote(sweep.worker_info).remote())
+    plain = ray_local.get(ray_local.remote(raycluster.worker_info).remote())
     assert set(plain["blas_threads"]) == {2}         # what the runtime env changed
 
 

@@ -56,12 +56,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from ugvlearn import evaluate, sweep, train
+    from ugvlearn import evaluate, raycluster, train
 
     if args.backend == "ray":
         try:
-            sweep.import_ray("ugvlearn evaluate --backend ray")
-        except sweep.RayMissing as e:
+            raycluster.import_ray("ugvlearn evaluate --backend ray")
+        except raycluster.RayMissing as e:
             print(e, file=sys.stderr)
             return 2
     cfg = train.load_run_config(args.run)
@@ -82,11 +82,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from ugvlearn import sweep
+    from ugvlearn import raycluster, sweep
 
     try:
-        sweep.import_ray()
-    except sweep.RayMissing as e:
+        raycluster.import_ray()
+    except raycluster.RayMissing as e:
         print(e, file=sys.stderr)
         return 2
     where = {k: v for k, v in (("cpus_per_run", args.cpus_per_run),

@@ -67,7 +67,7 @@ class EvalConfig:
     """Processes running episodes in parallel (``backend`` 'process')."""
     backend: str = "process"
     """Where episodes run: 'process' (a local process pool of ``workers``) or 'ray' (Ray
-    tasks on the cluster ``ugvlearn.sweep.connect_ray`` joins; the same results)."""
+    tasks on the cluster ``ugvlearn.raycluster.connect_ray`` joins; the same results)."""
     v_limit: float = 4.5
     """Speed defining score 1.0 (the top of the v_max range)."""
     figure_maps: int = 3
@@ -161,9 +161,9 @@ def _episode_chunk(env_config: EnvConfig, policy_bytes: bytes | None, jobs: list
 
 def _run_on_ray(env_config: EnvConfig, jobs: list, policy_path: str | None, progress) -> list:
     """``run_method``'s episodes as Ray tasks, about four chunks per CPU of the cluster."""
-    from ugvlearn import sweep
+    from ugvlearn import raycluster
 
-    ray = sweep.connect_ray()
+    ray = raycluster.connect_ray()
     policy_bytes = None
     if policy_path is not None:
         with open(policy_path, "rb") as f:
@@ -172,7 +172,7 @@ def _run_on_ray(env_config: EnvConfig, jobs: list, policy_path: str | None, prog
     size = max(1, len(jobs) // (4 * cpus))
     chunks = [jobs[i:i + size] for i in range(0, len(jobs), size)]
     task = ray.remote(_episode_chunk).options(num_cpus=1, max_retries=3,
-                                              runtime_env=sweep.worker_runtime_env())
+                                              runtime_env=raycluster.worker_runtime_env())
     refs = [task.remote(env_config, policy_bytes, c) for c in chunks]
     pending = list(refs)
     while pending:

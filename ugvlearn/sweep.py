@@ -4,8 +4,8 @@ a Ray task, and the table of their evaluations (``sweep.md``, ``sweep.json``).
 Read ``train.py`` first (one run, its atomic checkpoints, Ctrl-C and ``--resume``), then
 ``evaluate.py`` (one run's report and its confidence intervals): this module only schedules
 runs of ``train.train`` on Ray, evaluates each with ``evaluate.evaluate`` and tabulates the
-reports. It and ``evaluate``'s ``backend='ray'`` are the only code that imports Ray, an
-optional extra (``pip install -e '.[cluster]'``)::
+reports. It and ``evaluate``'s ``backend='ray'`` reach Ray, an optional extra (``pip install
+-e '.[cluster]'``), through ``raycluster``::
 
     ugvlearn sweep --preset laptop --seeds 0-3 --set sac.gamma=0.95,0.99 [--address ADDR]
 
@@ -58,7 +58,6 @@ import dataclasses
 import io
 import itertools
 import json
-import logging
 import os
 import re
 import secrets
@@ -72,6 +71,7 @@ import numpy as np
 
 from ugvlearn import evaluate, train
 from ugvlearn.progress import progress_bar
+from ugvlearn.raycluster import connect_ray, worker_runtime_env
 
 
 @dataclass
@@ -108,10 +108,6 @@ class SweepRun:
     """Its run directory (absolute)."""
     config: train.TrainConfig
     """Its resolved TrainConfig."""
-
-
-class RayMissing(Exception):
-    """Ray is not installed."""
 
 
 # ============================================================================ the plan
@@ -182,66 +178,6 @@ def plan_runs(sweep_dir: str, sc: SweepConfig) -> list[SweepRun]:
             runs.append(SweepRun(f"{folder}/seed-{seed}", setting, seed,
                                  os.path.join(sweep_dir, folder, f"seed-{seed}"), cfg))
     return runs
-
-
-# ============================================================================ Ray
-
-
-def import_ray(command: str = "ugvlearn sweep"):
-    """The ``ray`` module, or RayMissing saying how to install it."""
-    try:
-        import ray
-    except ImportError:
-        raise RayMissing(f"{command} needs Ray: pip install -e '.[cluster]'") from None
-    return ray
-
-
-def connect_ray(address: str | None = None):
-    """Ray, initialised once: the cluster at ``address`` (or ``RAY_ADDRESS``), else a local
-    instance with every CPU of this machine; quiet, no dashboard."""
-    ray = import_ray()
-    if ray.is_initialized():               # a test's instance, or inside a task
-        return ray
-    quiet = {"include_dashboard": False, "logging_level": logging.WARNING,
-             "log_to_driver": False}
-    address = address or os.environ.get("RAY_ADDRESS")
-    if address:
-        ray.init(address=address, **quiet)
-    else:
-        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else \
-            os.cpu_count()
-        ray.init(num_cpus=cpus, **quiet)
-    return ray
-
-
-def worker_runtime_env() -> dict:
-    """The environment of every task: one BLAS thread, and this process's ``ugvlearn`` on the
-    path first when it comes from a source tree (not site-packages), so that the workers run
-    the same code as the driver."""
-    import ugvlearn
-
-    env = {"OPENBLAS_NUM_THREADS": "1"}
-    source = os.path.dirname(os.path.dirname(os.path.abspath(ugvlearn.__file__)))
-    if os.path.basename(source) not in ("site-packages", "dist-packages"):
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (source, os.environ.get("PYTHONPATH"))
-                                            if p)
-    return {"env_vars": env}
-
-
-def worker_info() -> dict:
-    """What a task sees: its ``ugvlearn``, BLAS threads and environment (for checks)."""
-    import ugvlearn
-
-    info = {"ugvlearn": ugvlearn.__file__, "pid": os.getpid(),
-            "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS")}
-    try:
-        from threadpoolctl import threadpool_info
-    except ImportError:  # pragma: no cover
-        return info
-    info["blas_threads"] = [p["num_threads"] for p in threadpool_info()
-                            if p["user_api"] == "blas"]
-    return info
 
 
 # ============================================================================ one run (a task)
