@@ -13,6 +13,8 @@ plan and the least clearance to the map. With ``--twin`` each course is also dri
     python benchmarks/bench_autopilot.py --connect tcp:127.0.0.1:5760 --twin
     # the same against the simulator alone:
     python benchmarks/bench_autopilot.py --simrover
+    # stopping by Ctrl-C and by --max-time, watched on SITL's second port:
+    python benchmarks/bench_autopilot.py --connect tcp:127.0.0.1:5760 --stops tcp:127.0.0.1:5762
 
 Each drive runs in real time (20-30 s): the whole table takes about 15 minutes (30 with
 ``--twin``).
@@ -46,6 +48,66 @@ def twin_run(row: dict, pose, angle, mode, use_map, workdir) -> dict:
         return run_course(url, angle, mode, use_map, workdir, pose=pose)
 
 
+def stop_run(url: str, monitor: str, how: str, workdir) -> dict:
+    """Drive straight on at ``--fixed 3,6`` and stop it by ``how`` ("ctrl-c" after 10 s, or
+    "max-time" of 10 s), watching the vehicle on a second link (``monitor``, e.g. SITL's
+    tcp:127.0.0.1:5762): the speed when the stop began, the distance until < 0.2 m/s, the
+    braking distance at ATC_ACCEL_MAX, the top speed after the stop began, the final mode."""
+    import signal
+    import subprocess
+    import threading
+    import time
+
+    import numpy as np
+
+    from ugvlearn import mavlink as M
+
+    p, yaw, _ = read_pose(url)
+    goal = p + 60.0 * np.array([math.cos(yaw), math.sin(yaw)])
+    watch = M.RoverClient(monitor, M.ClientConfig(connect_timeout=20.0)).connect()
+    rows, done = [], threading.Event()
+
+    def sample():
+        last = 0.0
+        while not done.is_set():
+            try:
+                st = watch.wait_state(after=last, timeout=1.0)
+            except M.MavlinkError:
+                continue
+            last = st.time
+            rows.append((st.time, *st.position, st.speed))
+
+    threading.Thread(target=sample, daemon=True).start()
+    cmd = [sys.executable, "-m", "ugvlearn.drive", "--connect", url, "--goal",
+           f"{goal[0]:.2f},{goal[1]:.2f}", "--fixed", "3,6", "--csv",
+           os.path.join(workdir, "stop.csv")]
+    if how == "max-time":
+        cmd += ["--max-time", "10"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    if how == "ctrl-c":
+        time.sleep(10.0 + 3.0)                 # about 10 s of driving after the start-up
+        t_stop = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=60)
+    time.sleep(1.0)
+    done.set()
+    mode, armed = watch.mode, watch.armed
+    watch.close()
+    r = np.array(rows)
+    if how == "max-time":                     # the stop began where the last fall began
+        k = int(np.nonzero(r[:, 3] >= 0.2)[0][-1])
+        while k > 0 and r[k - 1, 3] >= r[k, 3] - 0.01:
+            k -= 1
+        t_stop = r[k, 0]
+    after = r[r[:, 0] >= t_stop]
+    v0 = float(after[0, 3])
+    i = int(np.argmax(after[:, 3] < 0.2))
+    dist = float(np.sum(np.hypot(*np.diff(after[:i + 1, 1:3], axis=0).T)))
+    return dict(how=how, exit=proc.returncode, v0=v0, dist=dist, seconds=after[i, 0] - t_stop,
+                braking=v0 ** 2 / 2.0, top_after=float(after[:, 3].max()), mode=mode,
+                armed=armed, output=out)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--connect", help="the autopilot, e.g. tcp:127.0.0.1:5760")
@@ -53,7 +115,20 @@ def main(argv=None) -> int:
     ap.add_argument("--twin", action="store_true", help="also drive each course on simrover")
     ap.add_argument("--angles", default="0,45,90,135,180")
     ap.add_argument("--modes", default="0,1,2", help="indices into fixed 1.5,6 / 3,6 / policy")
+    ap.add_argument("--stops", metavar="MONITOR", help="instead: stop a drive by Ctrl-C and by "
+                    "--max-time, watched on this second link (SITL: tcp:127.0.0.1:5762)")
     args = ap.parse_args(argv)
+    if args.stops:
+        print("| stopped by | exit | speed m/s | distance to < 0.2 m/s | seconds | braking "
+              "distance at 1 m/s^2 | top speed after | then |")
+        print("|---" * 8 + "|")
+        with tempfile.TemporaryDirectory() as work:
+            for how in ("ctrl-c", "max-time"):
+                r = stop_run(args.connect, args.stops, how, work)
+                print(f"| {how} | {r['exit']} | {r['v0']:.2f} | {r['dist']:.2f} m | "
+                      f"{r['seconds']:.2f} | {r['braking']:.2f} m | {r['top_after']:.2f} | "
+                      f"{r['mode']}, {'armed' if r['armed'] else 'disarmed'} |", flush=True)
+        return 0
     if not args.connect and not args.simrover:
         ap.error("give --connect URL or --simrover")
     angles = [float(a) for a in args.angles.split(",")]
