@@ -96,7 +96,7 @@ def stop_run(url: str, monitor: str, how: str, workdir) -> dict:
     r = np.array(rows)
     if how == "max-time":                     # the stop began where the last fall began
         k = int(np.nonzero(r[:, 3] >= 0.2)[0][-1])
-        while k > 0 and r[k - 1, 3] >= r[k, 3] - 0.01:
+        while k > 0 and r[k - 1, 3] > r[k, 3] + 0.01:      # falling, sample by sample
             k -= 1
         t_stop = r[k, 0]
     after = r[r[:, 0] >= t_stop]

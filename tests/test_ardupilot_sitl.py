@@ -78,11 +78,13 @@ def test_sitl_arrives(tmp_path, angle, mode, use_map):
 
 @needs_sitl
 @pytest.mark.parametrize("angle,mode,use_map", [(90, "fixed 1.5,6", False),
-                                                (45, f"policy {SHIPPED}", True)])
+                                                (90, f"policy {SHIPPED}", True)])
 def test_sitl_and_simrover_agree(tmp_path, angle, mode, use_map):
     """The paper's Fig. 11 check, sim against real: the same course from the same pose on
     SITL and on ``simrover --autopilot ardupilot``: travel times within 10 %, speed
-    profiles correlated >= 0.9."""
+    profiles correlated >= 0.9. (On a turn-round or a close call between two ways round an
+    obstacle SITL differs from itself by more than that from one run to the next; these two
+    courses it repeats: benchmarks/RESULTS.md.)"""
     pose = read_pose(SITL_URL)
     real = run_course(SITL_URL, angle, mode, use_map, tmp_path, pose=pose)
     p, yaw, _ = pose
