@@ -58,7 +58,8 @@ def test_resume_equals_uninterrupted(uninterrupted, tmp_path):
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
-def test_snapshots_and_model_selection_on_validation_maps(uninterrupted, tmp_path):
+def test_snapshots_and_model_selection_on_validation_maps(uninterrupted, tmp_path,
+                                                          monkeypatch):
     import shutil
 
     full, _ = uninterrupted
@@ -77,6 +78,14 @@ def test_snapshots_and_model_selection_on_validation_maps(uninterrupted, tmp_pat
     chosen = run / "policies" / f"policy-{best[0]['step']:08d}.npz"
     assert (run / "policy.npz").read_bytes() == chosen.read_bytes()
     assert len(rows(run / "selection.csv", drop=())) == len(snaps)
+    # the claims' maps never choose a policy: a selection set made 'final' stops at once
+    assert train.SELECTION_SET == "val"
+    monkeypatch.setattr(train, "SELECTION_SET", "final")
+    before = (run / "selection.csv").read_bytes(), (run / "policy.npz").read_bytes()
+    with pytest.raises(ValueError, match="may not read the 'final' maps"):
+        train.select_policy(str(run), cfg, progress=False)
+    assert ((run / "selection.csv").read_bytes(), (run / "policy.npz").read_bytes()) == before
+    monkeypatch.undo()
     for p in snaps:
         p.unlink()
     with pytest.raises(ValueError, match="no policy snapshots"):

@@ -92,6 +92,21 @@ def test_seed_sets_are_disjoint():
     assert len(W.evaluation_maps("val", 2)) == 2
 
 
+def test_the_final_set_is_held_out_from_every_other_set_and_from_training():
+    """The claims' maps: >= 500 at 250 obstacles, none a training seed (< EVAL_SEED_BASE by
+    construction), none in another named set or at the set indices 0-6 a session may have
+    drawn ad hoc (EVAL_SEED_BASE * (1 + index) + j)."""
+    final = W.evaluation_seeds(W.FINAL_SET)
+    index, size, n_obstacles = W.EVAL_SETS[W.FINAL_SET]
+    assert size >= 500 and len(set(final.tolist())) == size and n_obstacles == 250
+    assert final.min() >= 8 * W.EVAL_SEED_BASE and final.max() < 9 * W.EVAL_SEED_BASE
+    for name in set(W.EVAL_SETS) - {W.FINAL_SET}:
+        assert not set(final.tolist()) & set(W.evaluation_seeds(name).tolist()), name
+    train = {W.training_seed(r, e) for r in range(2) for e in range(200)}
+    assert not set(final.tolist()) & train
+    assert all(W.is_evaluation_seed(s) for s in final)
+
+
 # ---------------------------------------------------------------------------------- bicycle
 @pytest.mark.parametrize("steer", [0.2, 0.5, 0.7854])
 def test_turning_radius(steer):

@@ -72,7 +72,7 @@ class TrainConfig:
     select_maps: int = 0
     """Model selection: at the end, score every policy snapshot (``RUN/policies/``) on this
     many maps of the ``val`` set and make the best one ``policy.npz`` (0: the last actor).
-    The ``test`` maps of the evaluation are never used for it."""
+    The ``test`` and ``final`` maps of the evaluation are never used for it."""
     select_workers: int = 2
     """Processes for the model selection's episodes."""
     curriculum: W.CurriculumConfig = field(default_factory=W.CurriculumConfig)
@@ -506,18 +506,27 @@ def train(run_dir: str, cfg: TrainConfig | None = None, *, resume: bool = False,
     return policy
 
 
+SELECTION_SET = "val"
+"""The held-out set model selection scores snapshots on; never ``world.FINAL_SET``, whose
+maps only measure the claims (:func:`select_policy` refuses it)."""
+
+
 def select_policy(run_dir: str, cfg: TrainConfig, progress: bool = True) -> list[dict]:
     """Model selection on held-out *validation* maps.
 
     RL policies change a lot from one checkpoint to the next, so the last one is not
     necessarily the best. Every snapshot ``RUN/policies/policy-<step>.npz`` runs
-    deterministically on the first ``cfg.select_maps`` maps of the ``val`` set (densest level);
-    the one with the highest mean score (success-weighted travel time, as ``evaluate``) is
-    copied to ``RUN/policy.npz`` (atomically), and the table goes to ``RUN/selection.csv``.
-    Returns its rows: step, success, travel_time, score, selected.
+    deterministically on the first ``cfg.select_maps`` maps of the ``SELECTION_SET``
+    (``val``, densest level); the one with the highest mean score (success-weighted travel
+    time, as ``evaluate``) is copied to ``RUN/policy.npz`` (atomically), and the table goes to
+    ``RUN/selection.csv``. Returns its rows: step, success, travel_time, score, selected.
+    A selection set that is ``world.FINAL_SET`` raises ``ValueError`` before any episode.
     """
     from ugvlearn import evaluate
 
+    if SELECTION_SET == W.FINAL_SET:
+        raise ValueError(f"model selection may not read the {W.FINAL_SET!r} maps: they "
+                         f"measure the claims (use 'val')")
     folder = os.path.join(run_dir, "policies")
     snaps = sorted(f for f in os.listdir(folder)
                    if f.startswith("policy-") and f.endswith(".npz"))
@@ -525,9 +534,9 @@ def select_policy(run_dir: str, cfg: TrainConfig, progress: bool = True) -> list
         raise ValueError(f"'{folder}' holds no policy snapshots to select from")
     env_cfg = dataclasses.replace(cfg.env, info_timing=False,
                                   n_obstacles=cfg.curriculum.n_max)
-    ecfg = evaluate.EvalConfig(maps=cfg.select_maps, eval_set="val",
+    ecfg = evaluate.EvalConfig(maps=cfg.select_maps, eval_set=SELECTION_SET,
                                workers=cfg.select_workers)
-    seeds = W.evaluation_seeds("val", cfg.select_maps)
+    seeds = W.evaluation_seeds(SELECTION_SET, cfg.select_maps)
     bar = progress_bar(len(snaps) * len(seeds), progress, unit="episode", desc="select")
     rows = []
     try:

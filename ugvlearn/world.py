@@ -220,8 +220,24 @@ EVAL_SETS: dict[str, tuple[int, int, int]] = {
     "val": (1, 100, 250),
     "test": (2, 200, 250),
     "bench": (3, 1000, 250),
+    "final": (7, 500, 250),
 }
-"""Named held-out sets: name -> (set index, number of maps, number of obstacles)."""
+"""Named held-out sets: name -> (set index, number of maps, number of obstacles).
+
+* ``val``: model selection (``train.select_policy``) and tuning;
+* ``test``: a *development* set. Sessions 1-9 measured every change on it and chose presets
+  by it (``benchmarks/RESULTS.md``); kept for continuity with those tables, it is no longer
+  held out from anything;
+* ``bench``: the benchmarks' maps;
+* ``final``: the maps the claims are measured on, and nothing else (``FINAL_SET``). Set
+  index 7, not the next free index 4: seeds at ``EVAL_SEED_BASE * 5 + j`` are what a session
+  reaching for "the next set" would have drawn ad hoc, and 5 and 6 are skipped for the same
+  reason, so no development step can have seen these maps.
+"""
+
+FINAL_SET = "final"
+"""The held-out set the claims are measured on: model selection refuses it
+(``train.select_policy``), and nothing is tuned on it."""
 
 
 def training_seed(run_seed: int, episode: int) -> int:
