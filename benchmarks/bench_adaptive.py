@@ -16,6 +16,10 @@ time, 1.0 = the straight distance at 4.5 m/s):
                  stays under 3 m/s^2 lateral for 2 s (one planner call per candidate)
   probe-v        4.5 m/s if the plan at 4.5 m/s passes replan's test, else v: what the
                  ``o_plan`` channel shows with ``env.plan_probe`` (one planner call)
+  probe-levels   the same at the laptop preset's two speeds, 4.0 / 2.5 m/s
+
+replan, probe-2.5 and probe-levels live in ``ugvlearn.rules`` (``ugvlearn evaluate`` compares
+policies with them); the others are this benchmark's.
   visible        replan's v, capped so that the rover could stop inside the stretch of its
                  plan the sensor sees free *now* (matters with ``--camera``)
   rollout-known  an oracle that *simulates* each candidate 2 steps ahead (then 3 steps at
@@ -42,9 +46,11 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 from ugvlearn import env as E
+from ugvlearn import rules as R
 from ugvlearn import train
 from ugvlearn import world as W
 from ugvlearn.grid import OccupancyGrid
+from ugvlearn.rules import CANDIDATES, GRIP_MARGIN, peak_lateral_acceleration
 
 # the laptop preset's world. The rules read no observation (they call env.probe() themselves)
 # and choose v_max themselves, so they drive in the env of a fixed setting (no levels)
@@ -54,16 +60,6 @@ ENV = dataclasses.replace(E.fixed_setting_config(train.make_config("laptop").env
 #: all-around 5 m perception, the world of sessions 1-3.
 CAMERA = dataclasses.replace(ENV, world=dataclasses.replace(
     ENV.world, sensing_fov=math.radians(87.0), line_of_sight=True))
-CANDIDATES = (4.5, 3.5, 2.5, 1.5)
-GRIP_MARGIN = 3.0  # m/s^2, a little under mu * g = 3.4
-
-
-def peak_lateral_acceleration(traj, t0: float, horizon: float) -> float:
-    """max |v x a| / |v| of a trajectory over [t0, t0 + horizon] (m/s^2)."""
-    t = np.linspace(t0, min(t0 + horizon, traj.duration), 40)
-    v, a = traj.velocity(t), traj.acceleration(t)
-    return float(np.max(np.abs(v[:, 0] * a[:, 1] - v[:, 1] * a[:, 0])
-                        / (np.linalg.norm(v, axis=1) + 1e-6)))
 
 
 def rule_nearest(env) -> float:
@@ -85,24 +81,6 @@ def rule_plan(env) -> float:
     if tc < traj.duration and peak_lateral_acceleration(traj, tc, 1.5) > GRIP_MARGIN:
         return 2.5
     return 4.5
-
-
-def plan_is_safe(plan) -> bool:
-    """"ok", and under ``GRIP_MARGIN`` of lateral acceleration for its first 2 s."""
-    return plan.status == "ok" and \
-        peak_lateral_acceleration(plan.trajectory, 0.0, 2.0) <= GRIP_MARGIN
-
-
-def rule_replan(env) -> float:
-    for v in CANDIDATES:
-        if plan_is_safe(env.plan_from_here(v, 6.0)):
-            return v
-    return CANDIDATES[-1]
-
-
-def rule_probe(env, slow: float) -> float:
-    """What ``o_plan`` shows with ``plan_probe``: full speed unless its plan is unsafe."""
-    return CANDIDATES[0] if plan_is_safe(env.probe()) else slow
 
 
 def _survives(env, v: float, known_only: bool) -> bool:
@@ -157,7 +135,7 @@ def rule_visible(env, margin: float = 0.5, tau: float = 0.4, brake: float = 3.0)
     v tau + v^2 / (2 brake) = d.  Clipped to 1.5-4.5 m/s."""
     d = max(visible_free_distance(env) - margin, 0.0)
     v = brake * (-tau + math.sqrt(tau ** 2 + 2 * d / brake))
-    return min(float(np.clip(v, 1.5, 4.5)), rule_replan(env))
+    return min(float(np.clip(v, 1.5, 4.5)), R.REPLAN(env))
 
 
 def rule_rollout(env, known_only: bool) -> float:
@@ -167,9 +145,10 @@ def rule_rollout(env, known_only: bool) -> float:
     return CANDIDATES[-1]
 
 
-RULES = {"nearest": rule_nearest, "plan": rule_plan, "replan": rule_replan,
-         "probe-2.5": lambda env: rule_probe(env, 2.5),
-         "probe-3.5": lambda env: rule_probe(env, 3.5),
+RULES = {"nearest": rule_nearest, "plan": rule_plan, "replan": R.REPLAN,
+         "probe-2.5": R.PROBE_2_5,
+         "probe-3.5": R.ProbeRule("probe-3.5", fast=4.5, slow=3.5),
+         "probe-levels": R.levels_rule(train.make_config("laptop").env),
          "visible": rule_visible,
          "rollout-known": lambda env: rule_rollout(env, True),
          "rollout-true": lambda env: rule_rollout(env, False)}
