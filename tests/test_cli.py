@@ -58,3 +58,27 @@ def test_the_shipped_run_is_the_laptop_preset_and_the_demo_evaluates_it(tmp_path
     assert "| policy |" in out and "(baseline)" in out
     for name in ("table.md", "trajectories.png", "profiles.png", "training_curve.png"):
         assert (tmp_path / "demo" / name).stat().st_size > 0
+
+
+def test_evaluate_runs_the_rules_by_default_and_reads_the_final_set(tmp_path, monkeypatch,
+                                                                    capsys):
+    """`ugvlearn evaluate RUN` hands the rules, the set and its size to the evaluation:
+    rules unless --no-rules, all maps of --set-name (final: 500) unless --maps."""
+    from ugvlearn import demo, evaluate
+
+    metrics = [{"outcome": "goal", "time": 9.0, "speed": 3.0, "score": 0.5, "mean_v_max": 3.0,
+                "mean_a_max": 6.0}] * 2
+    report = evaluate.compare({"fixed 1.5,6": metrics, "policy": metrics},
+                              evaluate.EvalConfig())
+    seen = []
+    monkeypatch.setattr(evaluate, "evaluate", lambda policy, env, ecfg, out, **kw:
+                        seen.append((ecfg.eval_set, ecfg.maps, kw["include_rules"])) or report)
+    out = str(tmp_path / "eval")
+    run = demo.shipped_run()
+    assert cli.main(["evaluate", run, "--out", out, "--quiet"]) == 0
+    assert cli.main(["evaluate", run, "--out", out, "--set-name", "final", "--no-rules"]) == 0
+    assert cli.main(["evaluate", run, "--out", out, "--set-name", "final", "--maps", "7"]) == 0
+    assert seen == [("test", 200, True), ("final", 500, False), ("final", 7, True)]
+    with pytest.raises(SystemExit):
+        cli.main(["evaluate", run, "--set-name", "finale"])
+    assert "invalid choice: 'finale'" in capsys.readouterr().err

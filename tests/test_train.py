@@ -189,15 +189,15 @@ def test_fixed_cache_key_ignores_what_a_fixed_policy_ignores():
     from ugvlearn.env import EnvConfig
 
     seeds, cfg, m = W.evaluation_seeds("test", 3), evaluate.EvalConfig(), ("fixed", 1.5, 6.0)
-    key = evaluate._cache_key(EnvConfig(), seeds, cfg, m)
+    key = evaluate.cache_key(EnvConfig(), seeds, cfg, m)
     other_obs = EnvConfig(obs_size=42, obs_resolution=0.2, plan_horizon=1.5, plan_grip=3.0,
                           reward="score", reward_collision=-8.0,
                           reward_progress=0.07, v_max_levels=(2.5, 4.5))
-    assert evaluate._cache_key(other_obs, seeds, cfg, m) == key
+    assert evaluate.cache_key(other_obs, seeds, cfg, m) == key
     slippery = EnvConfig(rover=dataclasses.replace(W.RoverConfig(), mu=0.3))
-    assert evaluate._cache_key(slippery, seeds, cfg, m) != key
-    assert evaluate._cache_key(EnvConfig(max_steps=100), seeds, cfg, m) != key
-    assert evaluate._cache_key(EnvConfig(), seeds[:2], cfg, m) != key
+    assert evaluate.cache_key(slippery, seeds, cfg, m) != key
+    assert evaluate.cache_key(EnvConfig(max_steps=100), seeds, cfg, m) != key
+    assert evaluate.cache_key(EnvConfig(), seeds[:2], cfg, m) != key
 
 
 def test_fixed_settings_are_never_snapped_to_the_policys_levels():

@@ -2,7 +2,8 @@
 
     ugvlearn demo                      the shipped policy vs the baseline on 20 held-out maps
     ugvlearn train [--preset laptop] [--set key=value ...] [--run DIR] [--resume DIR]
-    ugvlearn evaluate RUN [--maps 200] [--workers 2] [--grid] [--backend process|ray]
+    ugvlearn evaluate RUN [--set-name test|val|final|bench] [--maps N] [--workers 2] [--grid]
+                      [--no-rules] [--backend process|ray]
     ugvlearn sweep [--preset laptop] --seeds 0-3 [--set key=v1,v2 ...] [--address ADDR]
                    [--cpus-per-run 1] [--grid] [--out DIR] [--resume DIR]
     ugvlearn simrover [--autopilot px4|ardupilot] [--map SEED|FILE] [--listen HOST:PORT]
@@ -57,6 +58,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from ugvlearn import evaluate, raycluster, train
+    from ugvlearn import world as W
 
     if args.backend == "ray":
         try:
@@ -69,13 +71,15 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if not os.path.exists(policy):
         raise ValueError(f"'{args.run}' has no policy.npz yet (is the run finished? "
                          f"`ugvlearn train --resume {args.run}` completes it)")
-    ecfg = evaluate.EvalConfig(maps=args.maps, workers=args.workers, eval_set=args.set_name,
+    maps = W.EVAL_SETS[args.set_name][1] if args.maps is None else args.maps
+    ecfg = evaluate.EvalConfig(maps=maps, workers=args.workers, eval_set=args.set_name,
                                backend=args.backend)
     out = args.out or os.path.join(args.run, "eval")
     report = evaluate.evaluate(policy, cfg.env, ecfg, out,
                                cache_dir=os.path.join("runs", ".cache"),
                                episodes_csv=os.path.join(args.run, "episodes.csv"),
-                               include_grid=args.grid, progress=not args.quiet)
+                               include_grid=args.grid, include_rules=not args.no_rules,
+                               progress=not args.quiet)
     print(evaluate.format_table(report))
     print(f"table and figures: {out}")
     return 0
@@ -122,6 +126,7 @@ def _cmd_drive(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from ugvlearn import drive, simrover
+    from ugvlearn import world as W
 
     parser = argparse.ArgumentParser(
         prog="ugvlearn",
@@ -149,13 +154,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_train)
 
-    p = sub.add_parser("evaluate", help="compare a trained policy with fixed parameters")
+    p = sub.add_parser("evaluate", help="compare a trained policy with fixed parameters and "
+                                        "the hand-written rules")
     p.add_argument("run", help="a run directory written by `ugvlearn train`")
-    p.add_argument("--maps", type=int, default=200, help="held-out maps (default 200)")
-    p.add_argument("--set-name", default="test", help="held-out map set (default: test)")
+    p.add_argument("--set-name", default="test", choices=sorted(W.EVAL_SETS),
+                   help="held-out map set (default: test, a development set; final: the "
+                        "maps the claims are measured on, never used for selection)")
+    p.add_argument("--maps", type=int,
+                   help="its first N maps (default: all of them; test 200, final 500)")
     p.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
     p.add_argument("--grid", action="store_true",
                    help="also the 8 x 3 grid of fixed (v_max, a_max) (default: the baseline)")
+    p.add_argument("--no-rules", action="store_true",
+                   help="leave out the rules probe-2.5, probe-levels and replan (default: "
+                        "run them, cached like the fixed settings)")
     p.add_argument("--out", help="output directory (default: RUN/eval)")
     p.add_argument("--backend", choices=("process", "ray"), default="process",
                    help="run the episodes in a local process pool (default) or as Ray tasks "

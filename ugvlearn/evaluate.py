@@ -5,7 +5,14 @@ Methods compared on the *same* maps (never seen in training, densest curriculum 
 
 * ``policy``: the trained actor, deterministic actions (tanh of the mean);
 * ``fixed v,a``: the planner with constant limits, the paper's baseline (1.5, 6.0) among them,
-  over a grid of v_max x a_max (8 x 3 by default).
+  over a grid of v_max x a_max (8 x 3 by default). The *best fixed setting* is the one with
+  the highest mean score on the evaluated maps (ties: the first in grid order, lower v_max
+  then lower a_max): chosen on the very maps it is compared on, so it flatters the fixed
+  settings, not the policy;
+* ``rule <name>``: the hand-written rules of :mod:`ugvlearn.rules` (``probe-2.5``,
+  ``probe-levels`` when the env has ``v_max_levels``, ``replan``), which ask the planner the
+  question of the agent's probe channel (``include_rules``; ``ugvlearn evaluate`` and
+  ``ugvlearn demo`` run them by default, ``ugvlearn train``'s evaluation does not).
 
 Per method: success / collision / timeout rates, mean travel time and mean speed of the
 successful runs, and the success-weighted travel time score (SPL-style)::
@@ -14,11 +21,13 @@ successful runs, and the success-weighted travel time score (SPL-style)::
 
 where d_j is the straight start-goal distance and v_limit = 4.5 m/s the top of the action
 range, so 1.0 is the physical limit. Differences of two methods are *paired* over maps:
-mean_j (score_j^A - score_j^B) with a 95 % Student-t interval.
+mean_j (score_j^A - score_j^B) with a 95 % Student-t interval; the policy is paired with the
+baseline, the best fixed setting and every rule.
 
-Fixed-setting results do not depend on the policy; they are cached (``cache_dir``) under a
-key made of the env configuration and the map seeds, so a second evaluation only runs the
-policy.
+Fixed-setting and rule results do not depend on the policy; they are cached (``cache_dir``)
+under a key made of the env configuration, the map seeds and the method (for a rule: its
+name, version and parameters, :func:`ugvlearn.rules.rule_key`), so a second evaluation on
+the same maps only runs the policy.
 """
 
 from __future__ import annotations
@@ -34,6 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
+from ugvlearn import rules as R
 from ugvlearn import world as W
 from ugvlearn.env import (
     EnvConfig,
@@ -78,6 +88,10 @@ def fixed_name(v: float, a: float) -> str:
     return f"fixed {v:g},{a:g}"
 
 
+def rule_name(rule) -> str:
+    return f"rule {rule.name}"
+
+
 # ============================================================================ episodes
 
 _WORKER: dict = {}
@@ -108,6 +122,8 @@ def _job(args) -> dict:
     env = _WORKER["env"]
     if method[0] == "fixed":
         policy = FixedParamPolicy(method[1], method[2], env.config)
+    elif method[0] == "rule":
+        policy = R.RulePolicy(method[1], env)
     else:
         policy = EpisodePolicy(_WORKER["agent"])
     options = {"map_seed": int(seed), "n_obstacles": n_obstacles}
@@ -117,7 +133,8 @@ def _job(args) -> dict:
 
 def run_method(env_config: EnvConfig, method: tuple, seeds, cfg: EvalConfig,
                policy_path: str | None = None, progress=None) -> list[dict]:
-    """Metrics of ``method`` (("fixed", v, a) or ("policy",)) on every map seed, in order."""
+    """Metrics of ``method`` (("fixed", v, a), ("rule", rule) or ("policy",)) on every map
+    seed, in order."""
     jobs = [(method, int(s), cfg.n_obstacles, cfg.v_limit) for s in seeds]
     if cfg.backend not in ("process", "ray"):
         raise ValueError(f"unknown evaluation backend {cfg.backend!r}; known: process, ray")
@@ -231,73 +248,116 @@ def travel_time_reduction(a: list[dict], b: list[dict]) -> float:
 _IGNORED_BY_FIXED = ("obs_size", "obs_resolution", "heading_horizon", "plan_horizon",
                        "plan_grip", "plan_probe", "reward", "reward_collision",
                        "reward_progress", "info_timing", "v_max_levels")
-"""EnvConfig fields a fixed-setting episode does not depend on (it ignores observations and
-rewards): left out of the cache key, so policies with other observations share the cache."""
+"""EnvConfig fields a fixed-setting or rule episode does not depend on (it ignores
+observations and rewards; a rule calls the probe itself and its speeds are its parameters):
+left out of the cache key, so policies with other observations share the cache."""
 
 
-def _cache_key(env_config: EnvConfig, seeds, cfg: EvalConfig, method) -> str:
+def cache_key(env_config: EnvConfig, seeds, cfg: EvalConfig, method) -> str:
+    """The name (16 hex digits) under which ``method``'s metrics on ``seeds`` are cached: a
+    hash of the env fields it depends on, the seeds, the obstacle count, ``v_limit`` and the
+    method (("fixed", v, a) as it is; ("rule", rule) as ``["rule", *rules.rule_key(rule)]``)."""
     world = {k: v for k, v in dataclasses.asdict(env_config).items()
              if k not in _IGNORED_BY_FIXED}
+    what = ["rule", *R.rule_key(method[1])] if method[0] == "rule" else list(method)
     blob = json.dumps([world, [int(s) for s in seeds],
-                       cfg.n_obstacles, cfg.v_limit, list(method)], sort_keys=True,
+                       cfg.n_obstacles, cfg.v_limit, what], sort_keys=True,
                       default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def fixed_methods(cfg: EvalConfig) -> dict:
+    """{name: ("fixed", v, a)} for the grid of ``cfg`` and the baseline."""
+    settings = [(v, a) for v in cfg.grid_v for a in cfg.grid_a]
+    if tuple(cfg.baseline) not in settings:
+        settings.append(tuple(cfg.baseline))
+    return {fixed_name(v, a): ("fixed", float(v), float(a)) for v, a in settings}
+
+
+def rule_methods(env_config: EnvConfig) -> dict:
+    """{name: ("rule", rule)} for the comparators of a policy trained in ``env_config``
+    (:func:`ugvlearn.rules.comparators`)."""
+    return {rule_name(r): ("rule", r) for r in R.comparators(env_config)}
+
+
+def cached_results(env_config: EnvConfig, methods: dict, seeds, cfg: EvalConfig,
+                   cache_dir: str | None, progress=None) -> dict:
+    """{name: metrics list} of policy-free ``methods`` ({name: method}), each read from
+    ``cache_dir/<cache_key>.json`` if there, else run in the env of a fixed setting
+    (``env.fixed_setting_config``: no probe in the observation, no v_max levels) and cached."""
+    run_env = fixed_setting_config(env_config)
+    out = {}
+    for name, method in methods.items():
+        path = None
+        if cache_dir is not None:
+            path = os.path.join(cache_dir, f"{cache_key(env_config, seeds, cfg, method)}.json")
+            if os.path.exists(path):
+                with open(path) as f:
+                    out[name] = json.load(f)
+                if progress is not None:
+                    progress.update(len(seeds))
+                continue
+        out[name] = run_method(run_env, method, seeds, cfg, progress=progress)
+        if path is not None:
+            cache_store(path, out[name])
+    return out
+
+
+def cache_store(path: str, metrics: list[dict]) -> None:
+    """Write one method's metrics to the cache file ``path`` (``<cache_dir>/<key>.json``)
+    through a unique temp file: runs of a sweep may write one key at once."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.{uuid.uuid4().hex}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(metrics, f)
+    os.replace(tmp, path)
 
 
 def fixed_results(env_config: EnvConfig, seeds, cfg: EvalConfig, cache_dir: str | None,
                   progress=None) -> dict:
     """{name: metrics list} for every fixed setting of the grid (and the baseline), cached."""
-    settings = [(v, a) for v in cfg.grid_v for a in cfg.grid_a]
-    if tuple(cfg.baseline) not in settings:
-        settings.append(tuple(cfg.baseline))
-    fixed_env = fixed_setting_config(env_config)
-    out = {}
-    for v, a in settings:
-        method = ("fixed", float(v), float(a))
-        path = None
-        if cache_dir is not None:
-            path = os.path.join(cache_dir, f"{_cache_key(env_config, seeds, cfg, method)}.json")
-            if os.path.exists(path):
-                with open(path) as f:
-                    out[fixed_name(v, a)] = json.load(f)
-                if progress is not None:
-                    progress.update(len(seeds))
-                continue
-        out[fixed_name(v, a)] = run_method(fixed_env, method, seeds, cfg, progress=progress)
-        if path is not None:
-            os.makedirs(cache_dir, exist_ok=True)
-            tmp = f"{path}.{uuid.uuid4().hex}.tmp"   # runs of a sweep may write one key at once
-            with open(tmp, "w") as f:
-                json.dump(out[fixed_name(v, a)], f)
-            os.replace(tmp, path)
-    return out
+    return cached_results(env_config, fixed_methods(cfg), seeds, cfg, cache_dir, progress)
+
+
+def rule_results(env_config: EnvConfig, seeds, cfg: EvalConfig, cache_dir: str | None,
+                 progress=None) -> dict:
+    """{name: metrics list} for every comparator rule (:func:`rule_methods`), cached."""
+    return cached_results(env_config, rule_methods(env_config), seeds, cfg, cache_dir,
+                          progress)
 
 
 def compare(results: dict, cfg: EvalConfig) -> dict:
     """The table: a summary per method, paired score differences of the policy against the
-    baseline and against the best fixed setting, and the travel-time reduction."""
+    baseline, the best fixed setting (the highest mean score of the fixed settings in
+    ``results``) and every rule (``policy_vs_rules``: {name: (d, lo, hi)}), and the
+    travel-time reduction."""
     base = fixed_name(*cfg.baseline)
     summary = {name: summarize(m) for name, m in results.items()}
     fixed = [n for n in results if n.startswith("fixed")]
     best = max(fixed, key=lambda n: summary[n]["score"])
-    report = {"summary": summary, "baseline": base, "best_fixed": best}
+    rules = [n for n in results if n.startswith("rule ")]
+    report = {"summary": summary, "baseline": base, "best_fixed": best, "rules": rules}
     if "policy" in results:
         pol = results["policy"]
         score = lambda name: [m["score"] for m in results[name]]  # noqa: E731
         report["policy_vs_baseline"] = paired_ci(score("policy"), score(base))
         report["policy_vs_best_fixed"] = paired_ci(score("policy"), score(best))
+        report["policy_vs_rules"] = {n: paired_ci(score("policy"), score(n)) for n in rules}
         report["time_reduction_vs_baseline"] = travel_time_reduction(pol, results[base])
         report["success_gap_vs_baseline"] = summary["policy"]["success"] - \
             summary[base]["success"]
     return report
 
 
-def format_table(report: dict) -> str:
-    """The comparison as a Markdown table, best score first, with the paired intervals."""
+def format_table(report: dict, brief: bool = False) -> str:
+    """The comparison as a Markdown table, best score first, with the paired intervals
+    (``brief``: only the policy, the baseline, the best fixed setting and the rules)."""
     s = report["summary"]
     lines = ["| method | success | collision | timeout | travel time (s) | speed (m/s) | "
              "score | mean v_max | mean a_max |", "|---" * 9 + "|"]
-    for name in sorted(s, key=lambda n: -s[n]["score"]):
+    shown = [n for n in s if not brief or not n.startswith("fixed")
+             or n in (report["baseline"], report["best_fixed"])]
+    for name in sorted(shown, key=lambda n: -s[n]["score"]):
         r = s[name]
         tag = " (baseline)" if name == report["baseline"] else \
             " (best fixed)" if name == report["best_fixed"] else ""
@@ -305,12 +365,14 @@ def format_table(report: dict) -> str:
                      f"{r['timeout']:.1%} | {r['travel_time']:.2f} | {r['speed']:.2f} | "
                      f"{r['score']:.3f} | {r['mean_v_max']:.2f} | {r['mean_a_max']:.2f} |")
     if "policy_vs_baseline" in report:
-        pairs = [("policy_vs_baseline", "baseline")]
+        pairs = [("baseline", report["policy_vs_baseline"])]
         if report["best_fixed"] != report["baseline"]:     # a grid was run
-            pairs.append(("policy_vs_best_fixed", f"best fixed ({report['best_fixed']})"))
-        for key, label in pairs:
-            d, lo, hi = report[key]
-            lines.append(f"\nscore(policy) - score({label}) = {d:+.3f}, "
+            pairs.append((f"best fixed ({report['best_fixed']})",
+                          report["policy_vs_best_fixed"]))
+        pairs += list(report.get("policy_vs_rules", {}).items())
+        lines.append("")
+        for label, (d, lo, hi) in pairs:
+            lines.append(f"score(policy) - score({label}) = {d:+.3f}, "
                          f"95 % CI [{lo:+.3f}, {hi:+.3f}] (paired over maps)")
         lines.append(f"travel time vs baseline (maps both completed): "
                      f"{report['time_reduction_vs_baseline']:.1%} shorter; success "
@@ -318,28 +380,39 @@ def format_table(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def evaluation_env(env_config: EnvConfig, cfg: EvalConfig) -> EnvConfig:
+    """The env every method of an evaluation drives in: ``env_config`` at ``cfg``'s obstacle
+    count, without the planner's wall-clock times (so that episodes are deterministic)."""
+    return dataclasses.replace(env_config, info_timing=False, n_obstacles=cfg.n_obstacles)
+
+
 def evaluate(policy_path: str | None, env_config: EnvConfig, cfg: EvalConfig, out_dir: str,
              *, cache_dir: str | None = None, episodes_csv: str | None = None,
-             include_grid: bool = True, progress: bool = True) -> dict:
+             include_grid: bool = True, include_rules: bool = False,
+             progress: bool = True) -> dict:
     """Run the comparison and write ``table.md``, ``results.json`` and the figures.
 
     Args:
         policy_path: a ``policy.npz`` written by ``train`` (None: fixed settings only).
         env_config: the env the policy was trained in (its observation must match).
         cfg: EvalConfig.  out_dir: where the table and figures go.
-        cache_dir: where fixed-setting results are cached (None: no cache).
+        cache_dir: where fixed-setting and rule results are cached (None: no cache).
         episodes_csv: the training log, for the training-curve figure.
         include_grid: run the whole fixed grid (else only the baseline).
+        include_rules: run the comparator rules too (:func:`rule_methods`; off by default,
+            so that ``ugvlearn train``'s and a sweep's evaluations stay as they were).
     Returns the report dict (see :func:`compare`).
     """
-    env_config = dataclasses.replace(env_config, info_timing=False,
-                                     n_obstacles=cfg.n_obstacles)
+    env_config = evaluation_env(env_config, cfg)
     seeds = W.evaluation_seeds(cfg.eval_set, cfg.maps)
     grid_cfg = cfg if include_grid else dataclasses.replace(cfg, grid_v=(), grid_a=())
-    n_methods = len(grid_cfg.grid_v) * len(grid_cfg.grid_a) + 1 + (policy_path is not None)
+    methods = fixed_methods(grid_cfg)
+    if include_rules:
+        methods.update(rule_methods(env_config))
+    n_methods = len(methods) + (policy_path is not None)
     bar = progress_bar(n_methods * len(seeds), progress, unit="episode", desc="evaluate")
     try:
-        results = fixed_results(env_config, seeds, grid_cfg, cache_dir, bar)
+        results = cached_results(env_config, methods, seeds, grid_cfg, cache_dir, bar)
         if policy_path is not None:
             results["policy"] = run_method(env_config, ("policy",), seeds, cfg, policy_path,
                                            bar)
