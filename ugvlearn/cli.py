@@ -1,6 +1,7 @@
 """The ``ugvlearn`` command line: one subcommand per job.
 
-    ugvlearn demo                      the shipped policy vs the baseline on 20 held-out maps
+    ugvlearn demo                      the shipped policy vs the baseline, the best fixed
+                                       setting and the rules on 20 held-out maps
     ugvlearn train [--preset laptop] [--set key=value ...] [--run DIR] [--resume DIR]
     ugvlearn evaluate RUN [--set-name test|val|final|bench] [--maps N] [--workers 2] [--grid]
                       [--no-rules] [--backend process|ray]
@@ -134,10 +135,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="store_true", help="print the version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    p = sub.add_parser("demo", help="evaluate the shipped policy against the baseline")
+    p = sub.add_parser("demo", help="evaluate the shipped policy against the baseline, the "
+                                    "best fixed setting and the rules")
     p.add_argument("--out", default=os.path.join("runs", "demo"),
                    help="directory for the table and figures (default: runs/demo)")
-    p.add_argument("--maps", type=int, default=20, help="held-out maps (default 20)")
+    p.add_argument("--maps", type=int, default=20,
+                   help="held-out maps (default 20, whose fixed-setting and rule results ship "
+                        "with the package; other counts drive them afresh: minutes)")
     p.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_demo)
