@@ -1,5 +1,6 @@
 """The ``ugvlearn`` command: help, version, and one-line errors with exit status 2."""
 
+import json
 import subprocess
 import sys
 
@@ -37,7 +38,9 @@ def test_python_dash_m_is_the_same_command():
 
 def test_the_shipped_run_is_the_laptop_preset_and_the_demo_evaluates_it(tmp_path, capsys):
     """The package ships the run `ugvlearn train` (laptop preset) produced; `ugvlearn demo`
-    compares its policy with the baseline (2 maps here) and writes the table and figures."""
+    compares its policy with the baseline, the best fixed setting and the rules, reading their
+    results from the shipped precomputed ones (no fixed or rule episode is driven: the cache
+    holds no more than what was copied), and writes the table and figures."""
     import dataclasses
     import os
 
@@ -53,11 +56,44 @@ def test_the_shipped_run_is_the_laptop_preset_and_the_demo_evaluates_it(tmp_path
     policy = load_policy(run)
     assert policy.agent.obs_shape == (3, 42, 42) and load_run_env(run) == shipped.env
     assert env_config_for(policy, shipped.env) == shipped.env
-    assert demo.run(out=str(tmp_path / "demo"), maps=2, workers=1, progress=False) == 0
+    cache = tmp_path / "cache"
+    assert demo.run(out=str(tmp_path / "demo"), progress=False, cache_dir=str(cache)) == 0
     out = capsys.readouterr().out
-    assert "| policy |" in out and "(baseline)" in out
+    with open(demo.precomputed_path()) as f:
+        assert len(list(cache.glob("*.json"))) == len(json.load(f)["entries"])
+    rows = [line.split(" |")[0] for line in out.splitlines() if line.startswith("| ")]
+    assert {"| policy", "| fixed 1.5,6 (baseline)", "| rule probe-2.5", "| rule probe-levels",
+            "| rule replan"} <= set(rows)
+    assert sum(r.endswith("(best fixed)") for r in rows) == 1 and len(rows) == 1 + 6
+    for label in ("baseline", "best fixed (fixed ", "rule probe-2.5", "rule replan"):
+        assert f"score(policy) - score({label}" in out
+    assert out.count("95 % CI") == 5
     for name in ("table.md", "trajectories.png", "profiles.png", "training_curve.png"):
         assert (tmp_path / "demo" / name).stat().st_size > 0
+    assert (tmp_path / "demo" / "table.md").read_text().count("| fixed ") == 24
+
+
+def test_the_demos_precomputed_results_are_what_evaluate_computes():
+    """`ugvlearn/data/demo_results.json` holds, under the cache keys the demo's evaluation
+    computes, every fixed setting and rule on the demo's maps; the baseline, the best fixed
+    setting and the rules driven afresh on 2 of those maps give the same metrics."""
+    from ugvlearn import demo, evaluate
+
+    env, cfg, seeds = demo.demo_evaluation()
+    with open(demo.precomputed_path()) as f:
+        shipped = json.load(f)
+    assert shipped["seeds"] == [int(s) for s in seeds]
+    methods = {**evaluate.fixed_methods(cfg), **evaluate.rule_methods(env)}
+    keys = {name: evaluate.cache_key(env, seeds, cfg, m) for name, m in methods.items()}
+    assert set(keys.values()) == set(shipped["entries"]) and len(keys) == 24 + 3
+    metrics = {shipped["entries"][k]["method"]: shipped["entries"][k]["metrics"]
+               for k in keys.values()}
+    assert {name: len(m) for name, m in metrics.items()} == {name: 20 for name in methods}
+    best = evaluate.compare(metrics, cfg)["best_fixed"]
+    again = [n for n in methods if n in ("fixed 1.5,6", best) or n.startswith("rule ")]
+    fresh = evaluate.cached_results(env, {n: methods[n] for n in again}, seeds[:2], cfg, None)
+    for name in again:
+        assert fresh[name] == metrics[name][:2], name
 
 
 def test_evaluate_runs_the_rules_by_default_and_reads_the_final_set(tmp_path, monkeypatch,

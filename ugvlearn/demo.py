@@ -11,7 +11,7 @@ paired 95 % CI of the policy's score minus theirs, and writes the table and the 
 compares fixed settings only.
 
 The fixed settings and the rules do not depend on the policy, and on the demo's 20 maps they
-take minutes to drive (the grid alone about 7 min of one core), so their results ship too:
+take minutes to drive (8 min of CPU, 5 min wall on 2 cores), so their results ship too:
 ``ugvlearn/data/demo_results.json``, written by :func:`write_precomputed` (command in the
 file's ``produced_by``). :func:`seed_cache` copies them into the evaluation cache
 (``runs/.cache``, as ``ugvlearn evaluate`` uses) before the evaluation, which then finds them
