@@ -72,7 +72,7 @@ plt.show()
 
 # %% [markdown]
 # Training maps and evaluation maps must never coincide. `world.training_seed(run, episode)`
-# hashes into `[0, 2**32)`, every named held-out set (`val`, `test`, `bench`) lives at
+# hashes into `[0, 2**32)`, every named held-out set (`val`, `test`, `bench`, `final`) lives at
 # `>= 2**32`:
 
 # %%
