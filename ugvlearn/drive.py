@@ -453,7 +453,10 @@ def _numbers(n: int, what: str):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``ugvlearn drive``."""
+    """Arguments of ``ugvlearn drive`` (and its exit statuses, in the help's epilog)."""
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.epilog = "exit status:\n" + "\n".join(f"  {code:3d}  {what}"
+                                                 for code, what in EXIT_CODES.items())
     parser.add_argument("--connect", required=True,
                         help="pymavlink URL: tcp:127.0.0.1:5760 (ArduPilot SITL), "
                              "udpin:127.0.0.1:14550 (PX4 SITL, simrover), /dev/ttyUSB0")
@@ -473,7 +476,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     m.add_argument("--map-at-rover", action="store_true",
                    help="place the map so that its start is where the rover is")
     parser.add_argument("--csv", default="drive_track.csv", help="track CSV path")
-    parser.add_argument("--max-time", type=float, default=120.0)
+    parser.add_argument("--max-time", type=float, default=120.0, metavar="S",
+                        help="stop after S s of driving (default 120)")
     parser.add_argument("--max-speed", type=float, default=4.5, help="setpoint clamp, m/s")
     parser.add_argument("--geofence", type=_numbers(4, "X0,X1,Y0,Y1"), default=None,
                         metavar="X0,X1,Y0,Y1",

@@ -317,6 +317,43 @@ class AutopilotLimits:
 
 
 @dataclass
+class StopSequence:
+    """The state of a running stop sequence (:meth:`RoverClient.stop_and_disarm`), monotonic
+    seconds.
+
+    Brake: stream a zero velocity until the speed is below ``stop_speed`` or ``brake_until``
+    (the braking time at ``decel`` plus 1.5 s). While telemetry is stale nothing else is
+    sent until ``blind_after`` (at least half the ``stop_deadline``): commands to a frozen
+    vehicle wait in its socket, and a HOLD processed on waking would let it coast; when
+    telemetry returns, the braking time starts again from the speed then. Hold, then disarm:
+    the command every 0.5 s until a heartbeat after the phase began shows it.
+    """
+
+    reason: str
+    """Why the stop began."""
+    start: float
+    """When it began."""
+    decel: float
+    """The autopilot's deceleration (m/s^2) the braking time is reckoned with."""
+    brake_until: float
+    """Give up waiting for a standstill then (fresh telemetry)."""
+    blind_after: float
+    """Command HOLD then even without telemetry."""
+    phase_start: float
+    """When the current phase began."""
+    phase: str = "brake"
+    """"brake", "hold" or "disarm"."""
+    next_command: float = 0.0
+    """When the next HOLD / disarm command is due."""
+    was_fresh: bool = True
+    """Telemetry was fresh at the last step."""
+    stopped: bool | None = None
+    """The speed was seen below ``stop_speed`` (None: no telemetry to tell)."""
+    hold: bool = False
+    """The heartbeat showed HOLD."""
+
+
+@dataclass
 class StopReport:
     """What the stop sequence achieved.
 
@@ -704,7 +741,7 @@ class RoverClient:
         self._guarding = False
         self._link_lost: str | None = None          # a TCP link the vehicle closed
         self._next_reconnect = 0.0
-        self._stopping: dict | None = None          # the stop sequence's state
+        self._stopping: StopSequence | None = None
         self._report: StopReport | None = None
         self._t_start = time.monotonic()
         self.setpoints_sent = 0
@@ -1340,67 +1377,56 @@ class RoverClient:
     # ------------------------------------------------------------------ the stop sequence
     def _begin_stop(self, reason: str) -> None:
         """Start the stop sequence (call with ``_cv`` held): brake now, HOLD and disarm next."""
-        now = time.monotonic()
-        st = self._state
-        speed = 0.0 if st is None else st.speed
-        decel = self.limits.decel or self.config.brake_decel
+        now, st, c = time.monotonic(), self._state, self.config
+        decel = self.limits.decel or c.brake_decel
+        braking = (0.0 if st is None else st.speed) / decel + 1.5
         self.stop()
         self._streaming = True
-        braking = speed / decel + 1.5
-        self._stopping = {"reason": reason, "start": now, "phase": "brake", "next": now,
-                          "brake_until": now + braking, "decel": decel, "stopped": None,
-                          "blind_after": now + max(braking, 0.5 * self.config.stop_deadline),
-                          "was_fresh": True}
+        self._stopping = StopSequence(reason, now, decel, now + braking,
+                                      now + max(braking, 0.5 * c.stop_deadline), now)
 
     def _advance_stop(self, now: float) -> None:
-        """One step of the stop sequence (I/O thread): brake -> hold -> disarm -> done.
-
-        Brake: stream a zero velocity until the speed is below ``stop_speed``, or for the
-        braking time. While telemetry is stale nothing else is sent until half the
-        ``stop_deadline`` has passed: commands to a frozen vehicle wait in its socket, and a
-        HOLD processed on waking would let it coast; when telemetry returns the braking time
-        starts again from the speed then."""
+        """One step of the :class:`StopSequence` (I/O thread): brake -> hold -> disarm."""
         s, c = self._stopping, self.config
         with self._cv:
             st, hb_time = self._state, self._hb_time
             in_hold = self._custom_mode == custom_mode_for(self.autopilot, "hold")
             disarmed = not self._base_mode & ARMED_FLAG
         fresh = st is not None and now - st.time <= c.telemetry_timeout
-        if s["phase"] == "brake":
-            if fresh and not s["was_fresh"]:                  # telemetry is back
-                s["brake_until"] = now + st.speed / s["decel"] + 1.5
-            s["was_fresh"] = fresh
+        if s.phase == "brake":
+            if fresh and not s.was_fresh:                       # telemetry is back
+                s.brake_until = now + st.speed / s.decel + 1.5
+            s.was_fresh = fresh
             if fresh and st.speed < c.stop_speed:
-                s["stopped"] = True
-            elif fresh and now >= s["brake_until"]:
-                s["stopped"] = False
-            elif not fresh and now >= s["blind_after"]:
-                s["stopped"] = None
+                s.stopped = True
+            elif fresh and now >= s.brake_until:
+                s.stopped = False
+            elif not fresh and now >= s.blind_after:
+                s.stopped = None
             else:
                 return
-            s["phase"], s["sent"] = "hold", now
-        heard = hb_time > s.get("sent", now)             # a heartbeat after our first command
-        if s["phase"] == "hold" and (in_hold or disarmed) and heard:
-            s["phase"], s["sent"], s["hold"] = "disarm", now, True
-        elif s["phase"] == "disarm" and disarmed and heard:
-            self._finish_stop(now, s.get("hold", False), True)
+            s.phase, s.phase_start = "hold", now
+        heard = hb_time > s.phase_start                 # a heartbeat since this phase began
+        if s.phase == "hold" and (in_hold or disarmed) and heard:
+            s.phase, s.phase_start, s.hold = "disarm", now, True
+        elif s.phase == "disarm" and disarmed and heard:
+            self._finish_stop(now, disarmed=True)
             return
-        if now - s["start"] > c.stop_deadline:
-            self._finish_stop(now, s.get("hold", False), False)
+        if now - s.start > c.stop_deadline:
+            self._finish_stop(now, disarmed=False)
             return
-        if now >= s["next"] and self._link_lost is None and self.target_system is not None:
-            s["next"] = now + 0.5
-            if s["phase"] == "hold":
+        if now >= s.next_command and self._link_lost is None and self.target_system is not None:
+            s.next_command = now + 0.5
+            if s.phase == "hold":
                 self._send_command(CMD_DO_SET_MODE, [CUSTOM_MODE_FLAG,
                                                      *self._mode_numbers("hold"), 0, 0, 0, 0])
             else:
                 self._send_command(CMD_ARM_DISARM, [0, 0, 0, 0, 0, 0, 0])
 
-    def _finish_stop(self, now: float, hold: bool, disarmed: bool) -> None:
+    def _finish_stop(self, now: float, disarmed: bool) -> None:
         s = self._stopping
         with self._cv:
-            self._report = StopReport(s["reason"], s["stopped"], hold, disarmed,
-                                      now - s["start"])
+            self._report = StopReport(s.reason, s.stopped, s.hold, disarmed, now - s.start)
             self._stopping = None
             self._streaming = self._guarding = False
             self._cv.notify_all()
