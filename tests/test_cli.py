@@ -1,6 +1,7 @@
 """The ``ugvlearn`` command: help, version, and one-line errors with exit status 2."""
 
 import json
+import pathlib
 import subprocess
 import sys
 
@@ -70,7 +71,12 @@ def test_the_shipped_run_is_the_laptop_preset_and_the_demo_evaluates_it(tmp_path
     assert out.count("95 % CI") == 5
     for name in ("table.md", "trajectories.png", "profiles.png", "training_curve.png"):
         assert (tmp_path / "demo" / name).stat().st_size > 0
-    assert (tmp_path / "demo" / "table.md").read_text().count("| fixed ") == 24
+    table = (tmp_path / "demo" / "table.md").read_text()
+    assert table.count("| fixed ") == 24
+    # digit for digit the table of the shipped policy (issue 19: refactors move nothing); a
+    # change that means to move it (a new shipped run) replaces tests/data/demo_table.md
+    pinned = pathlib.Path(__file__).parent / "data" / "demo_table.md"
+    assert table == pinned.read_text(), "the demo's table moved: diff it with " + str(pinned)
 
 
 def test_the_demos_precomputed_results_are_what_evaluate_computes():

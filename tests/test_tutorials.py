@@ -1,7 +1,9 @@
 """Every tutorial in tutorials/ runs top to bottom as a notebook (small sizes).
 
 Tutorials are jupytext ``py:percent`` files; here each is converted to a notebook and executed
-by nbclient with ``UGVLEARN_SMALL=1`` so that it finishes in well under two minutes.
+by nbclient with ``UGVLEARN_SMALL=1`` so that it finishes in well under two minutes. The
+exercises' solutions (``tutorials/solutions/NN_name.py``, apart from the tutorials so that a
+course can hand the tutorials out alone) run the same way: each checks its answers.
 """
 
 import os
@@ -9,14 +11,18 @@ import pathlib
 
 import pytest
 
-TUTORIALS = sorted((pathlib.Path(__file__).parent.parent / "tutorials").glob("[0-9]*.py"))
+ROOT = pathlib.Path(__file__).parent.parent / "tutorials"
+TUTORIALS = sorted(ROOT.glob("[0-9]*.py"))
+NOTEBOOKS = TUTORIALS + sorted((ROOT / "solutions").glob("[0-9]*.py"))
 
 
 def test_there_are_tutorials():
     assert TUTORIALS, "tutorials/ holds no NN_name.py tutorial"
 
 
-@pytest.mark.parametrize("path", TUTORIALS, ids=[p.stem for p in TUTORIALS])
+@pytest.mark.parametrize("path", NOTEBOOKS,
+                         ids=[p.stem + ("-solutions" if p.parent.name == "solutions" else "")
+                              for p in NOTEBOOKS])
 def test_tutorial_runs(path, monkeypatch, tmp_path):
     jupytext = pytest.importorskip("jupytext")
     nbclient = pytest.importorskip("nbclient")
