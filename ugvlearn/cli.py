@@ -9,6 +9,7 @@
                    [--cpus-per-run 1] [--grid] [--out DIR] [--resume DIR]
     ugvlearn simrover [--autopilot px4|ardupilot] [--map SEED|FILE] [--listen HOST:PORT]
     ugvlearn drive --connect URL --goal X,Y [--policy RUN | --fixed V,A] [--map FILE]
+    ugvlearn notebooks DIR [--execute] [--small]   the tutorials as .ipynb files
 
 Each subcommand is a small ``_cmd_*`` function; the parser is built in :func:`build_parser`.
 Errors that name a user's mistake (a bad path, a bad override) are printed on one line and
@@ -125,6 +126,15 @@ def _cmd_drive(args: argparse.Namespace) -> int:
     return drive.run(args)
 
 
+def _cmd_notebooks(args: argparse.Namespace) -> int:
+    from ugvlearn import notebooks
+
+    paths = notebooks.write_notebooks(args.dir, source=args.source, execute=args.execute,
+                                      small=args.small)
+    print(f"{len(paths)} notebooks written to {args.dir}/ (solutions in {args.dir}/solutions/)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from ugvlearn import drive, simrover
     from ugvlearn import world as W
@@ -205,6 +215,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("drive", help="drive a rover over MAVLink with a policy or fixed limits")
     drive.add_arguments(p)
     p.set_defaults(func=_cmd_drive)
+
+    p = sub.add_parser("notebooks", help="write the tutorials (and their solutions) as "
+                                         "Jupyter notebooks")
+    p.add_argument("dir", help="output directory")
+    p.add_argument("--from", dest="source",
+                   help="tutorials directory (default: tutorials/ of the source tree)")
+    p.add_argument("--execute", action="store_true",
+                   help="run each notebook so that it carries its outputs (needs nbclient)")
+    p.add_argument("--small", action="store_true",
+                   help="with --execute: the small sizes CI uses (UGVLEARN_SMALL=1)")
+    p.set_defaults(func=_cmd_notebooks)
     return parser
 
 
