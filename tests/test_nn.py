@@ -1,12 +1,16 @@
-"""Tests of ugvlearn.nn: finite-difference gradients (float64), naive vs vectorised layers,
-Adam against a hand-computed step, state I/O and error cases."""
+"""Tests of ugvlearn.nn (the plain layers: finite-difference gradients in float64, naive vs
+vectorised, Adam against a hand-computed step, state I/O and error cases) and of
+ugvlearn.nn_fast (equal to the plain layers; threads, workspace and shared patches)."""
+
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ugvlearn import nn
+from ugvlearn import nn, nn_fast, sac
 from ugvlearn.gradcheck import numeric_gradient, relative_error
 
 F64 = np.float64
@@ -40,7 +44,7 @@ def test_linear_gradients():
     check_module(m, lambda: rng.standard_normal((3, 5)), m.forward, m.backward)
 
 
-@pytest.mark.parametrize("layer", [nn.ReLU, lambda: nn.ReLU(inplace=True), nn.Tanh],
+@pytest.mark.parametrize("layer", [nn.ReLU, nn_fast.ReLU, nn.Tanh],
                          ids=["relu", "relu-inplace", "tanh"])
 def test_activation_gradients(layer):
     rng = np.random.default_rng(0)
@@ -50,11 +54,12 @@ def test_activation_gradients(layer):
     check_module(m, lambda: x.copy(), m.forward, m.backward)
 
 
-@pytest.mark.parametrize("layout", ["NCHW", "NHWC", "NCHW->NHWC"])
+@pytest.mark.parametrize("layout", ["plain", "NHWC", "NCHW->NHWC"])
 @pytest.mark.parametrize("k,s", [(3, 1), (4, 2), (3, 2), (8, 4)])
 def test_conv2d_gradients(layout, k, s):
     rng = np.random.default_rng(0)
-    m = nn.Conv2d(2, 3, k, s, rng=rng, dtype=F64, layout=layout)
+    m = nn.Conv2d(2, 3, k, s, rng=rng, dtype=F64)
+    m = m if layout == "plain" else nn_fast.Conv2d(m, layout)
     shape = (2, 11, 10, 2) if layout == "NHWC" else (2, 2, 11, 10)
     check_module(m, lambda: rng.standard_normal(shape), m.forward, m.backward)
 
@@ -99,56 +104,141 @@ def test_reset_cuts_the_past():
     np.testing.assert_array_equal(a[2:], b[2:])
 
 
-def test_recurrent_net_gradients_with_extra_input():
-    """Every parameter of a small conv-GRU critic and the gradient w.r.t. its action input."""
+@pytest.mark.parametrize("fast", [False, True], ids=["plain", "fast"])
+def test_recurrent_net_gradients(fast):
+    """Every parameter of a small conv-GRU net, through an episode reset and a non-zero h0."""
     # seed chosen so that no ReLU input lies within 2*eps of its kink (finite differences
     # across a kink are meaningless); any seed checks the same code
     rng = np.random.default_rng(2)
-    net = nn.conv_gru_net((2, 9, 9), 1, rng=rng, extra_dim=2, channels=(3, 2), kernels=(3, 2),
-                          strides=(2, 1), fc=(6,), hidden=4, head=(5,), dtype=F64)
+    net = nn.conv_gru_net((2, 9, 9), 1, rng=rng, channels=(3, 2), kernels=(3, 2),
+                          strides=(2, 1), fc=(6,), hidden=4, head=(5,), dtype=F64, fast=fast)
     T, B = 4, 2
     obs = rng.standard_normal((T, B, 2, 9, 9))
-    act = rng.standard_normal((T, B, 2))
     h0 = rng.standard_normal((B, 4))
     starts = np.zeros((T, B), bool)
     starts[2, 0] = True
     w = rng.standard_normal((T, B, 1))
 
     def loss():
-        return float(np.sum(w * net.forward(obs, h0, starts, extra=act)[0]))
+        return float(np.sum(w * net.forward(obs, h0, starts)[0]))
 
     net.zero_grad()
-    out, h_last, cache = net.forward(obs, h0, starts, extra=act)
-    d_act = net.backward(w, cache)
-    assert relative_error(d_act, numeric_gradient(loss, act)) <= 1e-6
+    out, h_last, cache = net.forward(obs, h0, starts)
+    assert net.backward(w, cache) is None  # no gradient for the observations
     for k, p in net.params.items():
         assert relative_error(net.grads[k], numeric_gradient(loss, p)) <= 1e-6, k
-    # param_grads=False: same input gradient, and no parameter gradient is touched
-    net.zero_grad()
-    d_act2 = net.backward(w, cache, param_grads=False)
-    np.testing.assert_allclose(d_act2, d_act, rtol=1e-12)
-    assert all(not g.any() for g in net.grads.values())
 
 
-def test_layouts_agree():
-    """The three Conv2d layouts compute the same convolution (values and gradients)."""
+def test_fast_conv_layouts_equal_the_plain_conv():
+    """nn_fast.Conv2d in both layouts computes nn.Conv2d's convolution (values, dx, grads)."""
     rng = np.random.default_rng(0)
     x = rng.standard_normal((2, 3, 12, 11))
     dy = rng.standard_normal((2, 4, 5, 4))  # (N, O, Ho, Wo)
-    results = {}
-    for layout in nn.Conv2d.LAYOUTS:
-        m = nn.Conv2d(3, 4, 4, 2, rng=np.random.default_rng(5), dtype=F64, layout=layout)
-        xin = x.transpose(0, 2, 3, 1).copy() if layout == "NHWC" else x
-        y, c = m.forward(xin)
-        y = y if layout == "NCHW" else y.transpose(0, 3, 1, 2)
-        d = dy if layout == "NCHW" else dy.transpose(0, 2, 3, 1).copy()
-        dx = m.backward(d, c)
+    plain = nn.Conv2d(3, 4, 4, 2, rng=np.random.default_rng(5), dtype=F64)
+    y_ref, c = plain.forward(x)
+    dx_ref = plain.backward(dy, c)
+    ref = (y_ref, dx_ref, plain.grads["weight"].copy(), plain.grads["bias"].copy())
+    for layout in nn_fast.Conv2d.LAYOUTS:
+        plain.zero_grad()
+        m = nn_fast.Conv2d(plain, layout)
+        assert m.params["weight"] is plain.params["weight"]  # the same arrays
+        y, c = m.forward(x.transpose(0, 2, 3, 1).copy() if layout == "NHWC" else x)
+        dx = m.backward(dy.transpose(0, 2, 3, 1).copy(), c)
         dx = dx.transpose(0, 3, 1, 2) if layout == "NHWC" else dx
-        results[layout] = (y, dx, m.grads["weight"].copy())
-    ref = results["NCHW"]
-    for layout, res in results.items():
+        res = (y.transpose(0, 3, 1, 2), dx, m.grads["weight"], m.grads["bias"])
         for a, b in zip(res, ref):
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12, err_msg=layout)
+    with pytest.raises(ValueError, match="layout must be one of"):
+        nn_fast.Conv2d(plain, "NCHW")
+
+
+def _sac_config(plain_nn, **kw):
+    return sac.SACConfig(conv=True, channels=(3, 4), kernels=(4, 3), strides=(2, 1), fc=(8,),
+                         gru_hidden=6, head=(5,), dtype="float64", plain_nn=plain_nn, **kw)
+
+
+def test_fast_and_plain_sac_networks_agree():
+    """The conv+GRU actor and critic of ``sac.build_networks``, fast (default) and plain
+    (``plain_nn``), built from the same seed: same parameters, and outputs and gradients equal
+    to rounding (float64); the fast ones share one im2col, the plain ones recompute it."""
+    obs_shape, A, T, B = (3, 13, 13), 2, 4, 3
+    rng = np.random.default_rng(0)
+    obs = rng.choice([-1.0, 0.0, 1.0], size=(T, B, *obs_shape))
+    starts = rng.random((T, B)) < 0.3
+    a = rng.uniform(-1, 1, (T, B, A))
+    dout, dq = rng.standard_normal((T, B, 2 * A)), rng.standard_normal((T, B))
+    results = []
+    for plain in (False, True):
+        actor, critic, _ = sac.build_networks(obs_shape, A, _sac_config(plain),
+                                              np.random.default_rng(1))
+        assert isinstance(actor, nn_fast.RecurrentNet) != plain
+        assert isinstance(critic.body, nn_fast.RecurrentNet) != plain
+        pat = actor.input_patches(obs)
+        assert (pat is None) == plain
+        out, h, c = actor.forward(obs, None, starts, patches=pat)
+        actor.zero_grad()
+        actor.backward(dout, c)
+        f, cf = critic.features(obs, starts, patches=pat)
+        q, cq = critic.q(f, a)
+        critic.zero_grad()
+        dfeat, da = critic.backward_q(dq, cq)
+        critic.backward_features(dfeat, cf)
+        results.append({"out": out, "h": h, "q": q, "da": da,
+                        **{f"actor.{k}": v for k, v in actor.params.items()},
+                        **{f"actor.d{k}": v.copy() for k, v in actor.grads.items()},
+                        **{f"critic.{k}": v for k, v in critic.params.items()},
+                        **{f"critic.d{k}": v.copy() for k, v in critic.grads.items()}})
+    fast, plain = results
+    assert set(fast) == set(plain)
+    for k in fast:
+        if "." in k and ".d" not in k:  # parameters: the same numbers
+            np.testing.assert_array_equal(fast[k], plain[k], err_msg=k)
+        np.testing.assert_allclose(fast[k], plain[k], rtol=1e-10, atol=1e-13, err_msg=k)
+
+
+def test_plain_agent_updates_like_the_fast_one():
+    """One SAC update with ``plain_nn`` gives the fast agent's losses (float64)."""
+    infos = []
+    for plain in (False, True):
+        agent = sac.SACAgent((3, 13, 13), [-1, -1], [1, 1], _sac_config(
+            plain, batch_size=3, seq_len=3, burn_in=1, learning_starts=0))
+        rng = np.random.default_rng(3)
+        for t in range(20):
+            o, o2 = (rng.choice([-1.0, 0.0, 1.0], size=(3, 13, 13)) for _ in range(2))
+            agent.buffer.add(o, rng.uniform(-1, 1, 2), rng.standard_normal(), o2, t == 9, False)
+        infos.append(agent.update())
+    for k in infos[0]:
+        assert infos[1][k] == pytest.approx(infos[0][k], rel=1e-10, abs=1e-13), k
+    with pytest.raises(ValueError, match="takes no patches"):
+        agent.actor.forward(np.zeros((1, 1, 3, 13, 13)), patches=object())
+
+
+def test_from_plain_keeps_the_parameters_and_their_names():
+    plain = nn.conv_gru_net((2, 20, 20), 2, rng=np.random.default_rng(0), channels=(4, 4),
+                            kernels=(4, 3), strides=(2, 1), fc=(8,), hidden=5, head=(6,),
+                            fast=False)
+    fast = nn_fast.from_plain(plain)
+    assert list(fast.params) == list(plain.params)
+    assert all(fast.params[k] is plain.params[k] for k in plain.params)
+    assert [type(m).__name__ for m in fast.encoder.layers] == \
+        ["Conv2d", "ReLU", "Conv2d", "ReLU", "ToNCHW", "Flatten"]
+    assert [m.layout for m in fast.encoder.layers[::2][:2]] == ["NCHW->NHWC", "NHWC"]
+    built = nn.conv_gru_net((2, 20, 20), 2, rng=np.random.default_rng(0), channels=(4, 4),
+                            kernels=(4, 3), strides=(2, 1), fc=(8,), hidden=5, head=(6,))
+    for k in plain.params:  # the builder's default is the fast net, same initial weights
+        np.testing.assert_array_equal(built.params[k], plain.params[k])
+    obs = np.random.default_rng(1).standard_normal((2, 3, 2, 20, 20)).astype(np.float32)
+    np.testing.assert_allclose(fast.forward(obs)[0], plain.forward(obs)[0], rtol=1e-5,
+                               atol=1e-6)
+    with pytest.raises(ValueError, match="no NHWC version"):
+        nn_fast.from_plain(nn.RecurrentNet(nn.Sequential(plain.encoder.layers[0], nn.Tanh()),
+                                           nn.Sequential(), None, nn.Sequential()))
+
+
+def test_nn_alone_does_not_import_nn_fast():
+    """A student reading nn.py meets no machinery: importing it loads no nn_fast."""
+    code = "import sys, ugvlearn.nn; assert 'ugvlearn.nn_fast' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_shared_patches_give_the_same_results_and_check_their_geometry():
@@ -187,13 +277,15 @@ def test_shared_patches_give_the_same_results_and_check_their_geometry():
 
 @pytest.mark.parametrize("layout", ["NHWC", "NCHW"])
 def test_input_grad_equals_col2im_of_patch_gradient(layout):
+    """nn_fast.conv2d_input_grad == nn.col2im(dy2 W_mat^T), the plain conv's dx."""
     rng = np.random.default_rng(0)
-    x_shape = (2, 13, 11, 3) if layout == "NHWC" else (2, 3, 13, 11)
     W = rng.standard_normal((4, 3, 4, 3))
     Ho, Wo = nn.conv_output_size(13, 4, 2), nn.conv_output_size(11, 3, 2)
     dy2 = rng.standard_normal((2 * Ho * Wo, 4))
-    ref = nn.col2im(dy2 @ nn.weight_matrix(W, layout).T, x_shape, 4, 3, 2, layout)
-    np.testing.assert_allclose(nn.conv2d_input_grad(dy2, W, x_shape, 2, layout), ref,
+    ref = nn.col2im(dy2 @ W.reshape(4, -1), (2, 3, 13, 11), 4, 3, 2)  # NCHW
+    if layout == "NHWC":
+        ref = ref.transpose(0, 2, 3, 1)
+    np.testing.assert_allclose(nn_fast.conv2d_input_grad(dy2, W, ref.shape, 2, layout), ref,
                                rtol=1e-12, atol=1e-12)
 
 
@@ -206,21 +298,21 @@ def test_threads_give_bit_identical_results():
     obs = (rng.random((2, 24, 2, 84, 84)) < 0.2).astype(np.float32)
     w = rng.standard_normal((2, 24, 2)).astype(np.float32)
     runs = []
-    before = nn.num_threads()
+    before = nn_fast.num_threads()
     try:
         for k in (1, 3):
-            nn.set_num_threads(k)
+            nn_fast.set_num_threads(k)
             out, _, cache = net.forward(obs)
             net.zero_grad()
             net.backward(w, cache)
             runs.append((out.copy(), {n: g.copy() for n, g in net.grads.items()}))
     finally:
-        nn.set_num_threads(before)
+        nn_fast.set_num_threads(before)
     np.testing.assert_array_equal(runs[0][0], runs[1][0])
     for n in runs[0][1]:
         np.testing.assert_array_equal(runs[0][1][n], runs[1][1][n], err_msg=n)
     with pytest.raises(ValueError, match="n >= 1"):
-        nn.set_num_threads(0)
+        nn_fast.set_num_threads(0)
 
 
 def test_workspace_never_hands_out_live_memory():
@@ -242,7 +334,7 @@ def test_workspace_never_hands_out_live_memory():
     gb = {k: g.copy() for k, g in net.grads.items()}
     # reference: each pass alone, from scratch
     for obs, out, grads in ((a, out_a, ga), (b, out_b, gb)):
-        nn.WORKSPACE.clear()
+        nn_fast.WORKSPACE.clear()
         o, _, c = net.forward(obs)
         np.testing.assert_array_equal(o, out)
         net.zero_grad()
@@ -277,6 +369,19 @@ def test_conv2d_matches_naive(n, c, o, k, s, extra_h, extra_w, seed):
     b = rng.standard_normal(o)
     y, _ = nn.conv2d_forward(x, W, b, s)
     np.testing.assert_allclose(y, nn.conv2d_forward_naive(x, W, b, s), rtol=1e-12, atol=1e-12)
+
+
+@settings(max_examples=25, deadline=None)
+@given(n=st.integers(1, 2), c=st.integers(1, 3), k=st.integers(1, 4), s=st.integers(1, 3),
+       extra_h=st.integers(0, 6), extra_w=st.integers(0, 6), seed=st.integers(0, 2**16))
+def test_col2im_is_the_adjoint_of_im2col(n, c, k, s, extra_h, extra_w, seed):
+    """<im2col(x), d> = <x, col2im(d)> for every x and d: col2im is im2col's transpose."""
+    rng = np.random.default_rng(seed)
+    x = rng.standard_normal((n, c, k + extra_h, k + extra_w + 1))
+    cols = nn.im2col(x, k, k + 1, s)
+    d = rng.standard_normal(cols.shape)
+    assert np.vdot(cols, d) == pytest.approx(np.vdot(x, nn.col2im(d, x.shape, k, k + 1, s)),
+                                             rel=1e-12, abs=1e-12)
 
 
 @settings(max_examples=25, deadline=None)
@@ -442,13 +547,14 @@ def test_wrong_shape_and_dtype_errors():
 # ------------------------------------------------------------------ torch cross-check
 
 
-def test_matches_torch_autograd():
+@pytest.mark.parametrize("fast", [False, True], ids=["plain", "fast"])
+def test_matches_torch_autograd(fast):
     """Forward outputs and every gradient of the Table 3 layout equal torch's (float64)."""
     torch = pytest.importorskip("torch")
     rng = np.random.default_rng(0)
     net = nn.conv_gru_net((2, 20, 20), 2, rng=rng, channels=(4, 6), kernels=(8, 3),
                           strides=(4, 1), fc=(10,), hidden=7, head=(5,), final_tanh=True,
-                          dtype=F64)
+                          dtype=F64, fast=fast)
     p = {k: torch.tensor(v, requires_grad=True) for k, v in net.params.items()}
     T, B = 5, 3
     obs = rng.standard_normal((T, B, 2, 20, 20))

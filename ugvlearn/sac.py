@@ -465,31 +465,33 @@ class Critic(nn.Module):
 
 
 def build_networks(obs_shape, action_dim: int, cfg: "SACConfig", rng: np.random.Generator):
-    """Actor ``RecurrentNet`` (-> 2A: mean and raw log-std) and two ``Critic``s, per cfg."""
+    """Actor ``RecurrentNet`` (-> 2A: mean and raw log-std) and two ``Critic``s, per cfg
+    (``cfg.plain_nn``: from ``nn``'s plain layers instead of the default ``nn_fast`` ones)."""
     dtype = np.dtype(cfg.dtype)
     A = action_dim
+    fast = not cfg.plain_nn
 
     def trunk(out_dim, fc, hidden, head):
         if cfg.conv:
             return nn.conv_gru_net(tuple(obs_shape), out_dim, rng=rng, channels=cfg.channels,
                                    kernels=cfg.kernels, strides=cfg.strides,
-                                   fc=fc, hidden=hidden, head=head, dtype=dtype)
+                                   fc=fc, hidden=hidden, head=head, dtype=dtype, fast=fast)
         if len(obs_shape) != 1:
             raise ValueError(f"an MLP agent needs flat observations, received {obs_shape}; "
                              "set conv=True for images")
         return nn.mlp_net(obs_shape[0], out_dim, rng=rng, fc=fc, hidden=hidden, head=head,
-                          dtype=dtype)
+                          dtype=dtype, fast=fast)
 
     actor = trunk(2 * A, cfg.fc, cfg.gru_hidden, cfg.head)
     critics = []
     for _ in range(2):
         if cfg.gru_hidden:  # recurrent: body = encoder + fc + GRU, head on [h, a]
             t = trunk(1, cfg.fc, cfg.gru_hidden, ())
-            body = nn.RecurrentNet(t.encoder, t.pre, t.gru, nn.Sequential())
+            body = type(t)(t.encoder, t.pre, t.gru, nn.Sequential())  # plain or fast, as t
             n_in, widths = cfg.gru_hidden, cfg.head
         else:  # feed-forward: body = encoder only, every fc layer on [features, a]
             t = trunk(1, (), 0, ())
-            body = nn.RecurrentNet(t.encoder, nn.Sequential(), None, nn.Sequential())
+            body = type(t)(t.encoder, nn.Sequential(), None, nn.Sequential())
             n_in = t.head.layers[0].in_features
             widths = tuple(cfg.fc) + tuple(cfg.head)
         layers = []
@@ -567,6 +569,8 @@ class SACConfig:
     """Seed of every random number (nets, exploration, replay sampling)."""
     dtype: str = "float32"
     """Network dtype ('float64' for gradient checks)."""
+    plain_nn: bool = False
+    """Build the networks from nn.py's plain layers (slower; what the tutorials step through)."""
 
     @property
     def recurrent(self) -> bool:
