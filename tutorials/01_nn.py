@@ -12,9 +12,10 @@
 # # 01 · Neural networks by hand: Linear, Conv2d, GRU and backpropagation
 #
 # The paper's agent (Table 3) is a convolutional encoder, fully connected layers, a GRU and
-# a fully connected head. This notebook builds each piece from `ugvlearn.nn`, looks inside
-# its forward and backward passes, checks every gradient numerically, and finally assembles
-# the Table 3 actor.
+# a fully connected head. This notebook builds each piece from `ugvlearn.nn` (the plain
+# layers, written to be read), looks inside its forward and backward passes, checks every
+# gradient numerically, and finally assembles the Table 3 actor. The last section shows that
+# `ugvlearn.nn_fast`, what the trainer runs, gives the same numbers faster.
 #
 # Every layer in `ugvlearn.nn` is a pair of functions:
 #
@@ -27,6 +28,7 @@
 
 # %%
 import os
+import time
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -66,16 +68,21 @@ for name, analytic, wrt in (("x", dx, x), ("W", grads["weight"], W), ("b", grads
 # %% [markdown]
 # ## 2. Convolution as one matrix product: im2col
 #
-# A valid convolution with kernel (kh, kw) and stride s reads one kh×kw patch of the input
-# per output pixel. `im2col` copies every patch into one row of a matrix; the convolution is
-# then a single GEMM, `cols (N·Ho·Wo, kh·kw·C) @ W_mat (kh·kw·C, O)`, whose output rows are
-# the output pixels in (n, p, q) order — i.e. already an NHWC image, the next layer's input.
+# A valid convolution (padding 0) with kernel (kh, kw) and stride s, images NCHW:
+#
+# (C1)  y[n, o, p, q] = b[o] + Σ_{c,i,j} x[n, c, p·s+i, q·s+j] W[o, c, i, j]
+#
+# Shapes: x (N, C, H, W), W (O, C, kh, kw), b (O,), y (N, O, Ho, Wo) with
+# Ho = ⌊(H − kh)/s⌋ + 1. Each output pixel reads one C×kh×kw patch. `im2col` copies every patch
+# into one row of a matrix `cols` (N·Ho·Wo, C·kh·kw), in the order of `W[o].ravel()`; (C1) is
+# then a single matrix product, `cols @ W_mat + b` with `W_mat = W.reshape(O, -1).T`
+# (C·kh·kw, O), whose rows are the output pixels (n, p, q).
 #
 # Below: a 6×6 one-channel image, a 3×3 kernel, stride 1 → 4×4 = 16 patches of 9 values.
 
 # %%
 img = np.arange(36, dtype=float).reshape(1, 1, 6, 6)  # NCHW
-cols = nn.im2col(img, 3, 3, 1, layout="NCHW")
+cols = nn.im2col(img, 3, 3, 1)
 print("cols:", cols.shape)
 
 fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
@@ -92,36 +99,36 @@ plt.show()
 assert np.array_equal(cols[5], img[0, 0, 1:4, 1:4].ravel())  # row 5 = output pixel (1, 1)
 
 # %% [markdown]
-# The GEMM result equals the loop definition of the convolution
-# y[n, o, p, q] = b[o] + Σ_{c,i,j} x[n, c, p·s+i, q·s+j] W[o, c, i, j]:
+# The GEMM result equals the loop definition (C1), `nn.conv2d_forward_naive`:
 
 # %%
 x = rng.standard_normal((2, 3, 11, 9))
 Wc = rng.standard_normal((4, 3, 3, 3))
 bc = rng.standard_normal(4)
-y_fast, conv_cache = nn.conv2d_forward(x, Wc, bc, stride=2)
+y_gemm, conv_cache = nn.conv2d_forward(x, Wc, bc, stride=2)
 y_loop = nn.conv2d_forward_naive(x, Wc, bc, stride=2)
-print("output", y_fast.shape, "max |fast - loop| =", np.abs(y_fast - y_loop).max())
-assert np.allclose(y_fast, y_loop, atol=1e-12)
+print("output", y_gemm.shape, "max |gemm - loop| =", np.abs(y_gemm - y_loop).max())
+assert np.allclose(y_gemm, y_loop, atol=1e-12)
 
 # %% [markdown]
-# Backward: `dW_mat = colsᵀ dy` and `dcols = dy W_matᵀ`; then `col2im` adds every patch
-# gradient back where the patch came from (overlapping patches add up). The library computes
-# the same dx without the big `dcols` matrix: for each kernel offset (i, j) one small product
-# `dy @ W[:, :, i, j]` is added into the strided slice `dx[:, i::s, j::s]`
-# (`nn.conv2d_input_grad`). Check both against finite differences:
+# Backward. With dy (N, O, Ho, Wo) laid out as dy2 (N·Ho·Wo, O), rows like `cols`:
+#
+# * dW_mat = colsᵀ dy2  (C·kh·kw, O), reshaped to W's (O, C, kh, kw); db = Σ_rows dy2
+# * dcols = dy2 W_matᵀ  (N·Ho·Wo, C·kh·kw), and dx = `col2im(dcols)` (N, C, H, W): every
+#   patch gradient is added back where the patch came from (overlapping patches add up).
+#
+# `col2im` is the adjoint (transpose) of `im2col`. Check the whole backward pass against
+# finite differences:
 
 # %%
-dy = rng.standard_normal(y_fast.shape)
+dy = rng.standard_normal(y_gemm.shape)
 dx, grads = nn.conv2d_backward(dy, conv_cache)
 loss = lambda: float(np.sum(dy * nn.conv2d_forward(x, Wc, bc, 2)[0]))  # noqa: E731
 err_x = relative_error(dx, numeric_gradient(loss, x))
 err_W = relative_error(grads["weight"], numeric_gradient(loss, Wc))
-dy_nhwc = dy.transpose(0, 2, 3, 1).reshape(-1, 4)  # rows (n, p, q), as the GEMM produces them
-dx_col2im = nn.col2im(dy_nhwc @ nn.weight_matrix(Wc, "NCHW").T, x.shape, 3, 3, 2, "NCHW")
-print(f"conv: dx error {err_x:.1e}, dW error {err_W:.1e}, "
-      f"|dx - col2im(dcols)| = {np.abs(dx - dx_col2im).max():.1e}")
-assert err_x < 1e-6 and err_W < 1e-6 and np.allclose(dx, dx_col2im, atol=1e-12)
+err_b = relative_error(grads["bias"], numeric_gradient(loss, bc))
+print(f"conv: dx error {err_x:.1e}, dW error {err_W:.1e}, db error {err_b:.1e}")
+assert max(err_x, err_W, err_b) < 1e-6
 
 # %% [markdown]
 # ## 3. The GRU and backpropagation through an episode reset
@@ -193,11 +200,11 @@ assert max(errors.values()) < 1e-6
 # The module classes wrap the pairs: each has `params` and `grads` dicts (same keys,
 # torch-style names), `forward(x) -> (y, cache)` and `backward(dy, cache)`, which
 # **accumulates** into `grads` (call `zero_grad()` first). `RecurrentNet` chains an
-# encoder, optional extra inputs, fully connected layers, a GRU and a head over (T, B)
-# sequences — exactly the shape of Table 3:
+# encoder, fully connected layers, a GRU and a head over (T, B) sequences: the shape of
+# Table 3. `fast=False` builds it from the plain layers above:
 
 # %%
-actor = nn.paper_actor(rng=rng)
+actor = nn.paper_actor(rng=np.random.default_rng(0), fast=False)
 print(actor.encoder)
 print(f"{actor.num_params():,} parameters")
 Tn, Bn = (2, 2) if SMALL else (8, 4)
@@ -228,40 +235,51 @@ print(f"loss {first_loss:.4f} -> {loss:.4f}")
 assert loss < first_loss
 
 # %% [markdown]
-# Several networks that read the same observations through the same first convolution (in
-# SAC: the actor, two critics and two target critics) need its im2col only once:
-# `input_patches(obs)` builds it, and `forward(obs, patches=...)` reads it instead of
-# copying the patches again. Same numbers, one big copy instead of five.
+# ## 5. The same numbers, faster: `ugvlearn.nn_fast`
+#
+# The trainer builds its networks with the default `fast=True`: `nn_fast.from_plain` turns
+# the plain net into one with the same layers and the same parameter arrays, computed in an
+# NHWC layout (one convolution's GEMM output is the next one's input), with reused buffers,
+# in-place ReLUs and one im2col shared by the SAC agent's five networks. The outputs agree
+# to float32 rounding; `SACConfig.plain_nn = True` (`ugvlearn train --set
+# sac.plain_nn=true`) trains with the plain layers instead.
 
 # %%
-other = nn.paper_actor(rng=np.random.default_rng(1))  # another net, same first conv
-patches = actor.input_patches(obs)
-print("shared patches", patches.cols.shape)
-for net in (actor, other):
-    np.testing.assert_array_equal(net.forward(obs, patches=patches)[0], net.forward(obs)[0])
+plain = nn.paper_actor(rng=np.random.default_rng(1), fast=False)
+fast = nn.paper_actor(rng=np.random.default_rng(1))
+print(type(fast).__module__, fast.encoder.layers[0])
+times = {}
+for name, net in (("plain", plain), ("fast", fast)):
+    t0 = time.perf_counter()
+    out, _, cache = net.forward(obs)
+    net.zero_grad()
+    net.backward(np.ones_like(out), cache)
+    times[name] = time.perf_counter() - t0
+    print(f"{name}: forward + backward {1e3 * times[name]:.0f} ms")
+np.testing.assert_allclose(fast.forward(obs)[0], plain.forward(obs)[0], rtol=1e-4, atol=1e-5)
+np.testing.assert_allclose(fast.grads["encoder.0.weight"], plain.grads["encoder.0.weight"],
+                           rtol=1e-3, atol=1e-5)
 
 # %% [markdown]
 # ## Summary
 #
-# * Each layer is a forward/backward pair with a named cache; modules add parameter dicts.
-# * A convolution is im2col + one GEMM; in NHWC the GEMM output is the next layer's input.
-#   Nets with the same first convolution of the same input can share its im2col (`Patches`).
+# * Each layer is a forward/backward pair with a named cache; modules add parameter dicts
+#   and accumulate gradients.
+# * A convolution is im2col + one GEMM; its input gradient is col2im, the adjoint of im2col,
+#   of the patch gradients.
 # * A GRU over a sequence is one GEMM for all input projections, then a loop over time;
 #   BPTT runs the loop backwards, and `starts` cuts both the memory and its gradient.
 # * Finite differences in float64 check every gradient to ~1e-8.
+# * `nn_fast` computes the same networks faster; the plain ones are a flag away.
 #
 # ## Exercises
 #
-# 1. Show that `col2im` is the adjoint of `im2col`: ⟨im2col(x), c⟩ = ⟨x, col2im(c)⟩ for
-#    random x and c (checked below).
-# 2. Add a `Sigmoid` layer pair and check its gradient with `numeric_gradient`.
-# 3. Why does the GRU's `dh0` vanish for a row whose episode starts at step 0?
-
-# %%
-xe = rng.standard_normal((2, 7, 8, 3))  # NHWC
-ce = nn.im2col(xe, 3, 2, 2).copy()
-c_rand = rng.standard_normal(ce.shape)
-lhs = float(np.sum(ce * c_rand))
-rhs = float(np.sum(xe * nn.col2im(c_rand, xe.shape, 3, 2, 2)))
-print(f"<im2col(x), c> = {lhs:.6f}, <x, col2im(c)> = {rhs:.6f}")
-assert abs(lhs - rhs) < 1e-9 * max(1.0, abs(lhs))
+# Solutions: `tutorials/solutions/01_nn.py`.
+#
+# 1. Show numerically that `col2im` is the adjoint of `im2col`: ⟨im2col(x), c⟩ = ⟨x, col2im(c)⟩
+#    for random x (N, C, H, W) and c of im2col's output shape.
+# 2. Write a sigmoid forward/backward pair in the style of `relu_forward` / `relu_backward`
+#    (use `nn.sigmoid`) and check its backward pass with `numeric_gradient`.
+# 3. Why is the GRU's `dh0` exactly zero for a row whose episode starts at step 0? Check it.
+# 4. A 1×1 convolution with stride 1 is a `Linear` layer applied at every pixel. Show that
+#    `conv2d_forward` with W (O, C, 1, 1) equals `linear_forward` on the pixels (N·H·W, C).
