@@ -1,13 +1,15 @@
 """Speed of the paper's actor network (Table 3) in ugvlearn.nn, and in torch side by side.
 
-    python benchmarks/bench_nn.py [--repeats 7] [--threads 2]
+    python benchmarks/bench_nn.py [--repeats 7] [--threads 2] [--plain]
 
 Times (medians over repeats, float32, input 2x84x84):
   act       batch 1, one step, hidden state carried (what the rover does at run time)
   fwd 32x8  forward over 32 sequences x 8 steps
   train BxT forward + backward to every parameter, at 32x8 and 64x8
-and, when torch is importable, the same network in torch in the same run and the ratios
-NumPy / torch. Also the peak memory (tracemalloc, NumPy allocations) of one 32x8 training step,
+for the trainer's network (``nn_fast``, the builders' default), with ``--plain`` also for the
+same network from ``nn``'s plain layers (``fast=False``), and, when torch is importable, the
+same network in torch in the same run and the ratios NumPy / torch. Also the peak memory
+(tracemalloc, NumPy allocations) of one 32x8 training step,
 and a *floor*: the time of the network's matrix products alone (every GEMM a 32x8 forward, and
 a forward + backward, must do, timed one by one with ``np.matmul`` into ready buffers). No
 NumPy implementation that does its multiply-adds through ``matmul`` can be faster than the
@@ -24,7 +26,7 @@ import tracemalloc
 
 import numpy as np
 
-from ugvlearn import nn
+from ugvlearn import nn, nn_fast
 
 
 def median_time(fn, repeats: int, warmup: int = 2) -> float:
@@ -152,7 +154,7 @@ def gemm_floor_ms(shapes, repeats: int) -> float:
 def peak_train_memory_mb(net, rng) -> float:
     obs = (rng.random((8, 32, 2, 84, 84)) < 0.2).astype(np.float32)
     dout = np.ones((8, 32, 2), np.float32)
-    nn.WORKSPACE.clear()  # count the reusable workspace too: it is part of a step's memory
+    nn_fast.WORKSPACE.clear()  # count the reusable workspace too: it is part of a step's memory
     tracemalloc.start()
     out, _, cache = net.forward(obs)
     net.zero_grad()
@@ -167,24 +169,29 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--threads", type=int, default=2, help="torch threads (this machine: 2)")
+    ap.add_argument("--plain", action="store_true", help="also time nn's plain layers")
     args = ap.parse_args(argv)
 
     rng = np.random.default_rng(0)
     net = nn.paper_actor(rng=rng)
     ours = numpy_cases(net, rng)
+    plain = numpy_cases(nn.paper_actor(rng=np.random.default_rng(0), fast=False), rng) \
+        if args.plain else None
     theirs = torch_cases(args.threads)
     print(f"paper actor: {net.num_params():,} parameters, float32; medians of "
           f"{args.repeats} runs")
-    print(f"{'case':<12} {'numpy ms':>10} {'torch ms':>10} {'ratio':>7}")
+    print(f"{'case':<12} {'numpy ms':>10} {'torch ms':>10} {'ratio':>7}"
+          + (f" {'plain ms':>10}" if plain else ""))
     for name, fn in ours.items():
         reps = args.repeats * (10 if name == "act" else 1)
         t_np = median_time(fn, reps) * 1e3
-        if theirs is None:
-            print(f"{name:<12} {t_np:>10.2f} {'-':>10} {'-':>7}")
-        else:
-            # interleave: our run, then theirs, so both see the same machine load
-            t_th = median_time(theirs[name], reps) * 1e3
-            print(f"{name:<12} {t_np:>10.2f} {t_th:>10.2f} {t_np / t_th:>7.2f}")
+        # interleave: our run, then theirs, so both see the same machine load
+        t_th = None if theirs is None else median_time(theirs[name], reps) * 1e3
+        line = f"{name:<12} {t_np:>10.2f} " + (f"{'-':>10} {'-':>7}" if t_th is None else
+                                                f"{t_th:>10.2f} {t_np / t_th:>7.2f}")
+        if plain:
+            line += f" {median_time(plain[name], reps) * 1e3:>10.2f}"
+        print(line)
     print(f"peak memory of one 32x8 training step (numpy allocations): "
           f"{peak_train_memory_mb(net, rng):.0f} MB")
     act_shapes, _ = gemm_shapes(B=1, T=1)
