@@ -1,6 +1,6 @@
 """How much can *any* state-dependent choice of v_max gain over a fixed one in this world?
 
-    python benchmarks/bench_adaptive.py [--maps 50] [--set test] [--workers 2] [--camera]
+    python benchmarks/bench_adaptive.py [--maps 50] [--set test] [--workers 2]
 
 Before asking a learned policy to beat every fixed setting (issue 6), this measures what
 hand-written rules get on the same held-out maps and env as ``ugvlearn evaluate`` (laptop
@@ -15,13 +15,13 @@ time, 1.0 = the straight distance at 4.5 m/s):
   replan         the fastest of 4.5 / 3.5 / 2.5 / 1.5 m/s whose new plan is "ok" and
                  stays under 3 m/s^2 lateral for 2 s (one planner call per candidate)
   probe-v        4.5 m/s if the plan at 4.5 m/s passes replan's test, else v: what the
-                 ``o_plan`` channel shows with ``env.plan_probe`` (one planner call)
+                 ``o_plan`` channel shows (the probe; one planner call)
   probe-levels   the same at the laptop preset's two speeds, 4.0 / 2.5 m/s
 
 replan, probe-2.5 and probe-levels live in ``ugvlearn.rules`` (``ugvlearn evaluate`` compares
 policies with them); the others are this benchmark's.
   visible        replan's v, capped so that the rover could stop inside the stretch of its
-                 plan the sensor sees free *now* (matters with ``--camera``)
+                 plan the sensor sees free *now* (within range, not behind a known obstacle)
   rollout-known  an oracle that *simulates* each candidate 2 steps ahead (then 3 steps at
                  1.5 m/s) on a copy of the env whose world is only the known map, and takes
                  the fastest that does not crash: the best use of what the rover knows
@@ -30,9 +30,9 @@ policies with them); the others are this benchmark's.
 
 The rules only read the env's state; they are not policies a rover could run as such
 (rollouts need a simulator), but they show whether the information to beat fixed settings
-is there, and where the remaining failures come from. ``--camera`` replaces the paper's
-all-around perception by a forward depth camera (87 deg field of view, line of sight), the
-default world of sessions 1-3.
+is there, and where the remaining failures come from. Sessions 1-3 also ran these rules
+with a forward depth camera (87 deg field of view, line of sight; ``--camera``, removed with
+camera sensing after commit 08f2ded).
 """
 
 from __future__ import annotations
@@ -55,11 +55,7 @@ from ugvlearn.rules import CANDIDATES, GRIP_MARGIN, peak_lateral_acceleration
 # the laptop preset's world. The rules read no observation (they call env.probe() themselves)
 # and choose v_max themselves, so they drive in the env of a fixed setting (no levels)
 ENV = dataclasses.replace(E.fixed_setting_config(train.make_config("laptop").env),
-                          info_timing=False, n_obstacles=250)
-#: ``--camera``: a forward depth camera (87 deg, line of sight) instead of the paper's
-#: all-around 5 m perception, the world of sessions 1-3.
-CAMERA = dataclasses.replace(ENV, world=dataclasses.replace(
-    ENV.world, sensing_fov=math.radians(87.0), line_of_sight=True))
+                          n_obstacles=250)
 
 
 def rule_nearest(env) -> float:
@@ -88,7 +84,7 @@ def _survives(env, v: float, known_only: bool) -> bool:
     if known_only:  # the world becomes what the rover knows: no surprises
         g = OccupancyGrid(e.world.known.occupied.copy(), e.world.map.grid.resolution,
                           e.world.map.grid.origin)
-        e.world.known.true, e.world._clearance = g, g.distance_to_obstacle()
+        e.world.set_truth(g)
     for u in (v, v, 1.5, 1.5, 1.5):
         _, _, term, trunc, info = e.step(E.params_to_action(u, 6.0, e.config))
         if info["collided"]:
@@ -100,8 +96,8 @@ def _survives(env, v: float, known_only: bool) -> bool:
 
 def visible_free_distance(env, reach: float = 6.0) -> float:
     """Arc length (m) along the plan ahead that the sensor sees *now* as free: the first
-    point of the plan that is out of range, outside the field of view or behind a known
-    obstacle (ray sampled every half cell) ends it."""
+    point of the plan that is out of range or behind a known obstacle (ray sampled every half
+    cell) ends it."""
     w = env.world
     p, yaw, res = w.state.p, w.state.yaw, w.map.grid.resolution
     if env.plan is None:
@@ -117,8 +113,7 @@ def visible_free_distance(env, reach: float = 6.0) -> float:
     for q, sq in zip(ahead[1:], s[1:]):
         rel = q - p
         d = float(np.hypot(*rel))
-        off = (math.atan2(rel[1], rel[0]) - yaw + math.pi) % (2 * math.pi) - math.pi
-        if d > c.sensing_range or abs(off) > 0.5 * c.sensing_fov:
+        if d > c.sensing_range:
             return float(sq)
         ray = p + np.outer(np.linspace(0, 1, max(2, int(d / (0.5 * res)) + 1)), rel)
         cells = np.clip((ray / res).astype(int), 0, [occ.shape[1] - 1, occ.shape[0] - 1])
@@ -166,7 +161,8 @@ def episode(job) -> tuple[bool, float, float, float]:
         _, _, term, trunc, info = env.step(E.params_to_action(v, 6.0, config))
         done = term or trunc
     ok = bool(info["reached"])
-    return ok, env.world.time, env.score() if ok else 0.0, float(np.mean(vs))
+    score = E.travel_score(env.world.map, env.world.time, config.v_max_range[1])
+    return ok, env.world.time, score if ok else 0.0, float(np.mean(vs))
 
 
 def main(argv=None):
@@ -177,13 +173,10 @@ def main(argv=None):
     ap.add_argument("--fixed", type=float, nargs="*", default=[1.5, 2.0, 2.5, 3.0, 3.5, 4.0,
                                                                4.5])
     ap.add_argument("--rules", nargs="*", default=list(RULES))
-    ap.add_argument("--camera", action="store_true",
-                    help="sense with a forward depth camera (87 deg, line of sight)")
     args = ap.parse_args(argv)
-    config = CAMERA if args.camera else ENV
+    config = ENV
     seeds = W.evaluation_seeds(args.set, args.maps)
-    sensor = "camera 87 deg, line of sight" if args.camera else "all around"
-    print(f"{args.maps} maps of set {args.set!r}, 250 obstacles, a_max 6, sensing {sensor}")
+    print(f"{args.maps} maps of set {args.set!r}, 250 obstacles, a_max 6, sensing all around")
     print("| rule | success | travel time of successes (s) | score | mean v_max |")
     print("|---|---|---|---|---|")
     with ProcessPoolExecutor(args.workers) as pool:

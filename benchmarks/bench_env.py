@@ -49,10 +49,10 @@ def run_setting(env: E.ParamControlEnv, v_max: float, a_max: float, seeds) -> di
 
 def render_ms(env: E.ParamControlEnv, n: int = 2000) -> float:
     """Mean milliseconds of one observation render at the current env state."""
-    env._observe()
+    env.observe()
     t0 = time.perf_counter()
     for _ in range(n):
-        env._observe()
+        env.observe()
     return 1000 * (time.perf_counter() - t0) / n
 
 
@@ -70,7 +70,7 @@ def main(argv=None) -> list[dict]:
         print(text, flush=True)
         lines.append(text)
 
-    env = E.ParamControlEnv()
+    env = E.ParamControlEnv(E.EnvConfig(info_timing=True))      # plan ms: wall clock
     seeds = W.evaluation_seeds(args.set, args.maps)
     n_obs = W.EVAL_SETS[args.set][2]
     say(f"{len(seeds)} held-out maps of set {args.set!r}, {n_obs} obstacles, "

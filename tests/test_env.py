@@ -1,11 +1,15 @@
-"""Tests for ugvlearn.env: Gymnasium API, action mapping, observation cells, Eq. 6, seeding."""
+"""Tests for ugvlearn.env: Gymnasium API, action mapping, observation cells, Eq. 6, seeding,
+what a fixed setting ignores; ugvlearn.gym_compat's stand-in Box."""
 
 import dataclasses
+import json
+import math
 
 import numpy as np
 import pytest
 
 from ugvlearn import env as E
+from ugvlearn import gym_compat, train
 from ugvlearn import world as W
 from ugvlearn.bspline import UniformBSpline
 from ugvlearn.grid import OccupancyGrid
@@ -44,10 +48,27 @@ def roll(env, action, options, max_steps=1000):
 
 
 # --------------------------------------------------------------------------------- API
-def test_gymnasium_check_env():
+def test_gymnasium_check_env_on_the_default_env():
+    """The default env (250 obstacles, no wall-clock times in info) passes Gymnasium's
+    checker, which steps it twice from the same seed and compares observations and infos."""
     gym_checker = pytest.importorskip("gymnasium.utils.env_checker")
-    env = E.ParamControlEnv(E.EnvConfig(n_obstacles=60, info_timing=False))  # wall clock off
-    gym_checker.check_env(env, skip_render_check=True)
+    gym_checker.check_env(E.ParamControlEnv(), skip_render_check=True)
+    timed = E.ParamControlEnv(E.EnvConfig(info_timing=True))
+    with pytest.raises(AssertionError, match="info"):           # why timing is opt-in
+        gym_checker.check_env(timed, skip_render_check=True)
+
+
+def test_the_stand_in_box_behaves_like_gymnasiums():
+    spaces = pytest.importorskip("gymnasium.spaces")
+    ours = gym_compat.Box(-1.0, 1.0, (3, 4), np.float32)
+    theirs = spaces.Box(low=-1.0, high=1.0, shape=(3, 4), dtype=np.float32)
+    assert ours.shape == theirs.shape and ours.dtype == theirs.dtype
+    assert np.array_equal(ours.low, theirs.low) and np.array_equal(ours.high, theirs.high)
+    ours.seed(3)
+    x = ours.sample()
+    assert x.dtype == np.float32 and ours.contains(x) and theirs.contains(x)
+    for y in (np.full((3, 4), 1.5, np.float32), np.zeros((4, 3), np.float32)):
+        assert ours.contains(y) == theirs.contains(y) == False  # noqa: E712
 
 
 def test_action_mapping_and_baseline():
@@ -132,31 +153,19 @@ def test_plan_channel_draws_the_plan_ahead():
     assert E.render_observation(known, 0.1, p, np.zeros(2), p, E.EnvConfig()).shape[0] == 2
 
 
-def test_env_plan_channel_follows_the_trajectory():
-    env = E.ParamControlEnv(E.EnvConfig(plan_horizon=1.0), replan=straight_planner)
-    obs, _ = env.reset(seed=1, options={"world_map": corridor_map()})
-    assert obs.shape == (3, 84, 84) and env.observation_space.shape == (3, 84, 84)
-    assert not obs[2].any()                                   # no plan yet
-    obs, *_ = env.step(E.params_to_action(2.0, 6.0, env.config))
-    t = env.world.tracker.clock
-    pts, values = E.plan_trace(env.plan.trajectory, t, env.config)
-    assert np.allclose(pts[0], env.plan.trajectory.position(np.array([t]))[0])
-    assert np.all(values == 1.0)                                  # plan_grip 0: never marked
-    assert obs[2].sum() >= 0.8 * np.linalg.norm(pts[-1] - pts[0]) / 0.1   # ~ its length
-
-
-def test_plan_probe_shows_full_speed_without_changing_the_drive():
-    """With plan_probe, o_plan is the planner's answer at (v_hi, a_lo) from the current state;
-    the rover still follows the agent's plan, so a fixed policy drives exactly as without."""
+def test_probe_shows_full_speed_without_changing_the_drive():
+    """o_plan is the planner's answer at (v_hi, a_lo) from the current state; the rover still
+    follows the agent's plan, so a fixed policy drives exactly as without the channel."""
     calls = []
 
     def recording(state, goal, grid, v_max, a_max, previous=None, config=None):
         calls.append((v_max, a_max))
         return straight_planner(state, goal, grid, v_max, a_max)
 
-    probing = E.EnvConfig(plan_horizon=1.0, plan_probe=True)
+    probing = E.EnvConfig(plan_horizon=1.0)
     env = E.ParamControlEnv(probing, replan=recording)
     obs, _ = env.reset(seed=1, options={"world_map": corridor_map()})
+    assert obs.shape == env.observation_space.shape == (3, 84, 84)
     assert calls == [(4.5, 6.0)] and (obs[2] == 1).sum() >= 0.8 * 4.5 / 0.1  # 4.5 m of probe
     calls.clear()
     obs, *_ = env.step(E.params_to_action(2.0, 8.0, probing))
@@ -167,12 +176,32 @@ def test_plan_probe_shows_full_speed_without_changing_the_drive():
     assert np.linalg.norm(pts[-1] - pts[0]) == pytest.approx(4.5, abs=0.2) and (values == 1).all()
 
     traces = []
-    for config in (E.EnvConfig(), E.EnvConfig(plan_horizon=1.5, plan_grip=3.0, plan_probe=True)):
-        env = E.ParamControlEnv(dataclasses.replace(config, info_timing=False))
+    for config in (E.EnvConfig(), E.EnvConfig(plan_horizon=1.5, plan_grip=3.0)):
+        env = E.ParamControlEnv(config)
         r = E.run_episode(env, E.FixedParamPolicy(3.0, 6.0, env.config), seed=0,
                           options={"world_map": corridor_map(obstacle_at=7.0)})
         traces.append(r.trace)
     assert np.array_equal(traces[0], traces[1])
+
+
+def test_a_fixed_setting_ignores_exactly_what_fixed_setting_config_resets():
+    """fixed_setting_config changes only FIXED_SETTING_IGNORES (to their defaults); apart from
+    the v_max levels (which would snap the fixed v_max) none changes a fixed setting's drive:
+    the probe, the observation and the rewards are not read."""
+    laptop = train.make_config("laptop").env
+    fixed = E.fixed_setting_config(laptop)
+    a, b = dataclasses.asdict(laptop), dataclasses.asdict(fixed)
+    assert {k for k in a if a[k] != b[k]} <= set(E.FIXED_SETTING_IGNORES)
+    assert {k for k in a if a[k] != b[k]} >= {"plan_horizon", "v_max_levels", "obs_size"}
+    assert all(b[k] == getattr(E.EnvConfig(), k) for k in E.FIXED_SETTING_IGNORES)
+    traces = []
+    for config in (dataclasses.replace(laptop, v_max_levels=()), fixed):
+        env = E.ParamControlEnv(dataclasses.replace(config, max_steps=25))
+        r = E.run_episode(env, E.FixedParamPolicy(2.5, 6.0, env.config),
+                          options={"world_map": corridor_map(obstacle_at=7.0)})
+        traces.append((r.trace, r.actions, r.outcome))
+    assert np.array_equal(traces[0][0], traces[1][0]) and traces[0][2] == traces[1][2]
+    assert np.array_equal(traces[0][1], traces[1][1])
 
 
 def test_a_probe_that_is_not_ok_is_drawn_all_minus_one():
@@ -180,7 +209,7 @@ def test_a_probe_that_is_not_ok_is_drawn_all_minus_one():
         r = straight_planner(state, goal, grid, v_max, a_max)
         return PlanResult(r.trajectory, "failed", "test", time_s=0.0)
 
-    env = E.ParamControlEnv(E.EnvConfig(plan_horizon=1.0, plan_probe=True), replan=failing)
+    env = E.ParamControlEnv(E.EnvConfig(plan_horizon=1.0), replan=failing)
     obs, _ = env.reset(seed=1, options={"world_map": corridor_map()})
     assert (obs[2] == -1).sum() >= 40 and not (obs[2] == 1).any()
 
@@ -205,9 +234,9 @@ def test_plan_trace_marks_what_needs_more_grip():
             w = self._w(t)
             return -4.5 * np.column_stack([np.cos(w), np.sin(w)])
 
-    pts, v = E.plan_trace(Circle(), 0.0, E.EnvConfig(plan_horizon=1.0, plan_grip=4.0))
+    pts, v = E.plan_trace(Circle(), E.EnvConfig(plan_horizon=1.0, plan_grip=4.0))
     assert pts.shape == (11, 2) and np.all(v == -1.0)
-    _, v = E.plan_trace(Circle(), 0.0, E.EnvConfig(plan_horizon=1.0, plan_grip=5.0))
+    _, v = E.plan_trace(Circle(), E.EnvConfig(plan_horizon=1.0, plan_grip=5.0))
     assert np.all(v == 1.0)
 
 
@@ -256,20 +285,15 @@ def test_progress_reward_adds_the_distance_made_good():
     assert per_step[2.0] > 1.6 * per_step[1.0]
 
 
-def test_score_reward_is_the_evaluation_score():
-    env = E.ParamControlEnv(E.EnvConfig(reward="score"), replan=straight_planner)
-    rewards, flags, info = roll(env, E.params_to_action(2.0, 6.0, env.config),
-                                {"world_map": corridor_map()})
+def test_travel_score_is_the_straight_time_at_full_speed_over_the_travel_time():
+    env = E.ParamControlEnv(replan=straight_planner)
+    _, _, info = roll(env, E.params_to_action(2.0, 6.0, env.config),
+                      {"world_map": corridor_map()})
     wm = env.world.map
     d = float(np.linalg.norm(wm.goal - wm.start))
-    assert info["reached"] and all(r == 0.0 for r in rewards[:-1])
-    assert rewards[-1] == pytest.approx((d / 4.5) / info["time"])
-    assert 0.2 < rewards[-1] < 0.5          # about v / v_hi = 2 / 4.5 (goal radius 0.5 m)
-    rewards, _, info = roll(env, E.params_to_action(2.0, 6.0, env.config),
-                            {"world_map": corridor_map(obstacle_at=7.0)})
-    assert info["collided"] and rewards == [0.0] * len(rewards)
-    with pytest.raises(ValueError, match="reward must be"):
-        E.ParamControlEnv(E.EnvConfig(reward="fast"))
+    score = E.travel_score(wm, info["time"], 4.5)
+    assert info["reached"] and score == pytest.approx((d / 4.5) / info["time"])
+    assert 0.2 < score < 0.5                # about v / v_hi = 2 / 4.5 (goal radius 0.5 m)
 
 
 def test_reward_step_limit():
@@ -284,6 +308,9 @@ def test_reward_step_limit():
 # ------------------------------------------------------------------------ real planner
 def test_info_fields_and_timing():
     env = E.ParamControlEnv()
+    env.reset(seed=2, options={"n_obstacles": 50})
+    assert env.step(E.params_to_action(1.5, 6.0, env.config))[4]["planner_time_s"] is None
+    env = E.ParamControlEnv(E.EnvConfig(info_timing=True))              # opt-in wall clock
     _, info0 = env.reset(seed=2, options={"n_obstacles": 50})
     _, _, _, _, info = env.step(E.params_to_action(1.5, 6.0, env.config))
     for key in ("position", "velocity", "heading", "yaw_rate", "time", "v_max", "a_max",
@@ -341,3 +368,23 @@ def test_map_options_and_eval_seed():
 def test_control_period_must_be_whole_steps():
     with pytest.raises(ValueError):
         E.ParamControlEnv(E.EnvConfig(control_period=0.25), replan=straight_planner)  # 12.5 steps
+
+
+def test_saved_runs_with_removed_env_options_load_only_with_the_behaviour_that_remains():
+    """train.config_from_dict reads a config saved before reward="score", the followed-plan
+    o_plan and camera sensing were removed: with the values that remain it is today's config,
+    with any other it is refused (the commit that still has the option can load it)."""
+    saved = json.loads(json.dumps(train.config_to_dict(train.make_config("laptop"))))
+    saved["env"].update(reward="eq6", plan_probe=True)
+    saved["env"]["world"].update(sensing_fov=2 * math.pi, line_of_sight=False)
+    assert train.config_from_dict(saved) == train.make_config("laptop")
+    tiny = json.loads(json.dumps(train.config_to_dict(train.make_config("tiny"))))
+    tiny["env"]["plan_probe"] = False                  # no third channel: nothing to draw
+    assert train.config_from_dict(tiny) == train.make_config("tiny")
+    for where, key, value in ((None, "reward", "score"), (None, "plan_probe", False),
+                              ("world", "sensing_fov", math.radians(87)),
+                              ("world", "line_of_sight", True)):
+        bad = json.loads(json.dumps(saved))
+        (bad["env"] if where is None else bad["env"][where])[key] = value
+        with pytest.raises(ValueError, match=f"removed after commit 08f2ded.*{key}"):
+            train.config_from_dict(bad)

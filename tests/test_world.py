@@ -1,4 +1,5 @@
-"""Tests for ugvlearn.world: maps, curriculum, seeds, bicycle, L1 guidance, grip, sensing."""
+"""Tests for ugvlearn.world (maps, curriculum, seeds, bicycle, grip, collisions) and its
+companions ugvlearn.control (L1 guidance, speed PI) and ugvlearn.sensing (the known map)."""
 
 import math
 
@@ -6,6 +7,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from ugvlearn import control as C
+from ugvlearn import sensing as S
 from ugvlearn import world as W
 from ugvlearn.grid import OccupancyGrid
 
@@ -88,8 +91,7 @@ def test_seed_sets_are_disjoint():
     evals = [set(W.evaluation_seeds(name).tolist()) for name in W.EVAL_SETS]
     assert all(not (s & train) for s in evals)
     assert all(not (evals[i] & evals[j]) for i in range(len(evals)) for j in range(i))
-    assert all(W.is_evaluation_seed(s) for s in evals[0])
-    assert len(W.evaluation_maps("val", 2)) == 2
+    assert all(s >= W.EVAL_SEED_BASE for s in evals[0])
 
 
 def test_the_final_set_is_held_out_from_every_other_set_and_from_training():
@@ -104,7 +106,6 @@ def test_the_final_set_is_held_out_from_every_other_set_and_from_training():
         assert not set(final.tolist()) & set(W.evaluation_seeds(name).tolist()), name
     train = {W.training_seed(r, e) for r in range(2) for e in range(200)}
     assert not set(final.tolist()) & train
-    assert all(W.is_evaluation_seed(s) for s in final)
 
 
 # ---------------------------------------------------------------------------------- bicycle
@@ -166,10 +167,11 @@ def test_grip_limit_slides_wide():
 
 # ------------------------------------------------------------------------------- L1 / PI
 def test_l1_distance_formula():
-    c = W.ControllerConfig()
-    assert W.l1_distance(4.0, c) == pytest.approx(0.75 * 1.0 * 4.0 / math.pi)
-    assert W.l1_distance(0.0, c) == c.l1_min_distance
-    a_lat, steer = W.l1_steering(0.3, 2.0, 1.0, 0.31, c)
+    c = C.ControllerConfig()
+    assert W.ControllerConfig is C.ControllerConfig and W.Path is C.Path   # what World takes
+    assert C.l1_distance(4.0, c) == pytest.approx(0.75 * 1.0 * 4.0 / math.pi)
+    assert C.l1_distance(0.0, c) == c.l1_min_distance
+    a_lat, steer = C.l1_steering(0.3, 2.0, 1.0, 0.31, c)
     assert a_lat == pytest.approx(4 * 0.75 ** 2 * 4.0 * math.sin(0.3))
     assert steer == pytest.approx(math.atan(0.31 * a_lat / 4.0))
 
@@ -244,7 +246,7 @@ def test_goal_reached_stops_drive():
 def test_sensing_range_and_accumulation():
     rng = np.random.default_rng(3)
     m = W.generate_map(rng, 250)
-    known = W.KnownMap(m.grid, sensing_range=5.0, inflate_radius=0.25)
+    known = S.KnownMap(m.grid, sensing_range=5.0, inflate_radius=0.25)
     p = np.array([25.05, 25.05])                             # a cell centre
     known.sense(p)
     cells = np.argwhere(known.occupied)                      # (k, 2) [iy, ix]
@@ -262,26 +264,36 @@ def test_sensing_range_and_accumulation():
     assert np.array_equal(known.inflated, ref)               # incremental == from scratch
 
 
-def test_field_of_view_and_line_of_sight():
+def test_sensing_sees_all_around_and_through_obstacles():
+    """The paper's map server: every obstacle within range, behind the rover and behind other
+    obstacles too; none beyond the range."""
     rows = np.array([[W.CYLINDER, 12.0, 10.0, 0.8, 0.0, 0.0],    # 2 m ahead
-                     [W.CYLINDER, 14.0, 10.0, 0.4, 0.0, 0.0],    # 4 m ahead, hidden by it
-                     [W.CYLINDER, 7.0, 10.0, 0.6, 0.0, 0.0]])    # 3 m behind
+                     [W.CYLINDER, 14.0, 10.0, 0.4, 0.0, 0.0],    # 4 m ahead, behind it
+                     [W.CYLINDER, 7.0, 10.0, 0.6, 0.0, 0.0],     # 3 m behind
+                     [W.CYLINDER, 10.0, 16.0, 0.6, 0.0, 0.0]])   # 6 m to the left: too far
     g = W.rasterise(rows, W.MapConfig(width=20, height=20))
-    p = np.array([10.05, 10.05])
+    k = S.KnownMap(g, 5.0, 0.0)
+    assert k.sense(np.array([10.05, 10.05])) > 0
+    seen = [bool(k.occupied[int(y * 10) - 2:int(y * 10) + 3,
+                            int(x * 10) - 5:int(x * 10) + 5].any()) for _, x, y, *_ in rows]
+    assert seen == [True, True, True, False]
+    assert k.sense(np.array([10.05, 10.05])) == 0                # nothing new the second time
 
-    def seen(fov, los):
-        k = W.KnownMap(g, 5.0, 0.0, fov, los)
-        k.sense(p, 0.0)
-        return [bool(k.occupied[int(y * 10) - 2:int(y * 10) + 3,
-                                int(x * 10) - 5:int(x * 10) + 5].any()) for _, x, y, *_ in rows]
 
-    assert seen(2 * np.pi, False) == [True, True, True]
-    assert seen(2 * np.pi, True) == [True, False, True]
-    assert seen(np.radians(90), False) == [True, True, False]
-    k = W.KnownMap(g, 5.0, 0.0, 2 * np.pi, True)
-    k.sense(p, 0.0)
-    front = k.occupied[100, :]                                 # row through the centres
-    assert g.occupied[100, 122] and front[116] and not front[122]   # front face seen, back not
+def test_set_truth_makes_the_world_collide_with_another_grid():
+    """A world whose truth is its known map (a rollout without surprises) drives through an
+    obstacle it has not seen; on the true map the same drive collides."""
+    row = np.array([[W.CYLINDER, 12.0, 10.0, 1.0, 0.0, 0.0]])
+    g = W.rasterise(row, W.MapConfig(width=20, height=20))
+    m = W.WorldMap(g, np.array([2.0, 10.0]), np.array([18.0, 18.0]), 0.0, row)
+    xs = np.linspace(2, 16, 141)
+    path = W.Path(np.column_stack([xs, np.full_like(xs, 10.0)]), np.full(141, 2.0))
+    blind = W.World(m)
+    assert not blind.known.occupied.any()                        # 10 m away: not seen yet
+    blind.set_truth(blind.known.grid)
+    assert blind.truth is blind.known.true and not blind.in_collision(np.array([12.0, 10.0]))
+    assert not blind.drive(path, 6.0).collided
+    assert W.World(m).drive(path, 6.0).collided
 
 
 def test_kinetic_friction_once_sliding():

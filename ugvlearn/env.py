@@ -1,16 +1,16 @@
 """The paper's POMDP (``paper.txt`` IV-B-1, Algorithm 1 lines 8-13) as a Gymnasium-style env.
 
-One step of :class:`ParamControlEnv`:
+Read first :meth:`ParamControlEnv.step`, then :func:`render_observation`. One step:
 
 1. map the agent's tanh output ``u in [-1, 1]^2`` linearly to ``(v_max, a_max)`` (and v_max to
-   the nearest of ``EnvConfig.v_max_levels``, if given);
+   the nearest of ``EnvConfig.v_max_levels``, if given): :func:`action_to_params`;
 2. replan from the rover's current state with those limits on the rover's *known* map
-   inflated by its radius (``ugvlearn.planner.replan``);
+   inflated by its radius (:func:`plan_from`, which calls ``ugvlearn.planner.replan``);
 3. drive the rover along the new trajectory for a fixed ``control_period`` (``world.World``:
    bicycle + L1 + speed PI at 50 Hz, re-sensing, collisions against the *true* map);
 4. return the observation ``o_t = (o_map, o_path)``, the reward of Eq. 6 and the flags.
 
-Observation (float32, ``(2, S, S)``, S = 84 cells of 0.1 m by default, indexed ``[c, iy, ix]``
+Observation (float32, ``(C, S, S)``, S = 84 cells of 0.1 m by default, indexed ``[c, iy, ix]``
 like :class:`~ugvlearn.grid.OccupancyGrid`, i.e. row 0 is the *south* edge; draw with
 ``imshow(obs[c], origin="lower")``). The rover is in cell ``(S // 2, S // 2)``; the window is
 world-aligned (north up):
@@ -19,18 +19,16 @@ world-aligned (north up):
 * channel 1, ``o_path``: +1 on the straight line rover -> goal (clipped to the window), -1 on the
   line rover -> its position 1 s ahead at its current velocity (drawn second, so it wins where
   the two cross), 0 elsewhere;
-* channel 2, ``o_plan`` (only if ``EnvConfig.plan_horizon > 0``; not in the paper): 1 on the
-  cells under the next ``plan_horizon`` seconds of the trajectory the rover is following, 0
-  elsewhere. Its length shows the planned speed and its bends the turns ahead, so together
-  with the heading line it shows when the plan asks for more grip than the tyres have; with
-  ``plan_grip > 0`` the stretches whose lateral acceleration exceeds ``plan_grip`` are -1.
-  With ``plan_probe`` it shows instead the plan full speed would give from here (-1 all
-  along if the planner cannot make one that is "ok").
+* channel 2, ``o_plan`` (only if ``EnvConfig.plan_horizon > 0``; not in the paper; the laptop
+  preset's): the *probe*, the plan the planner makes from here at full speed (the top of
+  ``v_max_range``, the bottom of ``a_max_range``), its first ``plan_horizon`` seconds drawn +1,
+  or -1 where its lateral acceleration exceeds ``plan_grip``, and -1 all along if the planner
+  cannot make it "ok". It asks at every step "is full speed safe here?"; the rover still
+  follows the agent's plan.
 
-Reward (Eq. 6): +1 goal reached, -1 collision, -1 step limit exceeded (``truncated``),
--0.1 otherwise, plus ``EnvConfig.reward_progress`` per metre made good toward the goal (0 by
-default); or, with ``EnvConfig.reward = "score"``, the evaluation's score at the goal and 0
-otherwise.
+Reward (Eq. 6): +1 goal reached, ``reward_collision`` (-1) collision, -1 step limit exceeded
+(``truncated``), -0.1 otherwise, plus ``EnvConfig.reward_progress`` per metre made good toward
+the goal (0 by default). Gymnasium is optional (``ugvlearn.gym_compat``).
 """
 
 from __future__ import annotations
@@ -42,42 +40,7 @@ import numpy as np
 
 from ugvlearn import planner as P
 from ugvlearn import world as W
-
-try:                                                   # optional: real Gymnasium spaces
-    import gymnasium as _gym
-    from gymnasium import spaces as _spaces
-except ImportError:                                    # pragma: no cover - exercised w/o gym
-    _gym, _spaces = None, None
-
-
-class _Box:
-    """Minimal stand-in for ``gymnasium.spaces.Box`` (used only without gymnasium)."""
-
-    def __init__(self, low, high, shape, dtype=np.float32, seed=None):
-        self.shape, self.dtype = tuple(shape), np.dtype(dtype)
-        self.low = np.broadcast_to(np.asarray(low, self.dtype), self.shape).copy()
-        self.high = np.broadcast_to(np.asarray(high, self.dtype), self.shape).copy()
-        self._rng = np.random.default_rng(seed)
-
-    def seed(self, seed=None):
-        self._rng = np.random.default_rng(seed)
-
-    def sample(self):
-        return self._rng.uniform(self.low, self.high).astype(self.dtype)
-
-    def contains(self, x) -> bool:
-        x = np.asarray(x)
-        return x.shape == self.shape and bool(np.all((x >= self.low) & (x <= self.high)))
-
-
-def make_box(low, high, shape, dtype=np.float32):
-    """A ``gymnasium.spaces.Box`` if gymnasium is installed, else the minimal :class:`_Box`."""
-    if _spaces is not None:
-        return _spaces.Box(low=low, high=high, shape=shape, dtype=dtype)
-    return _Box(low, high, shape, dtype)  # pragma: no cover
-
-
-_EnvBase = _gym.Env if _gym is not None else object
+from ugvlearn.gym_compat import EnvBase, gymnasium, make_box
 
 
 @dataclass(frozen=True)
@@ -90,9 +53,8 @@ class EnvConfig:
     """a_max in m/s^2 reached at u_1 = -1 and u_1 = +1 (paper: [6.0, 10.0])."""
     v_max_levels: tuple = ()
     """If given, the speeds (m/s) v_max is snapped to, the nearest after the linear map of
-    ``v_max_range`` (empty: the paper's continuous v_max). With the laptop preset's
-    (2.5, 4.0) the agent chooses between a careful and a fast speed. Fixed settings are
-    never snapped (:func:`fixed_setting_config`)."""
+    ``v_max_range`` (empty: the paper's continuous v_max; the laptop preset's (2.5, 4.0): a
+    careful and a fast speed). Fixed settings are never snapped (:func:`fixed_setting_config`)."""
     control_period: float = 0.3
     """Seconds the rover drives between two actions, a multiple of ``rover.dt`` (a baseline
     episode at 1.5 m/s over 30-35 m then takes about 80-110 steps)."""
@@ -116,48 +78,31 @@ class EnvConfig:
     """L1 guidance and speed PI."""
     world: W.WorldConfig = field(default_factory=W.WorldConfig)
     """Sensing range, sensor rate, goal radius."""
-    info_timing: bool = True
-    """Put the planner's wall-clock time in ``info["planner_time_s"]`` (off: None, which makes
-    ``info`` deterministic as ``gymnasium.utils.env_checker`` demands)."""
+    info_timing: bool = False
+    """Put the planner's wall-clock time in ``info["planner_time_s"]`` (off: None, so that
+    ``info`` is deterministic as ``gymnasium.utils.env_checker`` demands)."""
     planner: P.PlannerConfig | None = None
     """``planner.PlannerConfig`` passed to every replan (None: the planner's defaults)."""
     plan_horizon: float = 0.0
-    """Seconds of the current plan drawn as a third observation channel ``o_plan`` (0: the
-    paper's two channels; see the module docstring and ``benchmarks/RESULTS.md``)."""
+    """Seconds of the full-speed probe drawn as a third observation channel ``o_plan`` (0: the
+    paper's two channels; >0: one extra planner call per step; see the module docstring and
+    ``benchmarks/RESULTS.md``)."""
     plan_grip: float = 0.0
-    """Lateral acceleration (m/s^2) above which ``o_plan`` marks the plan -1 instead of +1
+    """Lateral acceleration (m/s^2) above which ``o_plan`` marks the probe -1 instead of +1
     (0: never; the tyres give ``rover.mu * g`` = 3.4 m/s^2 by default)."""
-    plan_probe: bool = False
-    """Draw in ``o_plan`` not the plan being followed but a *probe*: the plan the planner
-    makes from the current state at the top of ``v_max_range`` and the bottom of
-    ``a_max_range``, i.e. what full speed would do next (one extra planner call per step).
-    A probe that is not "ok" is drawn all -1. Unlike the followed plan, which the agent's
-    own last v_max shaped, the probe asks the same question at every step: is full speed
-    safe here?"""
     reward_collision: float = -1.0
     """Reward of a collision (Eq. 6: -1). Eq. 6 prices a crash like 20 steps of driving; a
     larger penalty makes the agent value safety more (see ``train.laptop_preset``)."""
     reward_progress: float = 0.0
     """Reward per metre the rover came closer to the goal during the step, added to Eq. 6's
-    (0: Eq. 6 alone). It is shaping by the potential ``-reward_progress * distance to goal``
-    (Ng et al. 1999, with gamma taken as 1, so for gamma < 1 only nearly policy-invariant):
-    over an episode it adds ``reward_progress`` times the distance made good, the same for
-    every way of reaching the goal. What it changes is
-    *when* the agent is told that speed pays: the window rarely shows the goal, so without it
-    the time a faster step saves is invisible until the episode ends.
+    (0: Eq. 6 alone): shaping by the potential ``-reward_progress * distance to goal`` (Ng et
+    al. 1999, with gamma taken as 1, so for gamma < 1 only nearly policy-invariant). Over an
+    episode it adds ``reward_progress`` times the distance made good, whatever the way; what
+    it changes is *when* the agent learns that speed pays (the window rarely shows the goal).
     ``0.1 / (v_max_range[1] * control_period)`` (0.074) pays back the step cost at full speed
     straight at the goal."""
-    reward: str = "eq6"
-    """Which reward: "eq6" (Eq. 6 with ``reward_collision``) or "score": the evaluation's
-    score as a terminal reward, ``(d / v_hi) / t`` on reaching the goal (d the straight
-    start-goal distance, v_hi the top of ``v_max_range``, t the travel time), 0 otherwise.
-    With "score" the return is the success-weighted travel time that ``ugvlearn evaluate``
-    reports (discounted by gamma^steps)."""
 
 
-PLAN_HORIZON = 1.5
-"""Seconds of plan for ``o_plan`` when a 3-channel policy comes without its run's config
-(``drive.env_config_for``): about the 1-2 s a turn takes."""
 
 REWARD_GOAL, REWARD_COLLISION, REWARD_TIMEOUT, REWARD_STEP = 1.0, -1.0, -1.0, -0.1
 """Eq. 6 of ``paper.txt`` (the collision reward is ``EnvConfig.reward_collision``, default
@@ -165,12 +110,9 @@ REWARD_GOAL, REWARD_COLLISION, REWARD_TIMEOUT, REWARD_STEP = 1.0, -1.0, -1.0, -0
 
 
 def action_to_params(action, config: EnvConfig) -> tuple[float, float]:
-    """Map ``u in [-1, 1]^2`` linearly to ``(v_max m/s, a_max m/s^2)``.
-
-    ``param = lo + (u + 1) / 2 * (hi - lo)``, then v_max snapped to the nearest of
-    ``config.v_max_levels`` if any; ``u`` outside [-1, 1] is clipped. A NaN,
-    infinite or non-(2,) action raises ``ValueError``.
-    """
+    """Map ``u in [-1, 1]^2`` (clipped) to ``(v_max m/s, a_max m/s^2)``: ``param = lo + (u + 1)
+    / 2 * (hi - lo)``, then v_max snapped to the nearest of ``config.v_max_levels`` if any.
+    A NaN, infinite or non-(2,) action raises ``ValueError``."""
     u = np.asarray(action, dtype=float)
     if u.shape != (2,):
         raise ValueError(f"action must have shape (2,); got {u.shape}")
@@ -244,9 +186,8 @@ def render_observation(known: np.ndarray, map_resolution: float, p: np.ndarray,
     Args:
         known: (ny, nx) bool known map (origin (0, 0), ``map_resolution`` metres per cell).
         p: (2,) rover position, m. velocity: (2,) m/s. goal: (2,) m.
-        plan: ``(points (k, 2) m, values (k-1,))`` from :func:`plan_trace`, the next
-            ``plan_horizon`` seconds of the plan and the value of each segment (only read when
-            ``config.plan_horizon > 0``; None: nothing drawn).
+        plan: ``(points (k, 2) m, values (k-1,))`` from :func:`probe_trace`, drawn in
+            channel 2 when ``config.plan_horizon > 0`` (None: nothing drawn).
     """
     s = config.obs_size
     f = int(round(config.obs_resolution / map_resolution))
@@ -277,30 +218,19 @@ def render_observation(known: np.ndarray, map_resolution: float, p: np.ndarray,
     return obs
 
 
-# ---------------------------------------------------------------------------------- env
-def trajectory_to_path(traj, dt: float) -> W.Path:
-    """Sample a planned trajectory (``.position(t)``, ``.velocity(t)``, ``.duration``) every
-    ``dt`` seconds into a timed :class:`world.Path` (points (m, 2), speeds (m,), times (m,))."""
-    t = np.append(np.arange(0.0, traj.duration, dt), traj.duration)
-    return W.Path(traj.position(t), np.linalg.norm(traj.velocity(t), axis=1), t)
+def probe_limits(config: EnvConfig) -> tuple[float, float]:
+    """The (v_max, a_max) of the probe that ``o_plan`` draws: full speed, the top of
+    ``v_max_range``, at the bottom of ``a_max_range``."""
+    return config.v_max_range[1], config.a_max_range[0]
 
 
-def travel_score(world_map, time: float, v_limit: float) -> float:
-    """``(d / v_limit) / t``: the time the straight start-goal distance d of ``world_map``
-    takes at ``v_limit`` m/s, over the travel time ``t`` s (1.0: the physical limit). The
-    per-map score of ``ugvlearn.evaluate`` for a success, and the "score" reward."""
-    d = float(np.linalg.norm(world_map.goal - world_map.start))
-    return (d / v_limit) / max(time, 1e-9)
-
-
-def plan_trace(traj, t0: float, config: EnvConfig, dt: float = 0.1):
-    """What ``o_plan`` draws: the positions (k, 2) of ``traj`` from time ``t0`` to
-    ``t0 + plan_horizon`` (clipped to its duration) every ``dt`` seconds, and a value (k-1,)
-    per segment: +1, or -1 where ``config.plan_grip > 0`` and the lateral acceleration
+def plan_trace(traj, config: EnvConfig, dt: float = 0.1):
+    """What ``o_plan`` draws of a trajectory: its positions (k, 2) from its start to
+    ``plan_horizon`` seconds (clipped to its duration) every ``dt`` seconds, and a value
+    (k-1,) per segment: +1, or -1 where ``config.plan_grip > 0`` and the lateral acceleration
     ``|v x a| / |v|`` at either end of the segment exceeds it."""
-    t0 = min(max(t0, 0.0), traj.duration)
-    t1 = min(t0 + config.plan_horizon, traj.duration)
-    t = np.append(np.arange(t0, t1, dt), t1)
+    t1 = min(config.plan_horizon, traj.duration)
+    t = np.append(np.arange(0.0, t1, dt), t1)
     values = np.ones(len(t) - 1)
     if config.plan_grip > 0:
         v, a = traj.velocity(t), traj.acceleration(t)
@@ -311,26 +241,30 @@ def plan_trace(traj, t0: float, config: EnvConfig, dt: float = 0.1):
     return traj.position(t), values
 
 
-def fixed_setting_config(config: EnvConfig) -> EnvConfig:
-    """The env a fixed (v_max, a_max) drives in: ``config`` without what only an agent uses.
-
-    A fixed setting reads no observation, so the probe's extra planner call per step goes
-    (it never changes the drive, see test_env), and its v_max is never snapped to
-    ``v_max_levels`` (the baseline's 1.5 m/s would become 2.5)."""
-    return replace(config, plan_probe=False, v_max_levels=())
-
-
-def probe_limits(config: EnvConfig) -> tuple[float, float]:
-    """The (v_max, a_max) of the ``plan_probe``: full speed, the top of ``v_max_range``, at
-    the bottom of ``a_max_range``."""
-    return config.v_max_range[1], config.a_max_range[0]
-
-
 def probe_trace(result, config: EnvConfig):
-    """What ``o_plan`` draws with ``plan_probe``: :func:`plan_trace` of a fresh planner
-    result from its start, all -1 if its status is not "ok"."""
-    points, values = plan_trace(result.trajectory, 0.0, config)
+    """``o_plan`` of a probe (a planner ``PlanResult``): :func:`plan_trace` of its
+    trajectory, all -1 if its status is not "ok"."""
+    points, values = plan_trace(result.trajectory, config)
     return points, values if result.status == "ok" else -np.ones_like(values)
+
+
+def o_plan(config: EnvConfig, probe, plan=None, clock: float = 0.0):
+    """What the third channel draws, shared by :class:`ParamControlEnv` and the deploy loop
+    (``ugvlearn.drive``): None without ``plan_horizon``, else the :func:`probe_trace` of
+    ``probe()``, a callable that plans at :func:`probe_limits` from here (called only then).
+    ``plan`` and ``clock`` are not read (the followed plan and its time: what the channel drew
+    before it became the probe; ``drive`` still passes them)."""
+    if config.plan_horizon <= 0:
+        return None
+    return probe_trace(probe(), config)
+
+
+# --------------------------------------------------------------------------------- step
+def trajectory_to_path(traj, dt: float) -> W.Path:
+    """Sample a planned trajectory (``.position(t)``, ``.velocity(t)``, ``.duration``) every
+    ``dt`` seconds into a timed :class:`world.Path` (points (m, 2), speeds (m,), times (m,))."""
+    t = np.append(np.arange(0.0, traj.duration, dt), traj.duration)
+    return W.Path(traj.position(t), np.linalg.norm(traj.velocity(t), axis=1), t)
 
 
 def plan_from(p: np.ndarray, v: np.ndarray, goal: np.ndarray, grid, v_max: float, a_max: float,
@@ -353,25 +287,11 @@ def plan_from(p: np.ndarray, v: np.ndarray, goal: np.ndarray, grid, v_max: float
                                 config=planner_config)
 
 
-def o_plan(config: EnvConfig, probe, plan=None, clock: float = 0.0):
-    """What the third channel draws, shared by :class:`ParamControlEnv` and the deploy loop:
-    None without ``plan_horizon``; with ``plan_probe`` the :func:`probe_trace` of ``probe()``
-    (a callable that plans at :func:`probe_limits` from here); else the :func:`plan_trace`
-    of the followed ``plan`` from its time ``clock`` (None before the first plan)."""
-    if config.plan_horizon <= 0:
-        return None
-    if config.plan_probe:
-        return probe_trace(probe(), config)
-    return None if plan is None else plan_trace(plan.trajectory, clock, config)
-
-
-class ParamControlEnv(_EnvBase):
+class ParamControlEnv(EnvBase):
     """The POMDP of ``paper.txt`` IV-B-1: choose (v_max, a_max) every ``control_period``.
 
-    Args:
-        config: :class:`EnvConfig`.
-        replan: the planner, ``replan(state, goal, grid, v_max, a_max, previous=None,
-            config=None) -> PlanResult``; default ``ugvlearn.planner.replan``.
+    Args: ``config`` (:class:`EnvConfig`) and ``replan``, the planner ``replan(state, goal,
+    grid, v_max, a_max, previous=None, config=None) -> PlanResult`` (``planner.replan``).
 
     ``reset(seed=None, options=None)``: options may hold ``"n_obstacles"`` (int, e.g. from
     :func:`world.curriculum_n_obstacles`), ``"map_seed"`` (int, e.g. from
@@ -388,13 +308,11 @@ class ParamControlEnv(_EnvBase):
         n_sub = c.control_period / c.rover.dt
         if c.control_period <= 0 or abs(n_sub - round(n_sub)) > 1e-6:
             raise ValueError("control_period must be a positive multiple of rover.dt")
-        if c.reward not in ("eq6", "score"):
-            raise ValueError(f"reward must be 'eq6' or 'score'; got {c.reward!r}")
         s = self.config.obs_size
         self.observation_space = make_box(-1.0, 1.0, (observation_channels(c), s, s),
                                           np.float32)
         self.action_space = make_box(-1.0, 1.0, (2,), np.float32)
-        if _gym is None:                                # gymnasium.Env provides np_random
+        if gymnasium is None:                           # gymnasium.Env provides np_random
             self.np_random = np.random.default_rng()  # pragma: no cover
         self.world: W.World | None = None
         self.plan = None
@@ -402,7 +320,7 @@ class ParamControlEnv(_EnvBase):
     # ------------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Start an episode on a new map. Returns ``(obs, info)``."""
-        if _gym is not None:
+        if gymnasium is not None:
             super().reset(seed=seed)                   # seeds self.np_random (Gymnasium)
         elif seed is not None:                         # pragma: no cover
             self.np_random = np.random.default_rng(seed)
@@ -421,7 +339,7 @@ class ParamControlEnv(_EnvBase):
         self.world = W.World(wm, c.rover, c.controller, c.world)
         self.plan, self.steps = None, 0
         self.v_max = self.a_max = float("nan")
-        return self._observe(), self._info()
+        return self.observe(), self._info()
 
     def step(self, action):
         """Apply ``action`` (2,) in [-1, 1]: replan, drive ``control_period``, observe.
@@ -434,16 +352,16 @@ class ParamControlEnv(_EnvBase):
             raise RuntimeError("call reset() before step()")
         self.v_max, self.a_max = action_to_params(action, self.config)
         d_before = self._distance_to_goal()
-        self._replan_now()
+        # always followed: on "failed" the planner returns an emergency stop (braking at
+        # a_max), on "infeasible" its best trajectory or a stop
+        self.plan = self.plan_from_here(self.v_max, self.a_max)
         path = trajectory_to_path(self.plan.trajectory, self.config.path_sample_dt)
         drive = self.world.drive(path, self.config.control_period)
         self.steps += 1
         self.last_drive = drive
         terminated = drive.collided or drive.reached
         truncated = (not terminated) and self.steps >= self.config.max_steps
-        if self.config.reward == "score":
-            reward = self.score() if drive.reached else 0.0
-        elif drive.reached:
+        if drive.reached:
             reward = REWARD_GOAL
         elif drive.collided:
             reward = self.config.reward_collision
@@ -452,26 +370,14 @@ class ParamControlEnv(_EnvBase):
         else:
             reward = REWARD_STEP
         info = self._info()
-        if self.config.reward == "eq6":
-            reward += self.config.reward_progress * (d_before - info["distance_to_goal"])
+        reward += self.config.reward_progress * (d_before - info["distance_to_goal"])
         info.update(collided=drive.collided, reached=drive.reached, slid_steps=drive.slid)
-        return self._observe(), reward, terminated, truncated, info
+        return self.observe(), reward, terminated, truncated, info
 
     def _distance_to_goal(self) -> float:
         return float(np.linalg.norm(self.world.map.goal - self.world.state.p))
 
-    def score(self) -> float:
-        """:func:`travel_score` of the time driven so far, with v_limit the top of
-        ``v_max_range``."""
-        return travel_score(self.world.map, self.world.time, self.config.v_max_range[1])
-
     # ------------------------------------------------------------------------ helpers
-    def _replan_now(self) -> None:
-        """Replan with the agent's limits and follow the result (see :meth:`plan_from_here`).
-        The result is always followed: on "failed" the planner returns an emergency stop
-        (braking at a_max), on "infeasible" its best trajectory or a stop."""
-        self.plan = self.plan_from_here(self.v_max, self.a_max)
-
     def plan_from_here(self, v_max: float, a_max: float):
         """The planner's result for limits ``(v_max, a_max)`` from the rover's current state,
         on the known map inflated by the rover's radius (nothing follows it by itself).
@@ -485,13 +391,15 @@ class ParamControlEnv(_EnvBase):
                          self.config.planner, self._replan)
 
     def probe(self):
-        """The ``plan_probe`` of ``o_plan``: the planner result at :func:`probe_limits` from
+        """The probe that ``o_plan`` draws: the planner result at :func:`probe_limits` from
         here; it does not change what the rover follows."""
         return self.plan_from_here(*probe_limits(self.config))
 
-    def _observe(self) -> np.ndarray:
+    def observe(self) -> np.ndarray:
+        """The observation of the current state, (C, S, S) float32, as ``reset`` and ``step``
+        return it (with ``o_plan``: one planner call, the probe)."""
         s = self.world.state
-        plan = o_plan(self.config, self.probe, self.plan, self.world.tracker.clock)
+        plan = o_plan(self.config, self.probe)
         return render_observation(self.world.known.occupied, self.world.map.grid.resolution,
                                   s.p, s.velocity, self.world.map.goal, self.config, plan)
 
@@ -510,7 +418,33 @@ class ParamControlEnv(_EnvBase):
         }
 
 
-# ------------------------------------------------------------------------- baselines
+# -------------------------------------------------------------- scores and baselines
+def travel_score(world_map, time: float, v_limit: float) -> float:
+    """``(d / v_limit) / t``: the time the straight start-goal distance d of ``world_map``
+    takes at ``v_limit`` m/s, over the travel time ``t`` s (1.0: the physical limit); the
+    per-map score of ``ugvlearn.evaluate`` for a success."""
+    d = float(np.linalg.norm(world_map.goal - world_map.start))
+    return (d / v_limit) / max(time, 1e-9)
+
+
+FIXED_SETTING_IGNORES = ("obs_size", "obs_resolution", "heading_horizon", "plan_horizon",
+                         "plan_grip", "reward_collision", "reward_progress", "info_timing",
+                         "v_max_levels")
+"""The :class:`EnvConfig` fields a fixed (v_max, a_max) or a rule (``ugvlearn.rules``) does
+not depend on: it reads no observation and no reward (a rule calls the probe itself), and
+chooses its own v_max, never snapped to ``v_max_levels`` (the baseline's 1.5 m/s would become
+2.5). The one place that says so: :func:`fixed_setting_config` resets them, and
+``evaluate.cache_key`` leaves them out (policies with other observations share results)."""
+
+
+def fixed_setting_config(config: EnvConfig) -> EnvConfig:
+    """The env a fixed setting (or a rule) drives in: ``config`` with every field of
+    :data:`FIXED_SETTING_IGNORES` at its default: no ``o_plan`` (so no probe call per step:
+    it never changes the drive, ``tests/test_env.py``), no v_max levels, no timing."""
+    default = EnvConfig()
+    return replace(config, **{k: getattr(default, k) for k in FIXED_SETTING_IGNORES})
+
+
 @dataclass(frozen=True)
 class FixedParamPolicy:
     """A policy that always asks for the same (v_max, a_max); the paper's baseline is
@@ -533,10 +467,8 @@ class EpisodeResult:
     """Outcome of one episode.
 
     Attributes:
-        outcome: "goal", "collision" or "timeout".
-        steps: number of env steps. time: simulated seconds.
-        ret: undiscounted return (sum of Eq. 6 rewards).
-        trace: (k, 6) ``[t, x, y, yaw, v, yaw_rate]`` at every integration step.
+        outcome: "goal", "collision" or "timeout". steps: env steps. time: simulated seconds.
+        ret: undiscounted return. trace: (k, 6) ``[t, x, y, yaw, v, yaw_rate]`` per 50 Hz step.
         actions: (steps, 2) the (v_max, a_max) applied.
         planner_times: (steps,) seconds spent in ``replan``.
     """

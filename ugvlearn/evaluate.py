@@ -35,6 +35,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import uuid
 from concurrent.futures import ProcessPoolExecutor
@@ -46,6 +47,7 @@ from scipy import stats
 from ugvlearn import rules as R
 from ugvlearn import world as W
 from ugvlearn.env import (
+    FIXED_SETTING_IGNORES,
     EnvConfig,
     FixedParamPolicy,
     ParamControlEnv,
@@ -245,12 +247,10 @@ def travel_time_reduction(a: list[dict], b: list[dict]) -> float:
 # ============================================================================ the comparison
 
 
-_IGNORED_BY_FIXED = ("obs_size", "obs_resolution", "heading_horizon", "plan_horizon",
-                       "plan_grip", "plan_probe", "reward", "reward_collision",
-                       "reward_progress", "info_timing", "v_max_levels")
-"""EnvConfig fields a fixed-setting or rule episode does not depend on (it ignores
-observations and rewards; a rule calls the probe itself and its speeds are its parameters):
-left out of the cache key, so policies with other observations share the cache."""
+_KEY_WORLD_SENSOR = {"sensing_fov": 2 * math.pi, "line_of_sight": False}
+"""The sensor fields ``world.WorldConfig`` had until camera sensing was removed (after commit
+08f2ded), at the values of the all-around sensor that remains: the key still holds them, so
+that caches written before (``ugvlearn/data/demo_results.json``) keep their names."""
 
 
 def cache_key(env_config: EnvConfig, seeds, cfg: EvalConfig, method) -> str:
@@ -258,7 +258,8 @@ def cache_key(env_config: EnvConfig, seeds, cfg: EvalConfig, method) -> str:
     hash of the env fields it depends on, the seeds, the obstacle count, ``v_limit`` and the
     method (("fixed", v, a) as it is; ("rule", rule) as ``["rule", *rules.rule_key(rule)]``)."""
     world = {k: v for k, v in dataclasses.asdict(env_config).items()
-             if k not in _IGNORED_BY_FIXED}
+             if k not in FIXED_SETTING_IGNORES}
+    world["world"] = {**world["world"], **_KEY_WORLD_SENSOR}
     what = ["rule", *R.rule_key(method[1])] if method[0] == "rule" else list(method)
     blob = json.dumps([world, [int(s) for s in seeds],
                        cfg.n_obstacles, cfg.v_limit, what], sort_keys=True,

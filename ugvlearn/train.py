@@ -37,6 +37,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 import os
 import shutil
 import signal
@@ -91,8 +92,8 @@ def laptop_preset() -> TrainConfig:
 
     Departures from the paper, each from measured runs (see ``benchmarks/RESULTS.md``):
 
-    * a third observation channel, ``o_plan`` as the full-speed *probe*
-      (``env.plan_probe``): the plan the planner would make at 4.5 m/s from here, -1 where
+    * a third observation channel, ``o_plan``, the full-speed *probe* (``env.plan_horizon``
+      2 s): the plan the planner would make at 4.5 m/s from here, -1 where
       it needs more than 3 m/s^2 of lateral grip (the tyres give 3.4) or is not "ok". The
       paper's two channels do not show when speed is about to make the rover slide, and
       agents trained on them only tied the best fixed setting;
@@ -115,10 +116,11 @@ def laptop_preset() -> TrainConfig:
     The evaluation always reports outcomes, never these rewards. The run ends with model
     selection: the actor of each of its 10 checkpoints is scored on 50 ``val`` maps and the
     best becomes ``policy.npz``. How it compares with the fixed settings, seed by seed, is in
-    ``benchmarks/RESULTS.md``."""
+    ``benchmarks/RESULTS.md``. ``info_timing`` is on as the shipped run recorded it (training
+    and evaluation turn it off: wall-clock times are not part of a result)."""
     env = EnvConfig(obs_size=sac.LAPTOP_OBS_SHAPE[1], obs_resolution=0.2,
                     reward_collision=-20.0, reward_progress=0.074, v_max_levels=(2.5, 4.0),
-                    plan_horizon=2.0, plan_grip=3.0, plan_probe=True)
+                    plan_horizon=2.0, plan_grip=3.0, info_timing=True)
     agent = sac.laptop_config(actor_lr=3e-4, critic_lr=1e-3, updates_per_step=0.5, gamma=0.95)
     return TrainConfig(preset="laptop", total_steps=30_000, checkpoint_every=3_000,
                        select_maps=50, env=env, sac=agent)
@@ -208,8 +210,34 @@ def config_to_dict(cfg: TrainConfig) -> dict:
     return dataclasses.asdict(cfg)
 
 
+REMOVED_ENV_OPTIONS = {("reward",): "eq6", ("plan_probe",): True,
+                       ("world", "sensing_fov"): 2 * math.pi, ("world", "line_of_sight"): False}
+"""Env options removed after commit 08f2ded (issue 19) -> the one value whose behaviour
+remains: ``reward="score"`` (the evaluation's score as a terminal reward) went, so did
+``o_plan`` drawing the followed plan instead of the probe (``plan_probe=False`` with
+``plan_horizon > 0``) and camera sensing (``sensing_fov`` < 2 pi, ``line_of_sight``)."""
+
+
 def config_from_dict(d: dict) -> TrainConfig:
-    """Rebuild a TrainConfig saved by :func:`config_to_dict` (nested dataclasses included)."""
+    """Rebuild a TrainConfig saved by :func:`config_to_dict` (nested dataclasses included).
+
+    A config saved before the options of :data:`REMOVED_ENV_OPTIONS` were removed names
+    them: it loads if each holds the value whose behaviour remains (the shipped run does),
+    and raises ``ValueError`` otherwise."""
+    if isinstance(d.get("env"), dict):
+        env = dict(d["env"])
+        if isinstance(env.get("world"), dict):
+            env["world"] = dict(env["world"])
+        bad = []
+        for path, kept in REMOVED_ENV_OPTIONS.items():
+            holder = env if len(path) == 1 else env.get(path[0], {})
+            if path[-1] in holder and holder.pop(path[-1]) != kept and not (
+                    path == ("plan_probe",) and not env.get("plan_horizon")):
+                bad.append(".".join(path))
+        if bad:
+            raise ValueError(f"this run uses env options removed after commit 08f2ded "
+                             f"({', '.join(bad)}); load it with that commit")
+        d = {**d, "env": env}
     return _from_dict(TrainConfig, d)
 
 
