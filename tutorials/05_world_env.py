@@ -15,17 +15,27 @@
 # # 05 · The world and the POMDP: random forests, a PX4-style rover, and why speed is risky
 #
 # The paper trains its agent in Gazebo + Swarm Playground + PX4 (`paper.txt` IV-A). Here the
-# whole simulator is `ugvlearn.world` (maps, rover, sensing) and `ugvlearn.env` (the POMDP that
-# joins the world and the planner). This notebook walks through:
+# whole simulator is four small modules, and the POMDP that joins it to the planner a fifth:
+#
+# | module | what it is |
+# |---|---|
+# | `ugvlearn.world` | maps (Eq. 7), the evaluation sets, the kinematic rover, collisions |
+# | `ugvlearn.control` | PX4's L1 guidance and speed PI, which make the rover follow a path |
+# | `ugvlearn.sensing` | the known map: every obstacle within 5 m, as the paper's map server |
+# | `ugvlearn.env` | the POMDP `ParamControlEnv`: action → planner → rover → observation, Eq. 6 |
+#
+# This notebook walks through:
 #
 # 1. a random obstacle map and the curriculum of Eq. 7;
 # 2. the rover: a kinematic bicycle with a grip limit, PX4's L1 guidance and a speed PI —
 #    and a picture of why going fast cuts (or overshoots) corners;
-# 3. the two observation channels `o_map` and `o_path`;
-# 4. one baseline episode (v_max = 1.5 m/s, a_max = 6 m/s², the paper's EGO-Planner
-#    setting) with its velocity and yaw-rate plots.
+# 3. the observation channels `o_map`, `o_path` and the laptop preset's `o_plan`;
+# 4. the reward of Eq. 6 and one baseline episode (v_max = 1.5 m/s, a_max = 6 m/s², the
+#    paper's EGO-Planner setting) with its velocity and yaw-rate plots.
 #
-# Everything is imported from `ugvlearn`; nothing is re-defined here.
+# Each section gives the math, runs the code (imported from `ugvlearn`, never re-defined
+# here) and checks it with asserts. The exercises at the end have their solutions apart, in
+# `tutorials/solutions/05_world_env.py`.
 
 # %%
 import math
@@ -34,6 +44,7 @@ import os
 import matplotlib.pyplot as plt
 import numpy as np
 
+from ugvlearn import control as C
 from ugvlearn import env as E
 from ugvlearn import world as W
 
@@ -44,10 +55,16 @@ rng = np.random.default_rng(0)
 # %% [markdown]
 # ## 1 · A random map and the curriculum
 #
-# A map is W × H = 50 m × 50 m of 0.1 m cells, i.e. a `(500, 500)` boolean
-# `OccupancyGrid` indexed `[iy, ix]`. Obstacle centres are uniform on the map
-# (Eq. 7: `obs_j ~ U`); 70 % are cylinders of diameter 0.25–1.05 m, the rest rotated boxes.
-# The start and the goal (30–35 m apart) keep 1.5 m of clearance.
+# **Math.** A map is W × H = 50 m × 50 m of 0.1 m cells: a `(500, 500)` boolean
+# `OccupancyGrid` indexed `[iy, ix]` (row 0 is the south edge). Obstacle centres are uniform
+# on the map (Eq. 7: $obs_j \sim U([0, W] \times [0, H])$); 70 % are cylinders of diameter
+# 0.25–1.05 m, the rest rotated boxes of sides 0.3–1.0 m. The start and the goal (30–35 m
+# apart) keep 1.5 m of clearance. Training episode $i$ has
+#
+# $$n_i = \min(\lceil n_0 + k\,i \rceil,\ n_{max}), \qquad n_0 = 50,\ k = 1,\ n_{max} = 250
+# \qquad \text{(Eq. 7)}$$
+#
+# obstacles. **Code:** `world.generate_map(rng, n)` and `world.curriculum_n_obstacles(i)`.
 
 # %%
 wm = W.generate_map(rng, N_OBSTACLES)
@@ -71,41 +88,58 @@ ax[1].set_title("Eq. 7: n_i = min(ceil(n0 + k i), n_max)")
 plt.show()
 
 # %% [markdown]
+# **Check:** the grid's shape, the goal distance, the clearance at the start and the goal
+# (from the distance transform that the collision test uses), and Eq. 7 at a few episodes.
+
+# %%
+assert g.shape == (500, 500) and wm.obstacles.shape == (N_OBSTACLES, 6)
+assert 30.0 <= np.linalg.norm(wm.goal - wm.start) <= 35.0
+clear = g.distance_to_obstacle()                               # (500, 500) metres
+for p in (wm.start, wm.goal):
+    ix, iy = g.to_cell(p)
+    assert clear[iy, ix] >= 1.5 - g.resolution
+assert [W.curriculum_n_obstacles(i) for i in (0, 1, 199, 200, 399)] == [50, 51, 249, 250, 250]
+
+# %% [markdown]
 # Training maps and evaluation maps must never coincide. `world.training_seed(run, episode)`
 # hashes into `[0, 2**32)`, every named held-out set (`val`, `test`, `bench`, `final`) lives at
 # `>= 2**32`:
 
 # %%
-train = [W.training_seed(0, i) for i in range(5)]
+train_seeds = [W.training_seed(0, i) for i in range(5)]
 held_out = W.evaluation_seeds("test", 5)
-print("training seeds:", train)
+print("training seeds:", train_seeds)
 print("test seeds:    ", held_out.tolist())
-assert max(train) < W.EVAL_SEED_BASE <= held_out.min()
+assert max(train_seeds) < W.EVAL_SEED_BASE <= held_out.min()
 
 # %% [markdown]
 # ## 2 · The rover and its controllers
 #
-# **Bicycle** (state `p, ψ, v, δ`): `ψ' = v tan(δ) / L`, with `L = 0.31 m`, `|δ| ≤ 0.7854 rad`
-# and a steering slew-rate limit. **Grip:** the tyres give at most `μ g` in total; if
-# `v² κ > μ g` the rover slides wide (the path curvature saturates at `μ g / v²`), and what is
-# left for braking is `sqrt((μ g)² − a_lat²)`. Once sliding, the tyres only give the kinetic
-# `0.7 μ g` until the demand drops below it — a skid feeds itself. With the default
-# `μ = 0.35` (small tyres on grass), `μ g = 3.4 m/s²`: less than any `a_max` the agent may
-# give the planner (6–10 m/s²), so at high speed the planner asks for turns the tyres cannot
-# make.
+# **Bicycle** (`world.bicycle_step`, state $p, \psi, v, \delta$):
+# $\dot x = v\cos\psi,\ \dot y = v\sin\psi,\ \dot\psi = v\,\kappa$ with curvature
+# $\kappa = \tan\delta / L$, $L = 0.31$ m, $|\delta| \le 0.7854$ rad and a steering slew-rate
+# limit. **Grip:** the tyres give at most $\mu g$ in total; if $v^2 |\kappa| > \mu g$ the
+# rover slides wide (the curvature saturates at $\mu g / v^2$), and what is left for braking is
+# $\sqrt{(\mu g)^2 - a_{lat}^2}$. Once sliding, the tyres only give the kinetic
+# $0.7\,\mu g$ until the demand drops below it — a skid feeds itself. With the default
+# $\mu = 0.35$ (small tyres on grass), $\mu g = 3.4$ m/s²: less than any $a_{max}$ the agent
+# may give the planner (6–10 m/s²), so at high speed the planner asks for turns the tyres
+# cannot make.
 #
-# **L1 guidance** (PX4, GND_L1_PERIOD T = 1.0, GND_L1_DAMPING ζ = 0.75): aim at the point of the
-# path `L1 = ζ T V / π` ahead; `a_lat = 4 ζ² V² sin η / L1`, `δ = atan(L a_lat / V²)`.
-# **Speed PI** on the trajectory's speed setpoint.
+# **L1 guidance** (`control.l1_steering`; PX4, GND_L1_PERIOD $T = 1.0$, GND_L1_DAMPING
+# $\zeta = 0.75$): aim at the point of the path $L_1 = \zeta T V / \pi$ ahead;
+# $a_{lat} = 4 \zeta^2 V^2 \sin\eta / L_1$, $\delta = \arctan(L\,a_{lat} / V^2)$, with $\eta$
+# the angle from the heading to that point. **Speed PI** on the trajectory's speed setpoint.
+# `world.World.drive(path, duration)` runs both at 50 Hz (`control.PathTracker`).
 #
-# The L1 distance grows linearly with speed, and the grip radius `v² / (μ g)` quadratically.
-# Below: the same right-angle corner driven at three speeds.
+# The L1 distance grows linearly with speed, and the grip radius $v^2 / (\mu g)$
+# quadratically. Below: the same right-angle corner driven at three speeds.
 
 # %%
 rover = W.RoverConfig()
-ctrl = W.ControllerConfig()
+ctrl = C.ControllerConfig()
 for v in (1.0, 2.5, 4.0):
-    print(f"v = {v:.1f} m/s: L1 = {W.l1_distance(v, ctrl):.2f} m, "
+    print(f"v = {v:.1f} m/s: L1 = {C.l1_distance(v, ctrl):.2f} m, "
           f"grip-limited radius = {v * v / (rover.mu * W.GRAVITY):.2f} m, "
           f"steering-limited radius = {rover.wheel_base / math.tan(rover.max_steer):.2f} m")
 
@@ -117,7 +151,7 @@ empty = W.WorldMap(W.rasterise(np.zeros((0, 6)), W.MapConfig()), np.array([5.0, 
 
 
 def drive_corner(speed, mu=rover.mu):
-    """Drive the corner at a constant speed setpoint; return the trace and the worst error."""
+    """Drive the corner at a constant speed setpoint; return the result and the worst error."""
     w = W.World(empty, rover=W.RoverConfig(mu=mu))
     w.state = W.RoverState(p=np.array([5.0, 5.0]), yaw=0.0, v=speed)
     res = w.drive(W.Path(corner, np.full(len(corner), speed)), 30.0 / speed)
@@ -126,12 +160,13 @@ def drive_corner(speed, mu=rover.mu):
 
 
 fig, axes = plt.subplots(1, 2, figsize=(12, 6))
-errors = {}
+errors, slid = {}, {}
 for ax, mu, title in ((axes[0], 5.0, "L1 alone (mu = 5: grip never runs out)"),
                       (axes[1], rover.mu, f"L1 + grip limit (mu = {rover.mu})")):
     ax.plot(corner[:, 0], corner[:, 1], "k--", label="path")
     for v in (1.0, 2.5, 4.0):
         res, errors[mu, v] = drive_corner(v, mu)
+        slid[mu, v] = res.slid
         ax.plot(res.trace[:, 1], res.trace[:, 2],
                 label=f"{v} m/s: max error {errors[mu, v]:.2f} m, sliding {res.slid} steps")
     ax.set_xlim(14, 24)
@@ -140,8 +175,15 @@ for ax, mu, title in ((axes[0], 5.0, "L1 alone (mu = 5: grip never runs out)"),
     ax.legend(fontsize=8)
     ax.set_title(title)
 plt.show()
-assert errors[5.0, 1.0] < errors[5.0, 4.0]                 # L1 cuts more at speed
+
+# %% [markdown]
+# **Check:** L1 cuts more at speed; with the real tyres the error grows with speed and the
+# rover slides at 4 m/s, never with unlimited grip.
+
+# %%
+assert errors[5.0, 1.0] < errors[5.0, 4.0]
 assert errors[rover.mu, 1.0] < errors[rover.mu, 2.5] < errors[rover.mu, 4.0]
+assert slid[rover.mu, 4.0] > 0 and slid[5.0, 4.0] == 0
 
 # %% [markdown]
 # Left: with unlimited grip the only effect is the L1 look-ahead, which cuts the corner more
@@ -151,25 +193,39 @@ assert errors[rover.mu, 1.0] < errors[rover.mu, 2.5] < errors[rover.mu, 4.0]
 # The planner's trajectories are smooth, so the effect there is milder than at this sharp
 # corner, but it grows the same way.
 #
-# Stopping distance grows with `v²` too:
+# Stopping distance grows with $v^2$ too, $d = v^2 / (2 \min(a_{brake}, \mu g))$: three
+# times the speed, nine times the distance, against a sensing range of 5 m (and a window that
+# shows 4.2 m ahead):
 
 # %%
-for v in (1.5, 3.0, 4.5):
-    decel = min(rover.max_brake, rover.mu * W.GRAVITY)
-    print(f"v = {v} m/s: braking distance {v * v / (2 * decel):.2f} m "
+decel = min(rover.max_brake, rover.mu * W.GRAVITY)
+braking = {v: v * v / (2 * decel) for v in (1.5, 3.0, 4.5)}
+for v, d in braking.items():
+    print(f"v = {v} m/s: braking distance {d:.2f} m "
           f"(sensing range {W.WorldConfig().sensing_range} m)")
+assert math.isclose(braking[4.5] / braking[1.5], 9.0)
+assert braking[4.5] < W.WorldConfig().sensing_range
 
 # %% [markdown]
 # ## 3 · The observation
 #
-# `o_t` is `(2, 84, 84)` float32: 8.4 m × 8.4 m around the rover, world-aligned (north up,
-# row 0 = south, so we draw with `origin="lower"`). Channel 0 is what the rover *knows* of
-# the map: like the paper's simulator (Swarm Playground's map server), its sensor reports every
-# obstacle within 5 m all around (`WorldConfig(sensing_fov=math.radians(87),
-# line_of_sight=True)` would make it a forward depth camera); unknown space is free for the
-# planner.
-# Channel 1 has +1 on the straight line to the goal and −1 on where its current velocity
-# takes it in 1 s.
+# **Math.** $o_t$ is `(C, S, S)` float32 with $S = 84$ cells of 0.1 m: 8.4 m × 8.4 m around
+# the rover, world-aligned (north up, row 0 = south, so we draw with `origin="lower"`); the
+# rover sits in cell `(S // 2, S // 2)`.
+#
+# * channel 0, $o_{map}$: 1 where the rover *knows* of an obstacle (or the map ends). Like the
+#   paper's simulator (Swarm Playground's map server), `sensing.KnownMap` reveals every
+#   obstacle within 5 m all around; unknown space is free for the planner;
+# * channel 1, $o_{path}$: +1 on the straight line to the goal, −1 on where the current
+#   velocity takes the rover in 1 s (drawn second);
+# * channel 2, $o_{plan}$ (`EnvConfig(plan_horizon=...)`, not in the paper; the laptop
+#   preset's): the *probe*, the plan the planner would make from here at full speed
+#   (4.5 m/s, a_max 6), its first `plan_horizon` seconds +1, or −1 where it needs more than
+#   `plan_grip` m/s² of lateral acceleration, and −1 all along when the planner cannot make it
+#   "ok". It asks at every step "is full speed safe here?"; the rover still follows the
+#   agent's plan, at the price of one extra planner call per step.
+#
+# **Code:** `env.ParamControlEnv` steps; `env.render_observation` draws.
 
 # %%
 env = E.ParamControlEnv()
@@ -179,7 +235,7 @@ for _ in range(25):
     obs, r, term, trunc, info = env.step(baseline())
 print("obs", obs.shape, obs.dtype, "values in channel 1:", np.unique(obs[1]))
 print("position", info["position"].round(2), "speed %.2f m/s" % info["speed"],
-      "planner", info["planner_status"], "%.1f ms" % (1000 * info["planner_time_s"]))
+      "planner", info["planner_status"])
 
 fig, ax = plt.subplots(1, 3, figsize=(14, 4.5))
 ext = [-4.2, 4.2, -4.2, 4.2]
@@ -196,69 +252,77 @@ ax[2].set_title("true map (grey) and known map (black)")
 plt.show()
 
 # %% [markdown]
-# An optional third channel, `o_plan` (`EnvConfig(plan_horizon=1.5)`; not in the paper), marks
-# the next 1.5 s of the trajectory the rover is following: its length shows the planned speed
-# and its bends the turns ahead, i.e. when the plan asks for more grip than the tyres have.
-# With `plan_grip=3.0` the stretches that need more than 3 m/s² of lateral acceleration (the
-# tyres give 3.4) are drawn −1 instead of +1.
+# **Check:** the shape and values, the rover's cell on the −1 line, and what the rover knows:
+# only true obstacles, and among them every one within 4.5 m of where it is now (it sensed
+# within 5 m at most 0.1 s ago).
 
 # %%
-env3 = E.ParamControlEnv(E.EnvConfig(plan_horizon=1.5, plan_grip=3.0))
+assert obs.shape == (2, 84, 84) and obs.dtype == np.float32
+assert set(np.unique(obs[1])) <= {-1.0, 0.0, 1.0} and obs[1, 42, 42] == -1.0
+assert np.all(truth[known])                                    # nothing seen that is not there
+iy, ix = np.nonzero(truth)
+near = np.hypot(*(env.world.map.grid.to_world(np.column_stack([ix, iy])) - info["position"]).T)
+assert known[iy[near < 4.5], ix[near < 4.5]].all()
+
+# %% [markdown]
+# The probe channel, as the laptop preset draws it (2 s, marked −1 above 3 m/s² of lateral
+# acceleration; the tyres give 3.4). The same fixed actions in a two-channel env drive the
+# same: the probe is only looked at.
+
+# %%
+probing = E.EnvConfig(plan_horizon=2.0, plan_grip=3.0)
+env3, env2 = E.ParamControlEnv(probing), E.ParamControlEnv()
 obs3, _ = env3.reset(seed=1, options={"n_obstacles": N_OBSTACLES})
+obs2, _ = env2.reset(seed=1, options={"n_obstacles": N_OBSTACLES})
 for _ in range(10):
-    obs3, *_ = env3.step(E.params_to_action(3.0, 6.0, env3.config))
-print("obs", obs3.shape, "- o_plan cells:", int(obs3[2].sum()))
+    obs3, *_ = env3.step(E.params_to_action(3.0, 6.0, probing))
+    obs2, *_ = env2.step(E.params_to_action(3.0, 6.0, env2.config))
+probe = env3.probe()
+print("obs", obs3.shape, "- probe:", probe.status, "- cells +1:", int((obs3[2] == 1).sum()),
+      "-1:", int((obs3[2] == -1).sum()))
 fig, ax = plt.subplots(figsize=(4.5, 4.5))
-ax.imshow(obs3[0] * 0.4 + obs3[2], origin="lower", cmap="bwr_r", vmin=-1, vmax=1,
-          extent=ext)
-ax.set_title("o_map (pale) and o_plan (blue +1, red -1) at 3 m/s")
+ax.imshow(obs3[0] * 0.4 + obs3[2], origin="lower", cmap="bwr_r", vmin=-1, vmax=1, extent=ext)
+ax.set_title("o_map (pale) and o_plan, the full-speed probe")
 plt.show()
+assert obs3.shape == (3, 84, 84) and np.array_equal(obs3[:2], obs2)
+assert np.array_equal(env3.world.state.p, env2.world.state.p)
+assert np.any(obs3[2] != 0)
 
 # %% [markdown]
-# With `plan_probe=True`, `o_plan` shows instead the *probe*: the plan the planner would make
-# from here at full speed (4.5 m/s, a_max 6). The followed plan already reflects the agent's
-# last choice (slow down and its marks go away); the probe asks the same question at every
-# step, "is full speed safe here?", and a probe that is not "ok" is drawn −1 all along. The
-# rover still follows the agent's plan: the probe is one extra planner call per step.
-
-# %%
-probing = E.EnvConfig(plan_horizon=1.5, plan_grip=3.0, plan_probe=True)
-env4 = E.ParamControlEnv(probing)
-obs4, _ = env4.reset(seed=1, options={"n_obstacles": N_OBSTACLES})
-for _ in range(10):
-    obs4, *_ = env4.step(E.params_to_action(3.0, 6.0, probing))
-probe = env4.probe()
-print("probe:", probe.status, "- cells +1:", int((obs4[2] == 1).sum()),
-      "-1:", int((obs4[2] == -1).sum()))
-assert np.array_equal(obs4[:2], obs3[:2])      # same drive as above: only o_plan differs
-fig, ax = plt.subplots(figsize=(4.5, 4.5))
-ax.imshow(obs4[0] * 0.4 + obs4[2], origin="lower", cmap="bwr_r", vmin=-1, vmax=1, extent=ext)
-ax.set_title("o_plan as the full-speed probe")
-plt.show()
-
-# %% [markdown]
-# ## 4 · A baseline episode
+# ## 4 · The reward and a baseline episode
 #
-# The paper's baseline is EGO-Planner with fixed `(v_max, a_max) = (1.5, 6.0)`. Each env step:
-# replan with those limits, drive `control_period = 0.3 s` at 50 Hz, observe. Reward (Eq. 6):
-# −0.1 per step, +1 at the goal, −1 for a collision or for exceeding the step limit.
+# **Math.** Each env step replans with the action's limits, drives `control_period = 0.3 s`
+# at 50 Hz and observes. The action maps linearly onto `v_max_range` × `a_max_range`,
+# $v_{max} = 1.0 + \tfrac{u_0 + 1}{2} (4.5 - 1.0)$ (with `v_max_levels` snapped to the nearest
+# of a few speeds: the laptop preset's 2.5 or 4.0 m/s). The reward of Eq. 6 is
 #
-# The action maps linearly onto `v_max_range` × `a_max_range`; with `v_max_levels` the env
-# snaps v_max to the nearest of a few speeds (the laptop preset: 2.5 or 4.0 m/s).
+# $$r_t = \begin{cases} +1 & \text{goal reached} \\ -1 & \text{collision
+# (\texttt{reward\_collision})} \\ -1 & \text{step limit exceeded} \\ -0.1 & \text{otherwise}
+# \end{cases}$$
+#
+# so an episode that reaches the goal after $T$ steps returns $1 - 0.1\,(T - 1)$. The paper's
+# baseline is EGO-Planner with fixed $(v_{max}, a_{max}) = (1.5, 6.0)$.
 
 # %%
 levels = E.EnvConfig(v_max_levels=(2.5, 4.0))
 for u in (-1.0, 0.3, 0.5, 1.0):
     print(f"u_0 = {u:+.1f}: continuous {E.action_to_params([u, 0.0], E.EnvConfig())[0]:.2f} m/s,"
           f" with levels {E.action_to_params([u, 0.0], levels)[0]:.1f} m/s")
+assert E.action_to_params([0.3, 0.0], levels)[0] == 4.0
+
+# %% [markdown]
+# Wall-clock times are not part of a result, so the env leaves them out of `info` unless
+# asked (`EnvConfig(info_timing=True)`); without them two runs of the same seed give equal
+# infos, which Gymnasium's `check_env` tests. We ask here, to see what a replan costs.
 
 # %%
-result = E.run_episode(env, baseline, seed=3, options={"n_obstacles": N_OBSTACLES})
+timed = E.ParamControlEnv(E.EnvConfig(info_timing=True))
+result = E.run_episode(timed, baseline, seed=3, options={"n_obstacles": N_OBSTACLES})
 print(f"outcome {result.outcome}, {result.steps} steps, {result.time:.1f} s simulated, "
       f"return {result.ret:.1f}, mean replan {1000 * result.planner_times.mean():.1f} ms")
 tr = result.trace
 fig, ax = plt.subplots(1, 2, figsize=(13, 4.5))
-wmap = env.world.map
+wmap = timed.world.map
 ax[0].imshow(wmap.grid.occupied, origin="lower", extent=wmap.grid.extent, cmap="Greys")
 ax[0].plot(tr[:, 1], tr[:, 2], "b-")
 ax[0].plot(*wmap.start, "go")
@@ -273,56 +337,39 @@ ax[1].set_title("velocity and yaw rate")
 plt.show()
 
 # %% [markdown]
+# **Check:** the return is Eq. 6's, the speed stays near v_max (the PI overshoots a little),
+# and every replan was timed.
+
+# %%
+if result.outcome == "goal":
+    assert math.isclose(result.ret, 1.0 - 0.1 * (result.steps - 1))
+assert tr[:, 4].max() <= 1.5 * 1.15 and np.all(result.planner_times > 0)
+
+# %% [markdown]
 # ## Summary
 #
 # * `world.generate_map(rng, n)` draws a 50 m × 50 m map with `n` uniformly placed obstacles;
 #   `world.curriculum_n_obstacles(i)` is Eq. 7; evaluation seeds never meet training seeds.
-# * The rover is a kinematic bicycle with steering-rate, motor and friction-circle limits,
-#   tracked by PX4-style L1 guidance and a speed PI at 50 Hz. Its look-ahead grows with `v`,
-#   its grip-limited radius and its braking distance with `v²`: speed is physically risky.
-# * It senses the true map within 5 m all around, as the paper's simulator does; unknown
-#   space is free for the planner; collisions are tested against the true map.
+# * The rover (`world.bicycle_step`) is a kinematic bicycle with steering-rate, motor and
+#   friction-circle limits, tracked by PX4-style L1 guidance and a speed PI at 50 Hz
+#   (`control`). Its look-ahead grows with $v$, its grip-limited radius and its braking
+#   distance with $v^2$: speed is physically risky.
+# * It senses the true map within 5 m all around (`sensing.KnownMap`), as the paper's
+#   simulator does; unknown space is free for the planner; collisions are tested against the
+#   true map (`World.in_collision`, a distance transform).
 # * `env.ParamControlEnv` is the POMDP: action in [−1, 1]² → (v_max, a_max) → replan → drive
-#   0.3 s → `(2, 84, 84)` observation and the reward of Eq. 6.
+#   0.3 s → `(2, 84, 84)` observation (3 channels with the probe) and the reward of Eq. 6.
 #
 # ## Exercises
 #
-# 1. Halve the friction coefficient (`RoverConfig(mu=0.25)`) and drive the corner at 2.5 m/s
-#    again. Does the error grow? (Check below.)
+# Solutions: `tutorials/solutions/05_world_env.py`.
+#
+# 1. Lower the friction coefficient (`RoverConfig(mu=0.25)`) and drive the corner at 2.5 m/s
+#    again. Does the error grow?
 # 2. With the default rover, what is the lowest constant speed at which the corner makes the
 #    rover slide? Find it by bisection between 0.5 and 4 m/s.
 # 3. Show that the −1 line of `o_path` has `round(v * 1 s / 0.1 m) + 1` cells for a rover at
 #    a cell centre heading north at speed `v` (try 2 m/s).
-
-# %%
-# Exercise 1: a slippery surface
-def corner_error(mu, speed):
-    w = W.World(empty, rover=W.RoverConfig(mu=mu))
-    w.state = W.RoverState(p=np.array([5.0, 5.0]), yaw=0.0, v=speed)
-    res = w.drive(W.Path(corner, np.full(len(corner), speed)), 30.0 / speed)
-    return np.linalg.norm(res.trace[:, None, 1:3] - corner[None], axis=2).min(axis=1).max()
-
-
-assert corner_error(0.25, 2.5) > corner_error(rover.mu, 2.5)
-
-# Exercise 2: the slowest speed that slides at the corner
-def slides(speed):
-    w = W.World(empty)
-    w.state = W.RoverState(p=np.array([5.0, 5.0]), yaw=0.0, v=speed)
-    return w.drive(W.Path(corner, np.full(len(corner), speed)), 30.0 / speed).slid > 0
-
-
-lo, hi = 0.5, 4.0
-assert not slides(lo) and slides(hi)
-for _ in range(12):
-    mid = 0.5 * (lo + hi)
-    lo, hi = (lo, mid) if slides(mid) else (mid, hi)
-print(f"the corner starts to slide at about {hi:.2f} m/s")
-assert 0.5 < hi < 4.0
-
-# Exercise 3: cells of the heading line
-known = np.zeros((500, 500), dtype=bool)
-o = E.render_observation(known, 0.1, np.array([25.05, 25.05]), np.array([0.0, 2.0]),
-                         np.array([25.05, 10.05]), E.EnvConfig())
-assert (o[1] == -1).sum() == round(2.0 * 1.0 / 0.1) + 1
-print("all exercise checks passed")
+# 4. `env.fixed_setting_config` says what a fixed (v_max, a_max) ignores. Which fields of the
+#    laptop preset's env config (`train.make_config("laptop").env`) does it change, and why
+#    may it change each of them without changing a fixed setting's result?
