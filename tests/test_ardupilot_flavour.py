@@ -368,7 +368,7 @@ def test_policy_file_uses_its_runs_env_config():
     unsnapped v_max). Either form now reads the run's config.json."""
     for path in (SHIPPED, os.path.join(SHIPPED, "policy.npz")):
         env = D.load_run_env(path)
-        assert env.plan_probe and env.v_max_levels == (2.5, 4.0)
+        assert env.plan_horizon == 2.0 and env.v_max_levels == (2.5, 4.0)
         assert D.load_policy(path).agent.obs_shape[0] == 3
 
 

@@ -540,13 +540,13 @@ def test_env_config_for_rejects_other_channel_counts():
         D.env_config_for(policy)
 
 
-@pytest.mark.parametrize("channels, probe", [(2, False), (3, False), (3, True)])
-def test_same_policy_env_vs_mavlink_and_the_policy_path(tmp_path, channels, probe):
+@pytest.mark.parametrize("channels", [2, 3])
+def test_same_policy_env_vs_mavlink_and_the_policy_path(tmp_path, channels):
     """The --policy path: an (untrained, laptop-preset) SAC actor saved and loaded as a run,
     deployed through MAVLink and run in the env on the same map: same travel time (10 %) and
     speed profile (correlation 0.9), and the (v_max, a_max) it chose are in the track.
-    With 3 channels the observation includes o_plan, drawn from the plan being followed or,
-    with ``plan_probe``, from the full-speed probe."""
+    With 3 channels the observation includes o_plan, the full-speed probe (a 3-channel policy
+    without its run's config is refused: the probe's horizon is the run's)."""
     from ugvlearn import env as E
     from ugvlearn import sac
 
@@ -556,9 +556,12 @@ def test_same_policy_env_vs_mavlink_and_the_policy_path(tmp_path, channels, prob
     agent.save(tmp_path / "run" / "policy.npz")  # the layout `ugvlearn train` writes
     runner = D.load_policy(str(tmp_path / "run"))
     assert D.load_run_env(str(tmp_path / "run")) is None    # no config.json: guessed below
-    env_cfg = D.env_config_for(runner, E.EnvConfig(plan_probe=probe))
+    if channels == 3:
+        with pytest.raises(ValueError, match="config.json"):
+            D.env_config_for(runner)
+    env_cfg = D.env_config_for(runner, E.EnvConfig(plan_horizon=2.0, plan_grip=3.0))
     assert env_cfg.obs_size == 42 and math.isclose(env_cfg.obs_resolution, 0.2)
-    assert env_cfg.plan_horizon == (0.0 if channels == 2 else E.PLAN_HORIZON)
+    assert env_cfg.plan_horizon == (0.0 if channels == 2 else 2.0)
     wm = S.demo_map()
     ref_policy = D.load_policy(str(tmp_path / "run"))
     ref = E.run_episode(E.ParamControlEnv(env_cfg), ref_policy, options={"world_map": wm})
@@ -596,22 +599,17 @@ def test_failsafe_parameters_are_read_checked_and_live():
 
 
 def test_file_map_senses_like_the_world_config():
-    """FileMap.for_world uses the world's sensor: all around by default, only ahead (and no
-    further than the range) with a forward camera."""
-    import dataclasses
+    """FileMap.for_world uses the world's sensor: every obstacle within its range, all around,
+    exactly what the env's world knows at the start."""
     from types import SimpleNamespace
 
     wm = W.generate_map(np.random.default_rng(4), 250)
     pose = SimpleNamespace(position=np.asarray(wm.start, float), yaw=0.0)
     around = D.FileMap.for_world(wm.grid, W.WorldConfig(), 0.25)
-    camera = D.FileMap.for_world(wm.grid, dataclasses.replace(
-        W.WorldConfig(), sensing_fov=math.radians(87), line_of_sight=True), 0.25)
-    for m in (around, camera):
-        m.update(pose, None)
-    seen_a, seen_c = around.occupied, camera.occupied
-    assert seen_c.sum() < seen_a.sum() and not (seen_c & ~seen_a).any()
-    iy, ix = np.nonzero(seen_c)
+    around.update(pose, None)
+    world = W.World(wm)
+    assert around.occupied.any() and np.array_equal(around.occupied, world.known.occupied)
+    iy, ix = np.nonzero(around.occupied)
     res = wm.grid.resolution
     rel = (np.column_stack([ix, iy]) + 0.5) * res - pose.position
-    assert np.all(rel[:, 0] > 0)                                   # all ahead (+x)
     assert np.all(np.hypot(rel[:, 0], rel[:, 1]) <= 5.0 + res)

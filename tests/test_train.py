@@ -191,7 +191,7 @@ def test_fixed_cache_key_ignores_what_a_fixed_policy_ignores():
     seeds, cfg, m = W.evaluation_seeds("test", 3), evaluate.EvalConfig(), ("fixed", 1.5, 6.0)
     key = evaluate.cache_key(EnvConfig(), seeds, cfg, m)
     other_obs = EnvConfig(obs_size=42, obs_resolution=0.2, plan_horizon=1.5, plan_grip=3.0,
-                          reward="score", reward_collision=-8.0,
+                          reward_collision=-8.0, info_timing=True,
                           reward_progress=0.07, v_max_levels=(2.5, 4.5))
     assert evaluate.cache_key(other_obs, seeds, cfg, m) == key
     slippery = EnvConfig(rover=dataclasses.replace(W.RoverConfig(), mu=0.3))

@@ -143,7 +143,7 @@ for name in ("trajectories.png", "profiles.png"):
 # 95 % CI of the difference [+0.004, +0.071]). Three more seeds of the same preset also beat
 # every fixed setting's score, at 94, 94 and 98 % success (RL runs vary a lot; RESULTS.md).
 #
-# Its observation has a third channel, the *probe* (`env.plan_probe`): the plan the planner
+# Its observation has a third channel, the *probe* (`env.plan_horizon`): the plan the planner
 # would make at full speed from the current state, drawn −1 where it needs more lateral grip
 # than 3 m/s² (the tyres give 3.4) or when the planner cannot make one. Its v_max is one of
 # two speeds, 2.5 or 4.0 m/s (`env.v_max_levels`: the env snaps the actor's continuous output

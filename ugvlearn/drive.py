@@ -106,25 +106,22 @@ class DriveConfig:
 
 # ----------------------------------------------------------------------------- known maps
 class FileMap:
-    """A known map revealed from a given true map as the env's sensor would: within
-    ``sensing_range``, and optionally a field of view ``fov`` (radians) and line of sight,
-    as in :class:`world.WorldConfig` (defaults: the paper's all-around perception)."""
+    """A known map revealed from a given true map as the env's sensor would: every obstacle
+    within ``sensing_range``, all around (:class:`sensing.KnownMap`)."""
 
-    def __init__(self, grid: OccupancyGrid, sensing_range: float, rover_radius: float,
-                 fov: float = 2 * math.pi, line_of_sight: bool = False):
-        self.known = W.KnownMap(grid, sensing_range, rover_radius, fov, line_of_sight)
+    def __init__(self, grid: OccupancyGrid, sensing_range: float, rover_radius: float):
+        self.known = W.KnownMap(grid, sensing_range, rover_radius)
         self.grid = grid
         self.sensing_range = sensing_range
 
     @classmethod
     def for_world(cls, grid: OccupancyGrid, world: W.WorldConfig, rover_radius: float):
-        """The sensor of ``world`` (range, field of view, line of sight) on ``grid``."""
-        return cls(grid, world.sensing_range, rover_radius, world.sensing_fov,
-                   world.line_of_sight)
+        """The sensor of ``world`` (its range) on ``grid``."""
+        return cls(grid, world.sensing_range, rover_radius)
 
     def update(self, state: M.VehicleState, scan: M.ObstacleScan | None) -> None:
         """Reveal what the sensor sees from the rover's pose (the scan is unused)."""
-        self.known.sense(state.position, state.yaw)
+        self.known.sense(state.position)
 
     @property
     def occupied(self) -> np.ndarray:
@@ -231,14 +228,18 @@ def load_run_env(path: str) -> E.EnvConfig | None:
 def env_config_for(policy, base: E.EnvConfig | None = None) -> E.EnvConfig:
     """The env config whose observation matches the policy's input (C, S, S): the paper's
     8.4 m window at 8.4 / S metres per cell (S = 84: 0.1 m; the laptop preset's 42: 0.2 m),
-    and the ``o_plan`` channel if C = 3 (``base.plan_horizon``, else ``env.PLAN_HORIZON``).
-    Used when a policy comes without its run's config."""
+    and, if C = 3, the ``o_plan`` channel of ``base`` (whose ``plan_horizon`` must then be
+    > 0: the probe's horizon and grip come from the policy's run). Used when a policy comes
+    without its run's config."""
     base = base or E.EnvConfig()
     c, s = int(policy.agent.obs_shape[0]), int(policy.agent.obs_shape[-1])
     if c not in (2, 3):
         raise ValueError(f"the policy expects {c} observation channels; the rover's "
                          "observation has 2 or 3")
-    horizon = 0.0 if c == 2 else (base.plan_horizon or E.PLAN_HORIZON)
+    if c == 3 and base.plan_horizon <= 0:
+        raise ValueError("the policy expects the probe channel o_plan: give its run's "
+                         "config.json (its plan_horizon and plan_grip)")
+    horizon = 0.0 if c == 2 else base.plan_horizon
     return dataclasses.replace(base, obs_size=s, obs_resolution=round(8.4 / s, 6),
                                plan_horizon=horizon)
 

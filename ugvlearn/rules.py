@@ -2,9 +2,9 @@
 
 Read first :meth:`ugvlearn.env.ParamControlEnv.probe`: the plan the planner makes from the
 rover's current state at full speed (the top of ``v_max_range``, the bottom of
-``a_max_range``), which is what the agent's third observation channel draws with
-``EnvConfig.plan_probe``. Each rule here asks the planner that same question -- is full speed
-safe from here? -- and answers it by hand, with a test a student can read::
+``a_max_range``), which is what the agent's third observation channel ``o_plan`` draws
+(``EnvConfig.plan_horizon > 0``). Each rule here asks the planner that same question -- is
+full speed safe from here? -- and answers it by hand, with a test a student can read::
 
     safe(plan) = plan.status == "ok"  and  max_{0 <= t <= 2 s} |v x a| / |v|  <=  GRIP_MARGIN
 
