@@ -24,9 +24,15 @@ themselves B-splines of lower degree whose control points are (EGO-Planner's not
 By the convex-hull property, ``|v(t)| <= max_i |V_i|`` and ``|a(t)| <= max_i |A_i|`` (the second
 is an equality: the acceleration is piecewise linear between the ``A_i``). This is why the
 feasibility check and the planner's feasibility cost act on these control points.
+
+Read :func:`basis` and :class:`UniformBSpline` first, then :func:`fit_bspline` (EGO's fit),
+then the feasibility check and :func:`reallocate_time`; :func:`polygon_points` and
+:func:`curve_points` sample a spline densely for the planner's collision checks.
 """
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 
@@ -156,11 +162,6 @@ class UniformBSpline:
         t = np.linspace(0.0, self.duration, n)
         return t, self.position(t)
 
-    def length(self, n: int = 200) -> float:
-        """Approximate arc length in metres (polyline through n samples)."""
-        _, p = self.sample(n)
-        return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
-
     def lengthen(self, ratio: float) -> UniformBSpline:
         """The same path traversed ``ratio`` times slower: same Q, ts * ratio (exact)."""
         return UniformBSpline(self.control_points, self.ts * ratio)
@@ -285,3 +286,37 @@ def reallocate_time(spline: UniformBSpline, ratio: float, v0=None, a0=None, v1=N
     v1 = stretched.velocity(T) if v1 is None else v1
     a1 = stretched.acceleration(T) if a1 is None else a1
     return fit_bspline(spline.knot_positions(), stretched.ts, v0, a0, v1, a1)
+
+
+# --------------------------------------------------------------- dense sampling
+def polygon_points(Q: np.ndarray, step: float) -> np.ndarray:
+    """(M, 2) points along the control polygon Q (N, 2): each segment cut into the same number
+    k = ceil(max segment length / step) of pieces, then Q_{N-1}; M = (N-1) k + 1."""
+    d = Q[1:] - Q[:-1]
+    k = max(int(np.ceil(np.sqrt(np.einsum("nd,nd->n", d, d).max()) / step)), 1)
+    pts = Q[:-1, None, :] + (np.arange(k) / k)[None, :, None] * d[:, None, :]
+    return np.concatenate([pts.reshape(-1, 2), Q[-1:]])
+
+
+@functools.lru_cache(maxsize=64)
+def _span_basis(k: int) -> np.ndarray:
+    """(k, 4) basis weights at s = 0, 1/k, ..., (k-1)/k, shared by every span (read-only)."""
+    W = basis(np.arange(k) / k)
+    W.setflags(write=False)
+    return W
+
+
+def curve_points(Q: np.ndarray, step: float) -> np.ndarray:
+    """(M, 2) points along the curve of control points Q (N, 2), at most ``step`` metres apart.
+
+    Every span is sampled at the same k local parameters (plus the curve's end point), with
+    k = ceil(max_i |Q_{i+1} - Q_i| / step): a span is no longer than the longest polygon segment
+    (its velocity lies in the hull of the V_i), so consecutive points are <= step apart;
+    M = (N-3) k + 1.
+    """
+    seg = np.sqrt(np.einsum("nd,nd->n", np.diff(Q, axis=0), np.diff(Q, axis=0)).max())
+    k = max(int(np.ceil(seg / step)), 1)
+    windows = np.lib.stride_tricks.sliding_window_view(Q, 4, axis=0)      # (N-3, 2, 4)
+    pts = np.einsum("kc,jdc->jkd", _span_basis(k), windows).reshape(-1, 2)
+    end = (Q[-3] + 4.0 * Q[-2] + Q[-1]) / 6.0
+    return np.concatenate([pts, end[None]])
