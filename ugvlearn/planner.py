@@ -1,34 +1,22 @@
-"""EGO-Planner in the plane: a B-spline, {p, v} collision pairs, L-BFGS, rebound, reallocation.
+"""EGO-Planner in the plane: the cost over a B-spline's control points, rebound, reallocation.
 
-Our planar version of EGO-Planner (Zhou et al., "EGO-Planner: An ESDF-free Gradient-based
-Local Planner for Quadrotors", RA-L 2021). Read :func:`replan` first, then its stages in order:
+Our planar EGO-Planner (Zhou et al., "EGO-Planner: An ESDF-free Gradient-based Local Planner
+for Quadrotors", RA-L 2021). Read :func:`replan` first, then what it calls in order: the
+initial path (EGO III-A, :mod:`ugvlearn.planner_geometry`); :func:`rebound_stage` (EGO III-B,
+III-C: {p, v} pairs from A* paths around colliding runs, ``f = l_s J_s + l_c J_c + l_d J_d``
+of :func:`total_cost` (EGO Eq. 2-9) minimised over the free control points by
+:func:`~ugvlearn.lbfgs.lbfgs`; re-check, add pairs, repeat); :func:`reallocation_stage` (EGO
+IV: stretch time, refit, refine with the fitness J_f); an emergency stop if all fails.
 
-1. **Initial path** (EGO III-A, :func:`reference_path`, :func:`initial_spline`): a polyline to
-   a *local target* at most ``horizon`` metres away (a straight line, or the rest of the
-   previous plan), timed at cruise speed ``v_max / 1.2`` and fitted as a B-spline with knot
-   span ``ts = spacing / v_max * 1.2``. The first three control points are fixed by the start
-   state; toward the goal the last three too (toward an intermediate target the end is free).
-2. **Pairs** (EGO III-B, :func:`colliding_runs`, :func:`make_pairs`): every run of the control
-   polygon through an obstacle gets an :func:`astar` path around it; each control point Q_j of
-   the run gets an obstacle-surface point p and a unit push direction v.
-3. **Cost** (EGO Eq. 2-9, :func:`total_cost`): ``f = l_s J_s + l_c J_c + l_d J_d``, minimised
-   over the free control points by :func:`lbfgs` (the two-loop recursion,
-   :func:`two_loop_direction`). **Rebound** (EGO III-C, :func:`rebound_stage`): re-check the
-   curve, add pairs for new collisions (or double l_c), optimise again.
-4. **Time reallocation** (EGO IV, :func:`reallocation_stage`): over a limit, stretch time by
-   ``ratio = max(v_peak / v_max, sqrt(a_peak / a_max))``, refit and refine with the fitness
-   term J_f (we keep J_c in the refine and re-check collisions; EGO does not).
-5. When nothing collision-free is found, an :func:`emergency_stop`, status ``"failed"``.
-
-What was added for speed or while tuning lives in :mod:`ugvlearn.planner_extras` and runs
-only with ``PlannerConfig.extras`` (the default); ``extras=False`` is the plain EGO path.
-Speeds and accelerations are limited in Euclidean norm; off-map counts as occupied.
+Ours, not EGO's: Euclidean speed and acceleration limits, J_c kept in the refine, a free end
+toward an intermediate target. What was added for speed or while tuning is in
+:mod:`ugvlearn.planner_extras`, used only with ``PlannerConfig.extras`` (the default);
+``extras=False`` is the plain EGO path. Off-map counts as occupied.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -40,6 +28,7 @@ from . import planner_extras as X
 from . import planner_geometry as G
 from .bspline import UniformBSpline, fit_bspline
 from .grid import OccupancyGrid
+from .lbfgs import LbfgsResult, lbfgs, two_loop_direction
 from .planner_geometry import CollisionPairs
 
 STATUSES = ("ok", "infeasible", "failed")
@@ -87,8 +76,7 @@ class PlannerConfig:
     max_iterations: int = 200
     """iteration cap of one L-BFGS run (EGO: 200)."""
     g_eps: float = 3e-2
-    """L-BFGS stops when ||g|| <= g_eps max(1, ||x||) (rebound). EGO: 0.01 on absolute map
-    coordinates; ours are relative to the start, about 3x smaller."""
+    """L-BFGS stops at ||g|| <= g_eps max(1, ||x||) (EGO: 0.01 on x 3x larger: map coordinates)."""
     refine_g_eps: float = 3e-3
     """the same for the refine stage (EGO: 0.001)."""
     lbfgs_past: int = 3
@@ -104,8 +92,7 @@ class PlannerConfig:
     feasibility_tol: float = 0.05
     """a trajectory is within limits when peak speed/accel <= (1 + tol) * limit."""
     collision_step: float = 0.04
-    """the curve and the control polygon are checked in pieces at most this long (metres;
-    below the grid resolution, see OccupancyGrid.segments_hit)."""
+    """collision checks cut curve and polygon in pieces this long (metres, < grid resolution)."""
     astar_margin: float = 2.0
     """A* searches a window around its two end points grown by this many metres."""
     astar_max_expansions: int = 20000
@@ -113,15 +100,15 @@ class PlannerConfig:
     previous_max_offset: float = 1.0
     """the previous trajectory is reused only if the rover is within this many metres of it."""
     extras: bool = True
-    """use ugvlearn.planner_extras: the preconditioned, faster L-BFGS, clip pairs, a clear local
-    target, the A* retry and the cheap lengthen (False: the plain EGO path)."""
+    """use ugvlearn.planner_extras (preconditioned L-BFGS, clip pairs, clear local target, A*
+    retry, cheap lengthen); False: the plain EGO path."""
     record_history: bool = False
     """keep the control points after each optimisation round in PlanResult.history."""
 
 
 class Counts(NamedTuple):
-    """Work done: L-BFGS iterations and cost evaluations, rounds after the first
-    (rebounds and refines) and time reallocations. ``a + b`` adds field by field."""
+    """L-BFGS iterations and cost evaluations, rounds after the first (rebounds and refines),
+    time reallocations. ``a + b`` adds field by field."""
 
     iterations: int = 0
     evaluations: int = 0
@@ -136,19 +123,16 @@ class Counts(NamedTuple):
 class PlanResult:
     """What :func:`replan` returns; ``iterations .. reallocations`` as in :class:`Counts`.
 
-    status: ``"ok"``: collision-free and within (1 + feasibility_tol) of the limits.
-    ``"infeasible"``: start or goal in an obstacle / off the map (``trajectory`` is an emergency
-    stop), or a collision-free trajectory still over the limits after reallocation.
-    ``"failed"``: nothing collision-free was found; ``trajectory`` is an emergency stop.
-    """
+    status "ok": collision-free and within (1 + feasibility_tol) of the limits; "infeasible":
+    start or goal in an obstacle or off the map (an emergency stop), or collision-free but
+    over the limits; "failed": nothing collision-free found (an emergency stop)."""
 
     trajectory: UniformBSpline
     """the trajectory to follow, starting at the state's position at t = 0."""
     status: str
     """one of STATUSES."""
     reason: str
-    """"ok", "at_goal", "start_in_obstacle", "goal_in_obstacle", "limits_exceeded",
-    "collision" or "numerical_error: ..."."""
+    """ok, at_goal, {start,goal}_in_obstacle, limits_exceeded, collision, numerical_error: .."""
     iterations: int = 0
     evaluations: int = 0
     rebounds: int = 0
@@ -165,7 +149,7 @@ class PlanResult:
 
 # ================================================================ cost terms
 def smoothness_cost(Q: np.ndarray) -> tuple[float, np.ndarray]:
-    """EGO's smoothness (Eq. 3): J_s = sum_i |Q_{i+3} - 3 Q_{i+2} + 3 Q_{i+1} - Q_i|^2.
+    """EGO's smoothness: J_s = sum_i |Q_{i+3} - 3 Q_{i+2} + 3 Q_{i+1} - Q_i|^2.
 
     Q: (N, 2). Returns (J_s, dJ_s/dQ (N, 2)).
     """
@@ -190,8 +174,8 @@ def collision_cost(Q: np.ndarray, pairs: CollisionPairs, dist0: float) -> tuple[
     g = np.zeros_like(Q)
     if len(pairs) == 0:
         return 0.0, g
-    X = Q[pairs.index] - pairs.p
-    c = dist0 - (X[:, 0] * pairs.v[:, 0] + X[:, 1] * pairs.v[:, 1])
+    D = Q[pairs.index] - pairs.p
+    c = dist0 - (D[:, 0] * pairs.v[:, 0] + D[:, 1] * pairs.v[:, 1])
     cc = np.maximum(c, 0.0)
     quad = c > dist0
     cost = np.where(quad, 3 * dist0 * c * c - 3 * dist0 ** 2 * c + dist0 ** 3, cc * cc * cc)
@@ -202,12 +186,12 @@ def collision_cost(Q: np.ndarray, pairs: CollisionPairs, dist0: float) -> tuple[
     return float(cost.sum()), g
 
 
-def _excess_norm(X: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
-    """e = max(|X_i| - limit, 0) (M,) and de/dX_i = X_i / |X_i| where e > 0 (M, 2); X: (M, 2)."""
-    n = np.sqrt(np.einsum("md,md->m", X, X))
+def _excess_norm(Z: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
+    """e = max(|Z_i| - limit, 0) (M,) and de/dZ_i = Z_i / |Z_i| where e > 0 (M, 2); Z: (M, 2)."""
+    n = np.sqrt(np.einsum("md,md->m", Z, Z))
     e = np.maximum(n - limit, 0.0)
     inv = np.where(e > 0.0, 1.0 / np.maximum(n, 1e-300), 0.0)
-    return e, X * inv[:, None]
+    return e, Z * inv[:, None]
 
 
 def feasibility_cost(Q: np.ndarray, ts: float, v_max: float, a_max: float
@@ -238,25 +222,15 @@ def feasibility_cost(Q: np.ndarray, ts: float, v_max: float, a_max: float
     return float(cost), g
 
 
-def reference_tangents(reference: np.ndarray) -> np.ndarray:
-    """(K, 2) unit tangents of a polyline (K, 2) by central differences; (1, 0) where still."""
-    R = np.asarray(reference, dtype=float)
-    if len(R) < 2:
-        return np.tile([1.0, 0.0], (len(R), 1))
-    t = np.gradient(R, axis=0)
-    n = np.linalg.norm(t, axis=1, keepdims=True)
-    return np.where(n > 1e-9, t / np.maximum(n, 1e-12), np.array([1.0, 0.0]))
-
-
 def fitness_cost(Q: np.ndarray, reference: np.ndarray, tangents: np.ndarray | None = None,
                  axial_scale: float = 5.0) -> tuple[float, np.ndarray]:
     """EGO's refine fitness (Sec. IV): keep the knot points near a reference, sideways most.
 
-    x_k = (Q_k + 4 Q_{k+1} + Q_{k+2})/6 - R_k, u_k the unit tangent of the reference, and
+    x_k = (Q_k + 4 Q_{k+1} + Q_{k+2})/6 - R_k, u_k the unit tangent of the reference there,
     f_k = (x_k . u_k)^2 / axial_scale^2 + (x_k x u_k)^2: sliding along is 25 times cheaper.
     Q: (N, 2); reference, tangents: (N - 2, 2). Returns (J_f, dJ_f/dQ (N, 2)).
     """
-    u = reference_tangents(reference) if tangents is None else tangents
+    u = G.reference_tangents(reference) if tangents is None else tangents
     x = (Q[:-2] + 4.0 * Q[1:-1] + Q[2:]) / 6.0 - reference            # (N-2, 2)
     along = x[:, 0] * u[:, 0] + x[:, 1] * u[:, 1]
     across = x[:, 0] * u[:, 1] - x[:, 1] * u[:, 0]
@@ -289,7 +263,7 @@ class CostWeights:
 
 
 def total_cost(Q: np.ndarray, w: CostWeights) -> tuple[float, np.ndarray]:
-    """f = l_s J_s + l_c J_c + l_d J_d (+ l_f J_f with a reference; EGO Eq. 2), df/dQ (N, 2)."""
+    """f = l_s J_s + l_c J_c + l_d J_d (+ l_f J_f with a reference), and df/dQ (N, 2)."""
     f, g = smoothness_cost(Q)
     if w.lambda_smooth != 1.0:
         f, g = w.lambda_smooth * f, w.lambda_smooth * g
@@ -308,99 +282,7 @@ def total_cost(Q: np.ndarray, w: CostWeights) -> tuple[float, np.ndarray]:
     return f, g
 
 
-# ================================================================ L-BFGS
-class LbfgsResult(NamedTuple):
-    """x: (n,) the final point; f: its value; iterations / evaluations: counts; converged."""
-
-    x: np.ndarray
-    f: float
-    iterations: int
-    evaluations: int
-    converged: bool
-
-
-def two_loop_direction(g: np.ndarray, S: list, Y: list, H0: np.ndarray) -> np.ndarray:
-    """r = H g by L-BFGS's two-loop recursion (Nocedal & Wright, Algorithm 7.4).
-
-    With rho_k = 1 / (y_k . s_k), H is the BFGS update of H0 by the pairs oldest to newest:
-        H <- (I - rho_k s_k y_k^T) H (I - rho_k y_k s_k^T) + rho_k s_k s_k^T,
-    applied to g without forming a matrix: q = g; newest to oldest a_k = rho_k s_k . q,
-    q -= a_k y_k; r = H0 q; oldest to newest r += (a_k - rho_k y_k . r) s_k.
-    g: (n,); S, Y: lists of the m most recent (n,) s_k, y_k, oldest first; H0: (n, n).
-    Returns (n,).
-    """
-    q = g.copy()
-    alphas = []
-    for s, y in zip(reversed(S), reversed(Y)):
-        a = (s @ q) / (y @ s)
-        alphas.append(a)
-        q -= a * y
-    r = H0 @ q
-    for s, y, a in zip(S, Y, reversed(alphas)):
-        r += (a - (y @ r) / (y @ s)) * s
-    return r
-
-
-def lbfgs(fun, x0: np.ndarray, memory: int = 16, max_iterations: int = 200,
-          g_eps: float = 1e-2, c1: float = 1e-4, max_backtracks: int = 30,
-          preconditioner: np.ndarray | None = None, past: int = 0, delta: float = 0.0,
-          direction=two_loop_direction) -> LbfgsResult:
-    """Minimise ``fun(x) -> (f, g (n,))`` from x0 (n,) by L-BFGS with a backtracking search.
-
-    Direction d = -H g (``direction``, the two-loop recursion) over the last ``memory`` pairs
-    s_k = x_{k+1} - x_k, y_k = g_{k+1} - g_k (pairs with s.y <= 0 are skipped), on
-    H0 = gamma P with gamma = s.y / (y.P y) of the newest pair (N&W Eq. 7.20; P = I unless a
-    ``preconditioner`` is given). Step: from 1, shrunk by quadratic interpolation (to 10-50 %)
-    until f(x + a d) <= f(x) + c1 a g.d (Armijo). Stop, like EGO's liblbfgs, when
-    ||g|| <= g_eps max(1, ||x||), or when f fell by less than delta |f| over ``past`` steps.
-    (Our own: SciPy's per-iteration overhead was 10-100x this small cost on this machine.)
-    """
-    x = np.array(x0, dtype=float)
-    n = len(x)
-    P = np.eye(n) if preconditioner is None else preconditioner
-    f, g = fun(x)
-    evaluations = 1
-    S, Y = [], []
-    f_hist = [f]
-    for it in range(max_iterations):
-        g_norm = math.sqrt(g @ g)
-        if g_norm <= g_eps * max(1.0, math.sqrt(x @ x)):
-            return LbfgsResult(x, f, it, evaluations, True)
-        if past and len(f_hist) > past and f_hist[-past - 1] - f <= delta * abs(f):
-            return LbfgsResult(x, f, it, evaluations, True)
-        if S:
-            gamma = (S[-1] @ Y[-1]) / (Y[-1] @ P @ Y[-1])
-        else:
-            gamma = 1.0 if preconditioner is not None else 1.0 / max(g_norm, 1.0)
-        d = -direction(g, S, Y, gamma * P)
-        slope = g @ d
-        if slope >= 0:                                        # not a descent direction: reset
-            S, Y = [], []
-            d = -g / max(g_norm, 1.0)
-            slope = g @ d
-        step = 1.0
-        for _ in range(max_backtracks):
-            x_new = x + step * d
-            f_new, g_new = fun(x_new)
-            evaluations += 1
-            if f_new <= f + c1 * step * slope:
-                break
-            denom = 2.0 * (f_new - f - slope * step)          # minimiser of the quadratic
-            trial = -slope * step * step / denom if denom > 0 else 0.5 * step
-            step = min(max(trial, 0.1 * step), 0.5 * step)
-        else:
-            return LbfgsResult(x, f, it, evaluations, False)  # line search failed
-        s, y = x_new - x, g_new - g
-        if s @ y > 1e-12:
-            S.append(s)
-            Y.append(y)
-            if len(S) > memory:
-                del S[0], Y[0]
-        x, f, g = x_new, f_new, g_new
-        f_hist.append(f)
-    return LbfgsResult(x, f, max_iterations, evaluations, False)
-
-
+# ================================================================ optimisation
 def optimise(Q: np.ndarray, free: tuple[int, int], w: CostWeights, g_eps: float,
              config: PlannerConfig) -> tuple[np.ndarray, LbfgsResult]:
     """Minimise total_cost over Q[lo:hi] (the other points stay) with :func:`lbfgs`.
@@ -422,7 +304,7 @@ def optimise(Q: np.ndarray, free: tuple[int, int], w: CostWeights, g_eps: float,
     if config.extras:             # the same matrix for x and y: kron with I_2 (x is [x0, y0, ..])
         P = np.kron(X.cost_preconditioner(len(Q), free, w.ts, w.lambda_smooth,
                                           w.lambda_feasibility), np.eye(2))
-        direction = functools.partial(X.auto_direction, two_loop=two_loop_direction)
+        direction = X.auto_direction
     res = lbfgs(fun, (Q[lo:hi] - origin).ravel(), config.lbfgs_memory, config.max_iterations,
                 g_eps, preconditioner=P, past=config.lbfgs_past, delta=config.lbfgs_delta,
                 direction=direction)
@@ -433,12 +315,9 @@ def optimise(Q: np.ndarray, free: tuple[int, int], w: CostWeights, g_eps: float,
 # ================================================================ the stages
 def free_peaks(Q: np.ndarray, ts: float, free: tuple[int, int] | None = None
                ) -> tuple[float, float]:
-    """(peak |V_i|, peak |A_i|) over the derivative control points that involve a free point.
-
-    With free = [lo, hi) (default [3, N-3]) these are V_i for i in [lo-1, hi-1] and A_i for
-    i in [lo-2, hi-1]; the others are fixed by the boundary states (a rover already faster
-    than a new v_max cannot be slower at t = 0). Q: (N, 2).
-    """
+    """(peak |V_i|, peak |A_i|) of Q (N, 2) over V_i, i in [lo-1, hi-1], and A_i, i in
+    [lo-2, hi-1], for free = [lo, hi) (default [3, N-3]): the others are fixed by the boundary
+    states (a rover already faster than a new v_max cannot be slower at t = 0)."""
     lo, hi = free if free is not None else (3, len(Q) - 3)
     V = np.diff(Q, axis=0)[max(lo - 1, 0):hi] / ts
     A = np.diff(Q, n=2, axis=0)[max(lo - 2, 0):hi] / ts ** 2
@@ -495,12 +374,12 @@ def reallocation_stage(Q: np.ndarray, free: tuple[int, int], w: CostWeights,
                        v_end: np.ndarray, config: PlannerConfig) -> Stage:
     """Time reallocation + refine (EGO IV) until the limits hold, at most a few rounds.
 
-    Each round stretches time by ratio = max(v_peak / v_max, sqrt(a_peak / a_max)) (EGO
-    Eq. 13), refits the old knot points (N - 2, 2) with ts * ratio and the boundary states and
-    refines with J_s + J_d + J_f (to the old knots) + J_c (the pairs, then rebound); lambda_d
-    doubles per round (the squared hinge balances J_s slightly above a limit). A refined curve
-    that collides is dropped: the last collision-free one is kept. With ``config.extras`` the
-    same control points at ts * ratio are tried first (planner_extras.lengthen).
+    Each round stretches time by ratio = max(v_peak / v_max, sqrt(a_peak / a_max)), refits
+    the old knot points (N - 2, 2) with ts * ratio and the boundary states, and refines with
+    J_s + J_d + J_f (to the old knots) + J_c (the pairs, then rebound); lambda_d doubles per
+    round (the squared hinge balances J_s slightly above a limit). A refined curve that
+    collides is dropped. With ``config.extras`` the same control points at ts * ratio are
+    tried first (planner_extras.lengthen). Q: (N, 2); the Stage's weights.ts is its knot span.
     """
     counts, history, fix_end = Counts(), [], free[1] < len(Q)
 
@@ -528,7 +407,7 @@ def reallocation_stage(Q: np.ndarray, free: tuple[int, int], w: CostWeights,
         reference = old.knot_positions()
         refine = dataclasses.replace(w, ts=w.ts * ratio, lambda_feasibility=2.0 *
                                      w.lambda_feasibility, reference=reference,
-                                     tangents=reference_tangents(reference))
+                                     tangents=G.reference_tangents(reference))
         refit = fit_bspline(reference, refine.ts, state.v, state.a, v1, a1).control_points
         r = rebound_stage(pin(refit, refine.ts), free, refine, grid, config,
                           config.refine_g_eps, "refine")
@@ -586,17 +465,11 @@ def replan(state: PlanState, goal, grid: OccupancyGrid, v_max: float, a_max: flo
             if attempt == "initial":
                 prev = previous.trajectory if previous and previous.status == "ok" else None
                 path = G.reference_path(state.p, target, prev, config.previous_max_offset)
-            else:
-                path = G.astar(grid, state.p, target, 1.5 * config.astar_margin,
-                               5 * config.astar_max_expansions)
-                if path is None:
-                    break
-                path[0], path[-1] = state.p, target
-                path = X.shortcut_path(path, grid, config.collision_step)
+            elif (path := G.astar_reference(state.p, target, grid, config)) is None:
+                break
             Q = G.initial_spline(state, target, v_end, path, ts, config.ctrl_pt_spacing / ts,
                                  a_max / config.ts_factor, fix_end=is_goal).control_points
-            # toward an intermediate local target the end is free (ours: a fixed end velocity
-            # just behind an obstacle would force a hook)
+            # toward an intermediate target the end is free (ours: a fixed one can force a hook)
             free = (3, len(Q) - 3) if is_goal else (3, len(Q))
             w = CostWeights(ts, v_max, a_max, config.dist0, config.lambda_smooth,
                             config.lambda_collision, config.lambda_feasibility,

@@ -20,8 +20,8 @@ Additions that change the result (ours, not EGO's; their effect is in bench_plan
   will do, before EGO's refit and refine.
 
 And :func:`sample_start_goal`, the random problems of the tests, tutorial and benchmark.
-Imports only numpy, scipy, :mod:`ugvlearn.bspline` and :mod:`ugvlearn.grid`: the planner
-imports this module, never the reverse.
+Imports only numpy, scipy, :mod:`ugvlearn.bspline`, :mod:`ugvlearn.grid` and
+:mod:`ugvlearn.lbfgs`: the planner imports this module, never the reverse.
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ from scipy.linalg import solve_triangular
 
 from .bspline import curve_points, polygon_points
 from .grid import OccupancyGrid
+from .lbfgs import two_loop_direction
 
 
 # ================================================================ L-BFGS speed-ups
@@ -57,11 +58,11 @@ def compact_direction(g: np.ndarray, S: list, Y: list, H0: np.ndarray) -> np.nda
     return H0 @ g + Sm @ top - H0Y @ Ria
 
 
-def auto_direction(g: np.ndarray, S: list, Y: list, H0: np.ndarray, two_loop) -> np.ndarray:
-    """H g by whichever of two equal forms is cheaper: ``two_loop(g, S, Y, H0)`` (the
-    planner's :func:`~ugvlearn.planner.two_loop_direction`) for fewer than 8 pairs, the
-    compact representation from 8 on (measured on this code). Shapes as compact_direction."""
-    return (two_loop if len(S) < 8 else compact_direction)(g, S, Y, H0)
+def auto_direction(g: np.ndarray, S: list, Y: list, H0: np.ndarray) -> np.ndarray:
+    """H g by whichever of two equal forms is cheaper: :func:`~ugvlearn.lbfgs.two_loop_direction`
+    for fewer than 8 pairs, the compact representation from 8 on (measured on this code).
+    Shapes as compact_direction."""
+    return (two_loop_direction if len(S) < 8 else compact_direction)(g, S, Y, H0)
 
 
 @functools.lru_cache(maxsize=256)

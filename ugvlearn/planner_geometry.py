@@ -131,6 +131,16 @@ def reference_path(p: np.ndarray, target: np.ndarray, previous: UniformBSpline |
     return np.stack([p, target])
 
 
+def reference_tangents(reference: np.ndarray) -> np.ndarray:
+    """(K, 2) unit tangents of a polyline (K, 2) by central differences; (1, 0) where still."""
+    R = np.asarray(reference, dtype=float)
+    if len(R) < 2:
+        return np.tile([1.0, 0.0], (len(R), 1))
+    t = np.gradient(R, axis=0)
+    n = np.linalg.norm(t, axis=1, keepdims=True)
+    return np.where(n > 1e-9, t / np.maximum(n, 1e-12), np.array([1.0, 0.0]))
+
+
 def pin_boundary(Q: np.ndarray, ts: float, state, target: np.ndarray, v_end: np.ndarray,
                  fix_end: bool = True) -> np.ndarray:
     """(N, 2) a copy of Q (N, 2) whose first three control points give the start ``state``
@@ -176,6 +186,18 @@ def emergency_stop(state, a_max: float, ts: float = 0.1) -> UniformBSpline:
     Q[:3] = boundary_control_points(state.p, state.v, -a_max * u, ts)
     Q[-3:] = pts[-1]
     return UniformBSpline(Q, ts)
+
+
+def astar_reference(start: np.ndarray, target: np.ndarray, grid: OccupancyGrid, config
+                    ) -> np.ndarray | None:
+    """(L, 2) the reference of the extras' retry (ours): :func:`astar` from start (2,) to
+    target (2,) in a wider window, shortened by line of sight
+    (:func:`~ugvlearn.planner_extras.shortcut_path`); None if A* finds no path."""
+    path = astar(grid, start, target, 1.5 * config.astar_margin, 5 * config.astar_max_expansions)
+    if path is None:
+        return None
+    path[0], path[-1] = start, target
+    return X.shortcut_path(path, grid, config.collision_step)
 
 
 # ================================================================ collisions and pairs (EGO III-B)
