@@ -10,7 +10,9 @@ per replan (and the process CPU time, which a machine shared with other jobs inf
 and the median iterations and trajectory duration. Targets (issue 4): median <= 5 ms and
 p95 <= 20 ms on a 2-core machine.
 
-    python benchmarks/bench_planner.py [--maps 100] [--a-max 6.0] [--repeats 1]
+    python benchmarks/bench_planner.py [--maps 100] [--a-max 6.0] [--repeats 1] [--plain]
+
+``--plain`` runs the plain EGO path (``PlannerConfig(extras=False)``, no planner_extras).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import time
 import numpy as np
 
 from ugvlearn import planner as P
+from ugvlearn import planner_extras as X
 from ugvlearn.bspline import sampled_peak_speed_acceleration
 from ugvlearn.world import RoverConfig, generate_map
 
@@ -32,7 +35,7 @@ def make_problems(n_maps: int, n_obstacles: int = 250, seed0: int = 1000):
     for seed in range(seed0, seed0 + n_maps):
         rng = np.random.default_rng(seed)
         grid = generate_map(rng, n_obstacles).grid.inflate(RoverConfig().radius)
-        start, goal = P.sample_start_goal(rng, grid, (5.0, 7.0))
+        start, goal = X.sample_start_goal(rng, grid, (5.0, 7.0))
         out.append((grid, start, goal))
     return out
 
@@ -43,7 +46,7 @@ def dense_collides(spline, grid, step=0.002) -> bool:
     return bool(grid.is_occupied(spline.position(np.linspace(0, spline.duration, n))).any())
 
 
-def run(problems, v_max: float, a_max: float, repeats: int = 1) -> dict:
+def run(problems, v_max: float, a_max: float, repeats: int = 1, config=None) -> dict:
     """Plan every problem ``repeats`` times; return the figures for one (v_max, a_max)."""
     times, cpu, iters, durations = [], [], [], []
     n_ok = n_collide = n_over = 0
@@ -51,7 +54,7 @@ def run(problems, v_max: float, a_max: float, repeats: int = 1) -> dict:
     for grid, start, goal in problems:
         for _ in range(repeats):
             c0 = time.process_time()
-            res = P.replan(P.PlanState(start), goal, grid, v_max, a_max)
+            res = P.replan(P.PlanState(start), goal, grid, v_max, a_max, config=config)
             cpu.append(time.process_time() - c0)
             times.append(res.time_s)
         key = f"{res.status}:{res.reason}"
@@ -78,6 +81,7 @@ def main():
     parser.add_argument("--a-max", type=float, default=6.0, help="a_max for every v_max")
     parser.add_argument("--v-max", type=float, nargs="+", default=[1.0, 2.5, 4.5])
     parser.add_argument("--repeats", type=int, default=1, help="replans per problem (timing)")
+    parser.add_argument("--plain", action="store_true", help="the plain EGO path (extras=False)")
     args = parser.parse_args()
 
     t0 = time.perf_counter()
@@ -90,7 +94,8 @@ def main():
           "| median duration s |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for v_max in args.v_max:
-        r = run(problems, v_max, args.a_max, args.repeats)
+        r = run(problems, v_max, args.a_max, args.repeats,
+                P.PlannerConfig(extras=not args.plain))
         print(f"| {r['v_max']:.1f} | {r['a_max']:.1f} | {r['ok']}/{r['n']} | {r['collide']} "
               f"| {r['over']} | {r['median_ms']:.2f} | {r['p95_ms']:.2f} | {r['max_ms']:.1f} "
               f"| {r['cpu_median_ms']:.2f} | {r['cpu_p95_ms']:.2f} "

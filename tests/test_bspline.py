@@ -10,6 +10,7 @@ from ugvlearn.bspline import (
     BASIS_MATRIX,
     UniformBSpline,
     basis,
+    curve_points,
     feasibility_ratio,
     fit_bspline,
     is_feasible,
@@ -169,3 +170,15 @@ def test_invalid_inputs_raise_clear_errors():
         UniformBSpline(np.zeros((5, 2)), 0.0)
     with pytest.raises(ValueError, match="at least 2"):
         fit_bspline(np.zeros((1, 2)), 0.1)
+
+
+def test_curve_points_are_dense_and_on_the_curve():
+    rng = np.random.default_rng(3)
+    Q = np.cumsum(rng.normal(scale=0.4, size=(15, 2)), axis=0)
+    pts = curve_points(Q, 0.04)
+    assert np.linalg.norm(np.diff(pts, axis=0), axis=1).max() <= 0.04
+    spline = UniformBSpline(Q, 1.0)
+    t, dense = spline.sample(20000)
+    dist = np.linalg.norm(pts[:, None, :] - dense[None, ::10, :], axis=2).min(axis=1)
+    assert dist.max() < 0.01
+    np.testing.assert_allclose(pts[[0, -1]], spline.position([0.0, spline.duration]), atol=1e-12)

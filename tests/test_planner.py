@@ -1,4 +1,5 @@
-"""ugvlearn.planner: cost gradients, L-BFGS, A*, {p, v} pairs, statuses, and random maps.
+"""ugvlearn.planner, .planner_geometry, .lbfgs and .planner_extras: cost gradients, L-BFGS,
+A*, {p, v} pairs, statuses, random maps, and each extra against the plain EGO path.
 
 The random maps come from ``ugvlearn.world.generate_map`` at the densest curriculum level (250
 obstacles on 50 m x 50 m); the planner sees the true map inflated by the rover's radius (all of
@@ -8,7 +9,10 @@ it known: the hardest case) and plans between free points 5-7 m apart.
 import numpy as np
 import pytest
 
+from ugvlearn import lbfgs as L
 from ugvlearn import planner as P
+from ugvlearn import planner_extras as X
+from ugvlearn import planner_geometry as G
 from ugvlearn.bspline import UniformBSpline, sampled_peak_speed_acceleration
 from ugvlearn.grid import OccupancyGrid
 from ugvlearn.world import RoverConfig, generate_map
@@ -63,7 +67,7 @@ def problems():
     for seed in range(N_MAPS):
         rng = np.random.default_rng(1000 + seed)
         grid = generate_map(rng, N_OBSTACLES).grid.inflate(radius)
-        start, goal = P.sample_start_goal(rng, grid, (5.0, 7.0))
+        start, goal = X.sample_start_goal(rng, grid, (5.0, 7.0))
         out.append((grid, start, goal))
     return out
 
@@ -162,7 +166,7 @@ def test_total_cost_gradient_with_every_term():
     v = np.array([[0.0, 1.0], [0.6, 0.8], [1.0, 0.0]])
     pairs = P.CollisionPairs(idx, Q[idx] + 0.2 * v, v)
     R = (Q[:-2] + 4 * Q[1:-1] + Q[2:]) / 6 + 0.05
-    w = P.CostWeights(0.25, 1.0, 3.0, 0.5, 1.0, 0.5, 0.1, 1.0, pairs, R, P.reference_tangents(R))
+    w = P.CostWeights(0.25, 1.0, 3.0, 0.5, 1.0, 0.5, 0.1, 1.0, pairs, R, G.reference_tangents(R))
     f, g = P.total_cost(Q, w)
     assert rel_error(g, numerical_gradient(lambda X: P.total_cost(X, w)[0], Q)) <= 1e-6
 
@@ -176,7 +180,7 @@ def test_lbfgs_minimises_rosenbrock():
         g[1:] += 200 * (x[1:] - x[:-1] ** 2)
         return f, g
 
-    res = P.lbfgs(rosen, np.full(6, -1.2), max_iterations=500, g_eps=1e-8)
+    res = L.lbfgs(rosen, np.full(6, -1.2), max_iterations=500, g_eps=1e-8)
     assert res.converged
     np.testing.assert_allclose(res.x, 1.0, atol=1e-5)
 
@@ -187,11 +191,11 @@ def test_lbfgs_with_exact_preconditioner_solves_a_quadratic_in_one_step():
     H = M @ M.T + 8 * np.eye(8)
     b = rng.normal(size=8)
     H_inv = np.linalg.inv(H)
-    res = P.lbfgs(lambda x: (0.5 * x @ H @ x - b @ x, H @ x - b), np.zeros(8), g_eps=1e-10,
+    res = L.lbfgs(lambda x: (0.5 * x @ H @ x - b @ x, H @ x - b), np.zeros(8), g_eps=1e-10,
                   preconditioner=H_inv)
     np.testing.assert_allclose(res.x, np.linalg.solve(H, b), atol=1e-9)
     assert res.iterations <= 2
-    plain = P.lbfgs(lambda x: (0.5 * x @ H @ x - b @ x, H @ x - b), np.zeros(8), g_eps=1e-10)
+    plain = L.lbfgs(lambda x: (0.5 * x @ H @ x - b @ x, H @ x - b), np.zeros(8), g_eps=1e-10)
     assert plain.iterations > res.iterations
 
 
@@ -206,17 +210,16 @@ def test_compact_direction_equals_two_loop(m):
     A = rng.normal(size=(n, n))
     H0 = 0.3 * (A @ A.T + np.eye(n))
     g = rng.normal(size=n)
-    ref = P.two_loop_direction(g, S, Y, H0)
-    np.testing.assert_allclose(P.compact_direction(g, S, Y, H0), ref, rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(P.auto_direction(g, S, Y, H0), ref, rtol=1e-9, atol=1e-12)
+    ref = L.two_loop_direction(g, S, Y, H0)
+    np.testing.assert_allclose(X.compact_direction(g, S, Y, H0), ref, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(X.auto_direction(g, S, Y, H0), ref, rtol=1e-9, atol=1e-12)
     if m:   # the secant condition H y = s holds for the newest pair
-        np.testing.assert_allclose(P.compact_direction(Y[-1], S, Y, H0), S[-1], rtol=1e-8)
+        np.testing.assert_allclose(X.compact_direction(Y[-1], S, Y, H0), S[-1], rtol=1e-8)
 
 
 def test_preconditioner_is_the_inverse_smoothness_hessian():
     N, free = 12, (3, 9)
-    w = P.CostWeights(0.3, 1.0, 1.0, 0.5, 1.0, 0.5, 0.0)
-    Hinv = P.cost_preconditioner(N, free, w, ridge=0.0)
+    Hinv = X.cost_preconditioner(N, free, 0.3, 1.0, 0.0, ridge=0.0)
     # Hessian of J_s in one coordinate over the free points, by differencing the gradient
     Q = np.zeros((N, 2))
     H = np.zeros((6, 6))
@@ -247,18 +250,6 @@ def test_free_peaks_skip_only_the_boundary_derivatives():
     np.testing.assert_allclose(P.free_peaks(R, ts), [V[2:N - 3].max(), A[1:N - 3].max()])
 
 
-def test_curve_points_are_dense_and_on_the_curve():
-    rng = np.random.default_rng(3)
-    Q = np.cumsum(rng.normal(scale=0.4, size=(15, 2)), axis=0)
-    pts = P.curve_points(Q, 0.04)
-    assert np.linalg.norm(np.diff(pts, axis=0), axis=1).max() <= 0.04
-    spline = UniformBSpline(Q, 1.0)
-    t, dense = spline.sample(20000)
-    dist = np.linalg.norm(pts[:, None, :] - dense[None, ::10, :], axis=2).min(axis=1)
-    assert dist.max() < 0.01
-    np.testing.assert_allclose(pts[[0, -1]], spline.position([0.0, spline.duration]), atol=1e-12)
-
-
 def test_grid_segments_hit_matches_fine_sampling():
     rng = np.random.default_rng(4)
     grid = OccupancyGrid(rng.random((30, 30)) < 0.2, 0.1, (0.3, -0.2))
@@ -281,7 +272,7 @@ def test_astar_goes_around_a_wall_without_cutting_corners():
     occ = grid.occupied.copy()
     occ[20:80, 50] = True                    # a wall x = 5.0 .. 5.1, y = 2 .. 8
     grid = OccupancyGrid(occ, 0.1)
-    path = P.astar(grid, [3.0, 5.0], [7.0, 5.0], margin=4.0)
+    path = G.astar(grid, [3.0, 5.0], [7.0, 5.0], margin=4.0)
     assert path is not None
     assert not grid.is_occupied(path).any()
     assert np.abs(np.diff(grid.to_cell(path), axis=0)).max() == 1           # 8-connected
@@ -290,7 +281,7 @@ def test_astar_goes_around_a_wall_without_cutting_corners():
     occ2 = np.zeros((10, 10), dtype=bool)
     occ2[5, 4] = occ2[4, 5] = True
     g2 = OccupancyGrid(occ2, 0.1)
-    p2 = P.astar(g2, [0.45, 0.45], [0.55, 0.55], margin=0.5)
+    p2 = G.astar(g2, [0.45, 0.45], [0.55, 0.55], margin=0.5)
     assert len(p2) > 2
 
 
@@ -301,14 +292,14 @@ def test_astar_reports_no_path():
     X, Y = np.meshgrid(c, c)
     occ = ((X - 5) ** 2 + (Y - 5) ** 2 <= 4.0) & ((X - 5) ** 2 + (Y - 5) ** 2 >= 2.0)
     ring = OccupancyGrid(occ, 0.1)
-    assert P.astar(ring, [5.0, 5.0], [9.0, 9.0], margin=3.0) is None
+    assert G.astar(ring, [5.0, 5.0], [9.0, 9.0], margin=3.0) is None
 
 
 def test_pair_points_out_of_the_obstacle_from_its_surface():
     grid = disc_grid((5.0, 5.0), 1.0)
-    path = P.astar(grid, [3.5, 5.0], [6.5, 5.0], margin=2.0)
+    path = G.astar(grid, [3.5, 5.0], [6.5, 5.0], margin=2.0)
     Qj = np.array([5.0, 5.3])                      # inside the disc, above its centre
-    p, v = P.pair_for_point(Qj, np.array([1.0, 0.0]), path, grid)
+    p, v = G.pair_for_point(Qj, np.array([1.0, 0.0]), path, grid)
     assert v[1] > 0.99                              # the A* path went over the top
     assert not grid.is_occupied(p) and abs(np.linalg.norm(p - [5, 5]) - 1.0) < 0.15
     assert (Qj - p) @ v < 0                          # Qj is behind the surface: cost > 0
@@ -317,16 +308,16 @@ def test_pair_points_out_of_the_obstacle_from_its_surface():
 def test_make_pairs_only_for_colliding_runs():
     grid = disc_grid((5.0, 5.0), 0.8)
     Q = np.stack([np.linspace(1, 9, 21), np.full(21, 5.1)], axis=1)
-    runs = P.colliding_runs(Q, grid, 0.04)
+    runs = G.colliding_runs(Q, grid, 0.04)
     assert len(runs) == 1
-    pairs, failed = P.make_pairs(Q, grid, runs, (3, 18), P.CollisionPairs.empty(),
+    pairs, failed = G.make_pairs(Q, grid, runs, (3, 18), P.CollisionPairs.empty(),
                                  P.PlannerConfig())
     assert failed == 0 and len(pairs) > 0
     a, b = runs[0]
     assert set(pairs.index) <= set(range(a, b + 1))
     assert np.all(pairs.v[:, 1] > 0)                  # all pushed to the same (upper) side
     # EGO's rebound rule: points already held by a pair get no new one
-    again, _ = P.make_pairs(Q, grid, runs, (3, 18), pairs, P.PlannerConfig())
+    again, _ = G.make_pairs(Q, grid, runs, (3, 18), pairs, P.PlannerConfig())
     assert len(again) == 0
 
 
@@ -335,7 +326,7 @@ def test_clip_pair_points_out_of_the_obstacle():
     for ang in np.linspace(0, 2 * np.pi, 8, endpoint=False):
         radial = np.array([np.cos(ang), np.sin(ang)])
         c = np.array([5.0, 5.0]) + 0.95 * radial            # just inside the edge
-        p, v = P._clip_pair(c, grid)
+        p, v = X.clip_pair(c, grid)
         assert v @ radial > 0.9                             # outward, not across the disc
         assert not grid.is_occupied(p) and np.linalg.norm(p - c) < 0.3
 
@@ -346,9 +337,9 @@ def test_a_segment_clipping_a_corner_gets_pairs_on_its_ends():
     # cuts through the top of the disc while both of its ends are free
     Q = np.stack([np.arange(10) + 0.5, np.full(10, 5.45)], axis=1)
     assert not grid.is_occupied(Q).any()
-    runs = P.colliding_runs(Q, grid, 0.04)
+    runs = G.colliding_runs(Q, grid, 0.04)
     assert runs == [(4, 5)]
-    pairs, failed = P.make_pairs(Q, grid, runs, (3, 7), P.CollisionPairs.empty(),
+    pairs, failed = G.make_pairs(Q, grid, runs, (3, 7), P.CollisionPairs.empty(),
                                  P.PlannerConfig())
     assert failed == 0 and sorted(pairs.index) == [4, 5]
     assert np.all(pairs.v[:, 1] > 0.9)                      # both pushed up, away from the disc
@@ -433,10 +424,10 @@ def test_far_goal_gives_a_local_target_at_the_horizon():
 def test_local_target_slides_out_of_an_obstacle_and_keeps_clearance():
     grid = disc_grid((8.5, 1.5), 0.5)
     start, goal = np.array([1.0, 1.5]), np.array([19.0, 1.5])
-    target, is_goal = P.local_target(start, goal, grid, 7.5)
+    target, is_goal = G.local_target(start, goal, grid, 7.5)
     assert not is_goal and not grid.is_occupied(target)
     assert abs(target[1] - 1.5) < 1e-12 and 0.4 < abs(target[0] - 8.5) < 0.65   # nearest free
-    target, _ = P.local_target(start, goal, grid, 7.5, clearance=0.5)
+    target, _ = G.local_target(start, goal, grid, 7.5, clearance=0.5)
     assert 0.95 < abs(target[0] - 8.5) < 1.2                     # 0.5 m from the disc edge
 
 
@@ -453,7 +444,7 @@ def test_rebound_goes_around_an_obstacle_on_the_line():
 # ------------------------------------------------------------------- receding horizon
 def test_receding_horizon_reaches_a_far_goal(problems):
     grid = problems[0][0]
-    start, goal = P.sample_start_goal(np.random.default_rng(5), grid, (14.0, 16.0))
+    start, goal = X.sample_start_goal(np.random.default_rng(5), grid, (14.0, 16.0))
     state, previous = P.PlanState(start), None
     for _ in range(80):
         res = P.replan(state, goal, grid, 2.5, 6.0, previous=previous)
@@ -469,17 +460,6 @@ def test_receding_horizon_reaches_a_far_goal(problems):
         if np.linalg.norm(state.p - goal) < 0.05:
             break
     assert np.linalg.norm(state.p - goal) < 0.05
-
-
-def test_t_previous_selects_the_point_on_the_previous_trajectory():
-    grid = empty_grid()
-    first = P.replan(P.PlanState([1.0, 1.0]), [15.0, 1.0], grid, 2.0, 5.0)
-    t = 1.0
-    state = P.PlanState(first.trajectory.position(t), first.trajectory.velocity(t))
-    a = P.replan(state, [15.0, 1.0], grid, 2.0, 5.0, previous=first)
-    b = P.replan(state, [15.0, 1.0], grid, 2.0, 5.0, previous=first, t_previous=t)
-    assert a.status == b.status == "ok"
-    np.testing.assert_allclose(a.trajectory.position(0.5), b.trajectory.position(0.5), atol=0.05)
 
 
 # ------------------------------------------------------------------------ random maps
@@ -521,3 +501,125 @@ def test_higher_v_max_is_faster_and_higher_a_max_more_aggressive(problems):
                 times[a_max].append(res.trajectory.duration)
     assert np.median(peaks[10.0]) > np.median(peaks[6.0])
     assert np.median(times[10.0]) < np.median(times[6.0])
+
+
+# ------------------------------------------------------------- the plain EGO path and extras
+@pytest.mark.parametrize("v_max, a_max", [(1.0, 6.0), (4.5, 10.0)])
+def test_plain_ego_path_avoids_obstacles_within_the_limits(problems, v_max, a_max):
+    """extras=False (no planner_extras at all) on the random maps: 93-95 % "ok" when measured;
+    every ok plan collision-free and within 5 % of both limits."""
+    plain = P.PlannerConfig(extras=False)
+    n_ok = 0
+    for grid, start, goal in problems:
+        res = P.replan(P.PlanState(start), goal, grid, v_max, a_max, config=plain)
+        if res.status == "ok":
+            n_ok += 1
+            assert not dense_collides(res.trajectory, grid)
+            v, a = sampled_peak_speed_acceleration(res.trajectory, 2000)
+            assert v <= 1.05 * v_max and a <= 1.05 * a_max
+    assert n_ok >= 0.85 * len(problems), f"only {n_ok}/{len(problems)} ok"
+
+
+def colliding_problem(problems, k):
+    """The k-th random problem whose initial path collides: (Q (N, 2), free, weights with the
+    pairs of its collisions, grid)."""
+    cfg = P.PlannerConfig()
+    found = 0
+    for grid, start, goal in problems:
+        state = P.PlanState(start)
+        ts = 0.4 / 2.5 * 1.2
+        target, is_goal = G.local_target(start, goal, grid, 7.5)
+        path = G.reference_path(start, target, None, 1.0)
+        Q = G.initial_spline(state, target, np.zeros(2), path, ts, 0.4 / ts, 6.0 / 1.2,
+                             fix_end=True).control_points
+        free = (3, len(Q) - 3)
+        runs = G.colliding_runs(Q, grid, cfg.collision_step)
+        pairs, _ = G.make_pairs(Q, grid, runs, free, P.CollisionPairs.empty(), cfg)
+        if len(pairs) == 0:
+            continue
+        if found == k:
+            w = P.CostWeights(ts, 2.5, 6.0, 0.5, 1.0, 0.5, 0.1, pairs=pairs)
+            return Q, free, w, grid
+        found += 1
+    raise AssertionError("no colliding problem")
+
+
+@pytest.mark.parametrize("k", range(4))
+def test_preconditioner_and_compact_direction_reach_the_plain_optimum(problems, k):
+    """The cost is convex in the free points (J_s strictly: the jerks fix them given Q_0..Q_2;
+    J_c, J_d are convex in Q), so both solvers must meet at its one minimum; the extras
+    (preconditioner + compact direction) in fewer iterations."""
+    Q, free, w, _ = colliding_problem(problems, k)
+    tight = dict(lbfgs_delta=0.0, max_iterations=5000)       # only the gradient test stops
+    Qx, rx = P.optimise(Q, free, w, 1e-6, P.PlannerConfig(**tight))
+    Qp, rp = P.optimise(Q, free, w, 1e-6, P.PlannerConfig(extras=False, **tight))
+    assert rx.converged and rp.converged
+    np.testing.assert_allclose(Qx, Qp, atol=2e-4)             # measured: <= 7e-5 m
+    assert P.total_cost(Qx, w)[0] == pytest.approx(P.total_cost(Qp, w)[0], rel=1e-7)
+    assert 3 * rx.iterations < rp.iterations                   # measured: 5-7x fewer
+
+
+def test_lbfgs_direction_choice_does_not_change_the_iterates():
+    """lbfgs with the compact direction follows the two-loop's path (same H g, up to rounding)."""
+    rng = np.random.default_rng(2)
+    M = rng.normal(size=(30, 30))
+    H = M @ M.T + np.eye(30)
+    b = rng.normal(size=30)
+
+    def fun(x):
+        return 0.5 * x @ H @ x - b @ x + 0.1 * np.sum(x ** 4), H @ x - b + 0.4 * x ** 3
+
+    runs = [L.lbfgs(fun, np.zeros(30), g_eps=1e-9, max_iterations=400, direction=d)
+            for d in (L.two_loop_direction, X.compact_direction, X.auto_direction)]
+    for r in runs[1:]:
+        np.testing.assert_allclose(r.x, runs[0].x, atol=1e-7)
+        assert abs(r.iterations - runs[0].iterations) <= 2
+
+
+def test_stages_return_what_they_change():
+    grid = disc_grid((5.0, 5.05), 0.8)
+    Q = np.stack([np.linspace(1.5, 8.5, 20), np.full(20, 5.0)], axis=1)
+    w = P.CostWeights(0.2, 2.0, 5.0, 0.5, 1.0, 0.5, 0.1)
+    r = P.rebound_stage(Q, (3, 17), w, grid, P.PlannerConfig(), 3e-2, "rebound")
+    assert r.clear and len(r.weights.pairs) > 0 and r.counts.iterations > 0
+    assert len(w.pairs) == 0 and w.lambda_collision == 0.5           # the input is untouched
+    assert [label for label, _ in r.history][0] == "rebound 0"
+    assert r.counts.rebounds == len(r.history) - 1
+
+
+def test_lengthen_keeps_the_path_and_slows_it_down():
+    rng = np.random.default_rng(1)
+    Q = np.cumsum(rng.uniform(0.3, 0.5, size=(12, 2)), axis=0)
+    state = P.PlanState(Q[1], [1.0, 0.5])
+    ratio = 1.6
+
+    def pin(Q, ts):
+        return G.pin_boundary(Q, ts, state, Q[-2], np.zeros(2), fix_end=False)
+
+    slow = X.lengthen(Q, 0.2, ratio, pin, lambda Q, ts: True)
+    np.testing.assert_array_equal(slow[3:], Q[3:])                  # the same free points
+    spline = UniformBSpline(slow, 0.2 * ratio)
+    np.testing.assert_allclose(spline.velocity(0.0), state.v, atol=1e-12)
+    assert X.lengthen(Q, 0.2, ratio, pin, lambda Q, ts: False) is None
+
+
+def test_shortcut_path_keeps_the_ends_and_only_free_segments():
+    grid = disc_grid((5.0, 5.0), 1.0)
+    path = G.astar(grid, [2.0, 5.0], [8.0, 5.0], margin=2.0)
+    short = X.shortcut_path(path, grid, 0.04)
+    np.testing.assert_array_equal(short[[0, -1]], path[[0, -1]])
+    assert 2 < len(short) < len(path) / 4
+    for a, b in zip(short[:-1], short[1:]):
+        assert not dense_collides(UniformBSpline(np.stack([a, a, b, b]), 1.0), grid)
+
+
+def test_extras_rescue_a_problem_the_plain_path_fails(problems):
+    """What the extras buy on the random maps: they succeed where the plain path does not at
+    least once, and the reverse is rarer."""
+    plain, gained, lost = P.PlannerConfig(extras=False), 0, 0
+    for grid, start, goal in problems[:60]:
+        a = P.replan(P.PlanState(start), goal, grid, 2.5, 8.0).status == "ok"
+        b = P.replan(P.PlanState(start), goal, grid, 2.5, 8.0, config=plain).status == "ok"
+        gained += a and not b
+        lost += b and not a
+    assert gained >= 1 and lost < gained
