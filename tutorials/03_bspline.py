@@ -223,21 +223,9 @@ assert v_s <= 1.05 * v_max and a_s <= 1.05 * a_max
 #
 # ## Exercises
 #
+# Answers: `tutorials/solutions/03_bspline.py`.
+#
 # 1. Translating every control point by d translates the curve by d (affine invariance).
 # 2. Show that moving one control point changes the curve on at most four segments
 #    (local support): find which times change when you move $Q_5$.
 # 3. Reallocating by r multiplies the duration by exactly r; check it.
-
-# %%
-d = np.array([3.0, -1.0])                                         # exercise 1
-moved = B.UniformBSpline(Q + d, spline.ts)
-assert np.allclose(moved.position(t), spline.position(t) + d)
-
-Q5 = Q.copy()                                                    # exercise 2
-Q5[5] += [0.0, 1.0]
-changed = np.abs(B.UniformBSpline(Q5, spline.ts).position(t) - p).max(axis=1) > 1e-12
-t_changed = t[changed]
-print(f"moving Q_5 changes t in [{t_changed.min():.2f}, {t_changed.max():.2f}] s")
-assert t_changed.min() >= (5 - 3) * spline.ts - 1e-9 and t_changed.max() <= 6 * spline.ts
-
-assert np.isclose(B.reallocate_time(fast, 1.7).duration, 1.7 * fast.duration)   # exercise 3

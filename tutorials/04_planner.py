@@ -15,18 +15,21 @@
 # planner's $v_{max}$ and $a_{max}$ at every step. `ugvlearn.planner` is a small planar
 # version of it. One call of `replan(state, goal, grid, v_max, a_max)`:
 #
-# 1. **initial path** — a straight line (or the rest of the previous plan) to a local target at
-#    most 7.5 m away, timed with $t_s = 0.4\,\text{m} / v_{max} \cdot 1.2$ and fitted as a
-#    B-spline (notebook 03); the first three control points are fixed by the rover's state;
+# 1. **initial path** (`ugvlearn.planner_geometry`) — a straight line (or the rest of the
+#    previous plan) to a local target at most 7.5 m away, timed with
+#    $t_s = 0.4\,\text{m} / v_{max} \cdot 1.2$ and fitted as a B-spline (notebook 03); the
+#    first three control points are fixed by the rover's state;
 # 2. **{p, v} pairs** — for every run of the control polygon through an obstacle, an A* path
 #    around it gives each control point an obstacle-surface point p and a push direction v;
-# 3. **optimisation** of $f = \lambda_s J_s + \lambda_c J_c + \lambda_d J_d$ with L-BFGS;
+# 3. **optimisation** of $f = \lambda_s J_s + \lambda_c J_c + \lambda_d J_d$ with L-BFGS
+#    (`ugvlearn.lbfgs`);
 # 4. **rebound** — re-check the curve, add pairs for new collisions, optimise again;
 # 5. **time reallocation and refine** if $v_{max}$ or $a_{max}$ is exceeded;
 # 6. an **emergency stop** when all of that fails.
 #
-# We draw every cost term on a map, the pairs as arrows, the rebound rounds frame by frame,
-# and how $v_{max}$ and $a_{max}$ change the result. Set `UGVLEARN_SMALL=1` for small sizes.
+# What the planner adds to EGO for speed or from tuning is in `ugvlearn.planner_extras` and
+# on by default; `PlannerConfig(extras=False)` is the plain EGO path, which sections 5 and 7
+# step through by hand. Set `UGVLEARN_SMALL=1` for small sizes.
 
 # %%
 import os
@@ -35,8 +38,11 @@ import time
 import matplotlib.pyplot as plt
 import numpy as np
 
+from ugvlearn import lbfgs as L
 from ugvlearn import planner as P
-from ugvlearn.bspline import UniformBSpline, sampled_peak_speed_acceleration
+from ugvlearn import planner_extras as X
+from ugvlearn import planner_geometry as G
+from ugvlearn.bspline import UniformBSpline, curve_points, sampled_peak_speed_acceleration
 from ugvlearn.gradcheck import numeric_gradient, relative_error
 from ugvlearn.grid import OccupancyGrid
 from ugvlearn.world import RoverConfig, generate_map
@@ -51,7 +57,7 @@ def problem(seed, distance=(6.0, 7.0)):
     start/goal pair ``distance`` metres apart."""
     rng = np.random.default_rng(seed)
     grid = generate_map(rng, 250).grid.inflate(RADIUS)
-    start, goal = P.sample_start_goal(rng, grid, distance)
+    start, goal = X.sample_start_goal(rng, grid, distance)
     return grid, start, goal
 
 
@@ -92,19 +98,19 @@ assert result.status == "ok" and result.rebounds >= 1
 # %% [markdown]
 # ## 2. The initial path and its colliding runs
 #
-# `colliding_runs` samples the control polygon (and the curve) and returns runs
+# `G.colliding_runs` samples the control polygon (and the curve) and returns runs
 # `(in_id, out_id)`: the last free control point before an obstacle and the first one after.
 # A* (8-connected, on the grid, inside a window around the two points) finds a way around.
 
 # %%
 Q0 = result.history[0][1]
-runs = P.colliding_runs(Q0, grid, config.collision_step)
+runs = G.colliding_runs(Q0, grid, config.collision_step)
 print("colliding runs (in_id, out_id):", runs)
 fig, ax = plt.subplots(figsize=(7, 7))
 show_map(ax, grid, start, goal)
 ax.plot(*Q0.T, "o--", color="grey", ms=3, label="initial control polygon")
 for a, b in runs:
-    path = P.astar(grid, Q0[a], Q0[b], config.astar_margin)
+    path = G.astar(grid, Q0[a], Q0[b], config.astar_margin)
     ax.plot(*Q0[a:b + 1].T, "r-", lw=2)
     if path is not None:
         ax.plot(*path.T, "c-", lw=1.5, label=f"A* path for run {a}-{b}")
@@ -122,7 +128,7 @@ assert runs, "the initial path of this problem collides"
 # obstacle *along v*: negative inside it. EGO-Planner needs no distance field: only these pairs.
 
 # %%
-pairs, _ = P.make_pairs(Q0, grid, runs, (3, len(Q0) - 3), P.CollisionPairs.empty(), config)
+pairs, _ = G.make_pairs(Q0, grid, runs, (3, len(Q0) - 3), P.CollisionPairs.empty(), config)
 d = np.einsum("md,md->m", Q0[pairs.index] - pairs.p, pairs.v)
 print("control points with pairs:", pairs.index, "\nd = (Q - p).v:", d.round(2))
 fig, ax = plt.subplots(figsize=(7, 7))
@@ -155,15 +161,15 @@ costs = [P.collision_cost(np.array([[config.dist0 - ci, 0.0]]),
 axes[0].plot(c, costs), axes[0].axvline(config.dist0, ls=":", color="k")
 axes[0].set_xlabel("c = dist0 - d"), axes[0].set_title("collision cost of one pair")
 m = 0
-X, Y = np.meshgrid(np.linspace(-1.5, 1.5, 120) + pairs.p[m, 0],
+Xc, Yc = np.meshgrid(np.linspace(-1.5, 1.5, 120) + pairs.p[m, 0],
                    np.linspace(-1.5, 1.5, 120) + pairs.p[m, 1])
 pair_m = P.CollisionPairs(np.array([0]), pairs.p[m:m + 1], pairs.v[m:m + 1])
 field = np.array([[P.collision_cost(np.array([[x, y]]), pair_m, config.dist0)[0]
-                   for x, y in zip(xr, yr)] for xr, yr in zip(X, Y)])
+                   for x, y in zip(xr, yr)] for xr, yr in zip(Xc, Yc)])
 show_map(axes[1], grid, start, goal)
-im = axes[1].contourf(X, Y, field, levels=20, alpha=0.6, cmap="Reds")
+im = axes[1].contourf(Xc, Yc, field, levels=20, alpha=0.6, cmap="Reds")
 axes[1].quiver(*pairs.p[m], *pairs.v[m], color="b", scale=8)
-axes[1].set_xlim(X.min(), X.max()), axes[1].set_ylim(Y.min(), Y.max())
+axes[1].set_xlim(Xc.min(), Xc.max()), axes[1].set_ylim(Yc.min(), Yc.max())
 axes[1].set_title(f"cost of moving Q_{pairs.index[m]} (pair {m})")
 plt.colorbar(im, ax=axes[1])
 plt.show()
@@ -192,7 +198,7 @@ axes[1].set_title("feasibility cost of one velocity")
 R = curve(Qf, len(Qf) - 2)
 Xg, Yg = np.meshgrid(np.linspace(-1, 1, 101), np.linspace(-1, 1, 101))
 k = len(R) // 2
-u = P.reference_tangents(R)[k]
+u = G.reference_tangents(R)[k]
 along, across = Xg * u[0] + Yg * u[1], Xg * u[1] - Yg * u[0]
 axes[2].contour(Xg, Yg, along ** 2 / 25 + across ** 2, levels=[0.01, 0.04, 0.09, 0.16])
 axes[2].quiver(0, 0, *u, color="r", scale=4), axes[2].set_aspect("equal")
@@ -219,7 +225,94 @@ for name, term in terms.items():
     assert err < 1e-6
 
 # %% [markdown]
-# ## 5. Rebound, frame by frame
+# ## 5. L-BFGS: the two-loop recursion
+#
+# The optimiser's variables are the free control points, flattened: $x \in \mathbb{R}^n$
+# ($n = 2 \times$ the number of free points). A quasi-Newton method steps along
+# $d_k = -H_k g_k$ with $g_k = \nabla f(x_k)$ and $H_k$ an estimate of the inverse Hessian,
+# which it corrects after every step from $s_k = x_{k+1} - x_k$ and $y_k = g_{k+1} - g_k$
+# (BFGS; Nocedal & Wright, *Numerical Optimization*, Eq. 6.17):
+#
+# $$H_{k+1} = (I - \rho_k s_k y_k^T)\, H_k\, (I - \rho_k y_k s_k^T) + \rho_k s_k s_k^T,
+# \qquad \rho_k = \frac{1}{y_k^T s_k},$$
+#
+# so that $H_{k+1} y_k = s_k$ (the secant condition). **L-BFGS** keeps only the last $m$
+# pairs (EGO: $m = 16$) and rebuilds $H_k g_k$ from $H^0 = \gamma I$,
+# $\gamma = s^T y / y^T y$ of the newest pair, by the **two-loop recursion**
+# (`lbfgs.two_loop_direction`, N&W Algorithm 7.4), $O(mn)$ work and no $n \times n$ matrix:
+#
+# $$q \leftarrow g;\quad \text{for } i = k-1, \dots, k-m:\ \alpha_i = \rho_i s_i^T q,\
+# q \leftarrow q - \alpha_i y_i;$$
+# $$r \leftarrow H^0 q;\quad \text{for } i = k-m, \dots, k-1:\ \beta = \rho_i y_i^T r,\
+# r \leftarrow r + (\alpha_i - \beta)\, s_i;\qquad r = H_k g.$$
+#
+# `lbfgs.lbfgs` then tries the step $x + a d$ from $a = 1$, shrinking $a$ until the Armijo
+# condition $f(x + a d) \le f(x) + c_1 a\, g^T d$ holds, and stops when
+# $\|g\| \le \epsilon \max(1, \|x\|)$. First a check that the recursion is the BFGS matrix:
+
+# %%
+rng = np.random.default_rng(0)
+n, m = 10, 5
+A = rng.normal(size=(n, n))
+hess = A @ A.T + n * np.eye(n)                     # a convex quadratic's Hessian
+S = [rng.normal(size=n) for _ in range(m)]
+Y = [hess @ s for s in S]                          # its exact gradient differences
+gamma = (S[-1] @ Y[-1]) / (Y[-1] @ Y[-1])
+H = gamma * np.eye(n)
+for s, y in zip(S, Y):                             # the BFGS updates, oldest first
+    rho = 1.0 / (y @ s)
+    V = np.eye(n) - rho * np.outer(y, s)
+    H = V.T @ H @ V + rho * np.outer(s, s)
+g = rng.normal(size=n)
+r = L.two_loop_direction(g, S, Y, gamma * np.eye(n))
+print("max |two-loop - H g| =", np.abs(r - H @ g).max())
+assert np.allclose(r, H @ g, rtol=1e-10, atol=1e-12)
+assert np.allclose(L.two_loop_direction(Y[-1], S, Y, gamma * np.eye(n)), S[-1])   # secant
+
+# %% [markdown]
+# Now the planner's own problem: the initial path of section 2 with its pairs, minimised over
+# the free control points by the plain `lbfgs` (what `planner.optimise` does with
+# `extras=False`; it also shifts x to the start, which does not change the minimiser).
+
+# %%
+ts0 = config.ctrl_pt_spacing / 2.5 * config.ts_factor
+w0 = P.CostWeights(ts0, 2.5, 6.0, config.dist0, config.lambda_smooth, config.lambda_collision,
+                   config.lambda_feasibility, pairs=pairs)
+lo, hi = 3, len(Q0) - 3
+trace = []
+
+
+def f_free(x):
+    Q = Q0.copy()
+    Q[lo:hi] = x.reshape(-1, 2)
+    f, g = P.total_cost(Q, w0)
+    trace.append(f)
+    return f, g[lo:hi].ravel()
+
+
+res = L.lbfgs(f_free, Q0[lo:hi].ravel(), memory=16, g_eps=1e-4)
+Q_opt = Q0.copy()
+Q_opt[lo:hi] = res.x.reshape(-1, 2)
+print(f"{res.iterations} iterations, {res.evaluations} evaluations: "
+      f"f {trace[0]:.3f} -> {res.f:.4f}; J_c {P.collision_cost(Q0, pairs, 0.5)[0]:.3f} -> "
+      f"{P.collision_cost(Q_opt, pairs, 0.5)[0]:.4f}")
+fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+axes[0].semilogy(trace), axes[0].set_xlabel("cost evaluation"), axes[0].set_ylabel("f")
+show_map(axes[1], grid, start, goal)
+axes[1].plot(*curve(Q0).T, "--", color="grey", label="initial")
+axes[1].plot(*curve(Q_opt).T, "b-", label="after one L-BFGS run")
+axes[1].legend(fontsize=8)
+plt.show()
+assert res.converged and res.f < 0.5 * trace[0]
+# planner_extras' preconditioner and compact direction reach the same minimum, faster
+tight = dict(lbfgs_delta=0.0, max_iterations=5000)          # stop on the gradient test only
+Qx, rx = P.optimise(Q0, (lo, hi), w0, 1e-6, P.PlannerConfig(**tight))
+Qp, rp = P.optimise(Q0, (lo, hi), w0, 1e-6, P.PlannerConfig(extras=False, **tight))
+print(f"to ||g|| <= 1e-6: {rx.iterations} iterations with the extras, {rp.iterations} without")
+assert abs(rx.f - rp.f) <= 1e-6 * abs(rp.f) and rx.iterations < rp.iterations
+
+# %% [markdown]
+# ## 6. Rebound, frame by frame
 #
 # Round 0 optimises from the initial path with the pairs of its collisions. After each round
 # the curve is checked again; newly colliding runs get pairs (only for control points not
@@ -233,17 +326,77 @@ fig, axes = plt.subplots(1, len(frames), figsize=(4 * len(frames), 4))
 for ax, (label, Q) in zip(np.atleast_1d(axes), frames):
     show_map(ax, grid, start, goal, pad=0.8)
     ax.plot(*Q.T, "o--", color="grey", ms=2)
-    pts = P.curve_points(Q, config.collision_step)
+    pts = curve_points(Q, config.collision_step)
     hit = grid.segments_hit(pts)                                  # the planner's own test
     ax.plot(*pts.T, "b-")
     ax.plot(*(0.5 * (pts[1:] + pts[:-1]))[hit].T, "r.", ms=3)
-    n_runs = len(P.colliding_runs(Q, grid, config.collision_step))
+    n_runs = len(G.colliding_runs(Q, grid, config.collision_step))
     ax.set_title(f"{label}: {n_runs} colliding runs", fontsize=9)
 plt.show()
-assert not P.trajectory_collides(result.trajectory, grid, 0.02)
+assert not G.trajectory_collides(result.trajectory, grid, 0.02)
 
 # %% [markdown]
-# ## 6. The agent's two knobs: $v_{max}$ and $a_{max}$
+# ## 7. Time reallocation and refine
+#
+# The rebound only keeps the curve out of the obstacles; the feasibility term $J_d$ is a soft
+# penalty, so the result can still be too fast. With $v_{peak} = \max_i |V_i|$ and
+# $a_{peak} = \max_i |A_i|$ over the free part, the same control points with knot span
+# $r\,t_s$ have $V/r$ and $A/r^2$ (notebook 03), so
+#
+# $$r = \max\big(v_{peak}/v_{max},\ \sqrt{a_{peak}/a_{max}}\big)$$
+#
+# is the smallest stretch that fits. The start state is physical, though (the first three
+# control points depend on $t_s$), so EGO *refits*: the old knot points $P_k$ become the
+# targets at times $k\,r\,t_s$, `fit_bspline` keeps the start (and end) state, and a **refine**
+# minimises $\lambda_s J_s + \lambda_d J_d + \lambda_f J_f$ (+ $\lambda_c J_c$, ours) with the
+# fitness $J_f$ of section 4 pulling the knots back to the old path. `reallocation_stage`
+# repeats this (doubling $\lambda_d$) up to three times. We run the plain stages by hand on
+# a problem at $v_{max} = 4.5$, $a_{max} = 3$ where the rebound's curve is too fast.
+
+# %%
+plain = P.PlannerConfig(extras=False)
+v_hi, a_lo = 4.5, 3.0
+for seed in range(200):
+    g_r, s_r, goal_r = problem(seed)
+    state_r = P.PlanState(s_r)
+    ts_r = plain.ctrl_pt_spacing / v_hi * plain.ts_factor
+    target, is_goal = G.local_target(s_r, goal_r, g_r, plain.horizon)
+    path = G.reference_path(s_r, target, None, plain.previous_max_offset)
+    Q_i = G.initial_spline(state_r, target, np.zeros(2), path, ts_r,
+                           plain.ctrl_pt_spacing / ts_r, a_lo / plain.ts_factor).control_points
+    free_r = (3, len(Q_i) - 3)
+    w_r = P.CostWeights(ts_r, v_hi, a_lo, plain.dist0, plain.lambda_smooth,
+                        plain.lambda_collision, plain.lambda_feasibility, plain.lambda_fitness)
+    reb = P.rebound_stage(Q_i, free_r, w_r, g_r, plain, plain.g_eps, "rebound")
+    if not (reb.clear and is_goal) or P.within_limits(reb.Q, ts_r, v_hi, a_lo, 0.05, free_r):
+        continue
+    real = P.reallocation_stage(reb.Q, free_r, reb.weights, g_r, state_r, target, np.zeros(2),
+                                plain)
+    if P.within_limits(real.Q, real.weights.ts, v_hi, a_lo, 0.05, free_r):
+        break
+v_pk, a_pk = P.free_peaks(reb.Q, ts_r, free_r)
+ratio = max(v_pk / v_hi, np.sqrt(a_pk / a_lo))
+print(f"seed {seed}: after the rebound v_peak {v_pk:.2f} m/s, a_peak {a_pk:.2f} m/s^2, "
+      f"ratio {ratio:.3f}; {real.counts.reallocations} reallocation(s): ts {ts_r:.4f} -> "
+      f"{real.weights.ts:.4f} s, rounds {[label for label, _ in real.history]}")
+before, after = UniformBSpline(reb.Q, ts_r), UniformBSpline(real.Q, real.weights.ts)
+fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+for sp, name in [(before, "after the rebound"), (after, "after reallocation + refine")]:
+    tt = np.linspace(0, sp.duration, 400)
+    axes[0].plot(tt, np.linalg.norm(sp.velocity(tt), axis=1), label=name)
+    axes[1].plot(tt, np.linalg.norm(sp.acceleration(tt), axis=1), label=name)
+    axes[2].plot(*sp.position(tt).T, label=name)
+axes[0].axhline(v_hi, ls=":", color="r"), axes[1].axhline(a_lo, ls=":", color="r")
+axes[0].set_title("speed"), axes[1].set_title("acceleration"), axes[0].legend(fontsize=8)
+show_map(axes[2], g_r, s_r, goal_r)
+plt.show()
+assert ratio > 1 and real.weights.ts >= ratio * ts_r * (1 - 1e-12)   # the first refine kept
+assert not G.colliding_runs(real.Q, g_r, plain.collision_step)
+v_s, a_s = sampled_peak_speed_acceleration(after, 2000)
+assert v_s <= 1.05 * v_hi and a_s <= 1.05 * a_lo
+
+# %% [markdown]
+# ## 8. The agent's two knobs: $v_{max}$ and $a_{max}$
 #
 # $t_s$ is proportional to $1/v_{max}$, so a higher $v_{max}$ gives a shorter trajectory over
 # the same control points; $a_{max}$ limits how fast it may speed up and brake.
@@ -269,11 +422,12 @@ assert durations[1.0] > durations[2.5] > durations[4.5]
 assert durations[("a", 10.0)] <= durations[("a", 6.0)]
 
 # %% [markdown]
-# ## 7. Success and time over many maps
+# ## 9. Success and time over many maps
 #
-# The issue's targets: on random 250-obstacle maps with start and goal 5–7 m apart, at least
-# 95 % "ok" plans, collision-free and within 5 % of both limits, in a few milliseconds each
-# (`benchmarks/bench_planner.py` measures this on 100 maps; here `N_MAPS`).
+# On random 250-obstacle maps with start and goal 5–7 m apart, every "ok" plan must be
+# collision-free and within 5 % of both limits. With the default config (extras on) we
+# measured 98–99 % "ok" on the 100 maps (`benchmarks/bench_planner.py`, the same seeds) and
+# 12 of 12 on the small set; the check below asks for at least 90 % of `N_MAPS`.
 
 # %%
 for v_max in (1.0, 2.5, 4.5):
@@ -284,15 +438,15 @@ for v_max in (1.0, 2.5, 4.5):
         times.append(r.time_s * 1e3)
         if r.status == "ok":
             ok += 1
-            assert not P.trajectory_collides(r.trajectory, g, 0.01)
+            assert not G.trajectory_collides(r.trajectory, g, 0.01)
             vp, ap = sampled_peak_speed_acceleration(r.trajectory)
             over += vp > 1.05 * v_max or ap > 1.05 * 6.0
     print(f"v_max {v_max}: ok {ok}/{N_MAPS}, over the limits {over}, "
           f"median {np.median(times):.1f} ms, max {np.max(times):.1f} ms")
-    assert over == 0 and ok >= 0.8 * N_MAPS
+    assert over == 0 and ok >= 0.9 * N_MAPS
 
 # %% [markdown]
-# ## 8. Receding horizon
+# ## 10. Receding horizon
 #
 # The environment calls `replan` at every step with the previous `PlanResult`; the planner
 # continues the previous trajectory from the point closest to the rover (or from
@@ -325,7 +479,7 @@ plt.show()
 assert np.linalg.norm(state.p - goal) < 0.05 and not grid.is_occupied(driven).any()
 
 # %% [markdown]
-# ## 9. When everything fails
+# ## 11. When everything fails
 #
 # A start or goal inside an obstacle (or off the map) gets status `"infeasible"` with a reason;
 # a problem with no collision-free solution (here: a rover inside a closed ring) gets
@@ -350,39 +504,27 @@ assert stuck.status == "failed" and inside.reason == "start_in_obstacle"
 #   an A* path around each colliding run, and the *rebound* adds pairs as new collisions show.
 # * $f = \lambda_s J_s + \lambda_c J_c + \lambda_d J_d$ (+ $\lambda_f J_f$ when refining),
 #   EGO's weights 1.0 / 0.5 / 0.1 / 1.0 and clearance 0.5 m; all gradients are analytic.
-# * $v_{max}$ sets the knot span ($t_s = 0.48/v_{max}$) and, with $a_{max}$, the feasibility
-#   penalty and the time reallocation — the learned agent's two knobs change the trajectory.
-# * Ours, not EGO's: Euclidean speed/acceleration limits, a preconditioned L-BFGS of our own,
-#   collision terms kept in the refine stage, and one retry from the A* path when all fails.
+# * L-BFGS steps along $-H g$, $H$ the BFGS inverse-Hessian estimate of the last $m$ steps,
+#   computed by the two-loop recursion in $O(mn)$; a backtracking search picks the step.
+# * Time reallocation stretches time by $r = \max(v_{peak}/v_{max}, \sqrt{a_{peak}/a_{max}})$,
+#   refits the old knots and refines with the fitness term; $v_{max}$ sets the knot span
+#   ($t_s = 0.48/v_{max}$): the learned agent's two knobs change the trajectory.
+# * Ours, not EGO's: Euclidean limits, J_c kept in the refine; and, in `planner_extras`
+#   (`extras=True`, the default), a preconditioned L-BFGS, clip pairs, a clear local target,
+#   one retry from the A* path and the cheap lengthen.
 #
 # ## Exercises
 #
-# 1. Set `lambda_collision=0` on the problem of section 1: what happens, and why?
-# 2. The emergency stop brakes at $a_{max}$: check its stopping distance $v^2 / (2a_{max})$.
-# 3. Shorten the planning horizon to 3 m for a goal 6 m away: where is the local target, and
-#    where does the plan end? (Toward an intermediate target the end is free, not fixed.)
+# Answers: `tutorials/solutions/04_planner.py`.
+#
+# 1. Set `lambda_collision=0` (and `extras=False`) on the problem of section 1: what happens,
+#    and why?
+# 2. The emergency stop of section 11 brakes at $a_{max}$: check its stopping distance
+#    $v^2 / (2a_{max})$.
+# 3. Shorten the planning horizon to 3 m for a goal 6 m away on an empty map: where is the
+#    local target, and where does the plan end?
 # 4. Plan diagonally on an empty map: is the speed limit $v_{max}$ or $\sqrt2\,v_{max}$?
-
-# %%
-grid, start, goal = problem(example_seed)                                  # exercise 1
-blind = P.replan(P.PlanState(start), goal, grid, 2.5, 6.0,
-                 config=P.PlannerConfig(lambda_collision=0.0, astar_fallback=False))
-print("without the collision term:", blind.status, blind.reason)
-assert blind.status == "failed"
-
-travel = np.linalg.norm(stop.position(stop.duration) - [10.0, 10.0])       # exercise 2
-assert abs(travel - 2.0 ** 2 / (2 * 4.0)) < 0.05
-
-empty = OccupancyGrid(np.zeros((200, 200), dtype=bool), 0.1)              # exercise 3
-short = P.replan(P.PlanState([2.0, 2.0]), [8.0, 2.0], empty, 2.0, 6.0,
-                 config=P.PlannerConfig(horizon=3.0))
-end = short.trajectory.position(short.trajectory.duration)
-print("local target", short.local_target, "plan ends at", end.round(2), "still moving at",
-      short.trajectory.velocity(short.trajectory.duration).round(2))
-assert np.allclose(short.local_target, [5.0, 2.0])
-assert np.linalg.norm(end - short.local_target) < 0.75     # a free end: near, not on it
-
-diag = P.replan(P.PlanState([1.0, 1.0]), [15.0, 15.0], empty, 2.0, 6.0)  # exercise 4
-v_peak = sampled_peak_speed_acceleration(diag.trajectory)[0]
-print(f"diagonal peak speed {v_peak:.2f} m/s for v_max = 2.0")
-assert v_peak <= 2.0 * 1.05
+# 5. Run section 5's `lbfgs` with `memory=1` instead of 16: does it reach the same cost, and
+#    in how many evaluations?
+# 6. Take a plan from section 8 and multiply its knot span by 1.5 without changing the
+#    control points: by what factors do its peak speed, peak acceleration and duration change?

@@ -1,0 +1,137 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 04 · Solutions to the planner exercises
+#
+# Each answer rebuilds what it needs from `ugvlearn` and checks itself.
+
+# %%
+import numpy as np
+
+from ugvlearn import lbfgs as L
+from ugvlearn import planner as P
+from ugvlearn import planner_extras as X
+from ugvlearn import planner_geometry as G
+from ugvlearn.bspline import UniformBSpline, sampled_peak_speed_acceleration
+from ugvlearn.grid import OccupancyGrid
+from ugvlearn.world import RoverConfig, generate_map
+
+
+def problem(seed, distance=(6.0, 7.0)):
+    """The tutorial's problems: a 250-obstacle map, inflated, and a free start/goal pair."""
+    rng = np.random.default_rng(seed)
+    grid = generate_map(rng, 250).grid.inflate(RoverConfig().radius)
+    start, goal = X.sample_start_goal(rng, grid, distance)
+    return grid, start, goal
+
+
+for seed in range(100):                             # section 1's problem
+    grid, start, goal = problem(seed)
+    result = P.replan(P.PlanState(start), goal, grid, 2.5, 6.0,
+                      config=P.PlannerConfig(record_history=True))
+    if result.status == "ok" and result.rebounds >= 2:
+        break
+
+# %% [markdown]
+# **1.** Without the collision term nothing pushes the curve out of the obstacles: the
+# rebound rounds add pairs, but with $\lambda_c = 0$ they weigh nothing (doubling 0 stays 0),
+# so the curve stays where smoothness and feasibility put it, through the obstacle, and the
+# planner returns an emergency stop with status "failed" (reason "collision").
+
+# %%
+blind = P.replan(P.PlanState(start), goal, grid, 2.5, 6.0,
+                 config=P.PlannerConfig(lambda_collision=0.0, extras=False))
+print("without the collision term:", blind.status, blind.reason)
+assert blind.status == "failed" and blind.reason == "collision"
+
+# %% [markdown]
+# **2.** From 2 m/s at 4 m/s² the rover stops after $v^2 / (2a) = 0.5$ m.
+
+# %%
+cc = (np.arange(200) + 0.5) * 0.1
+XX, YY = np.meshgrid(cc, cc)
+r2 = (XX - 10) ** 2 + (YY - 10) ** 2
+ring = OccupancyGrid((r2 <= 4.0) & (r2 >= 2.5), 0.1)
+stop = P.replan(P.PlanState([10.0, 10.0], [2.0, 0.0]), [18.0, 10.0], ring, 2.5, 4.0).trajectory
+travel = np.linalg.norm(stop.position(stop.duration) - [10.0, 10.0])
+print(f"stopping distance {travel:.3f} m")
+assert abs(travel - 2.0 ** 2 / (2 * 4.0)) < 0.05
+
+# %% [markdown]
+# **3.** The local target is 3 m along the line, (5, 2). Toward an intermediate target only
+# the first three control points are fixed, so the plan ends near it, still moving toward
+# the goal, not at rest on it.
+
+# %%
+empty = OccupancyGrid(np.zeros((200, 200), dtype=bool), 0.1)
+short = P.replan(P.PlanState([2.0, 2.0]), [8.0, 2.0], empty, 2.0, 6.0,
+                 config=P.PlannerConfig(horizon=3.0))
+end = short.trajectory.position(short.trajectory.duration)
+v_end = short.trajectory.velocity(short.trajectory.duration)
+print("local target", short.local_target, "plan ends at", end.round(2), "moving at",
+      v_end.round(2))
+assert np.allclose(short.local_target, [5.0, 2.0])
+assert np.linalg.norm(end - short.local_target) < 0.75 and v_end[0] > 0.5
+
+# %% [markdown]
+# **4.** $v_{max}$: the feasibility cost and check use the Euclidean norm $|V_i|$, where EGO's
+# per-axis box would let a diagonal reach $\sqrt2\,v_{max}$.
+
+# %%
+diag = P.replan(P.PlanState([1.0, 1.0]), [15.0, 15.0], empty, 2.0, 6.0)
+v_peak = sampled_peak_speed_acceleration(diag.trajectory)[0]
+print(f"diagonal peak speed {v_peak:.2f} m/s for v_max = 2.0")
+assert v_peak <= 2.0 * 1.05
+
+# %% [markdown]
+# **5.** With one pair L-BFGS still converges (the cost is convex, and every step is a
+# descent step), to the same cost, but it needs more evaluations than with 16: its H knows
+# only the last step's curvature.
+
+# %%
+Q0 = result.history[0][1]
+cfg = P.PlannerConfig()
+lo, hi = 3, len(Q0) - 3
+runs = G.colliding_runs(Q0, grid, cfg.collision_step)
+pairs, _ = G.make_pairs(Q0, grid, runs, (lo, hi), P.CollisionPairs.empty(), cfg)
+ts0 = cfg.ctrl_pt_spacing / 2.5 * cfg.ts_factor
+w0 = P.CostWeights(ts0, 2.5, 6.0, cfg.dist0, cfg.lambda_smooth, cfg.lambda_collision,
+                   cfg.lambda_feasibility, pairs=pairs)
+
+
+def f_free(x):
+    Q = Q0.copy()
+    Q[lo:hi] = x.reshape(-1, 2)
+    f, g = P.total_cost(Q, w0)
+    return f, g[lo:hi].ravel()
+
+
+runs_m = {m: L.lbfgs(f_free, Q0[lo:hi].ravel(), memory=m, g_eps=1e-6, max_iterations=5000)
+          for m in (1, 16)}
+for m, r in runs_m.items():
+    print(f"memory {m:2d}: f {r.f:.6f} after {r.evaluations} evaluations")
+assert all(r.converged for r in runs_m.values())
+assert abs(runs_m[1].f - runs_m[16].f) <= 1e-5 * runs_m[16].f     # measured: 4e-6
+assert runs_m[1].evaluations > runs_m[16].evaluations
+
+# %% [markdown]
+# **6.** The same control points with knot span $1.5\,t_s$ trace the same path 1.5 times more
+# slowly: speeds divide by 1.5, accelerations by $1.5^2 = 2.25$, the duration multiplies by
+# 1.5 — the reason EGO's ratio has a square root on the acceleration.
+
+# %%
+tr = P.replan(P.PlanState(start), goal, grid, 4.5, 6.0).trajectory
+slow = UniformBSpline(tr.control_points, 1.5 * tr.ts)
+(v0, a0), (v1, a1) = (sampled_peak_speed_acceleration(sp, 3001) for sp in (tr, slow))
+print(f"speed x{v1 / v0:.4f}, acceleration x{a1 / a0:.4f}, duration x"
+      f"{slow.duration / tr.duration:.4f}")
+assert np.isclose(v1 / v0, 1 / 1.5) and np.isclose(a1 / a0, 1 / 2.25)
+assert np.isclose(slow.duration, 1.5 * tr.duration)
