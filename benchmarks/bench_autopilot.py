@@ -61,6 +61,7 @@ def stop_run(url: str, monitor: str, how: str, workdir) -> dict:
     import numpy as np
 
     from ugvlearn import mavlink as M
+    from ugvlearn import mavlink_protocol as MP
 
     p, yaw, _ = read_pose(url)
     goal = p + 60.0 * np.array([math.cos(yaw), math.sin(yaw)])
@@ -72,7 +73,7 @@ def stop_run(url: str, monitor: str, how: str, workdir) -> dict:
         while not done.is_set():
             try:
                 st = watch.wait_state(after=last, timeout=1.0)
-            except M.MavlinkError:
+            except MP.MavlinkError:
                 continue
             last = st.time
             rows.append((st.time, *st.position, st.speed))

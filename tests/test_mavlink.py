@@ -19,9 +19,12 @@ import pytest
 
 from ugvlearn import drive as D
 from ugvlearn import mavlink as M
+from ugvlearn import mavlink_protocol as MP
+from ugvlearn import mavlink_setpoints as SP
 from ugvlearn import simrover as S
 from ugvlearn import world as W
 from ugvlearn.grid import OccupancyGrid
+from ugvlearn.mavlink_link import load_signing_key
 
 
 def free_port() -> int:
@@ -67,23 +70,23 @@ def wait_until(pred, timeout, step=0.01):
 # ------------------------------------------------------------------------------ pure parts
 def test_frames_are_one_consistent_conversion():
     xy = np.array([[3.0, -2.0], [0.5, 7.0]])                  # world: east, north
-    ne = M.world_to_ned(xy)
+    ne = MP.world_to_ned(xy)
     assert np.allclose(ne, [[-2.0, 3.0], [7.0, 0.5]])         # NED: north, east
-    assert np.allclose(M.ned_to_world(ne), xy)
+    assert np.allclose(MP.ned_to_world(ne), xy)
     # yaw: east in the world (0) is 90 deg in NED; north (pi/2) is 0; west is 270 = -90
-    assert math.isclose(M.world_yaw_to_ned(0.0), math.pi / 2)
-    assert math.isclose(M.world_yaw_to_ned(math.pi / 2), 0.0, abs_tol=1e-12)
-    assert math.isclose(M.world_yaw_to_ned(math.pi), -math.pi / 2)
+    assert math.isclose(MP.world_yaw_to_ned(0.0), math.pi / 2)
+    assert math.isclose(MP.world_yaw_to_ned(math.pi / 2), 0.0, abs_tol=1e-12)
+    assert math.isclose(MP.world_yaw_to_ned(math.pi), -math.pi / 2)
     for yaw in np.linspace(-3.1, 3.1, 13):
-        assert math.isclose(M.ned_yaw_to_world(M.world_yaw_to_ned(yaw)), yaw, abs_tol=1e-12)
+        assert math.isclose(MP.ned_yaw_to_world(MP.world_yaw_to_ned(yaw)), yaw, abs_tol=1e-12)
 
 
 def test_masks_and_mode_numbers_match_the_mavlink_spec():
-    assert (M.MASK_POS, M.MASK_POS_VEL, M.MASK_POS_VEL_ACC, M.MASK_VEL, M.MASK_VEL_YAW) == (
+    assert (MP.MASK_POS, MP.MASK_POS_VEL, MP.MASK_POS_VEL_ACC, MP.MASK_VEL, MP.MASK_VEL_YAW) == (
         3576, 3520, 3072, 3527, 2503)
-    assert M.custom_mode_for(M.AUTOPILOT_PX4, "offboard") == 393216
-    assert M.custom_mode_for(M.AUTOPILOT_ARDUPILOT, "guided") == 15
-    assert M.mode_name(M.AUTOPILOT_PX4, 393216) == "offboard"
+    assert MP.custom_mode_for(MP.AUTOPILOT_PX4, "offboard") == 393216
+    assert MP.custom_mode_for(MP.AUTOPILOT_ARDUPILOT, "guided") == 15
+    assert MP.mode_name(MP.AUTOPILOT_PX4, 393216) == "offboard"
 
 
 class Arc:
@@ -101,29 +104,29 @@ class Arc:
 
 
 def rover_at(p, yaw=0.0, speed=0.0):
-    return M.VehicleState(0.0, np.asarray(p, float), speed * np.array([math.cos(yaw),
+    return MP.VehicleState(0.0, np.asarray(p, float), speed * np.array([math.cos(yaw),
                                                                         math.sin(yaw)]),
                           yaw, 0.0, 0.0)
 
 
 def test_setpoint_form_per_autopilot():
-    traj = M.LineTrajectory((0.0, 0.0), (10.0, 0.0), speed=2.0, accel=1.0)
+    traj = SP.LineTrajectory((0.0, 0.0), (10.0, 0.0), speed=2.0, accel=1.0)
     cfg = M.ClientConfig()
     lead = cfg.velocity_lead                    # speed read lead s ahead, position at t
-    px4 = M.trajectory_setpoint(M.FORM_TRAJECTORY, traj, 1.0, rover_at([0.5, 0.0], 0.0, 1.0), cfg)
+    px4 = SP.trajectory_setpoint(SP.FORM_TRAJECTORY, traj, 1.0, rover_at([0.5, 0.0], 0.0, 1.0), cfg)
     assert px4.type_mask == 3072 and np.allclose(px4.position, [0.5, 0])
     assert np.allclose(px4.velocity, [1.0 + lead, 0]) and np.allclose(px4.acceleration, [1, 0])
-    ap = M.trajectory_setpoint(M.FORM_HEADING, traj, 1.0, rover_at([0.5, 0.3], 0, 0.8),
+    ap = SP.trajectory_setpoint(SP.FORM_HEADING, traj, 1.0, rover_at([0.5, 0.3], 0, 0.8),
                                cfg)
-    assert ap.type_mask == M.MASK_VEL                               # heading + speed target
+    assert ap.type_mask == MP.MASK_VEL                               # heading + speed target
     speed = 1.0 + lead + cfg.speed_gain * (1.0 - 0.8)               # lead + speed feedback
     assert math.isclose(np.hypot(*ap.velocity), speed)
-    aim = M.aim_point(traj, 1.0, np.array([0.5, 0.3]), cfg)
+    aim = SP.aim_point(traj, 1.0, np.array([0.5, 0.3]), cfg)
     assert np.allclose(aim, traj.position(1.0 + cfg.aim_time))      # 1 s ahead on the plan
     assert np.allclose(ap.velocity / speed, (aim - [0.5, 0.3]) / np.hypot(*(aim - [0.5, 0.3])))
     for t, rover in ((99.0, rover_at([10.0, 0.0], 0.2)), (9.9, rover_at([10.4, 0.0], 0.2))):
-        end = M.trajectory_setpoint(M.FORM_HEADING, traj, t, rover, cfg)
-        assert end.type_mask == M.MASK_VEL_YAW and not end.velocity.any()   # a stop, not a
+        end = SP.trajectory_setpoint(SP.FORM_HEADING, traj, t, rover, cfg)
+        assert end.type_mask == MP.MASK_VEL_YAW and not end.velocity.any()   # a stop, not a
         assert end.yaw == 0.2                                               # position
 
 
@@ -131,35 +134,35 @@ def test_ardupilot_heading_aims_ahead_not_along_the_plan_now():
     """Issue 18: a replan starts at the rover's pose, so the plan's direction "now" is where
     the rover already points: a plan turning left must turn the commanded heading left."""
     cfg = M.ClientConfig()
-    sp = M.trajectory_setpoint(M.FORM_HEADING, Arc(), 0.0, rover_at([0, 0], 0, 2.0), cfg)
+    sp = SP.trajectory_setpoint(SP.FORM_HEADING, Arc(), 0.0, rover_at([0, 0], 0, 2.0), cfg)
     heading = math.degrees(math.atan2(sp.velocity[1], sp.velocity[0]))
     assert math.isclose(heading, math.degrees(0.2))   # the chord to the point 1 s (2 m) ahead
-    sp = M.trajectory_setpoint(M.FORM_TRAJECTORY, Arc(), 0.0, rover_at([0, 0], 0, 2.0), cfg)
+    sp = SP.trajectory_setpoint(SP.FORM_TRAJECTORY, Arc(), 0.0, rover_at([0, 0], 0, 2.0), cfg)
     assert abs(sp.velocity[1]) < 1e-9           # PX4 gets the plan itself (position + v)
 
 
 def test_speed_clamp_and_geofence_on_every_setpoint():
     cfg = M.ClientConfig(max_speed=2.0, geofence=(0.0, 10.0, 0.0, 5.0))
-    sp = M.apply_limits(M.Setpoint(3072, np.array([5.0, 2.0]), np.array([3.0, 4.0])), cfg)
+    sp = SP.apply_limits(SP.Setpoint(3072, np.array([5.0, 2.0]), np.array([3.0, 4.0])), cfg)
     assert math.isclose(np.hypot(*sp.velocity), 2.0) and np.allclose(sp.position, [5, 2])
-    out = M.apply_limits(M.Setpoint(3072, np.array([12.0, 2.0]), np.array([1.0, 0.0]),
+    out = SP.apply_limits(SP.Setpoint(3072, np.array([12.0, 2.0]), np.array([1.0, 0.0]),
                                     np.array([1.0, 0.0])), cfg)
     assert np.allclose(out.position, [10, 2]) and not out.velocity.any()
-    assert M.inside_fence([5, 2], cfg.geofence) and not M.inside_fence([5, 6], cfg.geofence)
-    vel = M.apply_limits(M.Setpoint(M.MASK_VEL, np.array([12.0, 2.0]), np.array([0.0, 1.0])),
+    assert SP.inside_fence([5, 2], cfg.geofence) and not SP.inside_fence([5, 6], cfg.geofence)
+    vel = SP.apply_limits(SP.Setpoint(MP.MASK_VEL, np.array([12.0, 2.0]), np.array([0.0, 1.0])),
                          cfg)                   # ArduPilot: a stop that keeps the heading
-    assert vel.type_mask == M.MASK_VEL_YAW and math.isclose(vel.yaw, math.pi / 2)
+    assert vel.type_mask == MP.MASK_VEL_YAW and math.isclose(vel.yaw, math.pi / 2)
 
 
 def test_ardupilot_rules_in_the_simulated_vehicle():
-    mav = M.mavlink.MAVLink(None)
+    mav = MP.mavlink.MAVLink(None)
     def msg(mask):
         return mav.set_position_target_local_ned_encode(0, 1, 1, 1, mask, 1, 2, 0, 0.5, 0, 0,
                                                         0, 0, 0, 0, 0)
-    assert S.interpret(msg(3072), M.AUTOPILOT_ARDUPILOT, 0.0) == (None, "set ACC_IGNORE in mask")
-    tgt, _ = S.interpret(msg(3520), M.AUTOPILOT_ARDUPILOT, 0.0)
+    assert S.interpret(msg(3072), MP.AUTOPILOT_ARDUPILOT, 0.0) == (None, "set ACC_IGNORE in mask")
+    tgt, _ = S.interpret(msg(3520), MP.AUTOPILOT_ARDUPILOT, 0.0)
     assert tgt.kind == "position"                                   # position overrides v
-    tgt, _ = S.interpret(msg(3072), M.AUTOPILOT_PX4, 0.0)
+    tgt, _ = S.interpret(msg(3072), MP.AUTOPILOT_PX4, 0.0)
     assert tgt.kind == "track" and np.allclose(tgt.position, [2, 1])  # NED (1, 2) -> world
 
 
@@ -171,9 +174,9 @@ def test_lidar_and_obstacle_distance_round_trip():
     assert abs(d[0] - 2.5) < 0.1                                     # straight ahead
     assert np.isinf(d[36])                                           # behind: free to x = 2
     cm = S.obstacle_distance_cm(d, 10, 500)
-    mav = M.mavlink.MAVLink(None)
+    mav = MP.mavlink.MAVLink(None)
     m = mav.obstacle_distance_encode(0, 0, cm, 5, 10, 500, 5.0, 0.0, 12)
-    scan = M.parse_obstacle_distance(m, 0.0)
+    scan = MP.parse_obstacle_distance(m, 0.0)
     hits = scan.hits_world(p, yaw)
     assert len(hits) > 0 and wm.grid.inflate(0.1).is_occupied(hits).all()
 
@@ -217,7 +220,7 @@ def test_drive_ten_metres_around_an_obstacle(autopilot, map_source, tmp_path):
         assert rep.travel_time < 15.0
         rate = sim.setpoints_received / (rep.track[-1, 0] + 1.0)     # + 1 s of hold streaming
         assert rate >= 10.0                                          # the issue's floor
-        assert sim.rates[M.MSG_LOCAL_POSITION_NED] == 20.0           # interval honoured
+        assert sim.rates[MP.MSG_LOCAL_POSITION_NED] == 20.0           # interval honoured
         assert not any("ACC_IGNORE" in e for _, e in sim.events)
         header = (tmp_path / "t.csv").read_text().splitlines()[0]
         assert header == ",".join(D.TRACK_COLUMNS)
@@ -250,11 +253,12 @@ def test_cli_functions_drive_a_subprocess_simrover(tmp_path):
 CLIENT_SCRIPT = textwrap.dedent("""
     import sys, time
     from ugvlearn import mavlink as M
+    from ugvlearn import mavlink_setpoints as SP
     c = M.RoverClient(sys.argv[1], M.ClientConfig(connect_timeout=10)).connect()
     c.start_offboard()
     c.arm()
     p = c.state().position
-    c.follow(M.LineTrajectory(tuple(p), (p[0] + 40.0, p[1]), speed=1.5, accel=1.5))
+    c.follow(SP.LineTrajectory(tuple(p), (p[0] + 40.0, p[1]), speed=1.5, accel=1.5))
     print("driving", flush=True)
     time.sleep(60)
 """)
@@ -330,7 +334,7 @@ def test_stale_telemetry_stops_the_rover_and_reports():
         client.start_offboard()
         client.arm()
         p = client.state().position
-        client.follow(M.LineTrajectory(tuple(p), (p[0] + 40, p[1]), 1.5, 1.5))
+        client.follow(SP.LineTrajectory(tuple(p), (p[0] + 40, p[1]), 1.5, 1.5))
         wait_until(lambda: sim.world.state.v > 1.4, 10.0)
         sim.mute_telemetry = True
         t_mute = time.monotonic()
@@ -340,8 +344,8 @@ def test_stale_telemetry_stops_the_rover_and_reports():
         assert 0.45 <= latency <= 0.8
         wait_until(lambda: sim.world.state.v < 0.05, 2.0)           # the zero velocity stops it
         print(f"rover stopped {time.monotonic() - t_mute:.2f} s after telemetry stopped")
-        with pytest.raises(M.SafetyStop, match="telemetry stale"):
-            client.follow(M.LineTrajectory((0, 0), (1, 0)))
+        with pytest.raises(MP.SafetyStop, match="telemetry stale"):
+            client.follow(SP.LineTrajectory((0, 0), (1, 0)))
         time.sleep(1.0)
         assert sim.armed and sim.mode == "offboard"      # no blind HOLD while it cannot see
         sim.mute_telemetry = False                       # telemetry back: stopped -> HOLD, disarm
@@ -376,14 +380,14 @@ def test_no_heartbeat_is_a_clear_error_within_the_timeout():
     port = free_port()
     client = M.RoverClient(f"udpin:127.0.0.1:{port}", M.ClientConfig(connect_timeout=1.0))
     t0 = time.monotonic()
-    with pytest.raises(M.NoHeartbeatError, match="no vehicle HEARTBEAT"):
+    with pytest.raises(MP.NoHeartbeatError, match="no vehicle HEARTBEAT"):
         client.connect()
     assert 1.0 <= time.monotonic() - t0 < 1.6
 
 
 def test_non_rover_is_refused():
     with sim_and_client(sim_config=S.SimRoverConfig(vehicle_type=2)) as (sim, client):
-        with pytest.raises(M.NotARoverError, match="not a ground rover"):
+        with pytest.raises(MP.NotARoverError, match="not a ground rover"):
             client.connect()
 
 
@@ -394,7 +398,7 @@ def test_garbage_and_foreign_systems_are_ignored():
     intruder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         # after the rover is known: garbage, a foreign quadrotor, foreign positions
-        foreign = M.mavlink.MAVLink(None, srcSystem=42, srcComponent=1)
+        foreign = MP.mavlink.MAVLink(None, srcSystem=42, srcComponent=1)
         rng = np.random.default_rng(0)
         def inject():
             intruder.sendto(rng.integers(0, 256, 300, dtype=np.uint8).tobytes(),
@@ -424,16 +428,16 @@ def test_garbage_and_foreign_systems_are_ignored():
 def test_px4_refuses_offboard_without_a_stream_and_arducopter_style_masks():
     with sim_and_client("px4", open_map()) as (sim, client):
         client.connect()
-        with pytest.raises(M.CommandError, match="TEMPORARILY_REJECTED"):
+        with pytest.raises(MP.CommandError, match="TEMPORARILY_REJECTED"):
             client.set_mode("offboard")                              # nothing streamed yet
     with sim_and_client("ardupilot", open_map()) as (sim, client):
         client.connect()
         client.set_mode("guided")
         client.arm()
-        n, e = M.world_to_ned(client.state().position + [1.0, 0.0])
+        n, e = MP.world_to_ned(client.state().position + [1.0, 0.0])
         for _ in range(5):                          # PX4-form setpoints (3072) to ArduPilot
-            client.conn.mav.set_position_target_local_ned_send(
-                0, 1, 1, M.FRAME_LOCAL_NED, M.MASK_POS_VEL_ACC, n, e, 0, 0, 1.0, 0, 0, 0.5, 0,
+            client.link.conn.mav.set_position_target_local_ned_send(
+                0, 1, 1, MP.FRAME_LOCAL_NED, MP.MASK_POS_VEL_ACC, n, e, 0, 0, 1.0, 0, 0, 0.5, 0,
                 0, 0)
             time.sleep(0.05)
         wait_until(lambda: any(t[2] == "set ACC_IGNORE in mask" for t in client.statustext),
@@ -445,14 +449,14 @@ def test_px4_refuses_offboard_without_a_stream_and_arducopter_style_masks():
 def test_message_interval_request_is_honoured():
     with sim_and_client("px4", S.demo_map()) as (sim, client):
         client.connect()                         # requests 20 Hz position, 10 Hz obstacles
-        n0 = sim.sent[M.MSG_OBSTACLE_DISTANCE]
+        n0 = sim.sent[MP.MSG_OBSTACLE_DISTANCE]
         time.sleep(1.0)
-        n = sim.sent[M.MSG_OBSTACLE_DISTANCE] - n0
+        n = sim.sent[MP.MSG_OBSTACLE_DISTANCE] - n0
         assert 8 <= n <= 12
         scan = client.scan()
         assert scan is not None and scan.distances.shape == (72,)
         assert np.isfinite(scan.distances).any()                    # sees the cylinder
-        msgs = client.conn.messages                                 # what a GCS would show
+        msgs = client.link.conn.messages                                 # what a GCS would show
         gpi = msgs["GLOBAL_POSITION_INT"]
         lat0, lon0, _ = sim.config.home
         north = (gpi.lat / 1e7 - lat0) * math.pi / 180 * S.EARTH_RADIUS
@@ -463,12 +467,12 @@ def test_message_interval_request_is_honoured():
 
 def test_signing_key_from_file_or_env(tmp_path, monkeypatch):
     (tmp_path / "k").write_text("00" * 31 + "ff\n")
-    assert M.load_signing_key(str(tmp_path / "k")) == bytes(31) + b"\xff"
+    assert load_signing_key(str(tmp_path / "k")) == bytes(31) + b"\xff"
     monkeypatch.setenv("UGVLEARN_MAVLINK_KEY", "a passphrase")
-    key = M.load_signing_key()
-    assert len(key) == 32 and key != M.load_signing_key(str(tmp_path / "k"))
+    key = load_signing_key()
+    assert len(key) == 32 and key != load_signing_key(str(tmp_path / "k"))
     monkeypatch.delenv("UGVLEARN_MAVLINK_KEY")
-    assert M.load_signing_key() is None
+    assert load_signing_key() is None
 
 
 def test_signing_same_key_works_wrong_key_is_ignored():
@@ -480,7 +484,7 @@ def test_signing_same_key_works_wrong_key_is_ignored():
     cfg = M.ClientConfig(connect_timeout=1.0, ack_timeout=0.3, command_retries=1)
     with sim_and_client("px4", open_map(), key=key, client_key=bytes(32),
                         client_config=cfg) as (sim, client):
-        with pytest.raises(M.MavlinkError):
+        with pytest.raises(MP.MavlinkError):
             client.connect()
             client.arm()
         assert not sim.armed

@@ -44,6 +44,8 @@ import numpy as np
 from ugvlearn import drive as D
 from ugvlearn import env as E
 from ugvlearn import mavlink as M
+from ugvlearn import mavlink_protocol as MP
+from ugvlearn import mavlink_setpoints as SP
 from ugvlearn import simrover as S
 from ugvlearn import world as W
 from ugvlearn.grid import OccupancyGrid
@@ -60,10 +62,10 @@ SMALL = os.environ.get("UGVLEARN_SMALL") == "1"
 
 # %%
 xy = np.array([3.0, 1.0])                               # 3 m east, 1 m north
-print("NED [north, east]:", M.world_to_ned(xy))
-assert np.allclose(M.world_to_ned(xy), [1.0, 3.0])
-assert np.isclose(M.world_yaw_to_ned(0.0), np.pi / 2)   # facing east = 90 deg in NED
-assert np.isclose(M.ned_yaw_to_world(M.world_yaw_to_ned(0.7)), 0.7)
+print("NED [north, east]:", MP.world_to_ned(xy))
+assert np.allclose(MP.world_to_ned(xy), [1.0, 3.0])
+assert np.isclose(MP.world_yaw_to_ned(0.0), np.pi / 2)   # facing east = 90 deg in NED
+assert np.isclose(MP.ned_yaw_to_world(MP.world_yaw_to_ned(0.7)), 0.7)
 
 # %% [markdown]
 # ## 2. The setpoint form depends on the autopilot
@@ -111,17 +113,17 @@ class Arc:
 
 
 cfg = M.ClientConfig()
-rover = M.VehicleState(0.0, np.zeros(2), np.array([2.0, 0.0]), 0.0, 0.0, 0.0)
-for form in (M.FORM_TRAJECTORY, M.FORM_HEADING):
-    sp = M.trajectory_setpoint(form, Arc(), 0.0, rover, cfg)
+rover = MP.VehicleState(0.0, np.zeros(2), np.array([2.0, 0.0]), 0.0, 0.0, 0.0)
+for form in (SP.FORM_TRAJECTORY, SP.FORM_HEADING):
+    sp = SP.trajectory_setpoint(form, Arc(), 0.0, rover, cfg)
     heading = np.degrees(np.arctan2(sp.velocity[1], sp.velocity[0]))
     print(f"{form:10s} mask {sp.type_mask}  v {sp.velocity.round(2)}  heading {heading:5.1f} deg")
-ap = M.trajectory_setpoint(M.FORM_HEADING, Arc(), 0.0, rover, cfg)
-assert ap.type_mask & M.IGNORE_ACC == M.IGNORE_ACC and ap.type_mask & M.IGNORE_POS
+ap = SP.trajectory_setpoint(SP.FORM_HEADING, Arc(), 0.0, rover, cfg)
+assert ap.type_mask & MP.IGNORE_ACC == MP.IGNORE_ACC and ap.type_mask & MP.IGNORE_POS
 assert np.degrees(np.arctan2(ap.velocity[1], ap.velocity[0])) > 5      # it turns with the plan
-stop = M.trajectory_setpoint(M.FORM_HEADING, Arc(), Arc.duration, rover, cfg)
+stop = SP.trajectory_setpoint(SP.FORM_HEADING, Arc(), Arc.duration, rover, cfg)
 print("at the end:", stop.type_mask, stop.velocity, "yaw", stop.yaw)
-assert stop.type_mask == M.MASK_VEL_YAW and not stop.velocity.any()
+assert stop.type_mask == MP.MASK_VEL_YAW and not stop.velocity.any()
 
 # %% [markdown]
 # ## 3. Start a simulated rover and connect
@@ -146,7 +148,7 @@ st = client.state()
 print(f"{client.flavour} rover, system {client.target_system}, mode {client.mode}, "
       f"armed {client.armed}")
 print(f"position {st.position} m (world), yaw {st.yaw:.2f} rad, speed {st.speed:.2f} m/s")
-assert client.vehicle_type == M.TYPE_GROUND_ROVER
+assert client.vehicle_type == MP.TYPE_GROUND_ROVER
 assert np.allclose(st.position, wm.start, atol=0.05)
 
 # %% [markdown]
@@ -349,7 +351,7 @@ for flavour in flavours:
     client = M.RoverClient(f"udpin:127.0.0.1:{port}").connect()
     client.start_offboard()
     client.arm()
-    client.follow(M.LineTrajectory((5.0, 6.0), (50.0, 6.0), speed=1.5, accel=1.5))
+    client.follow(SP.LineTrajectory((5.0, 6.0), (50.0, 6.0), speed=1.5, accel=1.5))
     while sim.world.state.v < 1.4:
         time.sleep(0.01)
     client.close()                                     # the "crash": no more setpoints
@@ -469,7 +471,7 @@ else:
 # ## Exercises
 #
 # 1. What is PX4's `HEARTBEAT.custom_mode` for AUTO.LOITER (main 4, sub 3)? Compute it by
-#    hand, then check with `M.px4_custom_mode`.
+#    hand, then check with `MP.px4_custom_mode`.
 # 2. Set `ClientConfig(velocity_lead=0.0)` and drive again: how much does the speed
 #    correlation with the env drop, and why?
 # 5. In section 7, give the ArduPilot drive `ClientConfig(aim_time=0.1, aim_distance=0.1)`:
@@ -480,5 +482,5 @@ else:
 # %%
 # Check for exercise 1 (fill in your hand computation):
 my_answer = (4 << 16) | (3 << 24)
-assert my_answer == M.px4_custom_mode(4, 3) == M.custom_mode_for(M.AUTOPILOT_PX4, "hold")
+assert my_answer == MP.px4_custom_mode(4, 3) == MP.custom_mode_for(MP.AUTOPILOT_PX4, "hold")
 print("AUTO.LOITER custom_mode =", my_answer)

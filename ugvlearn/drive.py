@@ -39,9 +39,13 @@ import numpy as np
 
 from ugvlearn import env as E
 from ugvlearn import mavlink as M
+from ugvlearn import mavlink_protocol as MP
+from ugvlearn import mavlink_setpoints as SP
 from ugvlearn import planner as P
 from ugvlearn import world as W
 from ugvlearn.grid import OccupancyGrid
+from ugvlearn.mavlink_link import load_signing_key
+from ugvlearn.mavlink_stop import StopReport
 
 EXIT_CODES = {0: "goal reached, rover stopped inside the goal radius",
               1: "goal not reached in --max-time (rover stopped)",
@@ -122,7 +126,7 @@ class FileMap:
         return cls(grid, world.sensing_range, rover_radius, world.sensing_fov,
                    world.line_of_sight)
 
-    def update(self, state: M.VehicleState, scan: M.ObstacleScan | None) -> None:
+    def update(self, state: MP.VehicleState, scan: MP.ObstacleScan | None) -> None:
         """Reveal what the sensor sees from the rover's pose (the scan is unused)."""
         self.known.sense(state.position, state.yaw)
 
@@ -159,7 +163,7 @@ class ScanMap:
         lo = np.floor(lo / resolution) * resolution
         return cls((lo[0], hi[0], lo[1], hi[1]), resolution, rover_radius)
 
-    def update(self, state: M.VehicleState, scan: M.ObstacleScan | None) -> None:
+    def update(self, state: MP.VehicleState, scan: MP.ObstacleScan | None) -> None:
         """Mark the cells of the scan's hits (each scan once)."""
         if scan is None or scan is self._last_scan:
             return
@@ -287,7 +291,7 @@ class DriveReport:
     steps: int
     statuses: dict
     fault: str | None = None
-    stop: M.StopReport | None = None
+    stop: StopReport | None = None
 
 
 TRACK_COLUMNS = ("time", "x", "y", "vx", "vy", "speed", "yaw", "yaw_rate", "v_max", "a_max",
@@ -364,7 +368,7 @@ def drive(client: M.RoverClient, goal, policy=None, fixed=(1.5, 6.0), known=None
                 say(f"t {st.time - t_start:6.2f} s  pos ({st.position[0]:6.2f}, "
                     f"{st.position[1]:6.2f})  speed {st.speed:4.2f}  v_max {v_max:4.2f}  "
                     f"a_max {a_max:4.2f}  to goal {d:6.2f} m")
-    except M.SafetyStop as e:
+    except MP.SafetyStop as e:
         outcome, fault = "fault", str(e)
     except KeyboardInterrupt:
         outcome = "interrupted"
@@ -376,7 +380,7 @@ def drive(client: M.RoverClient, goal, policy=None, fixed=(1.5, 6.0), known=None
             write_csv(csv_path, track)
         try:
             err = float(np.hypot(*(goal - client.state().position)))
-        except M.MavlinkError:
+        except MP.MavlinkError:
             err = math.nan
         report = DriveReport(outcome, travel, err, track, steps, statuses,
                              fault or client.fault, stop)
@@ -394,7 +398,7 @@ class _Plan:
         self.result = result
 
 
-def _step(client, known, st: M.VehicleState, goal, policy, fixed, plan, t_plan: float,
+def _step(client, known, st: MP.VehicleState, goal, policy, fixed, plan, t_plan: float,
           config: DriveConfig) -> _Plan:
     """One control step, the env's: observe -> act -> replan (module docstring)."""
     grid, cfg = known.inflated_grid(), config.env
@@ -500,7 +504,7 @@ def run(args: argparse.Namespace) -> int:
         wm = W.load_map(args.map) if args.map else None
         policy = load_policy(args.policy) if args.policy else None
         run_env = load_run_env(args.policy) if args.policy else None
-        key = M.load_signing_key(args.signing_key)
+        key = load_signing_key(args.signing_key)
     except (OSError, ValueError, KeyError) as e:
         print(f"ugvlearn drive: error: {e}")
         return 2
@@ -521,7 +525,7 @@ def run(args: argparse.Namespace) -> int:
     client = M.RoverClient(args.connect, cc, signing_key=key)
     try:
         client.connect(config.ready_timeout)
-    except M.MavlinkError as e:
+    except MP.MavlinkError as e:
         print(f"ugvlearn drive: {e}")
         return 3
     try:
@@ -531,10 +535,10 @@ def run(args: argparse.Namespace) -> int:
         print("interrupted: " + (client.stop_report.describe() if client.stop_report
                                  else "stopped"))
         return 130
-    except M.CommandError as e:
+    except MP.CommandError as e:
         print(f"ugvlearn drive: {e}")
         return 4
-    except M.MavlinkError as e:
+    except MP.MavlinkError as e:
         print(f"ugvlearn drive: {e}")
         return 5
     print(f"track written to {args.csv}")
@@ -562,8 +566,8 @@ def _run_connected(client: M.RoverClient, args, wm, policy, config) -> DriveRepo
         known = ScanMap.around(st.position, goal, config.scan_margin,
                                config.env.map.resolution, config.inflation)
     fence = args.geofence or known.grid.extent
-    if not M.inside_fence(st.position, fence) or not M.inside_fence(goal, fence):
-        raise M.MavlinkError(f"the rover {np.round(st.position, 2)} or the goal "
+    if not SP.inside_fence(st.position, fence) or not SP.inside_fence(goal, fence):
+        raise MP.MavlinkError(f"the rover {np.round(st.position, 2)} or the goal "
                              f"{np.round(goal, 2)} is outside the geofence / map {fence} "
                              "(place the map with --map-offset or --map-at-rover)")
     client.config = dataclasses.replace(client.config, geofence=tuple(fence))

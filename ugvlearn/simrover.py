@@ -50,11 +50,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ugvlearn import ardurover as AR
-from ugvlearn import mavlink as M
+from ugvlearn import mavlink_protocol as MP
 from ugvlearn import world as W
 from ugvlearn.grid import OccupancyGrid
+from ugvlearn.mavlink_link import load_signing_key
+from ugvlearn.mavlink_params import encode_param, param_value
 
-mavutil, mavlink = M.mavutil, M.mavlink
+mavutil, mavlink = MP.mavutil, MP.mavlink
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 ARM_REFUSED_TEXT = "Arm: AHRS: not using configured AHRS type"
@@ -165,17 +167,17 @@ def interpret(msg, autopilot: int, now: float) -> tuple[Target | None, str | Non
     velocity (+ acceleration) is tracked; position only / velocity only as below.
     Returns (target, None) or (None, reason).
     """
-    if msg.coordinate_frame != M.FRAME_LOCAL_NED:
+    if msg.coordinate_frame != MP.FRAME_LOCAL_NED:
         return None, f"setpoint frame {msg.coordinate_frame} unsupported (use LOCAL_NED)"
     m = msg.type_mask
-    use_pos, use_vel = not m & M.IGNORE_POS, not m & M.IGNORE_VEL
-    use_acc = not m & M.IGNORE_ACC
-    p = M.ned_to_world([msg.x, msg.y])
-    v = M.ned_to_world([msg.vx, msg.vy]) if use_vel else np.zeros(2)
-    a = M.ned_to_world([msg.afx, msg.afy]) if use_acc else np.zeros(2)
+    use_pos, use_vel = not m & MP.IGNORE_POS, not m & MP.IGNORE_VEL
+    use_acc = not m & MP.IGNORE_ACC
+    p = MP.ned_to_world([msg.x, msg.y])
+    v = MP.ned_to_world([msg.vx, msg.vy]) if use_vel else np.zeros(2)
+    a = MP.ned_to_world([msg.afx, msg.afy]) if use_acc else np.zeros(2)
     if not (np.all(np.isfinite(p)) or not use_pos) or not np.all(np.isfinite(v)):
         return None, "setpoint with NaN fields"
-    if autopilot == M.AUTOPILOT_ARDUPILOT:
+    if autopilot == MP.AUTOPILOT_ARDUPILOT:
         return guided_target(m, p, v, msg.yaw, now)
     if use_pos and use_vel:
         return Target("track", p, v, a, now), None
@@ -193,13 +195,13 @@ def guided_target(mask: int, p: np.ndarray, v: np.ndarray, yaw_ned: float, now: 
     mask"); a position overrides the velocity; a velocity is a heading + speed target whose
     heading is the velocity's direction, or the yaw field if the mask uses it (a zero velocity
     alone points north)."""
-    use_pos, use_vel = not mask & M.IGNORE_POS, not mask & M.IGNORE_VEL
-    if (mask & M.IGNORE_ACC) != M.IGNORE_ACC:
+    use_pos, use_vel = not mask & MP.IGNORE_POS, not mask & MP.IGNORE_VEL
+    if (mask & MP.IGNORE_ACC) != MP.IGNORE_ACC:
         return None, "set ACC_IGNORE in mask"
     if use_pos:
         return AR.GuidedTarget("position", position=(float(p[0]), float(p[1])), time=now), None
     if use_vel:
-        yaw = (M.ned_yaw_to_world(yaw_ned) if not mask & M.IGNORE_YAW
+        yaw = (MP.ned_yaw_to_world(yaw_ned) if not mask & MP.IGNORE_YAW
                else math.atan2(v[1], v[0]) if np.any(v) else math.pi / 2)
         return AR.GuidedTarget("heading", yaw=yaw, speed=float(np.hypot(*v)), time=now), None
     return None, "setpoint with neither position nor velocity"
@@ -258,7 +260,7 @@ def vehicle_params(autopilot: int, config: SimRoverConfig, world: W.World) -> di
     field of :class:`ardurover.ArduRoverParams` (WP_SPEED, ATC_ACCEL_MAX, ...).
     The values are live: the vehicle reads them every step.
     """
-    if autopilot == M.AUTOPILOT_PX4:
+    if autopilot == MP.AUTOPILOT_PX4:
         r, c = world.rover, world.tracker.config
         return {"COM_OF_LOSS_T": config.offboard_loss_timeout,
                 "COM_OBL_RC_ACT": 7 if config.offboard_loss_action == "disarm" else 5,
@@ -286,7 +288,7 @@ class SimRoverConfig:
 
     autopilot: str = "px4"
     """"px4" (MAV_AUTOPILOT 12) or "ardupilot" (3): mode numbers and setpoint rules."""
-    vehicle_type: int = M.TYPE_GROUND_ROVER
+    vehicle_type: int = MP.TYPE_GROUND_ROVER
     """MAV_TYPE in the heartbeat (10; other values exist only to test that clients refuse)."""
     system_id: int = 1
     """Our MAVLink system id."""
@@ -330,8 +332,8 @@ class SimRoverConfig:
     home: tuple[float, float, float] = (47.397742, 8.545594, 488.0)
     """(lat deg, lon deg, alt m) of the local origin, for GLOBAL_POSITION_INT."""
     default_rates: dict = field(default_factory=lambda: {
-        M.MSG_SYS_STATUS: 1.0, M.MSG_LOCAL_POSITION_NED: 10.0, M.MSG_ATTITUDE: 10.0,
-        M.MSG_GLOBAL_POSITION_INT: 5.0, M.MSG_OBSTACLE_DISTANCE: 0.0})
+        MP.MSG_SYS_STATUS: 1.0, MP.MSG_LOCAL_POSITION_NED: 10.0, MP.MSG_ATTITUDE: 10.0,
+        MP.MSG_GLOBAL_POSITION_INT: 5.0, MP.MSG_OBSTACLE_DISTANCE: 0.0})
     """Message id -> rate in Hz before any SET_MESSAGE_INTERVAL (0: off)."""
 
 
@@ -366,9 +368,9 @@ class SimRover:
         if url.startswith(("udp", "tcp")) and host not in LOOPBACK and not allow_remote:
             raise ValueError(f"simrover binds to loopback only; {url!r} needs allow_remote=True")
         self.url = url
-        self.autopilot = (M.AUTOPILOT_PX4 if self.config.autopilot == "px4"
-                          else M.AUTOPILOT_ARDUPILOT)
-        ardupilot = self.autopilot == M.AUTOPILOT_ARDUPILOT
+        self.autopilot = (MP.AUTOPILOT_PX4 if self.config.autopilot == "px4"
+                          else MP.AUTOPILOT_ARDUPILOT)
+        ardupilot = self.autopilot == MP.AUTOPILOT_ARDUPILOT
         if ardupilot and rover is None:
             rover = sitl_rover_config(AR.SitlRover())
         self.world = W.World(world_map or demo_map(), rover, controller)
@@ -509,20 +511,20 @@ class SimRover:
         w.drive(path, dt)
 
     def _following(self) -> bool:
-        return self.mode == ("offboard" if self.autopilot == M.AUTOPILOT_PX4 else "guided")
+        return self.mode == ("offboard" if self.autopilot == MP.AUTOPILOT_PX4 else "guided")
 
     def _failsafes(self) -> None:
         c, t = self.config, self.now
         if not self.armed:
             return
         p = self.params
-        if self.autopilot == M.AUTOPILOT_PX4 and self.mode == "offboard":
+        if self.autopilot == MP.AUTOPILOT_PX4 and self.mode == "offboard":
             if t - self.last_setpoint > p["COM_OF_LOSS_T"]:
                 self.mode = "hold"
                 action = "disarm" if int(p["COM_OBL_RC_ACT"]) == 7 else "hold"
                 self.armed = self.armed and action != "disarm"
                 self.event(f"Failsafe: offboard lost, {action}", 4)
-        if self.autopilot == M.AUTOPILOT_ARDUPILOT and self.mode == "guided":
+        if self.autopilot == MP.AUTOPILOT_ARDUPILOT and self.mode == "guided":
             if (self.target is not None and self.target.kind == "heading"
                     and t - self.target.time > c.guided_timeout):
                 self.target = None
@@ -550,7 +552,7 @@ class SimRover:
         if kind == "BAD_DATA":
             return
         if kind == "HEARTBEAT":
-            if msg.type == M.TYPE_GCS or msg.autopilot == M.AUTOPILOT_INVALID:
+            if msg.type == MP.TYPE_GCS or msg.autopilot == MP.AUTOPILOT_INVALID:
                 self.last_gcs_heartbeat = self.now
             return
         target = getattr(msg, "target_system", None)
@@ -572,7 +574,7 @@ class SimRover:
                 self._param_value(name)
         elif kind == "PARAM_SET":
             if msg.param_id in SETTABLE_PARAMS and msg.param_id in self.params:
-                value = M.param_value(msg, self.autopilot)
+                value = param_value(msg, self.autopilot)
                 self.params[msg.param_id] = value
                 self.event(f"{msg.param_id} = {value:g}")
                 if self.guided is not None and msg.param_id in AR.ArduRoverParams.__annotations__:
@@ -589,7 +591,7 @@ class SimRover:
         names = list(self.params)
         value = self.params[name]
         if name in INT_PARAMS:
-            field_value, ptype = M.encode_param(int(value), self.autopilot)
+            field_value, ptype = encode_param(int(value), self.autopilot)
         else:
             field_value, ptype = float(value), mavlink.MAV_PARAM_TYPE_REAL32
         self.conn.mav.param_value_send(name.encode(), field_value, ptype, len(names),
@@ -597,7 +599,7 @@ class SimRover:
 
     def _setpoint(self, msg) -> None:
         t = self.now
-        if self.autopilot == M.AUTOPILOT_ARDUPILOT and self.mode != "guided":
+        if self.autopilot == MP.AUTOPILOT_ARDUPILOT and self.mode != "guided":
             return                                   # ArduPilot ignores targets outside GUIDED
         tgt, reason = interpret(msg, self.autopilot, t)
         if tgt is None:
@@ -614,7 +616,7 @@ class SimRover:
     def _command(self, msg) -> int:
         """Execute one COMMAND_LONG; returns the MAV_RESULT."""
         cmd = msg.command
-        if cmd == M.CMD_ARM_DISARM:
+        if cmd == MP.CMD_ARM_DISARM:
             if msg.param1 > 0.5 and not self.armed and self.now < self.config.arm_delay:
                 self.event(ARM_REFUSED_TEXT, 3)              # ArduPilot's EKF is settling
                 return mavlink.MAV_RESULT_FAILED
@@ -622,11 +624,11 @@ class SimRover:
             self.event("Armed" if self.armed else "Disarmed")
             self._next_hb = self.now                 # announce the change at once
             return mavlink.MAV_RESULT_ACCEPTED
-        if cmd == M.CMD_DO_SET_MODE:
+        if cmd == MP.CMD_DO_SET_MODE:
             return self._set_mode(int(msg.param1), int(msg.param2), int(msg.param3))
-        if cmd == M.CMD_SET_MESSAGE_INTERVAL:
+        if cmd == MP.CMD_SET_MESSAGE_INTERVAL:
             msg_id, interval = int(msg.param1), msg.param2
-            if msg_id == M.MSG_OBSTACLE_DISTANCE and not self.sends_obstacle_distance:
+            if msg_id == MP.MSG_OBSTACLE_DISTANCE and not self.sends_obstacle_distance:
                 self.event(f"No ap_message for mavlink id ({msg_id})", 6)
                 return mavlink.MAV_RESULT_DENIED             # as ArduPilot Rover answers
             if msg_id not in self.rates:
@@ -657,16 +659,16 @@ class SimRover:
         """Whether OBSTACLE_DISTANCE can be requested (``SimRoverConfig.obstacle_distance``)."""
         if self.config.obstacle_distance is not None:
             return self.config.obstacle_distance
-        return self.autopilot == M.AUTOPILOT_PX4
+        return self.autopilot == MP.AUTOPILOT_PX4
 
     def _set_mode(self, base: int, main: int, sub: int) -> int:
-        if not base & M.CUSTOM_MODE_FLAG:
+        if not base & MP.CUSTOM_MODE_FLAG:
             return mavlink.MAV_RESULT_UNSUPPORTED
-        if self.autopilot == M.AUTOPILOT_PX4:
-            names = {v: k for k, v in M.PX4_MODES.items()}
+        if self.autopilot == MP.AUTOPILOT_PX4:
+            names = {v: k for k, v in MP.PX4_MODES.items()}
             name = names.get((main, sub)) or names.get((main, 0))
         else:
-            name = {v: k for k, v in M.ARDUPILOT_MODES.items()}.get(main)
+            name = {v: k for k, v in MP.ARDUPILOT_MODES.items()}.get(main)
         if name is None:
             return mavlink.MAV_RESULT_UNSUPPORTED
         if name == "guided" and self.now < self.config.guided_delay:
@@ -691,7 +693,7 @@ class SimRover:
     # ------------------------------------------------------------------ sending
     def custom_mode(self) -> int:
         """HEARTBEAT.custom_mode of the current mode."""
-        return M.custom_mode_for(self.autopilot, self.mode)
+        return MP.custom_mode_for(self.autopilot, self.mode)
 
     def _send_due(self) -> None:
         t = self.now
@@ -707,7 +709,7 @@ class SimRover:
                 self._send(msg_id)
 
     def _heartbeat(self) -> None:
-        base = M.CUSTOM_MODE_FLAG | (M.ARMED_FLAG if self.armed else 0)
+        base = MP.CUSTOM_MODE_FLAG | (MP.ARMED_FLAG if self.armed else 0)
         status = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
         self.conn.mav.heartbeat_send(self.config.vehicle_type, self.autopilot, base,
                                      self.custom_mode(), status)
@@ -715,24 +717,24 @@ class SimRover:
     def _send(self, msg_id: int) -> None:
         s, t = self.world.state, self.now
         ms = int(t * 1000) & 0xFFFFFFFF
-        n, e = M.world_to_ned(s.p)
-        vn, ve = M.world_to_ned(s.velocity)
+        n, e = MP.world_to_ned(s.p)
+        vn, ve = MP.world_to_ned(s.velocity)
         mav = self.conn.mav
-        if msg_id == M.MSG_LOCAL_POSITION_NED:
+        if msg_id == MP.MSG_LOCAL_POSITION_NED:
             mav.local_position_ned_send(ms, n, e, 0.0, vn, ve, 0.0)
-        elif msg_id == M.MSG_ATTITUDE:
-            mav.attitude_send(ms, 0.0, 0.0, M.world_yaw_to_ned(s.yaw), 0.0, 0.0, -s.yaw_rate)
-        elif msg_id == M.MSG_GLOBAL_POSITION_INT:
+        elif msg_id == MP.MSG_ATTITUDE:
+            mav.attitude_send(ms, 0.0, 0.0, MP.world_yaw_to_ned(s.yaw), 0.0, 0.0, -s.yaw_rate)
+        elif msg_id == MP.MSG_GLOBAL_POSITION_INT:
             lat0, lon0, alt0 = self.config.home
             lat = lat0 + math.degrees(n / EARTH_RADIUS)
             lon = lon0 + math.degrees(e / (EARTH_RADIUS * math.cos(math.radians(lat0))))
-            hdg = int(round(math.degrees(M.world_yaw_to_ned(s.yaw)) * 100)) % 36000
+            hdg = int(round(math.degrees(MP.world_yaw_to_ned(s.yaw)) * 100)) % 36000
             mav.global_position_int_send(ms, int(lat * 1e7), int(lon * 1e7), int(alt0 * 1000),
                                          0, int(vn * 100), int(ve * 100), 0, hdg)
-        elif msg_id == M.MSG_SYS_STATUS:
+        elif msg_id == MP.MSG_SYS_STATUS:
             sensors = 0x20 | 0x04 | 0x02 | 0x01   # GPS, mag, accel, gyro: present, enabled, healthy
             mav.sys_status_send(sensors, sensors, sensors, 100, 12600, -1, 90, 0, 0, 0, 0, 0, 0)
-        elif msg_id == M.MSG_OBSTACLE_DISTANCE:
+        elif msg_id == MP.MSG_OBSTACLE_DISTANCE:
             r = self.config.lidar_range
             d = lidar_scan(self.world.map.grid, s.p, s.yaw, r)
             mav.obstacle_distance_send(int(t * 1e6), 0, obstacle_distance_cm(d, 10, int(r * 100)),
@@ -798,7 +800,7 @@ def run(args: argparse.Namespace) -> int:
                          obstacle_distance=None if args.obstacle_distance is None
                          else args.obstacle_distance == "on",
                          ardupilot=AR.ArduRoverParams(**params))
-    sim = SimRover(url, wm, cfg, signing_key=M.load_signing_key(args.signing_key),
+    sim = SimRover(url, wm, cfg, signing_key=load_signing_key(args.signing_key),
                    allow_remote=args.allow_remote)
     print(f"simrover ({args.autopilot}) on {url}: start {wm.start.round(2)}, "
           f"goal {wm.goal.round(2)}", flush=True)
