@@ -1,4 +1,4 @@
-"""Tests for ugvlearn.mavlink, ugvlearn.simrover and ugvlearn.drive.
+"""Tests for ugvlearn.mavlink (and its mavlink_* companions), ugvlearn.simrover and ugvlearn.drive.
 
 Every socket is a real UDP socket on 127.0.0.1; every wait has a deadline; simulated rovers
 run in daemon threads (or subprocesses) and stop by themselves.
@@ -19,8 +19,10 @@ import pytest
 
 from ugvlearn import drive as D
 from ugvlearn import mavlink as M
+from ugvlearn import mavlink_params as MPa
 from ugvlearn import mavlink_protocol as MP
 from ugvlearn import mavlink_setpoints as SP
+from ugvlearn import mavlink_stop as MS
 from ugvlearn import simrover as S
 from ugvlearn import world as W
 from ugvlearn.grid import OccupancyGrid
@@ -152,6 +154,60 @@ def test_speed_clamp_and_geofence_on_every_setpoint():
     vel = SP.apply_limits(SP.Setpoint(MP.MASK_VEL, np.array([12.0, 2.0]), np.array([0.0, 1.0])),
                          cfg)                   # ArduPilot: a stop that keeps the heading
     assert vel.type_mask == MP.MASK_VEL_YAW and math.isclose(vel.yaw, math.pi / 2)
+
+
+def test_watchdog_names_the_first_fault_in_order():
+    cfg = M.ClientConfig(geofence=(0.0, 4.0, 0.0, 10.0))
+    st = MP.VehicleState(10.0, np.array([5.0, 5.0]), np.zeros(2), 0.0, 0.0, 10.0)  # x > 4
+    assert MS.watchdog_fault(10.1, st, 10.0, "closed", cfg) == "link lost: closed"
+    assert MS.watchdog_fault(13.5, st, 10.0, None, cfg).startswith("vehicle HEARTBEAT lost")
+    assert "LOCAL_POSITION_NED is 0.60 s old" in MS.watchdog_fault(10.6, st, 10.5, None, cfg)
+    late = MP.VehicleState(10.5, st.position, st.velocity, 0.0, 0.0, 10.0)
+    assert "ATTITUDE is 0.60 s old" in MS.watchdog_fault(10.6, late, 10.5, None, cfg)
+    assert MS.watchdog_fault(10.1, st, 10.0, None, cfg).startswith("geofence")
+    assert MS.watchdog_fault(10.1, st, 10.0, None, M.ClientConfig()) is None
+
+
+def test_stop_sequence_step_by_step():
+    """Brake until stopped, then HOLD every 0.5 s until a later heartbeat shows it, then
+    disarm likewise; blind (stale telemetry) it sends nothing until ``blind_after``."""
+    cfg = M.ClientConfig(stop_deadline=10.0)
+    def at(t, speed, age=0.0):
+        return MP.VehicleState(t - age, np.zeros(2), np.array([speed, 0.0]), 0.0, 0.0, t - age)
+    seq = MS.StopSequence.begin("test", 0.0, at(0.0, 2.0), 1.0, cfg)
+    assert (seq.brake_until, seq.blind_after) == (3.5, 5.0)      # 2 m/s at 1 m/s^2 + 1.5 s
+    assert seq.advance(1.0, at(1.0, 1.0), 0.9, False, False, True, cfg) is None   # braking
+    assert seq.advance(2.0, at(2.0, 0.05), 1.9, False, False, True, cfg) == "hold"
+    assert seq.stopped and seq.phase == "hold"
+    assert seq.advance(2.2, at(2.2, 0.0), 2.1, False, False, True, cfg) is None   # not due
+    assert seq.advance(2.5, at(2.5, 0.0), 2.1, False, False, True, cfg) == "hold"  # again
+    assert seq.advance(2.6, at(2.6, 0.0), 2.55, True, False, True, cfg) is None
+    assert seq.phase == "disarm" and seq.hold
+    assert seq.advance(3.0, at(3.0, 0.0), 2.55, True, False, True, cfg) == "disarm"
+    report = seq.advance(3.2, at(3.2, 0.0), 3.1, True, True, True, cfg)
+    assert report.confirmed and report.stopped and math.isclose(report.seconds, 3.2)
+    blind = MS.StopSequence.begin("stale", 0.0, at(0.0, 2.0), 1.0, cfg)
+    assert blind.advance(4.9, at(4.9, 0.0, age=4.9), 4.8, False, False, True, cfg) is None
+    assert blind.advance(5.0, at(5.0, 0.0, age=5.0), 4.8, False, False, True, cfg) == "hold"
+    assert blind.stopped is None                          # no telemetry to tell
+    assert blind.advance(5.5, None, 5.4, False, False, False, cfg) is None   # link down
+    late = blind.advance(10.1, None, 10.0, False, False, True, cfg)
+    assert not late.confirmed and "HOLD and disarm NOT confirmed" in late.describe()
+
+
+def test_px4_sends_integer_parameters_bytewise():
+    from types import SimpleNamespace
+
+    field_value, ptype = MPa.encode_param(7, MP.AUTOPILOT_PX4)
+    assert ptype == MP.mavlink.MAV_PARAM_TYPE_INT32 and field_value != 7.0   # the int's bytes
+    msg = SimpleNamespace(param_value=field_value, param_type=ptype)
+    assert MPa.param_value(msg, MP.AUTOPILOT_PX4) == 7.0
+    assert MPa.param_value(msg, MP.AUTOPILOT_ARDUPILOT) == field_value     # a plain float
+    assert MPa.encode_param(7, MP.AUTOPILOT_ARDUPILOT) == (7.0, ptype)
+    assert MPa.encode_param(0.5, MP.AUTOPILOT_PX4) == (0.5, MP.mavlink.MAV_PARAM_TYPE_REAL32)
+    lim = MPa.read_limits({"WP_SPEED": 2.0, "ATC_ACCEL_MAX": 0.5, "ATC_DECEL_MAX": 0.0}.get,
+                          MP.AUTOPILOT_ARDUPILOT)
+    assert (lim.speed, lim.accel, lim.decel, lim.turn_rate) == (2.0, 0.5, 0.5, None)
 
 
 def test_ardupilot_rules_in_the_simulated_vehicle():
