@@ -656,22 +656,20 @@ def test_failsafe_parameters_are_read_checked_and_live():
 
 
 def test_file_map_senses_like_the_world_config():
-    """FileMap.for_world uses the world's sensor: all around by default, only ahead (and no
-    further than the range) with a forward camera."""
-    import dataclasses
+    """FileMap.for_world uses the world's sensor: what world.KnownMap reveals with the
+    world's range (all around, none further)."""
     from types import SimpleNamespace
 
     wm = W.generate_map(np.random.default_rng(4), 250)
     pose = SimpleNamespace(position=np.asarray(wm.start, float), yaw=0.0)
-    around = D.FileMap.for_world(wm.grid, W.WorldConfig(), 0.25)
-    camera = D.FileMap.for_world(wm.grid, dataclasses.replace(
-        W.WorldConfig(), sensing_fov=math.radians(87), line_of_sight=True), 0.25)
-    for m in (around, camera):
-        m.update(pose, None)
-    seen_a, seen_c = around.occupied, camera.occupied
-    assert seen_c.sum() < seen_a.sum() and not (seen_c & ~seen_a).any()
-    iy, ix = np.nonzero(seen_c)
+    seen = D.FileMap.for_world(wm.grid, W.WorldConfig(sensing_range=4.0), 0.25)
+    seen.update(pose, None)
+    ref = W.KnownMap(wm.grid, 4.0, 0.25)
+    ref.sense(pose.position, pose.yaw)
+    assert seen.occupied.any() and np.array_equal(seen.occupied, ref.occupied)
+    assert np.array_equal(seen.inflated_grid().occupied, ref.inflated_grid.occupied)
+    iy, ix = np.nonzero(seen.occupied)
     res = wm.grid.resolution
     rel = (np.column_stack([ix, iy]) + 0.5) * res - pose.position
-    assert np.all(rel[:, 0] > 0)                                   # all ahead (+x)
-    assert np.all(np.hypot(rel[:, 0], rel[:, 1]) <= 5.0 + res)
+    assert np.all(np.hypot(rel[:, 0], rel[:, 1]) <= 4.0 + res)
+    assert (rel[:, 0] < 0).any() and (rel[:, 0] > 0).any()          # behind and ahead

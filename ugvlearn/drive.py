@@ -28,10 +28,8 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import json
 import logging
 import math
-import os
 import time
 from dataclasses import dataclass, field
 
@@ -43,7 +41,8 @@ from ugvlearn import mavlink_protocol as MP
 from ugvlearn import mavlink_setpoints as SP
 from ugvlearn import planner as P
 from ugvlearn import world as W
-from ugvlearn.grid import OccupancyGrid
+from ugvlearn.drive_maps import FileMap, ScanMap, shift_map
+from ugvlearn.drive_policy import env_config_for, load_policy, load_run_env
 from ugvlearn.mavlink_link import load_signing_key
 from ugvlearn.mavlink_stop import StopReport
 
@@ -108,145 +107,7 @@ class DriveConfig:
         return self.env.world.goal_radius if self.goal_radius is None else self.goal_radius
 
 
-# ----------------------------------------------------------------------------- known maps
-class FileMap:
-    """A known map revealed from a given true map as the env's sensor would: within
-    ``sensing_range``, and optionally a field of view ``fov`` (radians) and line of sight,
-    as in :class:`world.WorldConfig` (defaults: the paper's all-around perception)."""
-
-    def __init__(self, grid: OccupancyGrid, sensing_range: float, rover_radius: float,
-                 fov: float = 2 * math.pi, line_of_sight: bool = False):
-        self.known = W.KnownMap(grid, sensing_range, rover_radius, fov, line_of_sight)
-        self.grid = grid
-        self.sensing_range = sensing_range
-
-    @classmethod
-    def for_world(cls, grid: OccupancyGrid, world: W.WorldConfig, rover_radius: float):
-        """The sensor of ``world`` (range, field of view, line of sight) on ``grid``."""
-        return cls(grid, world.sensing_range, rover_radius, world.sensing_fov,
-                   world.line_of_sight)
-
-    def update(self, state: MP.VehicleState, scan: MP.ObstacleScan | None) -> None:
-        """Reveal what the sensor sees from the rover's pose (the scan is unused)."""
-        self.known.sense(state.position, state.yaw)
-
-    @property
-    def occupied(self) -> np.ndarray:
-        return self.known.occupied
-
-    def inflated_grid(self) -> OccupancyGrid:
-        return self.known.inflated_grid
-
-
-class ScanMap:
-    """Obstacles seen in OBSTACLE_DISTANCE accumulated on a grid (never forgotten).
-
-    Args:
-        extent: (x_min, x_max, y_min, y_max) world metres covered (beyond: occupied).
-        resolution: metres per cell. rover_radius: inflation for the planner, metres.
-    """
-
-    def __init__(self, extent, resolution: float, rover_radius: float):
-        x0, x1, y0, y1 = extent
-        nx, ny = int(math.ceil((x1 - x0) / resolution)), int(math.ceil((y1 - y0) / resolution))
-        self.grid = OccupancyGrid(np.zeros((ny, nx), dtype=bool), resolution, (x0, y0))
-        self.rover_radius = rover_radius
-        self.sensing_range: float | None = None        # the scans' range, once one arrives
-        self._inflated = None
-        self._last_scan = None
-
-    @classmethod
-    def around(cls, start, goal, margin: float, resolution: float, rover_radius: float):
-        """A map covering the start-goal bounding box grown by ``margin`` metres."""
-        lo = np.minimum(start, goal) - margin
-        hi = np.maximum(start, goal) + margin
-        lo = np.floor(lo / resolution) * resolution
-        return cls((lo[0], hi[0], lo[1], hi[1]), resolution, rover_radius)
-
-    def update(self, state: MP.VehicleState, scan: MP.ObstacleScan | None) -> None:
-        """Mark the cells of the scan's hits (each scan once)."""
-        if scan is None or scan is self._last_scan:
-            return
-        self._last_scan, self.sensing_range = scan, scan.max_distance
-        hits = scan.hits_world(state.position, state.yaw)
-        cells = self.grid.to_cell(hits)
-        cells = cells[self.grid.in_bounds(cells)]
-        new = ~self.grid.occupied[cells[:, 1], cells[:, 0]]
-        if new.any():
-            self.grid.occupied[cells[:, 1], cells[:, 0]] = True
-            self._inflated = None
-
-    @property
-    def occupied(self) -> np.ndarray:
-        return self.grid.occupied
-
-    def inflated_grid(self) -> OccupancyGrid:
-        if self._inflated is None:
-            self._inflated = self.grid.inflate(self.rover_radius)
-        return self._inflated
-
-
-def shift_map(world_map: W.WorldMap, offset) -> W.WorldMap:
-    """``world_map`` moved by ``offset`` (2,) metres: its grid origin, start, goal and
-    obstacle centres (to place a map file in the autopilot's local frame)."""
-    offset = np.asarray(offset, dtype=float).reshape(2)
-    g = world_map.grid
-    obstacles = np.array(world_map.obstacles, dtype=float, copy=True)
-    if len(obstacles):
-        obstacles[:, 1:3] += offset
-    return W.WorldMap(grid=OccupancyGrid(g.occupied, g.resolution,
-                                         tuple(np.asarray(g.origin) + offset)),
-                      start=world_map.start + offset, goal=world_map.goal + offset,
-                      start_yaw=world_map.start_yaw, obstacles=obstacles)
-
-
-# ------------------------------------------------------------------------------- policies
-def policy_file(path: str) -> str:
-    """The ``.npz`` of a run directory written by ``ugvlearn train`` (its ``policy.npz``), or
-    ``path`` itself."""
-    return os.path.join(path, "policy.npz") if os.path.isdir(path) else path
-
-
-def load_policy(path: str):
-    """An :class:`sac.EpisodePolicy` (deterministic) from a run directory or a ``.npz`` in
-    one (see :func:`load_run_env` for the env it was trained in)."""
-    from ugvlearn.sac import EpisodePolicy, SACAgent
-
-    npz = policy_file(path)
-    if not os.path.isfile(npz):
-        raise FileNotFoundError(f"no trained policy at {npz!r} (is the run finished?)")
-    return EpisodePolicy(SACAgent.load(npz))
-
-
-def load_run_env(path: str) -> E.EnvConfig | None:
-    """The env config of the run whose policy is at ``path`` (a run directory or a ``.npz``
-    in one), read from the ``config.json`` beside the weights: the observation (channels,
-    probe) and action mapping (v_max levels) the policy was trained with. None without one."""
-    run_config = os.path.join(os.path.dirname(os.path.abspath(policy_file(path))),
-                              "config.json")
-    if not os.path.isfile(run_config):
-        return None
-    from ugvlearn.train import config_from_dict
-
-    with open(run_config, encoding="utf-8") as f:
-        return config_from_dict(json.load(f)).env
-
-
-def env_config_for(policy, base: E.EnvConfig | None = None) -> E.EnvConfig:
-    """The env config whose observation matches the policy's input (C, S, S): the paper's
-    8.4 m window at 8.4 / S metres per cell (S = 84: 0.1 m; the laptop preset's 42: 0.2 m),
-    and the ``o_plan`` channel if C = 3 (``base.plan_horizon``, else ``env.PLAN_HORIZON``).
-    Used when a policy comes without its run's config."""
-    base = base or E.EnvConfig()
-    c, s = int(policy.agent.obs_shape[0]), int(policy.agent.obs_shape[-1])
-    if c not in (2, 3):
-        raise ValueError(f"the policy expects {c} observation channels; the rover's "
-                         "observation has 2 or 3")
-    horizon = 0.0 if c == 2 else (base.plan_horizon or E.PLAN_HORIZON)
-    return dataclasses.replace(base, obs_size=s, obs_resolution=round(8.4 / s, 6),
-                               plan_horizon=horizon)
-
-
+# ------------------------------------------------------------------------------- limits
 def plan_limits(v_max: float, a_max: float, client: M.RoverClient, sensing_range: float | None,
                 config: DriveConfig) -> tuple[float, float]:
     """(v, a) the planner gets for the chosen (v_max, a_max): no faster than the client's

@@ -1,0 +1,61 @@
+"""The policy a drive deploys, and the env config it was trained in.
+
+Read :func:`load_policy` first (a run directory written by ``ugvlearn train``, or its
+``policy.npz``), then :func:`load_run_env` (the run's ``config.json``: the observation and
+action mapping the policy expects) and :func:`env_config_for` (a guess from the policy's input
+shape when there is no ``config.json``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+
+from ugvlearn import env as E
+
+
+def policy_file(path: str) -> str:
+    """The ``.npz`` of a run directory written by ``ugvlearn train`` (its ``policy.npz``), or
+    ``path`` itself."""
+    return os.path.join(path, "policy.npz") if os.path.isdir(path) else path
+
+
+def load_policy(path: str):
+    """An :class:`sac.EpisodePolicy` (deterministic) from a run directory or a ``.npz`` in
+    one (see :func:`load_run_env` for the env it was trained in)."""
+    from ugvlearn.sac import EpisodePolicy, SACAgent
+
+    npz = policy_file(path)
+    if not os.path.isfile(npz):
+        raise FileNotFoundError(f"no trained policy at {npz!r} (is the run finished?)")
+    return EpisodePolicy(SACAgent.load(npz))
+
+
+def load_run_env(path: str) -> E.EnvConfig | None:
+    """The env config of the run whose policy is at ``path`` (a run directory or a ``.npz``
+    in one), read from the ``config.json`` beside the weights: the observation (channels,
+    probe) and action mapping (v_max levels) the policy was trained with. None without one."""
+    run_config = os.path.join(os.path.dirname(os.path.abspath(policy_file(path))),
+                              "config.json")
+    if not os.path.isfile(run_config):
+        return None
+    from ugvlearn.train import config_from_dict
+
+    with open(run_config, encoding="utf-8") as f:
+        return config_from_dict(json.load(f)).env
+
+
+def env_config_for(policy, base: E.EnvConfig | None = None) -> E.EnvConfig:
+    """The env config whose observation matches the policy's input (C, S, S): the paper's
+    8.4 m window at 8.4 / S metres per cell (S = 84: 0.1 m; the laptop preset's 42: 0.2 m),
+    and the ``o_plan`` channel if C = 3 (``base.plan_horizon``, else ``env.PLAN_HORIZON``).
+    Used when a policy comes without its run's config."""
+    base = base or E.EnvConfig()
+    c, s = int(policy.agent.obs_shape[0]), int(policy.agent.obs_shape[-1])
+    if c not in (2, 3):
+        raise ValueError(f"the policy expects {c} observation channels; the rover's "
+                         "observation has 2 or 3")
+    horizon = 0.0 if c == 2 else (base.plan_horizon or E.PLAN_HORIZON)
+    return dataclasses.replace(base, obs_size=s, obs_resolution=round(8.4 / s, 6),
+                               plan_horizon=horizon)
