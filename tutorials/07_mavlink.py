@@ -21,7 +21,10 @@
 # * `ugvlearn.mavlink` — a client (`RoverClient`) that connects, checks it is talking to a
 #   ground rover, arms, switches to the mode that follows external setpoints, streams a
 #   trajectory as `SET_POSITION_TARGET_LOCAL_NED` at 20 Hz, and stops the rover when anything
-#   looks wrong;
+#   looks wrong. Its companions hold the rest: `mavlink_protocol` (message ids, masks, modes,
+#   the NED ↔ world frames, decoded telemetry), `mavlink_setpoints` (what is sent),
+#   `mavlink_stop` (the watchdog and the stop sequence), `mavlink_params` (parameters and the
+#   autopilot's limits) and `mavlink_link` (the I/O thread, TCP reconnects);
 # * `ugvlearn.simrover` — a simulated vehicle that speaks the same MAVLink, backed by the very
 #   `world.World` the agent was trained in;
 # * `ugvlearn.drive` — the deploy loop: telemetry → known map → observation → policy →
@@ -34,6 +37,7 @@
 # paper's zero-shot sim-to-real path.
 
 # %%
+import math
 import os
 import socket
 import time
@@ -58,7 +62,11 @@ SMALL = os.environ.get("UGVLEARN_SMALL") == "1"
 # MAVLink's `MAV_FRAME_LOCAL_NED` is x **north**, y **east**, z down, yaw 0 = north and
 # clockwise. Our world is x **east**, y **north**, yaw counter-clockwise from east. With the
 # same origin the conversion is a swap of the axes and `yaw_world = pi/2 - yaw_ned`; it lives
-# in exactly one place, `ugvlearn.mavlink`.
+# in exactly one place, `ugvlearn.mavlink_protocol`. For a point (2,) or points (k, 2):
+#
+# $$\begin{pmatrix} x \\ y \end{pmatrix}_{world} = \begin{pmatrix} 0 & 1 \\ 1 & 0 \end{pmatrix}
+#   \begin{pmatrix} n \\ e \end{pmatrix}_{NED}, \qquad \psi_{world} = \tfrac{\pi}{2} - \psi_{NED},
+#   \qquad \dot\psi_{world} = -\dot\psi_{NED}$$
 
 # %%
 xy = np.array([3.0, 1.0])                               # 3 m east, 1 m north
@@ -372,6 +380,39 @@ plt.legend()
 plt.show()
 
 # %% [markdown]
+# ## 8b. The client's own stop, step by step
+#
+# When the client itself stops the rover (the goal, a fault, Ctrl-C), it runs the *stop
+# sequence* of `ugvlearn.mavlink_stop`: a plain object the I/O thread steps every 10 ms with
+# what it has heard. Brake (a zero velocity) until the speed is below `stop_speed`, or for the
+# braking time `v / decel + 1.5 s`; then command HOLD every 0.5 s until a heartbeat *after*
+# that phase began shows it; then disarm the same way; give up at `stop_deadline`. We can
+# step it by hand, with no vehicle at all:
+
+# %%
+from ugvlearn import mavlink_stop as MS  # noqa: E402
+
+cfg = M.ClientConfig()
+def seen(t, speed):                      # telemetry at time t: fresh, rover at the origin
+    return MP.VehicleState(t, np.zeros(2), np.array([speed, 0.0]), 0.0, 0.0, t)
+
+
+# the rover slows at 1 m/s^2 from 2 m/s; its heartbeat (every step, 0.05 s old) shows HOLD
+# from t = 2.7 s and disarmed from t = 3.2 s
+seq = MS.StopSequence.begin("demo", 0.0, seen(0.0, 2.0), 1.0, cfg)
+commands = []
+for t in np.arange(0.0, 4.0, 0.1).round(1):
+    what = seq.advance(t, seen(t, max(2.0 - t, 0.0)), t - 0.05, t > 2.6, t > 3.1, True, cfg)
+    if isinstance(what, MS.StopReport):
+        print(f"t {t:.1f} s: {what.describe()}")
+        break
+    if what is not None:
+        print(f"t {t:.1f} s: command {what.upper()}")
+        commands.append((float(t), what))
+assert commands == [(2.0, "hold"), (2.5, "hold"), (3.0, "disarm")]  # stopped at t = 2 s
+assert what.confirmed and what.stopped and math.isclose(what.seconds, 3.2)
+
+# %% [markdown]
 # ## 9. Driving ArduPilot Rover SITL end to end
 #
 # ArduPilot's software-in-the-loop build runs the real autopilot code against a simulated
@@ -470,17 +511,17 @@ else:
 #
 # ## Exercises
 #
+# Answers, each checked, are in `tutorials/solutions/07_mavlink.py`.
+#
 # 1. What is PX4's `HEARTBEAT.custom_mode` for AUTO.LOITER (main 4, sub 3)? Compute it by
 #    hand, then check with `MP.px4_custom_mode`.
-# 2. Set `ClientConfig(velocity_lead=0.0)` and drive again: how much does the speed
-#    correlation with the env drop, and why?
-# 5. In section 7, give the ArduPilot drive `ClientConfig(aim_time=0.1, aim_distance=0.1)`:
-#    what happens to the turn towards the goal, and why?
-# 3. Give the simrover `SimRoverConfig(offboard_loss_action="disarm")` and repeat section 7.
-# 4. Drive the ArduPilot flavour with a PX4-style mask (3072) and read the STATUSTEXT.
-
-# %%
-# Check for exercise 1 (fill in your hand computation):
-my_answer = (4 << 16) | (3 << 24)
-assert my_answer == MP.px4_custom_mode(4, 3) == MP.custom_mode_for(MP.AUTOPILOT_PX4, "hold")
-print("AUTO.LOITER custom_mode =", my_answer)
+# 2. Set `ClientConfig(velocity_lead=0.0)`: how much slower is the trajectory-form speed than
+#    before in the first second of a plan that ramps at 1 m/s², and why does the rover then
+#    lag the env's?
+# 3. Give the heading form `ClientConfig(aim_time=0.1, aim_distance=0.1)` on section 2's arc:
+#    which heading does it command, and what would the rover do with a goal at 90°?
+# 4. Freeze the telemetry at the start of a stop (step a `StopSequence` with a stale state):
+#    when is HOLD first commanded with the default `stop_deadline`, and why not at once?
+# 5. Drive the ArduPilot flavour with a PX4-style mask (3072) and read the STATUSTEXT.
+# 6. Give the simrover `SimRoverConfig(offboard_loss_action="disarm")` and repeat section 8
+#    for PX4: what is the vehicle's state once it has stopped?
