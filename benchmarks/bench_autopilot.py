@@ -34,7 +34,7 @@ sys.path.insert(0, os.path.join(HERE, "..", "tests"))
 from rover_helpers import read_pose, run_course, speed_correlation, tcp_simrover  # noqa: E402
 
 from ugvlearn import drive as D  # noqa: E402
-from ugvlearn import simrover as S  # noqa: E402
+from ugvlearn import simrover_maps as SM  # noqa: E402
 
 SHIPPED = os.path.join(os.path.dirname(D.__file__), "data", "laptop")
 MODES = ("fixed 1.5,6", "fixed 3,6", f"policy {SHIPPED}")
@@ -43,7 +43,7 @@ MODES = ("fixed 1.5,6", "fixed 3,6", f"policy {SHIPPED}")
 def twin_run(row: dict, pose, angle, mode, use_map, workdir) -> dict:
     """The same course on an ArduPilot-flavoured simrover that starts at ``pose``."""
     p, yaw, _ = pose
-    with tcp_simrover(S.course_map(p, yaw, math.radians(angle), 15.0,
+    with tcp_simrover(SM.course_map(p, yaw, math.radians(angle), 15.0,
                                    0.06 if use_map else 0.0, int(angle))) as (_, url):
         return run_course(url, angle, mode, use_map, workdir, pose=pose)
 
@@ -144,7 +144,7 @@ def main(argv=None) -> int:
                 for angle in angles:
                     if args.simrover:
                         wm_pose = ((0.0, 0.0), math.radians(95), 0.0)
-                        with tcp_simrover(S.course_map((0.0, 0.0), wm_pose[1],
+                        with tcp_simrover(SM.course_map((0.0, 0.0), wm_pose[1],
                                                        math.radians(angle), 15.0,
                                                        0.06 if use_map else 0.0,
                                                        int(angle))) as (_, url):

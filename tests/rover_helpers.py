@@ -14,6 +14,7 @@ import numpy as np
 
 from ugvlearn import drive as D
 from ugvlearn import simrover as S
+from ugvlearn import simrover_maps as SM
 from ugvlearn import world as W
 
 
@@ -93,9 +94,9 @@ SITL_YAW = math.radians(95)
 
 def course(start=(0.0, 0.0), yaw=SITL_YAW, angle=0.0, distance=15.0, density=0.06,
            seed=0) -> W.WorldMap:
-    """:func:`simrover.course_map` with the rover's pose as its start (SITL's rover boots near
+    """:func:`simrover_maps.course_map` with the rover's pose as its start (SITL's rover boots near
     the origin, heading about 95 degrees, i.e. north-ish)."""
-    return S.course_map(np.asarray(start, float), yaw, math.radians(angle), distance, density,
+    return SM.course_map(np.asarray(start, float), yaw, math.radians(angle), distance, density,
                         seed)
 
 

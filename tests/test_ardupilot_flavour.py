@@ -33,6 +33,7 @@ from ugvlearn import drive as D
 from ugvlearn import mavlink as M
 from ugvlearn import mavlink_protocol as MP
 from ugvlearn import simrover as S
+from ugvlearn import simrover_setpoints as SS
 from ugvlearn import world as W
 
 SHIPPED = os.path.join(os.path.dirname(D.__file__), "data", "laptop")
@@ -89,15 +90,15 @@ def test_model_position_target_is_not_a_brake():
 
 
 def test_guided_target_rules():
-    assert S.guided_target(MP.MASK_POS_VEL_ACC, np.zeros(2), np.ones(2), 0.0, 0.0) == (
+    assert SS.guided_target(MP.MASK_POS_VEL_ACC, np.zeros(2), np.ones(2), 0.0, 0.0) == (
         None, "set ACC_IGNORE in mask")
-    tgt, _ = S.guided_target(MP.MASK_POS_VEL, np.array([1.0, 2.0]), np.ones(2), 0.0, 0.0)
+    tgt, _ = SS.guided_target(MP.MASK_POS_VEL, np.array([1.0, 2.0]), np.ones(2), 0.0, 0.0)
     assert tgt.kind == "position" and tgt.position == (1.0, 2.0)   # position overrides v
-    tgt, _ = S.guided_target(MP.MASK_VEL, np.zeros(2), np.array([0.0, -2.0]), 0.0, 0.0)
+    tgt, _ = SS.guided_target(MP.MASK_VEL, np.zeros(2), np.array([0.0, -2.0]), 0.0, 0.0)
     assert tgt.kind == "heading" and math.isclose(tgt.yaw, -math.pi / 2) and tgt.speed == 2.0
-    tgt, _ = S.guided_target(MP.MASK_VEL, np.zeros(2), np.zeros(2), 0.0, 0.0)
+    tgt, _ = SS.guided_target(MP.MASK_VEL, np.zeros(2), np.zeros(2), 0.0, 0.0)
     assert math.isclose(tgt.yaw, math.pi / 2)                 # zero velocity = "go north"
-    tgt, _ = S.guided_target(MP.MASK_VEL_YAW, np.zeros(2), np.zeros(2),
+    tgt, _ = SS.guided_target(MP.MASK_VEL_YAW, np.zeros(2), np.zeros(2),
                              MP.world_yaw_to_ned(0.3), 0.0)
     assert math.isclose(tgt.yaw, 0.3) and tgt.speed == 0.0   # the client's stop
 

@@ -51,6 +51,7 @@ from ugvlearn import mavlink as M
 from ugvlearn import mavlink_protocol as MP
 from ugvlearn import mavlink_setpoints as SP
 from ugvlearn import simrover as S
+from ugvlearn import simrover_maps as SM
 from ugvlearn import world as W
 from ugvlearn.grid import OccupancyGrid
 
@@ -319,7 +320,7 @@ assert runs["position 1 m behind (the old stop)"].max() > 2.5     # it speeds up
 # Here is a drive over TCP, exactly as against ArduPilot SITL:
 
 # %%
-course = S.course_map(np.zeros(2), np.radians(95), np.radians(90), 10.0 if SMALL else 15.0,
+course = SM.course_map(np.zeros(2), np.radians(95), np.radians(90), 10.0 if SMALL else 15.0,
                       seed=1)
 W.save_map("course.npz", course)
 port = free_port()

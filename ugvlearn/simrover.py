@@ -11,7 +11,8 @@ in MAVProxy or QGroundControl:
   lidar on the true map); honours MAV_CMD_SET_MESSAGE_INTERVAL (511) and REQUEST_MESSAGE (512);
 * acknowledges every COMMAND_LONG (unknown ones with MAV_RESULT_UNSUPPORTED); arms / disarms
   (400) and switches modes (176) with each autopilot's mode numbers;
-* follows SET_POSITION_TARGET_LOCAL_NED by each autopilot's rules (see :func:`interpret`);
+* follows SET_POSITION_TARGET_LOCAL_NED by each autopilot's rules
+  (:func:`ugvlearn.simrover_setpoints.interpret`);
 * runs the vehicle-side failsafes: PX4's offboard loss (no setpoint for ``COM_OF_LOSS_T`` s in
   OFFBOARD -> Hold or Disarm, COM_OBL_RC_ACT), ArduPilot's 3 s GUIDED velocity-target timeout
   and (optional, off by default like FS_GCS_ENABLE) its GCS-heartbeat failsafe;
@@ -26,16 +27,8 @@ Clock: the vehicle runs on its own clock, ``speedup`` times the wall clock. Phys
 intervals and failsafe timeouts all run on it. The client always runs on the wall clock, so
 drive a client with ``speedup = 1``; other values are for watching the sim in a GCS.
 
-Setpoint following (how a setpoint becomes a :class:`world.Path` for the L1 tracker):
-
-* position + velocity (+ acceleration, PX4): the points ``p + v tau + a_perp tau^2 / 2`` for
-  tau in [0, ``lookahead``] s (a_perp: the acceleration across v, i.e. the curvature) plus 1 m
-  straight on, at the speed ``|v| + along_track_gain * (p - rover) . v_hat`` (like PX4's
-  rover position control, no acceleration feed-forward: the client leads the velocity
-  instead); with ``v = 0`` a hold: stop within ``position_tolerance`` of ``p``, else creep
-  there;
-* velocity only: a straight path from the rover along ``v`` at speed ``|v|``;
-* position only: a straight path from the rover to ``p`` at ``wp_speed``, slowing to stop there.
+How each autopilot reads a setpoint: :mod:`ugvlearn.simrover_setpoints`; the test maps and the
+lidar: :mod:`ugvlearn.simrover_maps`.
 """
 
 from __future__ import annotations
@@ -47,14 +40,13 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from ugvlearn import ardurover as AR
 from ugvlearn import mavlink_protocol as MP
 from ugvlearn import world as W
-from ugvlearn.grid import OccupancyGrid
 from ugvlearn.mavlink_link import load_signing_key
 from ugvlearn.mavlink_params import encode_param, param_value
+from ugvlearn.simrover_maps import demo_map, lidar_scan, map_from_arg, obstacle_distance_cm
+from ugvlearn.simrover_setpoints import Target, interpret, target_path
 
 mavutil, mavlink = MP.mavutil, MP.mavlink
 
@@ -63,183 +55,6 @@ ARM_REFUSED_TEXT = "Arm: AHRS: not using configured AHRS type"
 """What ArduPilot Rover says when asked to arm while its EKF settles (SITL, ~40 s after boot)."""
 EARTH_RADIUS = 6_378_137.0
 """WGS-84 equatorial radius in metres (flat-earth GLOBAL_POSITION_INT)."""
-
-
-# ------------------------------------------------------------------------------- maps
-def demo_map() -> W.WorldMap:
-    """The test map: 20 m x 12 m, start (5, 6), goal (15, 6) 10 m east, one 1 m cylinder
-    at (10, 6.4), 0.4 m off the straight line between them: the line cuts it, so the
-    rover must drive around it, and the south side is clearly the shorter way."""
-    cfg = W.MapConfig(width=20.0, height=12.0)
-    obstacles = np.array([[W.CYLINDER, 10.0, 6.4, 1.0, 0.0, 0.0]])
-    return W.WorldMap(grid=W.rasterise(obstacles, cfg), start=np.array([5.0, 6.0]),
-                      goal=np.array([15.0, 6.0]), start_yaw=0.0, obstacles=obstacles)
-
-
-def course_map(start, yaw: float, angle: float, distance: float, density: float = 0.06,
-               seed: int = 0, margin: float = 8.0) -> W.WorldMap:
-    """A test course around a rover at ``start`` (2,) heading ``yaw`` (world, rad): the goal
-    ``distance`` m away at ``angle`` rad to the heading (counter-clockwise), cylinders of
-    0.4-1.0 m at ``density`` per m^2 around both, none within 2.5 m of the start or 1.5 m of
-    the goal, and (if ``density > 0``) one 1 m cylinder 0.3 m beside the straight line half
-    way, so that the straight line is blocked. The map covers both points with ``margin`` m
-    around them (its edge is a wall). Same arguments -> same map."""
-    start = np.asarray(start, dtype=float).reshape(2)
-    goal = start + distance * np.array([math.cos(yaw + angle), math.sin(yaw + angle)])
-    origin = np.floor((np.minimum(start, goal) - margin) * 10) / 10
-    size = np.maximum(start, goal) + margin - origin
-    cfg = W.MapConfig(width=float(size[0]), height=float(size[1]), cylinder_fraction=1.0,
-                      cylinder_diameter=(0.4, 1.0), clear_radius=1.5)
-    rng = np.random.default_rng(seed)
-    n = int(density * size[0] * size[1])
-    obstacles = W.sample_obstacles(rng, n, cfg, np.stack([start, goal]) - origin)
-    obstacles[:, 1:3] += origin
-    clear = np.hypot(*(obstacles[:, 1:3] - start).T) - 0.5 * obstacles[:, 3] > 2.5
-    side = np.array([-math.sin(yaw + angle), math.cos(yaw + angle)])
-    blocker = np.array([[W.CYLINDER, *(0.5 * (start + goal) + 0.3 * side), 1.0, 0.0, 0.0]])
-    obstacles = np.vstack([obstacles[clear], blocker if density > 0 else blocker[:0]])
-    local = obstacles.copy()
-    local[:, 1:3] -= origin
-    g = W.rasterise(local, cfg)
-    grid = OccupancyGrid(g.occupied, g.resolution, (float(origin[0]), float(origin[1])))
-    return W.WorldMap(grid=grid, start=start, goal=goal, start_yaw=float(yaw),
-                      obstacles=obstacles)
-
-
-def map_from_arg(spec: str | None, n_obstacles: int = 50) -> W.WorldMap:
-    """``--map``: None or "demo" -> :func:`demo_map`; an integer -> the random map of that seed
-    with ``n_obstacles``; anything else -> a file read by :func:`world.load_map`."""
-    if spec is None or spec == "demo":
-        return demo_map()
-    try:
-        seed = int(spec)
-    except ValueError:
-        return W.load_map(spec)
-    return W.map_from_seed(seed, n_obstacles)
-
-
-# ------------------------------------------------------------------------------ sensing
-def lidar_scan(grid: OccupancyGrid, p: np.ndarray, yaw: float, max_range: float,
-               n_sectors: int = 72, step: float = 0.05, min_range: float = 0.1) -> np.ndarray:
-    """A 2-D lidar on the true map: (n_sectors,) distances in metres, ``inf`` if nothing
-    within ``max_range``. Sector k looks at body angle ``k * 360 / n_sectors`` degrees
-    clockwise from forward (FRD), i.e. world direction ``yaw - theta_k``. Off the map counts
-    as an obstacle (the map's edge is a wall)."""
-    theta = np.radians(np.arange(n_sectors) * 360.0 / n_sectors)
-    ang = yaw - theta                                           # (S,) world directions
-    r = np.arange(min_range, max_range + 1e-9, step)            # (R,)
-    pts = p[None, None, :] + r[None, :, None] * np.stack([np.cos(ang), np.sin(ang)],
-                                                         axis=-1)[:, None, :]
-    hit = grid.is_occupied(pts)                                 # (S, R)
-    first = np.where(hit.any(axis=1), r[np.argmax(hit, axis=1)], np.inf)
-    return first
-
-
-def obstacle_distance_cm(d: np.ndarray, min_cm: int, max_cm: int) -> list[int]:
-    """Metres -> OBSTACLE_DISTANCE's uint16 centimetres (nothing seen -> max_cm + 1)."""
-    cm = np.where(np.isfinite(d), np.clip(np.round(d * 100), min_cm, max_cm), max_cm + 1)
-    return [int(x) for x in cm]
-
-
-# --------------------------------------------------------------------------- setpoints
-@dataclass(frozen=True)
-class Target:
-    """What the vehicle was told to do by one SET_POSITION_TARGET_LOCAL_NED (world frame).
-
-    Attributes:
-        kind: "track" (position + velocity), "velocity" or "position".
-        position, velocity, acceleration: (2,) world, SI units (unused ones zero).
-        time: vehicle clock of receipt, s.
-    """
-
-    kind: str
-    position: np.ndarray
-    velocity: np.ndarray
-    acceleration: np.ndarray
-    time: float
-
-
-def interpret(msg, autopilot: int, now: float) -> tuple[Target | None, str | None]:
-    """Apply the autopilot's setpoint rules to one SET_POSITION_TARGET_LOCAL_NED.
-
-    Both: only MAV_FRAME_LOCAL_NED. ArduPilot: a mask that does not ignore the acceleration is
-    rejected ("set ACC_IGNORE in mask"); a position overrides a velocity. PX4: position +
-    velocity (+ acceleration) is tracked; position only / velocity only as below.
-    Returns (target, None) or (None, reason).
-    """
-    if msg.coordinate_frame != MP.FRAME_LOCAL_NED:
-        return None, f"setpoint frame {msg.coordinate_frame} unsupported (use LOCAL_NED)"
-    m = msg.type_mask
-    use_pos, use_vel = not m & MP.IGNORE_POS, not m & MP.IGNORE_VEL
-    use_acc = not m & MP.IGNORE_ACC
-    p = MP.ned_to_world([msg.x, msg.y])
-    v = MP.ned_to_world([msg.vx, msg.vy]) if use_vel else np.zeros(2)
-    a = MP.ned_to_world([msg.afx, msg.afy]) if use_acc else np.zeros(2)
-    if not (np.all(np.isfinite(p)) or not use_pos) or not np.all(np.isfinite(v)):
-        return None, "setpoint with NaN fields"
-    if autopilot == MP.AUTOPILOT_ARDUPILOT:
-        return guided_target(m, p, v, msg.yaw, now)
-    if use_pos and use_vel:
-        return Target("track", p, v, a, now), None
-    if use_pos:
-        return Target("position", p, np.zeros(2), np.zeros(2), now), None
-    if use_vel:
-        return Target("velocity", np.zeros(2), v, np.zeros(2), now), None
-    return None, "setpoint with neither position nor velocity"
-
-
-def guided_target(mask: int, p: np.ndarray, v: np.ndarray, yaw_ned: float, now: float
-                  ) -> tuple[AR.GuidedTarget | None, str | None]:
-    """ArduPilot Rover's reading of one SET_POSITION_TARGET_LOCAL_NED (``p``, ``v`` (2,)
-    world): a mask that does not ignore the acceleration is refused ("set ACC_IGNORE in
-    mask"); a position overrides the velocity; a velocity is a heading + speed target whose
-    heading is the velocity's direction, or the yaw field if the mask uses it (a zero velocity
-    alone points north)."""
-    use_pos, use_vel = not mask & MP.IGNORE_POS, not mask & MP.IGNORE_VEL
-    if (mask & MP.IGNORE_ACC) != MP.IGNORE_ACC:
-        return None, "set ACC_IGNORE in mask"
-    if use_pos:
-        return AR.GuidedTarget("position", position=(float(p[0]), float(p[1])), time=now), None
-    if use_vel:
-        yaw = (MP.ned_yaw_to_world(yaw_ned) if not mask & MP.IGNORE_YAW
-               else math.atan2(v[1], v[0]) if np.any(v) else math.pi / 2)
-        return AR.GuidedTarget("heading", yaw=yaw, speed=float(np.hypot(*v)), time=now), None
-    return None, "setpoint with neither position nor velocity"
-
-
-def target_path(target: Target, rover_p: np.ndarray, config: SimRoverConfig,
-                brake: float) -> W.Path | None:
-    """The :class:`world.Path` the L1 tracker follows for ``target`` (module docstring)."""
-    v, p = target.velocity, target.position
-    speed = float(np.hypot(*v))
-    if target.kind == "velocity":
-        if speed < 1e-3:
-            return None
-        end = rover_p + v / speed * max(speed * config.lookahead, 1.0)
-        return W.Path(np.stack([rover_p, end]), np.array([speed, speed]))
-    if target.kind == "position":
-        d = float(np.hypot(*(p - rover_p)))
-        if d < config.position_tolerance:
-            return None
-        s = min(config.wp_speed, math.sqrt(2 * 0.5 * brake * d))
-        return W.Path(np.stack([rover_p, p]), np.array([s, 0.0]))
-    # "track": position + velocity (+ acceleration) feed-forward
-    if speed < 1e-3:
-        d = float(np.hypot(*(p - rover_p)))
-        if d < config.position_tolerance:
-            return None
-        s = min(config.along_track_gain * d, config.wp_speed)
-        return W.Path(np.stack([rover_p, p]), np.array([s, 0.0]))
-    tau = np.linspace(0.0, config.lookahead, 6)
-    v_hat = v / speed
-    a = target.acceleration
-    a_perp = a - float(a @ v_hat) * v_hat          # across v: the curvature of the path
-    pts = p[None, :] + v[None, :] * tau[:, None] + 0.5 * a_perp[None, :] * tau[:, None] ** 2
-    tail = pts[-1] - pts[-2]                       # go on 1 m so L1 never runs off the end
-    pts = np.vstack([pts, pts[-1] + tail / max(float(np.hypot(*tail)), 1e-9)])
-    along = float((p - rover_p) @ v_hat)           # how far the rover lags the setpoint
-    s = max(speed + config.along_track_gain * along, 0.0)
-    return W.Path(pts, np.full(len(pts), s))
 
 
 # ---------------------------------------------------------------------------- parameters
