@@ -21,7 +21,10 @@
 # * `ugvlearn.mavlink` — a client (`RoverClient`) that connects, checks it is talking to a
 #   ground rover, arms, switches to the mode that follows external setpoints, streams a
 #   trajectory as `SET_POSITION_TARGET_LOCAL_NED` at 20 Hz, and stops the rover when anything
-#   looks wrong;
+#   looks wrong. Its companions hold the rest: `mavlink_protocol` (message ids, masks, modes,
+#   the NED ↔ world frames, decoded telemetry), `mavlink_setpoints` (what is sent),
+#   `mavlink_stop` (the watchdog and the stop sequence), `mavlink_params` (parameters and the
+#   autopilot's limits) and `mavlink_link` (the I/O thread, TCP reconnects);
 # * `ugvlearn.simrover` — a simulated vehicle that speaks the same MAVLink, backed by the very
 #   `world.World` the agent was trained in;
 # * `ugvlearn.drive` — the deploy loop: telemetry → known map → observation → policy →
@@ -34,6 +37,7 @@
 # paper's zero-shot sim-to-real path.
 
 # %%
+import math
 import os
 import socket
 import time
@@ -44,7 +48,10 @@ import numpy as np
 from ugvlearn import drive as D
 from ugvlearn import env as E
 from ugvlearn import mavlink as M
+from ugvlearn import mavlink_protocol as MP
+from ugvlearn import mavlink_setpoints as SP
 from ugvlearn import simrover as S
+from ugvlearn import simrover_maps as SM
 from ugvlearn import world as W
 from ugvlearn.grid import OccupancyGrid
 
@@ -56,14 +63,18 @@ SMALL = os.environ.get("UGVLEARN_SMALL") == "1"
 # MAVLink's `MAV_FRAME_LOCAL_NED` is x **north**, y **east**, z down, yaw 0 = north and
 # clockwise. Our world is x **east**, y **north**, yaw counter-clockwise from east. With the
 # same origin the conversion is a swap of the axes and `yaw_world = pi/2 - yaw_ned`; it lives
-# in exactly one place, `ugvlearn.mavlink`.
+# in exactly one place, `ugvlearn.mavlink_protocol`. For a point (2,) or points (k, 2):
+#
+# $$\begin{pmatrix} x \\ y \end{pmatrix}_{world} = \begin{pmatrix} 0 & 1 \\ 1 & 0 \end{pmatrix}
+#   \begin{pmatrix} n \\ e \end{pmatrix}_{NED}, \qquad \psi_{world} = \tfrac{\pi}{2} - \psi_{NED},
+#   \qquad \dot\psi_{world} = -\dot\psi_{NED}$$
 
 # %%
 xy = np.array([3.0, 1.0])                               # 3 m east, 1 m north
-print("NED [north, east]:", M.world_to_ned(xy))
-assert np.allclose(M.world_to_ned(xy), [1.0, 3.0])
-assert np.isclose(M.world_yaw_to_ned(0.0), np.pi / 2)   # facing east = 90 deg in NED
-assert np.isclose(M.ned_yaw_to_world(M.world_yaw_to_ned(0.7)), 0.7)
+print("NED [north, east]:", MP.world_to_ned(xy))
+assert np.allclose(MP.world_to_ned(xy), [1.0, 3.0])
+assert np.isclose(MP.world_yaw_to_ned(0.0), np.pi / 2)   # facing east = 90 deg in NED
+assert np.isclose(MP.ned_yaw_to_world(MP.world_yaw_to_ned(0.7)), 0.7)
 
 # %% [markdown]
 # ## 2. The setpoint form depends on the autopilot
@@ -111,17 +122,17 @@ class Arc:
 
 
 cfg = M.ClientConfig()
-rover = M.VehicleState(0.0, np.zeros(2), np.array([2.0, 0.0]), 0.0, 0.0, 0.0)
-for form in (M.FORM_TRAJECTORY, M.FORM_HEADING):
-    sp = M.trajectory_setpoint(form, Arc(), 0.0, rover, cfg)
+rover = MP.VehicleState(0.0, np.zeros(2), np.array([2.0, 0.0]), 0.0, 0.0, 0.0)
+for form in (SP.FORM_TRAJECTORY, SP.FORM_HEADING):
+    sp = SP.trajectory_setpoint(form, Arc(), 0.0, rover, cfg)
     heading = np.degrees(np.arctan2(sp.velocity[1], sp.velocity[0]))
     print(f"{form:10s} mask {sp.type_mask}  v {sp.velocity.round(2)}  heading {heading:5.1f} deg")
-ap = M.trajectory_setpoint(M.FORM_HEADING, Arc(), 0.0, rover, cfg)
-assert ap.type_mask & M.IGNORE_ACC == M.IGNORE_ACC and ap.type_mask & M.IGNORE_POS
+ap = SP.trajectory_setpoint(SP.FORM_HEADING, Arc(), 0.0, rover, cfg)
+assert ap.type_mask & MP.IGNORE_ACC == MP.IGNORE_ACC and ap.type_mask & MP.IGNORE_POS
 assert np.degrees(np.arctan2(ap.velocity[1], ap.velocity[0])) > 5      # it turns with the plan
-stop = M.trajectory_setpoint(M.FORM_HEADING, Arc(), Arc.duration, rover, cfg)
+stop = SP.trajectory_setpoint(SP.FORM_HEADING, Arc(), Arc.duration, rover, cfg)
 print("at the end:", stop.type_mask, stop.velocity, "yaw", stop.yaw)
-assert stop.type_mask == M.MASK_VEL_YAW and not stop.velocity.any()
+assert stop.type_mask == MP.MASK_VEL_YAW and not stop.velocity.any()
 
 # %% [markdown]
 # ## 3. Start a simulated rover and connect
@@ -146,7 +157,7 @@ st = client.state()
 print(f"{client.flavour} rover, system {client.target_system}, mode {client.mode}, "
       f"armed {client.armed}")
 print(f"position {st.position} m (world), yaw {st.yaw:.2f} rad, speed {st.speed:.2f} m/s")
-assert client.vehicle_type == M.TYPE_GROUND_ROVER
+assert client.vehicle_type == MP.TYPE_GROUND_ROVER
 assert np.allclose(st.position, wm.start, atol=0.05)
 
 # %% [markdown]
@@ -309,7 +320,7 @@ assert runs["position 1 m behind (the old stop)"].max() > 2.5     # it speeds up
 # Here is a drive over TCP, exactly as against ArduPilot SITL:
 
 # %%
-course = S.course_map(np.zeros(2), np.radians(95), np.radians(90), 10.0 if SMALL else 15.0,
+course = SM.course_map(np.zeros(2), np.radians(95), np.radians(90), 10.0 if SMALL else 15.0,
                       seed=1)
 W.save_map("course.npz", course)
 port = free_port()
@@ -349,7 +360,7 @@ for flavour in flavours:
     client = M.RoverClient(f"udpin:127.0.0.1:{port}").connect()
     client.start_offboard()
     client.arm()
-    client.follow(M.LineTrajectory((5.0, 6.0), (50.0, 6.0), speed=1.5, accel=1.5))
+    client.follow(SP.LineTrajectory((5.0, 6.0), (50.0, 6.0), speed=1.5, accel=1.5))
     while sim.world.state.v < 1.4:
         time.sleep(0.01)
     client.close()                                     # the "crash": no more setpoints
@@ -368,6 +379,39 @@ plt.xlabel("s since the client died")
 plt.ylabel("speed m/s")
 plt.legend()
 plt.show()
+
+# %% [markdown]
+# ## 8b. The client's own stop, step by step
+#
+# When the client itself stops the rover (the goal, a fault, Ctrl-C), it runs the *stop
+# sequence* of `ugvlearn.mavlink_stop`: a plain object the I/O thread steps every 10 ms with
+# what it has heard. Brake (a zero velocity) until the speed is below `stop_speed`, or for the
+# braking time `v / decel + 1.5 s`; then command HOLD every 0.5 s until a heartbeat *after*
+# that phase began shows it; then disarm the same way; give up at `stop_deadline`. We can
+# step it by hand, with no vehicle at all:
+
+# %%
+from ugvlearn import mavlink_stop as MS  # noqa: E402
+
+cfg = M.ClientConfig()
+def seen(t, speed):                      # telemetry at time t: fresh, rover at the origin
+    return MP.VehicleState(t, np.zeros(2), np.array([speed, 0.0]), 0.0, 0.0, t)
+
+
+# the rover slows at 1 m/s^2 from 2 m/s; its heartbeat (every step, 0.05 s old) shows HOLD
+# from t = 2.7 s and disarmed from t = 3.2 s
+seq = MS.StopSequence.begin("demo", 0.0, seen(0.0, 2.0), 1.0, cfg)
+commands = []
+for t in np.arange(0.0, 4.0, 0.1).round(1):
+    what = seq.advance(t, seen(t, max(2.0 - t, 0.0)), t - 0.05, t > 2.6, t > 3.1, True, cfg)
+    if isinstance(what, MS.StopReport):
+        print(f"t {t:.1f} s: {what.describe()}")
+        break
+    if what is not None:
+        print(f"t {t:.1f} s: command {what.upper()}")
+        commands.append((float(t), what))
+assert commands == [(2.0, "hold"), (2.5, "hold"), (3.0, "disarm")]  # stopped at t = 2 s
+assert what.confirmed and what.stopped and math.isclose(what.seconds, 3.2)
 
 # %% [markdown]
 # ## 9. Driving ArduPilot Rover SITL end to end
@@ -468,17 +512,17 @@ else:
 #
 # ## Exercises
 #
+# Answers, each checked, are in `tutorials/solutions/07_mavlink.py`.
+#
 # 1. What is PX4's `HEARTBEAT.custom_mode` for AUTO.LOITER (main 4, sub 3)? Compute it by
-#    hand, then check with `M.px4_custom_mode`.
-# 2. Set `ClientConfig(velocity_lead=0.0)` and drive again: how much does the speed
-#    correlation with the env drop, and why?
-# 5. In section 7, give the ArduPilot drive `ClientConfig(aim_time=0.1, aim_distance=0.1)`:
-#    what happens to the turn towards the goal, and why?
-# 3. Give the simrover `SimRoverConfig(offboard_loss_action="disarm")` and repeat section 7.
-# 4. Drive the ArduPilot flavour with a PX4-style mask (3072) and read the STATUSTEXT.
-
-# %%
-# Check for exercise 1 (fill in your hand computation):
-my_answer = (4 << 16) | (3 << 24)
-assert my_answer == M.px4_custom_mode(4, 3) == M.custom_mode_for(M.AUTOPILOT_PX4, "hold")
-print("AUTO.LOITER custom_mode =", my_answer)
+#    hand, then check with `MP.px4_custom_mode`.
+# 2. Set `ClientConfig(velocity_lead=0.0)`: how much slower is the trajectory-form speed than
+#    before in the first second of a plan that ramps at 1 m/s², and why does the rover then
+#    lag the env's?
+# 3. Give the heading form `ClientConfig(aim_time=0.1, aim_distance=0.1)` on section 2's arc:
+#    which heading does it command, and what would the rover do with a goal at 90°?
+# 4. Freeze the telemetry at the start of a stop (step a `StopSequence` with a stale state):
+#    when is HOLD first commanded with the default `stop_deadline`, and why not at once?
+# 5. Drive the ArduPilot flavour with a PX4-style mask (3072) and read the STATUSTEXT.
+# 6. Give the simrover `SimRoverConfig(offboard_loss_action="disarm")` and repeat section 8
+#    for PX4: what is the vehicle's state once it has stopped?
