@@ -13,7 +13,8 @@ import numpy as np  # noqa: E402
 from scipy.ndimage import gaussian_filter1d  # noqa: E402
 
 from ugvlearn import env as E  # noqa: E402
-from ugvlearn.sac import EpisodePolicy  # noqa: E402
+from ugvlearn.runlog import read_csv  # noqa: E402
+from ugvlearn.sac import EpisodePolicy, SACAgent  # noqa: E402
 
 NEAR_OBSTACLE = 1.0
 """Clearance (m) below which a stretch of a run counts as obstacle-near (shaded)."""
@@ -81,8 +82,6 @@ def drive_maps(env_config, seeds, cfg, policy_path=None) -> list:
     baseline = E.FixedParamPolicy(*cfg.baseline, fixed_env.config)
     env, agent = E.ParamControlEnv(env_config), None
     if policy_path is not None:
-        from ugvlearn.sac import SACAgent
-
         agent = SACAgent.load(policy_path)
     runs = []
     for s in seeds:
@@ -102,8 +101,6 @@ def write_all(out_dir, env_config, seeds, cfg, policy_path=None, episodes_csv=No
     these are the same runs the table counts."""
     paths = []
     if episodes_csv is not None and os.path.exists(episodes_csv):
-        from ugvlearn.train import read_csv
-
         episodes = read_csv(episodes_csv)
         if len(episodes.get("step", [])):
             paths.append(os.path.join(out_dir, "training_curve.png"))

@@ -70,8 +70,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from ugvlearn import evaluate, train
+from ugvlearn.atomic import write_json_atomic, write_text_atomic
 from ugvlearn.progress import progress_bar
 from ugvlearn.raycluster import connect_ray, worker_runtime_env
+from ugvlearn.runlog import read_csv
 
 
 @dataclass
@@ -269,7 +271,7 @@ def _evaluate_run(run: SweepRun, sc: SweepConfig, policy: str) -> dict | None:
 
 
 def _train_figures(run_dir: str) -> dict:
-    log = train.read_csv(os.path.join(run_dir, "episodes.csv"))
+    log = read_csv(os.path.join(run_dir, "episodes.csv"))
     return {"steps": int(log["step"][-1]), "episodes": len(log["step"]),
             "train_wall": float(log["wall_time"][-1])}
 
@@ -320,7 +322,7 @@ def run_sweep(sweep_dir: str, sc: SweepConfig | None = None, *, resume: bool = F
     results = _results_so_far(sweep_dir) if resume else {}
     if not resume:
         os.makedirs(sweep_dir, exist_ok=True)
-        train._write_json(config_path, dataclasses.asdict(sc))
+        write_json_atomic(config_path, dataclasses.asdict(sc))
     say = say or _tqdm_write
     ray = connect_ray(address)
     token = _token(sweep_dir)
@@ -391,7 +393,7 @@ def _results_so_far(sweep_dir: str) -> dict:
 def _token(sweep_dir: str) -> str:
     path = os.path.join(sweep_dir, ".sweep-token")
     if not os.path.exists(path):
-        train._write_text_atomic(path, secrets.token_hex(16) + "\n")
+        write_text_atomic(path, secrets.token_hex(16) + "\n")
     with open(path) as f:
         return f.read().strip()
 
@@ -620,6 +622,6 @@ def write_summary(sweep_dir: str, sc: SweepConfig, runs: list, results: dict,
     summary = summarize_sweep(sc, runs, results)
     if wall_time is not None:
         summary["wall_time"] = wall_time
-    train._write_json(os.path.join(sweep_dir, "sweep.json"), summary)
-    train._write_text_atomic(os.path.join(sweep_dir, "sweep.md"), format_summary(summary))
+    write_json_atomic(os.path.join(sweep_dir, "sweep.json"), summary)
+    write_text_atomic(os.path.join(sweep_dir, "sweep.md"), format_summary(summary))
     return summary

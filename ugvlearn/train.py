@@ -34,7 +34,6 @@ run gives bit for bit the result of one that was not interrupted.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import os
@@ -46,10 +45,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ugvlearn import nn, sac
+from ugvlearn import nn, sac, sac_loop, sac_presets
 from ugvlearn import world as W
+from ugvlearn.atomic import write_json_atomic, write_text_atomic
 from ugvlearn.env import EnvConfig, ParamControlEnv
 from ugvlearn.progress import progress_bar
+from ugvlearn.runlog import CsvLog, read_csv
+from ugvlearn.selection import select_policy
 
 # ============================================================================ configuration
 
@@ -77,7 +79,7 @@ class TrainConfig:
     """Processes for the model selection's episodes."""
     curriculum: W.CurriculumConfig = field(default_factory=W.CurriculumConfig)
     """Eq. 7: n0, k, n_max."""
-    sac: sac.SACConfig = field(default_factory=sac.laptop_config)
+    sac: sac.SACConfig = field(default_factory=sac_presets.small_conv_config)
     """The agent (networks, SAC hyper-parameters, replay)."""
     env: EnvConfig = field(default_factory=EnvConfig)
     """The POMDP (action ranges, control period, observation, world, rover)."""
@@ -86,8 +88,8 @@ class TrainConfig:
 def laptop_preset() -> TrainConfig:
     """Sized to train on a 2-core laptop in under 30 minutes (26.4 measured in all, selection
     and evaluation included, with another job on the second core; ``benchmarks/RESULTS.md``):
-    ``sac.laptop_config`` on the paper's 8.4 m window at 0.2 m per cell (42 x 42), 30k env
-    steps, one SAC update every other step.
+    ``sac_presets.small_conv_config``'s networks on the paper's 8.4 m window at 0.2 m per cell
+    (42 x 42), 30k env steps, one SAC update every other step.
 
     Departures from the paper, each from measured runs (see ``benchmarks/RESULTS.md``):
 
@@ -116,10 +118,11 @@ def laptop_preset() -> TrainConfig:
     selection: the actor of each of its 10 checkpoints is scored on 50 ``val`` maps and the
     best becomes ``policy.npz``. How it compares with the fixed settings, seed by seed, is in
     ``benchmarks/RESULTS.md``."""
-    env = EnvConfig(obs_size=sac.LAPTOP_OBS_SHAPE[1], obs_resolution=0.2,
+    env = EnvConfig(obs_size=sac_presets.SMALL_CONV_WINDOW, obs_resolution=0.2,
                     reward_collision=-20.0, reward_progress=0.074, v_max_levels=(2.5, 4.0),
                     plan_horizon=2.0, plan_grip=3.0, plan_probe=True)
-    agent = sac.laptop_config(actor_lr=3e-4, critic_lr=1e-3, updates_per_step=0.5, gamma=0.95)
+    agent = sac_presets.small_conv_config(actor_lr=3e-4, critic_lr=1e-3, updates_per_step=0.5,
+                                          gamma=0.95)
     return TrainConfig(preset="laptop", total_steps=30_000, checkpoint_every=3_000,
                        select_maps=50, env=env, sac=agent)
 
@@ -127,15 +130,15 @@ def laptop_preset() -> TrainConfig:
 def paper_preset() -> TrainConfig:
     """Table 3 networks and Table 4 values; 500 episodes are about 30,000 steps (Fig. 5)."""
     return TrainConfig(preset="paper", total_steps=30_000, checkpoint_every=5_000,
-                       sac=sac.paper_config())
+                       sac=sac_presets.paper_config())
 
 
 def tiny_preset() -> TrainConfig:
     """A few hundred steps on small networks and small observations: for tests and CI."""
     env = EnvConfig(obs_size=42, obs_resolution=0.2, max_steps=60)
-    cfg = sac.laptop_config(channels=(4, 4, 4), fc=(32,), gru_hidden=16, head=(16,),
-                            batch_size=4, seq_len=4, burn_in=2, buffer_size=2_000,
-                            learning_starts=50)
+    cfg = sac_presets.small_conv_config(channels=(4, 4, 4), fc=(32,), gru_hidden=16,
+                                        head=(16,), batch_size=4, seq_len=4, burn_in=2,
+                                        buffer_size=2_000, learning_starts=50)
     return TrainConfig(preset="tiny", total_steps=300, checkpoint_every=100, eval_maps=3,
                        sac=cfg, env=env, curriculum=W.CurriculumConfig(n0=50, k=1, n_max=250))
 
@@ -220,7 +223,9 @@ def _from_dict(cls, d):
         if f.name not in d:
             continue
         v, t = d[f.name], hints[f.name]
-        if dataclasses.is_dataclass(t) and isinstance(v, dict):
+        if t is sac.SACConfig and isinstance(v, dict):
+            v = sac.SACConfig.from_dict(v)  # knows the SACConfig fields removed since
+        elif dataclasses.is_dataclass(t) and isinstance(v, dict):
             v = _from_dict(t, v)
         elif isinstance(v, list):
             v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
@@ -236,65 +241,6 @@ def _from_dict(cls, d):
 EPISODE_FIELDS = ["episode", "step", "n_obstacles", "map_seed", "reward", "steps",
                   "travel_time", "outcome", "mean_v_max", "mean_a_max", "wall_time"]
 UPDATE_FIELDS = ["update", "step", "loss_q", "loss_pi", "loss_alpha", "alpha", "entropy", "q1"]
-
-
-class CsvLog:
-    """An append-only CSV file that can be cut back to its first ``n`` rows (on resume)."""
-
-    def __init__(self, path: str, fields: list):
-        self.path, self.fields = path, fields
-        if not os.path.exists(path):
-            with open(path, "w", newline="") as f:
-                csv.writer(f).writerow(fields)
-        self.rows = self._count()
-        self._file = open(path, "a", newline="")
-        self._writer = csv.DictWriter(self._file, fields)
-
-    def _count(self) -> int:
-        with open(self.path, newline="") as f:
-            return max(sum(1 for _ in f) - 1, 0)
-
-    def write(self, row: dict) -> None:
-        self._writer.writerow({k: _fmt(row[k]) for k in self.fields})
-        self.rows += 1
-
-    def flush(self, sync: bool = False) -> None:
-        """Hand the rows to the OS (and with ``sync`` to the disk)."""
-        self._file.flush()
-        if sync:
-            os.fsync(self._file.fileno())
-
-    def truncate(self, n: int) -> None:
-        """Keep the header and the first ``n`` rows."""
-        self._file.close()
-        with open(self.path, newline="") as f:
-            lines = f.readlines()[: n + 1]
-        with open(self.path, "w", newline="") as f:
-            f.writelines(lines)
-        self.rows = n
-        self._file = open(self.path, "a", newline="")
-        self._writer = csv.DictWriter(self._file, self.fields)
-
-    def close(self) -> None:
-        self._file.close()
-
-
-def _fmt(v):
-    return f"{v:.6g}" if isinstance(v, float) else v
-
-
-def read_csv(path: str) -> dict:
-    """A CSV log as a dict of column -> numpy array (strings stay strings)."""
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    out = {}
-    for k in rows[0].keys() if rows else []:
-        col = [r[k] for r in rows]
-        try:
-            out[k] = np.array([float(x) for x in col])
-        except ValueError:
-            out[k] = np.array(col)
-    return out
 
 
 # ============================================================================ checkpoints
@@ -333,11 +279,11 @@ def save_checkpoint(run_dir: str, agent: sac.SACAgent, state: RunState) -> str:
     agent.save(os.path.join(tmp, "agent.npz"))
     arrays, scalars = agent.buffer.state()
     nn.save_npz(os.path.join(tmp, "replay.npz"), arrays)
-    _write_json(os.path.join(tmp, "state.json"),
+    write_json_atomic(os.path.join(tmp, "state.json"),
                 {"run": dataclasses.asdict(state), "replay": scalars})
     shutil.rmtree(final, ignore_errors=True)
     os.replace(tmp, final)
-    _write_text_atomic(os.path.join(run_dir, "LATEST"), name + "\n")
+    write_text_atomic(os.path.join(run_dir, "LATEST"), name + "\n")
     for old in os.listdir(run_dir):
         if old.startswith("ckpt-") and old != name:
             shutil.rmtree(os.path.join(run_dir, old), ignore_errors=True)
@@ -361,19 +307,6 @@ def load_checkpoint(run_dir: str) -> tuple[sac.SACAgent, RunState]:
     except (OSError, KeyError, TypeError, json.JSONDecodeError) as e:
         raise ValueError(f"checkpoint '{folder}' is unreadable: {e}") from e
     return agent, state
-
-
-def _write_text_atomic(path: str, text: str) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _write_json(path: str, obj) -> None:
-    _write_text_atomic(path, json.dumps(obj, indent=1))
 
 
 def load_run_config(run_dir: str) -> TrainConfig:
@@ -449,7 +382,7 @@ def train(run_dir: str, cfg: TrainConfig | None = None, *, resume: bool = False,
             raise ValueError(f"'{run_dir}' already holds a run; use --resume to continue it "
                              f"or choose another directory")
         os.makedirs(run_dir, exist_ok=True)
-        _write_json(os.path.join(run_dir, "config.json"), config_to_dict(cfg))
+        write_json_atomic(os.path.join(run_dir, "config.json"), config_to_dict(cfg))
 
     env = make_env(cfg)
     if resume:
@@ -506,90 +439,24 @@ def train(run_dir: str, cfg: TrainConfig | None = None, *, resume: bool = False,
     return policy
 
 
-SELECTION_SET = "val"
-"""The held-out set model selection scores snapshots on; never ``world.FINAL_SET``, whose
-maps only measure the claims (:func:`select_policy` refuses it)."""
-
-
-def select_policy(run_dir: str, cfg: TrainConfig, progress: bool = True) -> list[dict]:
-    """Model selection on held-out *validation* maps.
-
-    RL policies change a lot from one checkpoint to the next, so the last one is not
-    necessarily the best. Every snapshot ``RUN/policies/policy-<step>.npz`` runs
-    deterministically on the first ``cfg.select_maps`` maps of the ``SELECTION_SET``
-    (``val``, densest level); the one with the highest mean score (success-weighted travel
-    time, as ``evaluate``) is copied to ``RUN/policy.npz`` (atomically), and the table goes to
-    ``RUN/selection.csv``. Returns its rows: step, success, travel_time, score, selected.
-    A selection set that is ``world.FINAL_SET`` raises ``ValueError`` before any episode.
-    """
-    from ugvlearn import evaluate
-
-    if SELECTION_SET == W.FINAL_SET:
-        raise ValueError(f"model selection may not read the {W.FINAL_SET!r} maps: they "
-                         f"measure the claims (use 'val')")
-    folder = os.path.join(run_dir, "policies")
-    snaps = sorted(f for f in os.listdir(folder)
-                   if f.startswith("policy-") and f.endswith(".npz"))
-    if not snaps:
-        raise ValueError(f"'{folder}' holds no policy snapshots to select from")
-    env_cfg = dataclasses.replace(cfg.env, info_timing=False,
-                                  n_obstacles=cfg.curriculum.n_max)
-    ecfg = evaluate.EvalConfig(maps=cfg.select_maps, eval_set=SELECTION_SET,
-                               workers=cfg.select_workers)
-    seeds = W.evaluation_seeds(SELECTION_SET, cfg.select_maps)
-    bar = progress_bar(len(snaps) * len(seeds), progress, unit="episode", desc="select")
-    rows = []
-    try:
-        for name in snaps:
-            m = evaluate.run_method(env_cfg, ("policy",), seeds, ecfg,
-                                    os.path.join(folder, name), bar)
-            r = evaluate.summarize(m)
-            rows.append({"step": int(name[len("policy-"):-len(".npz")]),
-                         "success": r["success"], "travel_time": r["travel_time"],
-                         "score": r["score"], "selected": 0})
-    finally:
-        bar.close()
-    best = max(range(len(rows)), key=lambda i: (rows[i]["score"], rows[i]["step"]))
-    rows[best]["selected"] = 1
-    for ext in (".json", ""):                   # the config beside it, then the weights
-        tmp = os.path.join(run_dir, "policy.npz" + ext + ".tmp")
-        shutil.copyfile(os.path.join(folder, snaps[best] + ext), tmp)
-        os.replace(tmp, os.path.join(run_dir, "policy.npz" + ext))
-    table = os.path.join(run_dir, "selection.csv")
-    if os.path.exists(table):
-        os.remove(table)
-    log = CsvLog(table, list(rows[0]))
-    for row in rows:
-        log.write(row)
-    log.close()
-    return rows
-
-
 def _run_episode(env, agent: sac.SACAgent, cfg: TrainConfig, state: RunState,
                  updates: CsvLog, bar) -> dict:
-    """One episode of Algorithm 1 (lines 4-20); returns its row for episodes.csv."""
-    sc = agent.config
+    """One episode of Algorithm 1 (lines 4-20; ``sac_loop.run_episode`` for lines 5-19);
+    returns its row for episodes.csv."""
     n_i = W.curriculum_n_obstacles(state.episode, cfg.curriculum)  # Eq. 7
     map_seed = W.training_seed(cfg.seed, state.episode)
     obs, info = env.reset(seed=map_seed, options={"map_seed": map_seed, "n_obstacles": n_i})
-    hidden, ret, params, done = None, 0.0, [], False
-    while not done:
-        if state.step < sc.learning_starts:
-            action = agent.random_action()
-        else:
-            action, hidden = agent.act(obs, hidden)
-        next_obs, reward, terminated, truncated, info = env.step(action)
-        agent.buffer.add(obs, action, reward, next_obs, terminated, truncated)
-        obs, ret, done = next_obs, ret + float(reward), terminated or truncated
+    params = []
+
+    def on_step(info):
         params.append((info["v_max"], info["a_max"]))
-        state.step += 1
         bar.update(1)
-        if state.step >= sc.learning_starts and state.step % sc.update_every == 0:
-            state.update_debt += sc.update_every * sc.updates_per_step
-            while state.update_debt >= 1.0:
-                out = agent.update()
-                updates.write({"update": agent.updates, "step": state.step, **out})
-                state.update_debt -= 1.0
+
+    def on_update(out):
+        updates.write({"update": agent.updates, "step": state.step, **out})
+
+    ret, _, info = sac_loop.run_episode(agent, env, obs, state, on_step=on_step,
+                                        on_update=on_update)
     outcome = "goal" if info.get("reached") else "collision" if info.get("collided") \
         else "timeout"
     p = np.array(params)
