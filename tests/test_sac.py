@@ -1,4 +1,5 @@
-"""Unit tests of ugvlearn.sac (and ugvlearn.pendulum): math, gradients, replay, checkpoints."""
+"""Unit tests of ugvlearn.sac and its parts (squashed_gaussian, replay, critic, sac_checkpoint,
+sac_presets, sac_loop, atomic) and of ugvlearn.pendulum: math, gradients, replay, checkpoints."""
 
 import dataclasses
 import json
@@ -9,7 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ugvlearn import nn, sac
+from ugvlearn import atomic, nn, replay, sac, sac_checkpoint, sac_loop, sac_presets
+from ugvlearn import squashed_gaussian as sg
 from ugvlearn.pendulum import Pendulum
 
 pytestmark = pytest.mark.usefixtures("one_blas_thread")
@@ -20,13 +22,13 @@ pytestmark = pytest.mark.usefixtures("one_blas_thread")
 
 def test_stable_and_naive_squash_correction_agree():
     u = np.linspace(-10, 10, 2001)
-    np.testing.assert_allclose(sac.squash_correction(u), sac.squash_correction_naive(u),
+    np.testing.assert_allclose(sg.squash_correction(u), sg.squash_correction_naive(u),
                                rtol=1e-6, atol=1e-6)
     # beyond that the naive formula breaks down, the stable one does not
     big = np.array([-30.0, 30.0])
     with np.errstate(divide="ignore"):
-        assert np.all(np.isinf(sac.squash_correction_naive(big)))
-    np.testing.assert_allclose(sac.squash_correction(big), 2 * (math.log(2) - 30), rtol=1e-12)
+        assert np.all(np.isinf(sg.squash_correction_naive(big)))
+    np.testing.assert_allclose(sg.squash_correction(big), 2 * (math.log(2) - 30), rtol=1e-12)
 
 
 def test_log_prob_is_the_density_of_the_rescaled_action():
@@ -37,11 +39,11 @@ def test_log_prob_is_the_density_of_the_rescaled_action():
     mu, raw = np.array([[0.4]]), np.array([[0.3]])
     # density on a grid of actions
     grid = np.linspace(low[0], high[0], 200_001)[1:-1]
-    logp = sac.gaussian_log_prob(grid[:, None], mu, raw, low, high)
+    logp = sg.gaussian_log_prob(grid[:, None], mu, raw, low, high)
     dens = np.exp(logp)
     assert abs(np.trapezoid(dens, grid) - 1.0) < 1e-4
     # change of variables with a numeric Jacobian: p(x) = N(u) / (dx/du)
-    log_std, _ = sac.bounded_log_std(raw[0, 0], -5.0, 2.0)
+    log_std, _ = sg.bounded_log_std(raw[0, 0], -5.0, 2.0)
     sigma = math.exp(log_std)
     scale = (high[0] - low[0]) / 2
     u = np.arctanh((grid - low[0]) / scale - 1)
@@ -52,9 +54,9 @@ def test_log_prob_is_the_density_of_the_rescaled_action():
     np.testing.assert_allclose(dens[inner], (normal / dxdu)[inner], rtol=1e-5)
     # samples from the forward pass follow the same density
     eps = rng.standard_normal((200_000, 1))
-    act, logp_s, _ = sac.squashed_gaussian_forward(np.repeat(mu, len(eps), 0),
+    act, logp_s, _ = sg.squashed_gaussian_forward(np.repeat(mu, len(eps), 0),
                                                    np.repeat(raw, len(eps), 0), eps, low, high)
-    np.testing.assert_allclose(logp_s, sac.gaussian_log_prob(act, mu, raw, low, high),
+    np.testing.assert_allclose(logp_s, sg.gaussian_log_prob(act, mu, raw, low, high),
                                atol=1e-6)
     hist, edges = np.histogram(act[:, 0], bins=20, range=(low[0], high[0]), density=True)
     which = np.digitize(grid, edges) - 1  # the density averaged over each bin
@@ -66,11 +68,11 @@ def test_log_prob_sums_over_action_dimensions_and_includes_log_scale():
     rng = np.random.default_rng(1)
     low, high = np.array([1.0, 6.0]), np.array([4.5, 10.0])
     mu, raw, eps = rng.normal(size=(3, 5, 2))
-    _, logp, _ = sac.squashed_gaussian_forward(mu, raw, eps, low, high)
-    per_dim = [sac.squashed_gaussian_forward(mu[:, i:i + 1], raw[:, i:i + 1], eps[:, i:i + 1],
+    _, logp, _ = sg.squashed_gaussian_forward(mu, raw, eps, low, high)
+    per_dim = [sg.squashed_gaussian_forward(mu[:, i:i + 1], raw[:, i:i + 1], eps[:, i:i + 1],
                                              low[i:i + 1], high[i:i + 1])[1] for i in range(2)]
     np.testing.assert_allclose(logp, per_dim[0] + per_dim[1], rtol=1e-12)
-    _, logp_unit, _ = sac.squashed_gaussian_forward(mu, raw, eps, -np.ones(2), np.ones(2))
+    _, logp_unit, _ = sg.squashed_gaussian_forward(mu, raw, eps, -np.ones(2), np.ones(2))
     np.testing.assert_allclose(logp, logp_unit - np.log(1.75) - np.log(2.0), rtol=1e-12)
 
 
@@ -81,19 +83,19 @@ def test_actions_stay_inside_the_box_even_when_saturated(dtype):
     mu = (rng.normal(size=(1000, 2)) * 50).astype(dtype)
     raw = (rng.normal(size=(1000, 2)) * 5).astype(dtype)
     eps = rng.normal(size=(1000, 2)).astype(dtype)
-    act, logp, _ = sac.squashed_gaussian_forward(mu, raw, eps, low, high)
+    act, logp, _ = sg.squashed_gaussian_forward(mu, raw, eps, low, high)
     assert np.all(act >= low) and np.all(act <= high)
     assert np.all(np.isfinite(logp))
-    det, _, _ = sac.squashed_gaussian_forward(mu, raw, np.zeros_like(eps), low, high)
+    det, _, _ = sg.squashed_gaussian_forward(mu, raw, np.zeros_like(eps), low, high)
     np.testing.assert_allclose(det, low + (np.tanh(mu) + 1) * (high - low) / 2, rtol=1e-6)
 
 
 def test_log_std_is_smoothly_bounded():
     raw = np.linspace(-50, 50, 101)
-    log_std, d = sac.bounded_log_std(raw, -5.0, 2.0)
+    log_std, d = sg.bounded_log_std(raw, -5.0, 2.0)
     assert log_std.min() >= -5.0 and log_std.max() <= 2.0
     assert np.all(np.diff(log_std) >= 0) and np.all(d >= 0)
-    assert sac.bounded_log_std(np.array(0.0), -5.0, 2.0)[0] == pytest.approx(-1.5)
+    assert sg.bounded_log_std(np.array(0.0), -5.0, 2.0)[0] == pytest.approx(-1.5)
 
 
 def _num_grad(f, x, h=1e-6):
@@ -120,11 +122,11 @@ def test_squashed_gaussian_backward_matches_finite_differences():
     ca, cl = rng.normal(size=(4, 3, 2)), rng.normal(size=(4, 3))
 
     def loss():
-        act, logp, _ = sac.squashed_gaussian_forward(mu, raw, eps, low, high)
+        act, logp, _ = sg.squashed_gaussian_forward(mu, raw, eps, low, high)
         return float(np.sum(ca * act) + np.sum(cl * logp))
 
-    _, _, cache = sac.squashed_gaussian_forward(mu, raw, eps, low, high)
-    d_mu, d_raw = sac.squashed_gaussian_backward(ca, cl, cache)
+    _, _, cache = sg.squashed_gaussian_forward(mu, raw, eps, low, high)
+    d_mu, d_raw = sg.squashed_gaussian_backward(ca, cl, cache)
     assert _rel_err(d_mu, _num_grad(loss, mu)) < 1e-7
     assert _rel_err(d_raw, _num_grad(loss, raw)) < 1e-7
 
@@ -160,8 +162,7 @@ def test_critic_and_actor_loss_gradients():
     assert np.all((dq1p != 0) == ((q1 <= q2) & (w > 0)))
 
 
-@pytest.mark.parametrize("on", ["log_alpha", "alpha"])
-def test_alpha_falls_above_the_target_entropy_and_rises_below(on):
+def test_alpha_falls_above_the_target_entropy_and_rises_below():
     target = -2.0
     for entropy, direction in ((4.0, -1), (-6.0, +1)):
         log_alpha = np.array([math.log(0.2)])
@@ -170,14 +171,14 @@ def test_alpha_falls_above_the_target_entropy_and_rises_below(on):
         logp = np.full(64, -entropy)
         start = log_alpha[0]
         for _ in range(20):
-            _, grad[0] = sac.temperature_loss(float(log_alpha[0]), logp, target, on=on)
+            _, grad[0] = sac.temperature_loss(float(log_alpha[0]), logp, target)
             opt.step()
         assert np.sign(log_alpha[0] - start) == direction
     # the gradient is the derivative of the loss
     logp = np.random.default_rng(5).normal(size=10)
     la = np.array([0.3])
-    loss, g = sac.temperature_loss(0.3, logp, target, on=on)
-    num = _num_grad(lambda: sac.temperature_loss(float(la[0]), logp, target, on=on)[0], la)
+    loss, g = sac.temperature_loss(0.3, logp, target)
+    num = _num_grad(lambda: sac.temperature_loss(float(la[0]), logp, target)[0], la)
     assert g == pytest.approx(num[0], rel=1e-7)
 
 
@@ -216,7 +217,7 @@ def _fill(buf, episode_lengths, obs_dim=2, terminate_every_other=True):
 
 
 def test_flat_replay_returns_true_transitions_and_stores_each_observation_once():
-    buf = sac.ReplayBuffer(50, (2,), 1, rng=np.random.default_rng(0))
+    buf = replay.ReplayBuffer(50, (2,), 1, rng=np.random.default_rng(0))
     _fill(buf, [7, 5, 30, 12, 9])  # 63 steps + 5 final slots > 50: wraps
     assert not hasattr(buf, "next_obs")
     assert buf.obs.shape == (50, 2)
@@ -238,7 +239,7 @@ def test_flat_replay_returns_true_transitions_and_stores_each_observation_once()
 
 
 def test_replay_int8_storage_is_exact_and_refuses_lossy_values():
-    buf = sac.ReplayBuffer(10, (2, 3, 3), 2, obs_dtype=np.int8, rng=np.random.default_rng(0))
+    buf = replay.ReplayBuffer(10, (2, 3, 3), 2, obs_dtype=np.int8, rng=np.random.default_rng(0))
     o = np.zeros((2, 3, 3), np.float32)
     o[0, 1, 1], o[1, 0, 2] = 1, -1
     buf.add(o, np.zeros(2), 0.0, -o, False, False)
@@ -254,7 +255,7 @@ def test_replay_int8_storage_is_exact_and_refuses_lossy_values():
 @pytest.mark.parametrize("burn_in", [0, 3])
 def test_sequences_never_cross_episodes_without_reset_nor_the_write_position(burn_in):
     rng = np.random.default_rng(7)
-    buf = sac.SequenceReplayBuffer(64, (2,), 1, rng=rng)
+    buf = replay.SequenceReplayBuffer(64, (2,), 1, rng=rng)
     lengths = list(rng.integers(1, 12, size=40))
     _fill(buf, lengths)
     L = 5
@@ -288,7 +289,7 @@ def test_sequences_never_cross_episodes_without_reset_nor_the_write_position(bur
                                                       max_size=30),
        seq_len=st.integers(1, 4), burn_in=st.integers(0, 2), seed=st.integers(0, 1000))
 def test_sequence_sampling_invariants_property(capacity, lengths, seq_len, burn_in, seed):
-    buf = sac.SequenceReplayBuffer(capacity, (2,), 1, rng=np.random.default_rng(seed))
+    buf = replay.SequenceReplayBuffer(capacity, (2,), 1, rng=np.random.default_rng(seed))
     _fill(buf, lengths)
     W = burn_in + seq_len + 1
     if buf.n_slots < W:
@@ -309,7 +310,7 @@ def test_sequence_sampling_invariants_property(capacity, lengths, seq_len, burn_
 
 
 def test_sequence_buffer_before_it_wraps_and_too_short():
-    buf = sac.SequenceReplayBuffer(100, (2,), 1, rng=np.random.default_rng(8))
+    buf = replay.SequenceReplayBuffer(100, (2,), 1, rng=np.random.default_rng(8))
     _fill(buf, [3])
     with pytest.raises(ValueError, match="fewer than a window"):
         buf.sample_sequences(2, 4, 0)
@@ -319,15 +320,15 @@ def test_sequence_buffer_before_it_wraps_and_too_short():
 
 
 def test_replay_state_round_trip_continues_identically():
-    a = sac.SequenceReplayBuffer(30, (2,), 1, rng=np.random.default_rng(8))
+    a = replay.SequenceReplayBuffer(30, (2,), 1, rng=np.random.default_rng(8))
     _fill(a, [7, 9, 12])  # wraps the circular buffer
     arrays, scalars = a.state()
-    b = sac.SequenceReplayBuffer(30, (2,), 1, rng=np.random.default_rng(99))
+    b = replay.SequenceReplayBuffer(30, (2,), 1, rng=np.random.default_rng(99))
     b.load_state({k: v.copy() for k, v in arrays.items()}, json.loads(json.dumps(scalars)))
     sa, sb = a.sample_sequences(5, 3, 1), b.sample_sequences(5, 3, 1)
     for k in sa:
         np.testing.assert_array_equal(sa[k], sb[k], err_msg=k)
-    small = sac.SequenceReplayBuffer(20, (2,), 1, rng=np.random.default_rng(0))
+    small = replay.SequenceReplayBuffer(20, (2,), 1, rng=np.random.default_rng(0))
     with pytest.raises(ValueError, match="different config"):
         small.load_state(arrays, scalars)
 
@@ -378,7 +379,7 @@ def test_every_loss_gradient_matches_finite_differences(kind):
     for t in (agent.critic1_targ, agent.critic2_targ):
         for v in t.params.values():
             v += 0.1 * rng.normal(size=v.shape)
-    agent.compute_losses(batch, eps)
+    sac.compute_losses(agent, batch, eps)
     grads = {name: {k: g.copy() for k, g in net.grads.items()}
              for name, net in (("actor", agent.actor), ("critic1", agent.critic1),
                                ("critic2", agent.critic2))}
@@ -397,7 +398,7 @@ def test_every_loss_gradient_matches_finite_differences(kind):
                 vals = []
                 for h in (1e-6, -1e-6):
                     flat[i] = old + h
-                    vals.append(agent.compute_losses(batch, eps)[loss_of[name]])
+                    vals.append(sac.compute_losses(agent, batch, eps)[loss_of[name]])
                 flat[i] = old
                 num[j] = (vals[0] - vals[1]) / 2e-6
             ana = grads[name][k].reshape(-1)[pick]
@@ -408,7 +409,7 @@ def test_every_loss_gradient_matches_finite_differences(kind):
     for h in (1e-6, -1e-6):
         agent.log_alpha[0] = old + h
         # the temperature loss holds logp fixed; alpha also enters the other losses
-        vals.append(agent.compute_losses(batch, eps)["loss_alpha"])
+        vals.append(sac.compute_losses(agent, batch, eps)["loss_alpha"])
     agent.log_alpha[0] = old
     assert la_grad[0] == pytest.approx((vals[0] - vals[1]) / 2e-6, rel=1e-6)
 
@@ -419,11 +420,11 @@ def test_actor_gradient_flows_through_the_critics_action_input():
     agent = sac.SACAgent((3,), [-1.0, 0.0], [1.0, 2.0], _tiny_config("gru", alpha0=1e-300))
     batch = _tiny_batch("gru", rng, 6, 3, (3,))
     eps = rng.normal(size=(6, 3, 2))
-    agent.compute_losses(batch, eps)
+    sac.compute_losses(agent, batch, eps)
     g = agent.actor.grads["head.2.weight"].copy()
     assert np.abs(g).max() > 1e-6
     p = agent.actor.params["head.2.weight"]
-    num = _num_grad(lambda: agent.compute_losses(batch, eps)["loss_pi"], p)
+    num = _num_grad(lambda: sac.compute_losses(agent, batch, eps)["loss_pi"], p)
     assert _rel_err(g, num) <= 1e-6
 
 
@@ -435,35 +436,34 @@ def test_gru_reset_inside_a_sequence_cuts_the_gradient():
     batch["mask"][:] = 0.0
     batch["mask"][3:, 1] = 1.0  # train only steps 3.. of sequence 1, which restarts at step 2
     eps = rng.normal(size=(6, 3, 2))
-    ref = agent.compute_losses(batch, eps)
+    ref = sac.compute_losses(agent, batch, eps)
     batch["obs"][:2, 1] += 10.0  # change sequence 1 before its reset
-    again = agent.compute_losses(batch, eps)
+    again = sac.compute_losses(agent, batch, eps)
     assert again["loss_pi"] == ref["loss_pi"] and again["loss_q"] == ref["loss_q"]
     batch["obs"][2, 1] += 1.0  # ... and after it
-    assert agent.compute_losses(batch, eps)["loss_pi"] != ref["loss_pi"]
+    assert sac.compute_losses(agent, batch, eps)["loss_pi"] != ref["loss_pi"]
 
 
 # ============================================================================ agent, config, I/O
 
 
 def test_presets():
-    p = sac.paper_config()
+    p = sac_presets.paper_config()
     assert (p.actor_lr, p.critic_lr, p.alpha_lr, p.tau, p.gru_hidden) == (1e-3, 1e-4, 1e-3,
                                                                           0.005, 512)
     assert p.alpha0 == 0.2 and p.target_entropy is None
-    t = sac.paper_config("target")
-    assert t.target_entropy == 0.2
-    with pytest.raises(ValueError):
-        sac.paper_config("other")
+    assert sac_presets.paper_config(target_entropy=0.2).target_entropy == 0.2
     actor, c1, _ = sac.build_networks((2, 84, 84), 2, p, np.random.default_rng(0))
     shapes = [v.shape for v in actor.params.values()]
     assert (32, 2, 8, 8) in shapes and (512, 3136) in shapes and (1536, 256) in shapes
     assert shapes[-2:] == [(4, 128), (4,)]  # mean and log-std of 2 actions, no final Tanh
     assert c1.body.gru.hidden_size == 512 and c1.head.params["0.weight"].shape == (256, 514)
-    lap = sac.laptop_config()
-    a_lap, _, _ = sac.build_networks(sac.LAPTOP_OBS_SHAPE, 2, lap, np.random.default_rng(0))
+    small = sac_presets.small_conv_config()
+    assert (small.actor_lr, small.critic_lr) == (p.actor_lr, p.critic_lr)  # Table 4's rates
+    w = sac_presets.SMALL_CONV_WINDOW
+    a_lap, _, _ = sac.build_networks((3, w, w), 2, small, np.random.default_rng(0))
     assert a_lap.num_params() < actor.num_params() / 4
-    for cfg in (p, lap, sac.pendulum_config(), sac.pendulum_config(True)):
+    for cfg in (p, small, sac_presets.pendulum_config(), sac_presets.pendulum_config(True)):
         assert sac.SACConfig.from_dict(json.loads(cfg.to_json())) == cfg
 
 
@@ -500,7 +500,7 @@ def _short_run(cfg, steps=120):
     env = Pendulum(observe_velocity=not cfg.recurrent)
     agent = sac.SACAgent(env.observation_space.shape, env.action_space.low,
                          env.action_space.high, cfg)
-    log = sac.train(agent, env, steps)
+    log = sac_loop.train(agent, env, steps)
     return agent, log
 
 
@@ -511,8 +511,8 @@ def test_same_seed_same_results_bit_for_bit(kind):
     a2, l2 = _short_run(cfg)
     assert a1.updates == a2.updates == 91
     assert l1.episode_returns == l2.episode_returns
-    for m1, m2 in zip(a1._modules().values(), a2._modules().values()):
-        for k in m1.params:
+    for m1, m2 in zip(sac_checkpoint.parts(a1).values(), sac_checkpoint.parts(a2).values()):
+        for k in getattr(m1, "params", {}):
             np.testing.assert_array_equal(m1.params[k], m2.params[k])
     assert a1.log_alpha[0] == a2.log_alpha[0]
     a3, _ = _short_run(dataclasses.replace(cfg, seed=4))
@@ -528,14 +528,14 @@ def test_checkpoint_round_trip_and_clear_errors(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["agent.npz", "agent.npz.json"]
     assert sac.SACConfig.from_dict(json.loads((tmp_path / "agent.npz.json").read_text())) == cfg
     back = sac.SACAgent.load(path)
-    for m1, m2 in zip(agent._modules().values(), back._modules().values()):
-        for k in m1.params:
-            np.testing.assert_array_equal(m1.params[k], m2.params[k])
-    for o1, o2 in zip(agent._optimizers().values(), back._optimizers().values()):
-        s1, s2 = o1.state_dict(), o2.state_dict()
-        assert s1.keys() == s2.keys() and o1.t == o2.t > 0
+    parts, back_parts = sac_checkpoint.parts(agent), sac_checkpoint.parts(back)
+    assert list(parts) == list(back_parts) and len(parts) == 9
+    for name, m1 in parts.items():
+        s1, s2 = m1.state_dict(), back_parts[name].state_dict()
+        assert s1.keys() == s2.keys() and s1, name
         for k in s1:
-            np.testing.assert_array_equal(s1[k], s2[k])
+            np.testing.assert_array_equal(s1[k], s2[k], err_msg=f"{name} {k}")
+    assert all(parts[n].t == back_parts[n].t > 0 for n in parts if n.endswith("_opt"))
     assert back.log_alpha[0] == agent.log_alpha[0] and back.config == cfg
     o = np.ones(2, np.float32)
     np.testing.assert_array_equal(agent.act(o)[0], back.act(o)[0])  # RNG state restored too
@@ -610,10 +610,10 @@ def test_agent_runs_on_a_real_gymnasium_environment():
     cfg = _tiny_config("mlp", dtype="float32", learning_starts=50, buffer_size=500)
     agent = sac.SACAgent(env.observation_space.shape, env.action_space.low,
                          env.action_space.high, cfg)
-    log = sac.train(agent, env, 150)
+    log = sac_loop.train(agent, env, 150)
     assert agent.updates == 101 and len(log.episode_returns) == 2
     assert len(agent.buffer) == 150
-    for r in sac.evaluate(agent, env, 1):
+    for r in sac_loop.evaluate(agent, env, 1):
         assert np.isfinite(r)
 
 
@@ -628,13 +628,125 @@ def test_burn_in_warms_the_hidden_state_but_carries_no_loss():
     batch["mask"][:] = 1.0
     batch["mask"][:2] = 0.0  # two burn-in steps
     eps = rng.normal(size=(6, 3, 2))
-    ref = agent.compute_losses(batch, eps)
+    ref = sac.compute_losses(agent, batch, eps)
     changed = dict(batch, reward=batch["reward"].copy(), action=batch["action"].copy())
     changed["reward"][:2] += 100.0  # burn-in rewards and actions are not trained on
     changed["action"][:2] = 0.5
-    again = agent.compute_losses(changed, eps)
+    again = sac.compute_losses(agent, changed, eps)
     assert again["loss_q"] == ref["loss_q"] and again["loss_pi"] == ref["loss_pi"]
     warm = dict(batch, obs=batch["obs"].copy())
     warm["obs"][0] += 1.0  # the burn-in observations do reach the trained steps
-    out = agent.compute_losses(warm, eps)
+    out = sac.compute_losses(agent, warm, eps)
     assert out["loss_q"] != ref["loss_q"] and out["loss_pi"] != ref["loss_pi"]
+
+
+# ============================================================================ the parts
+
+
+def test_each_backward_pass_fills_only_its_own_networks_grads():
+    """backward_q trains the critics only, backward_pi the actor only (the actor loss reaches
+    the critics' action input, never their weights)."""
+    rng = np.random.default_rng(14)
+    agent = sac.SACAgent((3,), [-1.0, 0.0], [1.0, 2.0], _tiny_config("gru"))
+    batch = _tiny_batch("gru", rng, 6, 3, (3,))
+    eps = rng.normal(size=(6, 3, 2))
+    pi = sac.policy_on_window(agent, batch, eps)
+    loss_q, q_cache = sac.compute_loss_q(agent, batch, pi, agent.alpha)
+    loss_pi, pi_cache = sac.compute_loss_pi(agent, batch, pi, agent.alpha, q_cache.feats)
+    nets = (agent.actor, agent.critic1, agent.critic2)
+
+    def grads():
+        return [{k: g.copy() for k, g in n.grads.items()} for n in nets]
+
+    for n in nets:
+        for g in n.grads.values():
+            g[...] = 7.0  # a sentinel the passes must overwrite or leave alone
+    sac.backward_q(agent, q_cache)
+    after_q = grads()
+    assert all(np.all(g == 7.0) for g in after_q[0].values())  # actor untouched
+    assert all(not np.all(g == 7.0) for d in after_q[1:] for g in d.values())
+    sac.backward_pi(agent, pi, pi_cache)
+    after_pi = grads()
+    for d_q, d_pi in zip(after_q[1:], after_pi[1:]):  # critics' grads unchanged
+        for k in d_q:
+            np.testing.assert_array_equal(d_q[k], d_pi[k])
+    assert all(not np.all(g == 7.0) for g in after_pi[0].values())
+    # the pieces add up to what compute_losses returns, and give the same gradients
+    info = sac.compute_losses(agent, batch, eps)
+    assert (info["loss_q"], info["loss_pi"]) == (loss_q, loss_pi)
+    for d, n in zip(after_pi, nets):
+        for k in d:
+            np.testing.assert_array_equal(d[k], n.grads[k])
+
+
+def test_removed_config_fields_load_only_with_the_value_that_remains():
+    from ugvlearn import train
+
+    cfg = sac_presets.small_conv_config()
+    old = {**dataclasses.asdict(cfg), "alpha_loss": "log_alpha", "max_grad_norm": None,
+           "update_every": 1, "log_std_min": -5.0, "log_std_max": 2.0}
+    assert sac.SACConfig.from_dict(json.loads(json.dumps(old))) == cfg
+    for k, v in (("alpha_loss", "alpha"), ("update_every", 2), ("max_grad_norm", 1.0)):
+        with pytest.raises(ValueError, match=f"'{k}'.*removed after commit 046dcf7"):
+            sac.SACConfig.from_dict({**old, k: v})
+    with pytest.raises(ValueError, match="unknown SACConfig fields"):
+        sac.SACConfig.from_dict({**old, "no_such_field": 1})
+    # a run's config.json reaches the same check through train.config_from_dict
+    run = train.config_to_dict(train.make_config("tiny"))
+    run["sac"] = {**run["sac"], "update_every": 1, "alpha_loss": "log_alpha"}
+    assert train.config_from_dict(json.loads(json.dumps(run))) == train.make_config("tiny")
+    run["sac"]["update_every"] = 3
+    with pytest.raises(ValueError, match="update_every"):
+        train.config_from_dict(run)
+
+
+def test_atomic_write_replaces_whole_files_and_leaves_no_temporary(tmp_path):
+    path = tmp_path / "f.txt"
+    atomic.write_text_atomic(path, "old\n")
+    atomic.write_text_atomic(path, "new\n")
+    assert path.read_text() == "new\n"
+    with pytest.raises(TypeError):  # a write that fails half-way keeps the old file
+        atomic.write_text_atomic(path, 12345)
+    assert path.read_text() == "new\n"
+    atomic.write_json_atomic(tmp_path / "d.json", {"a": [1, 2]})
+    assert json.loads((tmp_path / "d.json").read_text()) == {"a": [1, 2]}
+    atomic.copy_file_atomic(path, tmp_path / "copy.txt")
+    assert (tmp_path / "copy.txt").read_text() == "new\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["copy.txt", "d.json", "f.txt"]
+
+
+class _CountEnv:
+    """Episodes of ``length`` steps (the last truncated), observation = step in the episode."""
+
+    def __init__(self, length):
+        self.length, self.t = length, 0
+
+    def reset(self, *, seed=None, options=None):
+        self.t = 0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        return (np.full(1, self.t, np.float32), 1.0, False, self.t >= self.length,
+                {"t": self.t})
+
+
+@pytest.mark.parametrize("updates_per_step", [1.0, 0.5])
+def test_run_episode_acts_stores_and_updates_on_schedule(updates_per_step):
+    cfg = _tiny_config("mlp", dtype="float32", learning_starts=7,
+                       updates_per_step=updates_per_step)
+    agent = sac.SACAgent((1,), [-1.0], [1.0], cfg)
+    env, loop, seen, losses = _CountEnv(5), sac_loop.LoopState(), [], []
+    obs, _ = env.reset()
+    ret, done, info = sac_loop.run_episode(agent, env, obs, loop, on_step=seen.append,
+                                           on_update=losses.append)
+    assert (ret, done, info["t"], loop.step) == (5.0, True, 5, 5)
+    assert [i["t"] for i in seen] == [1, 2, 3, 4, 5] and not losses  # before learning_starts
+    obs, _ = env.reset()
+    ret, done, _ = sac_loop.run_episode(agent, env, obs, loop, until_step=8,
+                                        on_update=losses.append)
+    assert (ret, done, loop.step, len(agent.buffer)) == (3.0, False, 8, 8)  # cut mid-episode
+    # steps 7 and 8 are at or after learning_starts: 2 x updates_per_step updates
+    assert len(losses) == agent.updates == int(2 * updates_per_step)
+    assert loop.update_debt == 2 * updates_per_step - agent.updates
+    assert set(losses[0]) == {"loss_q", "loss_pi", "loss_alpha", "alpha", "q1", "entropy"}

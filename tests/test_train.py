@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from ugvlearn import nn, train
+from ugvlearn import nn, selection, train
 
 
 def small_config(**over):
@@ -70,7 +70,7 @@ def test_snapshots_and_model_selection_on_validation_maps(uninterrupted, tmp_pat
     cfg = train.load_run_config(str(run))
     cfg = train.apply_override(train.apply_override(cfg, "select_maps=2"),
                                "select_workers=1")
-    table = train.select_policy(str(run), cfg, progress=False)
+    table = selection.select_policy(str(run), cfg, progress=False)
     assert [r["step"] for r in table] == [int(p.stem[len("policy-"):]) for p in snaps]
     assert all(0 <= r["success"] <= 1 and r["score"] >= 0 for r in table)
     best = [r for r in table if r["selected"]]
@@ -79,17 +79,17 @@ def test_snapshots_and_model_selection_on_validation_maps(uninterrupted, tmp_pat
     assert (run / "policy.npz").read_bytes() == chosen.read_bytes()
     assert len(rows(run / "selection.csv", drop=())) == len(snaps)
     # the claims' maps never choose a policy: a selection set made 'final' stops at once
-    assert train.SELECTION_SET == "val"
-    monkeypatch.setattr(train, "SELECTION_SET", "final")
+    assert selection.SELECTION_SET == "val"
+    monkeypatch.setattr(selection, "SELECTION_SET", "final")
     before = (run / "selection.csv").read_bytes(), (run / "policy.npz").read_bytes()
     with pytest.raises(ValueError, match="may not read the 'final' maps"):
-        train.select_policy(str(run), cfg, progress=False)
+        selection.select_policy(str(run), cfg, progress=False)
     assert ((run / "selection.csv").read_bytes(), (run / "policy.npz").read_bytes()) == before
     monkeypatch.undo()
     for p in snaps:
         p.unlink()
     with pytest.raises(ValueError, match="no policy snapshots"):
-        train.select_policy(str(run), cfg, progress=False)
+        selection.select_policy(str(run), cfg, progress=False)
 
 
 def test_bad_paths_and_overrides(tmp_path, uninterrupted):
@@ -223,3 +223,36 @@ def test_the_figures_baseline_is_never_snapped_either():
     (_, _, res), = figures.drive_maps(EnvConfig(max_steps=10, v_max_levels=(2.5, 4.0)),
                                       seeds, cfg)
     assert np.allclose(res["baseline 1.5,6"].actions, (1.5, 6.0))
+
+
+def test_training_acts_through_the_one_acting_loop(monkeypatch, tmp_path):
+    """train.train's episodes are sac_loop.run_episode's (the loop sac_loop.train runs too)."""
+    from ugvlearn import sac_loop
+
+    calls = []
+    real = sac_loop.run_episode
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(sac_loop, "run_episode", counting)
+    run = tmp_path / "r"
+    train.train(str(run), small_config(total_steps=60), progress=False)
+    assert len(calls) == len(rows(run / "episodes.csv")) >= 1
+
+
+def test_imports_go_one_way():
+    """evaluate, figures and selection never import train; sac never imports the loop, the
+    presets or the training stack (each runs in a fresh interpreter)."""
+    import subprocess
+    import sys
+
+    for module, banned in (("ugvlearn.evaluate", "ugvlearn.train"),
+                           ("ugvlearn.figures", "ugvlearn.train"),
+                           ("ugvlearn.selection", "ugvlearn.train"),
+                           ("ugvlearn.sac", "ugvlearn.sac_loop"),
+                           ("ugvlearn.sac", "ugvlearn.sac_presets"),
+                           ("ugvlearn.sac", "ugvlearn.env")):
+        code = f"import sys, {module}; assert {banned!r} not in sys.modules"
+        subprocess.run([sys.executable, "-c", code], check=True)

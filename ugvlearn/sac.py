@@ -1,25 +1,20 @@
 """Soft Actor-Critic (Haarnoja et al. 2018) with a recurrent (GRU) actor and twin critics.
 
-Read it top to bottom, in Spinning Up's order: the losses on arrays (``critic_backup``,
-``critic_loss``, ``actor_loss``, ``temperature_loss``), then the same losses on the networks,
-each with its backward pass (``compute_loss_q`` / ``backward_q``, ``compute_loss_pi`` /
-``backward_pi``, ``compute_loss_alpha``; ``compute_losses`` runs them on one batch), the
-networks and the config, and the agent (``SACAgent.update``: one gradient step of critics,
-actor and temperature, then polyak). The acting loop is ``sac_loop.run_episode`` (shared with
-``ugvlearn.train``); the policy's distribution is in ``squashed_gaussian``, the replay in
-``replay``, the checkpoint file in ``sac_checkpoint``, named configs in ``sac_presets``.
+Read top to bottom (Spinning Up's order): the losses on arrays (``critic_backup``,
+``critic_loss``, ``actor_loss``, ``temperature_loss``); the same on the networks, each with
+its backward pass (``compute_loss_q`` / ``backward_q``, ``compute_loss_pi`` / ``backward_pi``),
+which ``compute_losses`` runs on one batch; the networks and the config; the agent, whose
+``update`` is one gradient step of critics, actor and temperature, then polyak. Beside it:
+``sac_loop`` (the acting loop, shared with ``ugvlearn.train``), ``squashed_gaussian`` (the
+policy's distribution), ``replay``, ``critic``, ``sac_checkpoint``, ``sac_presets``.
 
-Eq. 3-5 and Algorithm 1 are ``paper.txt``'s; "the SAC paper" is arXiv:1812.05905. Where the
-paper and the libraries differ (``notes/sac-conventions.md``): one update computes all three
-losses from the same parameters (softlearning), then steps critics, actor, temperature and
-polyak in Algorithm 1's order (steps 16-19), the actor loss flowing through the pre-step
-critics' action input; the target is masked by ``terminated`` only (a truncation
-bootstraps); the temperature loss is on ``log alpha`` (skrl / SB3). Recurrent critics have
-their own GRU over the observations and the action joins after it, ``Q(o_<=t, a) =
-head([h_t, a])``, so one pass gives Q at the replayed, the policy's and (target) the next
-action. Sequences start from a zero hidden state; ``burn_in`` steps warm the GRUs up and are
-masked out of every loss (R2D2's burn-in); the GRUs zero their state at episode starts.
-Arrays are time-major ``(T, B, ...)``; a feed-forward batch is a window of two steps.
+Eq. 3-5 and Algorithm 1 are ``paper.txt``'s; "the SAC paper" is arXiv:1812.05905. The
+conventions (``notes/sac-conventions.md``): all three losses come from the same parameters,
+then critics, actor, temperature and polyak step in Algorithm 1's order (steps 16-19), the
+actor loss flowing through the pre-step critics' action input; the target is masked by
+``terminated`` only (a truncation bootstraps); the temperature loss is on log alpha (skrl /
+SB3). Sequences start from a zero hidden state, and their ``burn_in`` steps only warm the GRUs
+up (R2D2). Arrays are time-major ``(T, B, ...)``; a feed-forward batch is a window of 2 steps.
 """
 
 from __future__ import annotations
@@ -41,9 +36,8 @@ from ugvlearn.squashed_gaussian import (
     squashed_gaussian_forward,
 )
 
+
 # ============================================================================ losses
-
-
 def _weights(x: np.ndarray, weight) -> np.ndarray:
     if weight is None:
         return np.ones_like(x)
@@ -125,8 +119,6 @@ def polyak_update(target: dict, online: dict, tau: float) -> None:
 
 
 # ============================================================================ losses on the nets
-
-
 class PolicySample(NamedTuple):
     """The policy on every observation of a window: a_pi for t < T, a' for t >= 1."""
 
@@ -230,22 +222,13 @@ def backward_pi(agent: "SACAgent", pi: PolicySample, cache: PiCache) -> None:
     agent.actor.backward(np.concatenate([d_mu, d_raw], axis=-1), pi.actor_cache)
 
 
-def compute_loss_alpha(agent: "SACAgent", logp_pi: np.ndarray, mask: np.ndarray):
-    """Eq. 5 on log alpha with logp_pi (T, B) held constant; returns (loss, dJ/dlog alpha),
-    the gradient 0 when ``learn_alpha`` is off. Its backward pass is that one number."""
-    loss, dla = temperature_loss(float(agent.log_alpha[0]), logp_pi, agent.target_entropy, mask)
-    return loss, dla if agent.config.learn_alpha else 0.0
-
-
 def compute_losses(agent: "SACAgent", batch: dict, eps: np.ndarray) -> dict:
-    """All three losses of one update and their gradients, without stepping anything.
+    """All three losses of one update and their gradients (into ``actor.grads``,
+    ``critic{1,2}.grads``, ``log_alpha_grad``), without stepping anything.
 
-    Fills ``actor.grads``, ``critic{1,2}.grads`` and ``log_alpha_grad``.
-    Args:
-        batch: from the replay: obs (W, B, ...), starts (W, B), action (T, B, A) and reward,
-            terminated, mask (T, B), with T = W - 1.
-        eps: (W, B, A) the policy's reparameterisation noise.
-    Returns: dict of scalars (losses, alpha, mean Q, entropy) for logging and checks.
+    batch: from the replay: obs (W, B, ...), starts (W, B), action (T, B, A) and reward,
+    terminated, mask (T, B), with T = W - 1.  eps: (W, B, A) the reparameterisation noise.
+    Returns a dict of scalars (losses, alpha, mean Q, entropy) for logging and checks.
     """
     mask, T = batch["mask"], batch["obs"].shape[0] - 1
     alpha = agent.alpha
@@ -257,7 +240,10 @@ def compute_losses(agent: "SACAgent", batch: dict, eps: np.ndarray) -> dict:
     loss_pi, pi_cache = compute_loss_pi(agent, batch, pi, alpha, q_cache.feats)
     backward_q(agent, q_cache)
     backward_pi(agent, pi, pi_cache)
-    loss_alpha, agent.log_alpha_grad[0] = compute_loss_alpha(agent, pi.logp[:T], mask)
+    # temperature (Eq. 5): its gradient is one number, dJ/dlog alpha (0 if alpha is fixed)
+    loss_alpha, dla = temperature_loss(float(agent.log_alpha[0]), pi.logp[:T],
+                                       agent.target_entropy, mask)
+    agent.log_alpha_grad[0] = dla if agent.config.learn_alpha else 0.0
     n = max(float(mask.sum()), 1.0)
     return {"loss_q": loss_q, "loss_pi": loss_pi, "loss_alpha": loss_alpha, "alpha": alpha,
             "q1": float(np.sum(q_cache.q1 * mask)) / n,
@@ -265,8 +251,6 @@ def compute_losses(agent: "SACAgent", batch: dict, eps: np.ndarray) -> dict:
 
 
 # ============================================================================ networks
-
-
 def build_networks(obs_shape, action_dim: int, cfg: "SACConfig", rng: np.random.Generator):
     """Actor ``RecurrentNet`` (-> 2A: mean and raw log-std) and two ``Critic``s, per cfg."""
     dtype = np.dtype(cfg.dtype)
@@ -306,8 +290,6 @@ def build_networks(obs_shape, action_dim: int, cfg: "SACConfig", rng: np.random.
 
 
 # ============================================================================ config
-
-
 @dataclass
 class SACConfig:
     """Hyper-parameters of the agent; saved beside every checkpoint (JSON)."""
@@ -370,29 +352,16 @@ class SACConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "SACConfig":
-        """The config of ``dataclasses.asdict``; a field of ``REMOVED_FIELDS`` is dropped if it
-        holds the value whose behaviour remains, refused otherwise."""
-        d = dict(d)
-        changed = [k for k, kept in REMOVED_FIELDS.items() if k in d and d.pop(k) != kept]
-        if changed:
-            raise ValueError(f"SACConfig fields {changed} were removed after commit 046dcf7; "
-                             f"load this config with that commit")
+        """The config of ``dataclasses.asdict``, from a file of this version or an older one
+        (``sac_checkpoint.upgrade_config``); an unknown field is a ``ValueError``."""
+        d = sac_checkpoint.upgrade_config(d)
         unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
         if unknown:
             raise ValueError(f"unknown SACConfig fields {unknown}")
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
-REMOVED_FIELDS = {"alpha_loss": "log_alpha", "max_grad_norm": None, "update_every": 1,
-                  "log_std_min": -5.0, "log_std_max": 2.0}
-"""SACConfig fields removed after commit 046dcf7 (issue 19: no preset, behaviour test or
-tutorial set them) -> the one value whose behaviour remains (the shipped run's)."""
-
-
-
 # ============================================================================ the agent
-
-
 class SACAgent:
     """SAC agent: actor, twin critics, twin target critics, log alpha, their Adams, replay.
 
@@ -474,11 +443,11 @@ class SACAgent:
         return (action - self.low) / self.scale - 1.0
 
     def sample_batch(self) -> dict:
-        cfg = self.config
-        if cfg.recurrent:
-            return self.buffer.sample_sequences(cfg.batch_size, cfg.seq_len, cfg.burn_in,
-                                                self.dtype)
-        return self.buffer.sample(cfg.batch_size, self.dtype)
+        """A replay batch: windows of burn_in + seq_len steps (recurrent), or transitions."""
+        c = self.config
+        if c.recurrent:
+            return self.buffer.sample_sequences(c.batch_size, c.seq_len, c.burn_in, self.dtype)
+        return self.buffer.sample(c.batch_size, self.dtype)
 
     def update(self, batch: dict | None = None) -> dict:
         """One gradient step of the critics (Eq. 3), the actor (Eq. 4) and the temperature
@@ -498,16 +467,6 @@ class SACAgent:
         polyak_update(self.critic2_targ.params, self.critic2.params, self.config.tau)
         self.updates += 1
         return info
-
-    def networks(self) -> dict:
-        """name -> network, the five of them (what a full checkpoint stores)."""
-        return {"actor": self.actor, "critic1": self.critic1, "critic2": self.critic2,
-                "critic1_targ": self.critic1_targ, "critic2_targ": self.critic2_targ}
-
-    def optimizers(self) -> dict:
-        """name -> Adam, one per network that learns, and log alpha's."""
-        return {"actor_opt": self.actor_opt, "critic1_opt": self.critic1_opt,
-                "critic2_opt": self.critic2_opt, "alpha_opt": self.alpha_opt}
 
     def save(self, path, actor_only: bool = False) -> None:
         """Write a checkpoint (``sac_checkpoint.save_agent``; ``actor_only``: just the actor)."""

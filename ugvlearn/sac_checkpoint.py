@@ -29,18 +29,35 @@ FORMAT = "ugvlearn.sac/1"
 """Written into every checkpoint's meta; :func:`read` refuses any other."""
 
 
-def write(path, parts: dict, log_alpha: np.ndarray, meta: dict, config_json: str) -> None:
+REMOVED_CONFIG_FIELDS = {"alpha_loss": "log_alpha", "max_grad_norm": None, "update_every": 1,
+                         "log_std_min": -5.0, "log_std_max": 2.0}
+"""SACConfig fields removed after commit 046dcf7 (issue 19: no preset, behaviour test or
+tutorial set them) -> the one value whose behaviour remains (the shipped run's)."""
+
+
+def upgrade_config(d: dict) -> dict:
+    """A saved SACConfig dict without the fields of ``REMOVED_CONFIG_FIELDS``: each is dropped
+    if it holds the value whose behaviour remains; any other value is a ``ValueError``."""
+    d = dict(d)
+    changed = [k for k, kept in REMOVED_CONFIG_FIELDS.items() if k in d and d.pop(k) != kept]
+    if changed:
+        raise ValueError(f"SACConfig fields {changed} were removed after commit 046dcf7; "
+                         f"load this config with that commit")
+    return d
+
+
+def write(path, named: dict, log_alpha: np.ndarray, meta: dict, config_json: str) -> None:
     """Write a checkpoint.
 
     Args:
         path: the ``.npz`` to write (atomically); ``<path>.json`` gets ``config_json``.
-        parts: name -> object with ``state_dict()`` (a network or an optimiser).
+        named: name -> object with ``state_dict()`` (a network or an optimiser).
         log_alpha: (1,) the temperature's logarithm.
         meta: JSON-able dict, stored after ``{"format": FORMAT}``.
         config_json: the agent's config as JSON text.
     """
     arrays = {}
-    for name, m in parts.items():
+    for name, m in named.items():
         for k, v in m.state_dict().items():
             arrays[f"{name}/{k}"] = v
     arrays["log_alpha"] = log_alpha.copy()
@@ -69,23 +86,32 @@ def read(path) -> tuple[dict, dict]:
     return arrays, meta
 
 
-def restore(parts: dict, arrays: dict) -> None:
+def restore(named: dict, arrays: dict) -> None:
     """Load each part's ``<name>/...`` entries of ``arrays`` with its ``load_state_dict``."""
-    for name, m in parts.items():
+    for name, m in named.items():
         prefix = name + "/"
         m.load_state_dict({k[len(prefix):]: v for k, v in arrays.items()
                            if k.startswith(prefix)})
 
 
+def parts(agent, actor_only: bool = False) -> dict:
+    """name -> what a checkpoint of ``agent`` stores: the five networks and the four Adams
+    (the critics', the actor's, log alpha's), or with ``actor_only`` just the actor."""
+    if actor_only:
+        return {"actor": agent.actor}
+    return {"actor": agent.actor, "critic1": agent.critic1, "critic2": agent.critic2,
+            "critic1_targ": agent.critic1_targ, "critic2_targ": agent.critic2_targ,
+            "actor_opt": agent.actor_opt, "critic1_opt": agent.critic1_opt,
+            "critic2_opt": agent.critic2_opt, "alpha_opt": agent.alpha_opt}
+
+
 def save_agent(agent, path, actor_only: bool = False) -> None:
-    """Write ``agent`` (a ``sac.SACAgent``): its networks and optimisers, or with ``actor_only``
-    just the actor (a small file to act with, not to resume from); never the replay."""
-    parts = {"actor": agent.actor} if actor_only else {**agent.networks(),
-                                                        **agent.optimizers()}
+    """Write ``agent`` (a ``sac.SACAgent``): its :func:`parts` (``actor_only``: a small file
+    to act with, not to resume from), log alpha and meta; never the replay."""
     meta = {"config": dataclasses.asdict(agent.config), "obs_shape": list(agent.obs_shape),
             "low": agent.low.tolist(), "high": agent.high.tolist(), "updates": agent.updates,
             "rng": agent.rng.bit_generator.state, "actor_only": actor_only}
-    write(path, parts, agent.log_alpha, meta, agent.config.to_json())
+    write(path, parts(agent, actor_only), agent.log_alpha, meta, agent.config.to_json())
 
 
 def load_agent(path, build):
@@ -97,8 +123,7 @@ def load_agent(path, build):
         agent = build(meta)
     except (KeyError, TypeError, ValueError) as e:
         raise ValueError(f"'{path}': unreadable agent config ({e})") from e
-    restore({"actor": agent.actor} if meta.get("actor_only") else
-            {**agent.networks(), **agent.optimizers()}, arrays)
+    restore(parts(agent, bool(meta.get("actor_only"))), arrays)
     agent.log_alpha[...] = arrays["log_alpha"]
     agent.updates = meta["updates"]
     agent.rng.bit_generator.state = meta["rng"]
