@@ -6,7 +6,8 @@
     python benchmarks/bench_sac.py --only gru --steps 30000
 
 ``update`` times the paper preset (Table 3 nets, batch 32 sequences x (8 + 4 burn-in) steps of
-2x84x84 observations) and the laptop preset (2x42x42) on random rover-like observations.
+2x84x84 observations) and the laptop preset (``sac_presets.small_conv_config``'s nets on the
+3x42x42 observations of ``train.make_config("laptop")``) on random rover-like observations.
 ``mlp`` trains the feed-forward agent on Pendulum (target: mean return >= -200 at 20k steps);
 ``gru`` the recurrent agent on Pendulum *without* angular velocity (target >= -500). Prints
 the figures; it writes nothing.
@@ -20,7 +21,8 @@ import time
 
 import numpy as np
 
-from ugvlearn import sac
+from ugvlearn import sac, sac_loop, sac_presets, train
+from ugvlearn.env import ParamControlEnv
 from ugvlearn.pendulum import Pendulum
 
 
@@ -36,12 +38,12 @@ def blas_threads(n: int | None):
 
 
 def fill_rover_like(agent: sac.SACAgent, steps: int, rng: np.random.Generator) -> None:
-    """Random {0,1} map and {-1,0,1} path channels, episodes of 50 steps."""
+    """A random {0,1} map channel and {-1,0,1} path channels, episodes of 50 steps."""
     shape = agent.obs_shape
     obs = rng.integers(0, 2, size=shape).astype(np.float32)
     for t in range(steps):
-        nxt = np.stack([rng.random(shape[1:]) < 0.1,
-                        rng.integers(-1, 2, size=shape[1:])]).astype(np.float32)
+        nxt = np.stack([rng.random(shape[1:]) < 0.1] +
+                       [rng.integers(-1, 2, size=shape[1:])] * (shape[0] - 1)).astype(np.float32)
         end = (t + 1) % 50 == 0
         agent.buffer.add(obs, agent.random_action(), -0.1, nxt, False, end)
         obs = nxt
@@ -65,7 +67,7 @@ def bench_update(name: str, cfg: sac.SACConfig, repeats: int, obs_shape=(2, 84, 
 
 def bench_pendulum(recurrent: bool, steps: int, seed: int, every: int) -> list:
     env = Pendulum(observe_velocity=not recurrent)
-    cfg = sac.pendulum_config(recurrent, seed=seed)
+    cfg = sac_presets.pendulum_config(recurrent, seed=seed)
     agent = sac.SACAgent(env.observation_space.shape, env.action_space.low,
                          env.action_space.high, cfg)
     label = "GRU, no velocity" if recurrent else "MLP"
@@ -81,9 +83,9 @@ def bench_pendulum(recurrent: bool, steps: int, seed: int, every: int) -> list:
             print(f"  {label}: step {step:6d}  mean return of last 10 episodes {m:8.1f}  "
                   f"alpha {agent.alpha:.3f}  {time.perf_counter() - t0:6.0f} s", flush=True)
 
-    log = sac.train(agent, env, steps, callback=report)
+    log = sac_loop.train(agent, env, steps, callback=report)
     final = float(np.mean(log.episode_returns[-10:]))
-    ev = float(np.mean(sac.evaluate(agent, env, 10, seed=1000)))
+    ev = float(np.mean(sac_loop.evaluate(agent, env, 10, seed=1000)))
     print(f"Pendulum {label} seed {seed}: last-10 training return {final:.1f} at {steps} steps, "
           f"deterministic eval (10 episodes) {ev:.1f}, {time.perf_counter() - t0:.0f} s",
           flush=True)
@@ -102,8 +104,10 @@ def main(argv=None) -> None:
     parts = args.only or ["update", "mlp", "gru"]
     with blas_threads(args.threads or None):
         if "update" in parts:
-            bench_update("paper", sac.paper_config(), args.repeats)
-            bench_update("laptop", sac.laptop_config(), args.repeats, sac.LAPTOP_OBS_SHAPE)
+            bench_update("paper", sac_presets.paper_config(), args.repeats)
+            laptop = train.make_config("laptop")
+            shape = ParamControlEnv(laptop.env).observation_space.shape  # (3, 42, 42)
+            bench_update("laptop", laptop.sac, args.repeats, shape)
         if "mlp" in parts:
             bench_pendulum(False, args.steps or 20_000, args.seed, 2000)
         if "gru" in parts:

@@ -1,9 +1,7 @@
 # ---
 # jupyter:
 #   jupytext:
-#     text_representation:
-#       extension: .py
-#       format_name: percent
+#     formats: py:percent
 #   kernelspec:
 #     display_name: Python 3
 #     language: python
@@ -15,12 +13,19 @@
 #
 # The paper's agent is a **Soft Actor-Critic** (SAC): an actor $\pi_\phi(u|o)$, two critics
 # $Q_{\omega_1}, Q_{\omega_2}$, two slowly-following *target* critics $Q_{\bar\omega_i}$ and a
-# temperature $\alpha$. This notebook takes **one SAC update on a tiny batch** apart: every
-# equation of `paper.txt` (Eq. 3–5) is printed with its numbers next to the
-# `ugvlearn.sac` function that computes it, so you can redo each number by hand. Then it shows
-# the tanh-squash correction, and trains an agent on a pendulum.
+# temperature $\alpha$. This notebook takes SAC apart in the order of the code:
 #
-# Everything is imported from `ugvlearn.sac`; nothing is re-defined here.
+# 1. the policy's distribution, a tanh-squashed Gaussian (`ugvlearn.squashed_gaussian`), and
+#    its **backward pass**, checked against finite differences;
+# 2. **one update** on a tiny feed-forward batch: every equation of `paper.txt` (Eq. 3–5)
+#    printed with its numbers beside the `ugvlearn.sac` function that computes it;
+# 3. a **recurrent batch with burn-in**, as the rover's GRU agent trains on it
+#    (`ugvlearn.replay`);
+# 4. the acting loop (`ugvlearn.sac_loop`) learning a pendulum.
+#
+# Everything is imported from `ugvlearn`; nothing is re-defined here. Read `sac.py` top to
+# bottom beside it. The exercises at the end have their answers in
+# `tutorials/solutions/02_sac.py`.
 
 # %%
 import contextlib
@@ -30,7 +35,9 @@ import os
 import matplotlib.pyplot as plt
 import numpy as np
 
-from ugvlearn import sac
+from ugvlearn import replay, sac, sac_loop, sac_presets
+from ugvlearn import squashed_gaussian as sg
+from ugvlearn.gradcheck import numeric_gradient, relative_error
 from ugvlearn.pendulum import Pendulum
 
 SMALL = os.environ.get("UGVLEARN_SMALL") == "1"
@@ -45,30 +52,38 @@ except ImportError:
 # %% [markdown]
 # ## 1 · The policy: a tanh-squashed Gaussian
 #
-# The actor network outputs, per action dimension, a mean $\mu$ and a raw log-std $\rho$
-# (shapes `(T, B, A)` each). The log-std is smoothly bounded,
-# $\log\sigma = l_{min} + (l_{max}-l_{min})\,(\tanh\rho + 1)/2$ with $[l_{min}, l_{max}] = [-5, 2]$.
-# A sample is reparameterised, squashed and rescaled to the environment's box:
+# **Math.** The actor network outputs, per action dimension, a mean $\mu$ and a raw log-std
+# $\rho$ (each `(..., A)`). The log-std is smoothly bounded,
+# $\log\sigma = l_{min} + (l_{max}-l_{min})\,(\tanh\rho + 1)/2$ with $[l_{min}, l_{max}] =
+# [-5, 2]$. A sample is reparameterised, squashed and rescaled to the environment's box:
 #
 # $$u = \mu + \sigma\,\varepsilon,\ \varepsilon\sim\mathcal N(0, 1),\qquad a = \tanh u,\qquad
 #   x = \text{low} + (a + 1)\,s,\quad s = (\text{high} - \text{low})/2 .$$
 #
-# By the change of variables, $\log p(x) = \log\mathcal N(u;\mu,\sigma) - \log(1-\tanh^2 u) -
-# \log s$, summed over dimensions; `ugvlearn` computes $\log(1-\tanh^2u)$ as
-# $2(\log 2 - u - \mathrm{softplus}(-2u))$, which stays finite where $\tanh u$ rounds to 1.
-# (The paper's rover actions: $v_{max}\in[1, 4.5]$, $a_{max}\in[6, 10]$.)
+# By the change of variables ($dx/du = s\,(1-\tanh^2 u)$ per dimension),
+#
+# $$\log p(x) = \sum_A \Big[\log\mathcal N(u;\mu,\sigma) - \log(1-\tanh^2 u) - \log s\Big],
+#   \qquad \log\mathcal N = -\tfrac12\varepsilon^2 - \log\sigma - \tfrac12\log 2\pi ,$$
+#
+# a `(...)` array. `ugvlearn` computes $\log(1-\tanh^2u)$ as $2(\log 2 - u -
+# \mathrm{softplus}(-2u))$, which stays finite where $\tanh u$ rounds to 1. (The paper's
+# rover actions: $v_{max}\in[1, 4.5]$, $a_{max}\in[6, 10]$.)
+#
+# **Code.** `sg.squashed_gaussian_forward(mu, raw, eps, low, high) -> (x, logp, cache)`.
+#
+# **Check.** The log-density by hand:
 
 # %%
 low, high = np.array([1.0, 6.0]), np.array([4.5, 10.0])
 mu, raw, eps = np.array([[0.3, -1.0]]), np.array([[0.0, 0.5]]), np.array([[0.8, -0.2]])
-action, logp, cache = sac.squashed_gaussian_forward(mu, raw, eps, low, high)
-log_std, _ = sac.bounded_log_std(raw, -5.0, 2.0)
+action, logp, cache = sg.squashed_gaussian_forward(mu, raw, eps, low, high)
+log_std, _ = sg.bounded_log_std(raw, -5.0, 2.0)
 u = mu + np.exp(log_std) * eps
 by_hand = np.sum(-0.5 * eps**2 - log_std - 0.5 * math.log(2 * math.pi)
                  - np.log(1 - np.tanh(u) ** 2) - np.log((high - low) / 2))
 print("log_std =", log_std, " u =", u, " action (v_max, a_max) =", action)
 print(f"log p = {logp[0]:.6f}  (by hand: {by_hand:.6f})")
-assert np.isclose(logp[0], by_hand)
+assert np.isclose(logp[0], by_hand, rtol=1e-12)
 
 # %% [markdown]
 # The correction term, stable and naive, and what the squash does to a wide Gaussian: the
@@ -77,27 +92,82 @@ assert np.isclose(logp[0], by_hand)
 # %%
 uu = np.linspace(-12, 12, 500)
 with np.errstate(divide="ignore"):
-    naive = sac.squash_correction_naive(uu)
+    naive = sg.squash_correction_naive(uu)
 fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
-ax[0].plot(uu, sac.squash_correction(uu), label="stable 2(log 2 - u - softplus(-2u))")
+ax[0].plot(uu, sg.squash_correction(uu), label="stable 2(log 2 - u - softplus(-2u))")
 ax[0].plot(uu, naive, "--", label="naive log(1 - tanh² u)")
 ax[0].set(xlabel="u", ylabel="log(1 - tanh² u)", title="squash correction")
 ax[0].legend()
 xs = np.linspace(-0.999, 0.999, 400)[:, None]
 for r in (-1.0, 0.3, 1.0):
-    dens = np.exp(sac.gaussian_log_prob(xs, np.zeros((1, 1)), np.full((1, 1), r), [-1], [1]))
-    ax[1].plot(xs[:, 0], dens, label=f"sigma = {math.exp(sac.bounded_log_std(r, -5, 2)[0]):.2f}")
+    dens = np.exp(sg.gaussian_log_prob(xs, np.zeros((1, 1)), np.full((1, 1), r), [-1], [1]))
+    ax[1].plot(xs[:, 0], dens, label=f"sigma = {math.exp(sg.bounded_log_std(r, -5, 2)[0]):.2f}")
 ax[1].set(xlabel="a = tanh(u)", ylabel="density", title="squashed Gaussian, mu = 0")
 ax[1].legend()
 plt.tight_layout()
 plt.show()
+assert np.all(np.isfinite(sg.squash_correction(uu)))
 
 # %% [markdown]
-# ## 2 · One update, step by step
+# ## 2 · The squashed Gaussian's backward pass
+#
+# **Math.** The actor loss reaches the network through both outputs of the sample: the action
+# $x$ (through the critics) and $\log p$ (the entropy term). With $\varepsilon$ **held fixed**
+# (the reparameterisation trick), $u = \mu + \sigma\varepsilon$ is a smooth function of $\mu$
+# and $\log\sigma$, and for a loss $L$ with upstream gradients $\bar x = \partial L/\partial x$
+# `(..., A)` and $\bar\ell = \partial L/\partial\log p$ `(...)`:
+#
+# $$\frac{\partial x}{\partial u} = s\,(1 - a^2), \qquad
+#   \frac{\partial \log p}{\partial u} = -\frac{d}{du}\log(1-\tanh^2 u) = 2\tanh u = 2a ,$$
+#
+# $$\bar u = \bar x\, s\,(1-a^2) + \bar\ell\, 2a, \qquad \bar\mu = \bar u, \qquad
+#   \overline{\log\sigma} = \bar u\,\sigma\varepsilon - \bar\ell ,$$
+#
+# the $-\bar\ell$ from the $-\log\sigma$ in $\log\mathcal N$ (the $-\tfrac12\varepsilon^2$
+# term does not move: $\varepsilon$ is fixed). Last, the smooth bound:
+# $\bar\rho = \overline{\log\sigma}\cdot\tfrac{l_{max}-l_{min}}{2}(1-\tanh^2\rho)$.
+#
+# The middle formula is the *squash correction's* gradient: $-\log(1-\tanh^2u)$ grows by
+# $2\tanh u$ per unit of $u$, so maximising entropy pushes $u$ back toward 0, away from the
+# flat ends of the tanh where the action stops moving.
+#
+# **Code.** `sg.squashed_gaussian_backward(d_action, d_logp, cache) -> (d_mu, d_raw)`.
+#
+# **Check.** First the correction's gradient alone, numerically on the stable formula; then
+# the whole backward pass against five-point finite differences of
+# $L = \sum c_x\, x + \sum c_\ell \log p$, in float64.
+
+# %%
+u_grid = np.linspace(-6, 6, 13)
+minus_corr = lambda: float(np.sum(-sg.squash_correction(u_grid)))  # noqa: E731
+d_corr = numeric_gradient(minus_corr, u_grid)
+print("d/du -log(1 - tanh^2 u):", d_corr[::3], " 2 tanh(u):", 2 * np.tanh(u_grid[::3]))
+assert relative_error(d_corr, 2 * np.tanh(u_grid)) < 1e-8
+
+rng = np.random.default_rng(3)
+mu_b, raw_b, eps_b = rng.normal(size=(3, 4, 2))  # (B=4, A=2) each
+c_x, c_l = rng.normal(size=(4, 2)), rng.normal(size=4)
+
+
+def loss():
+    x, lp, _ = sg.squashed_gaussian_forward(mu_b, raw_b, eps_b, low, high)
+    return float(np.sum(c_x * x) + np.sum(c_l * lp))
+
+
+_, _, cache_b = sg.squashed_gaussian_forward(mu_b, raw_b, eps_b, low, high)
+d_mu, d_raw = sg.squashed_gaussian_backward(c_x, c_l, cache_b)
+err_mu = relative_error(d_mu, numeric_gradient(loss, mu_b))
+err_raw = relative_error(d_raw, numeric_gradient(loss, raw_b))
+print(f"relative error: d_mu {err_mu:.1e}, d_raw {err_raw:.1e}")
+assert err_mu < 1e-7 and err_raw < 1e-7
+
+# %% [markdown]
+# ## 3 · One update, step by step
 #
 # A tiny feed-forward agent (3-D observations, 1-D action in $[-2, 2]$, float64) and a batch of
 # three transitions $(o, u, r, o', \text{terminated})$. The replay hands a feed-forward batch
-# over as a window of two steps: `obs[0]` is $o$, `obs[1]` is $o'$ (time-major `(T, B, ...)`).
+# over as a window of two steps: `obs[0]` is $o$, `obs[1]` is $o'$ (time-major, `(W=2, B, ...)`;
+# per-transition arrays are `(T=1, B)`).
 
 # %%
 cfg = sac.SACConfig(fc=(8, 8), dtype="float64", alpha0=0.2, gamma=0.99, tau=0.005)
@@ -113,25 +183,23 @@ batch = {
 }
 eps = rng.normal(size=(2, 3, 1))  # the reparameterisation noise, one per step and sample
 alpha, gamma = agent.alpha, cfg.gamma
-A = agent.action_dim
 
 # %% [markdown]
-# **The policy on $o$ and $o'$.** One actor pass over both steps gives $a_\pi = $ the policy's
-# action at $o$ (for Eq. 4 and 5) and $a'$ at $o'$ (for the target in Eq. 3).
+# **The policy on $o$ and $o'$.** One actor pass over both steps (`sac.policy_on_window`)
+# gives $a_\pi$, the policy's action at $o$ (for Eq. 4 and 5), and $a'$ at $o'$ (for the
+# target in Eq. 3).
 
 # %%
-out, _, _ = agent.actor.forward(batch["obs"])
-act_all, logp_all, _ = sac.squashed_gaussian_forward(out[..., :A], out[..., A:], eps,
-                                                     agent.low, agent.high)
-a_pi, logp_pi = act_all[:1], logp_all[:1]
-a2, logp_a2 = act_all[1:], logp_all[1:]
+pi = sac.policy_on_window(agent, batch, eps)
+a_pi, logp_pi = pi.action[:1], pi.logp[:1]
+a2, logp_a2 = pi.action[1:], pi.logp[1:]
 print("a_pi =", a_pi[0, :, 0], " log pi(a_pi|o) =", logp_pi[0])
 print("a'   =", a2[0, :, 0], " log pi(a'|o')  =", logp_a2[0])
 
 # %% [markdown]
 # **Critic target (Eq. 3).** $y = r + \gamma\,(1-d)\,\big(\min_j Q_{\bar\omega_j}(o', a') -
 # \alpha \log\pi(a'|o')\big)$ with $d$ = *terminated* only (a time-limit truncation
-# bootstraps). Critics read the action rescaled to $[-1, 1]$.
+# bootstraps). Critics read the action rescaled to $[-1, 1]$ (`agent.normalize`).
 
 # %%
 def q_of(critic, obs, act):
@@ -152,8 +220,9 @@ for b in range(3):
 
 # %% [markdown]
 # **Critic loss (Eq. 3).** $J_Q = \sum_{i=1,2} \frac1B\sum_b \tfrac12\big(Q_{\omega_i}(o,u) -
-# y\big)^2$; its gradient w.r.t. each $Q_i$ is $(Q_i - y)/B$, which backpropagation carries into
-# the critic's weights.
+# y\big)^2$; its gradient w.r.t. each $Q_i$ is $(Q_i - y)/B$, which `sac.backward_q` carries
+# into the critic's weights. `sac.compute_loss_q` runs the target critics, `critic_backup`
+# and `critic_loss` in one call; it must give the same number.
 
 # %%
 q1 = q_of(agent.critic1, batch["obs"][:1], batch["action"])
@@ -162,11 +231,14 @@ loss_q, dq1, dq2 = sac.critic_loss(q1, q2, backup)
 print("Q1(o,u) =", q1[0], " Q2(o,u) =", q2[0], " y =", backup[0])
 print(f"J_Q = 0.5 * mean((Q1 - y)^2) + 0.5 * mean((Q2 - y)^2) = {loss_q:.6f}")
 assert np.isclose(loss_q, 0.5 * np.mean((q1 - backup) ** 2) + 0.5 * np.mean((q2 - backup) ** 2))
+loss_q_net, q_cache = sac.compute_loss_q(agent, batch, pi, alpha)
+assert np.isclose(loss_q_net, loss_q, rtol=1e-12)
 
 # %% [markdown]
 # **Actor loss (Eq. 4, negated).** $J_\pi = \frac1B\sum_b \big(\alpha \log\pi(a_\pi|o) -
 # \min_j Q_{\omega_j}(o, a_\pi)\big)$: its gradient reaches the actor through $\log\pi$ and
-# through the critics' *action input* (the critics' own weights are not changed by it).
+# through the critics' *action input* (`sac.backward_pi`; the critics' own weights are not
+# changed by it), then through the squashed Gaussian's backward pass of section 2.
 
 # %%
 q1_pi = q_of(agent.critic1, batch["obs"][:1], a_pi)
@@ -174,6 +246,8 @@ q2_pi = q_of(agent.critic2, batch["obs"][:1], a_pi)
 loss_pi, dlogp, dq1_pi, dq2_pi = sac.actor_loss(logp_pi, q1_pi, q2_pi, alpha)
 print(f"J_pi = mean({alpha:.2f} * {logp_pi[0]} - min({q1_pi[0]}, {q2_pi[0]})) = {loss_pi:.6f}")
 assert np.isclose(loss_pi, np.mean(alpha * logp_pi - np.minimum(q1_pi, q2_pi)))
+loss_pi_net, pi_cache = sac.compute_loss_pi(agent, batch, pi, alpha, q_cache.feats)
+assert np.isclose(loss_pi_net, loss_pi, rtol=1e-12)
 
 # %% [markdown]
 # **Temperature loss (Eq. 5).** On $\log\alpha$ (skrl / SB3 convention):
@@ -188,16 +262,21 @@ print(f"entropy estimate {-logp_pi.mean():.4f} vs target {agent.target_entropy}:
 assert np.isclose(dlog_alpha, -np.mean(logp_pi + agent.target_entropy))
 
 # %% [markdown]
-# **The agent does all of this in one call.** `compute_losses(batch, eps)` runs the same
-# functions and fills every gradient; `update` then applies Algorithm 1's steps 16–19: Adam on
-# the critics, the actor, $\log\alpha$, and the polyak step
-# $\bar\omega \leftarrow \tau\,\omega + (1-\tau)\,\bar\omega$.
+# **The backward passes, and the whole update.** `backward_q` fills the critics' gradients,
+# `backward_pi` the actor's. `sac.compute_losses(agent, batch, eps)` runs all of the above in
+# one call; `agent.update` then applies Algorithm 1's steps 16–19: Adam on the critics, the
+# actor, $\log\alpha$, and the polyak step $\bar\omega \leftarrow \tau\,\omega +
+# (1-\tau)\,\bar\omega$.
 
 # %%
-info = agent.compute_losses(batch, eps)
+sac.backward_q(agent, q_cache)
+sac.backward_pi(agent, pi, pi_cache)
+g_actor = agent.actor.grads["head.0.weight"].copy()
+info = sac.compute_losses(agent, batch, eps)
 print({k: round(v, 6) for k, v in info.items()})
 assert np.isclose(info["loss_q"], loss_q) and np.isclose(info["loss_pi"], loss_pi)
 assert np.isclose(info["loss_alpha"], loss_a)
+np.testing.assert_array_equal(agent.actor.grads["head.0.weight"], g_actor)
 
 targ_before = agent.critic1_targ.params["head.0.weight"].copy()
 agent.update(batch)
@@ -208,20 +287,92 @@ print("target moved by tau * (online - target):",
 assert np.allclose(moved, cfg.tau * (online - targ_before))
 
 # %% [markdown]
-# ## 3 · Learning Pendulum
+# ## 4 · A recurrent batch with burn-in
+#
+# **Math.** The rover's actor and critics carry a GRU state $h_t$ over the episode, so they
+# train on *sequences*. A replayed window holds $W = \text{burn\_in} + \text{seq\_len} + 1$
+# consecutive observations, `obs (W, B, ...)`, and $T = W - 1$ transitions `(T, B)`. The GRUs
+# start the window from $h = 0$ (nothing is stored per step), run over the first `burn_in`
+# steps only to warm their state up, and then every loss of section 3 is the
+# **mask-weighted** mean over the trained steps:
+#
+# $$J = \frac{\sum_{t,b} m_{tb}\, \ell_{tb}}{\sum_{t,b} m_{tb}}, \qquad m_{tb} = 0
+#   \text{ for } t < \text{burn\_in} \text{ and where slot } t \text{ has no action}$$
+#
+# (an episode's final observation). Where a new episode begins inside the window,
+# `starts[t, b]` is True and the GRUs zero their state there.
+#
+# **Code.** `replay.SequenceReplayBuffer.sample_sequences(B, seq_len, burn_in)` returns that
+# batch; `sac.compute_losses` takes it unchanged.
+#
+# **Check.** Fill a buffer with short episodes whose observation is (episode, step), sample,
+# and look.
+
+# %%
+buf = replay.SequenceReplayBuffer(64, (2,), 1, rng=np.random.default_rng(1))
+for e, n in enumerate([5, 3, 6, 4]):
+    for t in range(n):
+        buf.add(np.array([e, t], np.float32), np.zeros(1), 0.0, np.array([e, t + 1], np.float32),
+                False, t == n - 1)
+burn_in, seq_len = 2, 3
+seq = buf.sample_sequences(4, seq_len, burn_in)
+W = burn_in + seq_len + 1
+print("obs", seq["obs"].shape, " mask", seq["mask"].shape, " starts", seq["starts"].shape)
+print("episode of each slot (W x B):\n", seq["obs"][:, :, 0])
+print("starts:\n", seq["starts"].astype(int))
+print("mask (T x B):\n", seq["mask"])
+assert seq["obs"].shape == (W, 4, 2) and seq["mask"].shape == (W - 1, 4)
+assert np.all(seq["mask"][:burn_in] == 0) and np.all(seq["starts"][0])
+new_episode = seq["obs"][1:, :, 0] != seq["obs"][:-1, :, 0]
+assert np.all(seq["starts"][1:][new_episode])  # the GRU is reset wherever an episode begins
+assert np.all(seq["mask"][new_episode] == 0)  # the final observation before it has no action
+
+# %% [markdown]
+# Now a small GRU agent on a hand-made window (float64). The burn-in steps carry no loss, yet
+# their observations reach the trained steps through the GRU; and the gradient of the actor
+# loss still matches finite differences through the sequence, the reset and the mask.
+
+# %%
+gru = sac.SACAgent((3,), [-1.0, 0.0], [1.0, 2.0],
+                   sac.SACConfig(fc=(5,), gru_hidden=4, head=(3,), dtype="float64", alpha0=0.3))
+rng = np.random.default_rng(12)
+W, B = 6, 3
+win = {"obs": rng.normal(size=(W, B, 3)), "action": rng.uniform(-1, 2, size=(W - 1, B, 2)),
+       "reward": rng.normal(size=(W - 1, B)), "terminated": np.zeros((W - 1, B)),
+       "starts": np.zeros((W, B), bool), "mask": np.ones((W - 1, B))}
+win["starts"][0] = True
+win["mask"][:2] = 0.0  # burn_in = 2
+eps_w = rng.normal(size=(W, B, 2))
+ref = sac.compute_losses(gru, win, eps_w)
+g = gru.actor.grads["gru.weight_hh"].copy()
+no_burn_loss = dict(win, reward=win["reward"].copy())
+no_burn_loss["reward"][:2] += 100.0  # burn-in rewards are not trained on ...
+assert sac.compute_losses(gru, no_burn_loss, eps_w)["loss_q"] == ref["loss_q"]
+warm = dict(win, obs=win["obs"].copy())
+warm["obs"][:2] += 1.0  # ... but burn-in observations warm the state the trained steps see
+assert sac.compute_losses(gru, warm, eps_w)["loss_pi"] != ref["loss_pi"]
+w_h = gru.actor.params["gru.weight_hh"]
+num = numeric_gradient(lambda: sac.compute_losses(gru, win, eps_w)["loss_pi"], w_h)
+print(f"actor GRU weights: relative error of dJ_pi/dW_hh {relative_error(g, num):.1e}")
+assert relative_error(g, num) < 1e-6
+
+# %% [markdown]
+# ## 5 · The acting loop: learning Pendulum
 #
 # `ugvlearn.pendulum.Pendulum` has Gymnasium Pendulum-v1's dynamics and reward (a random
-# policy scores about −1200 per 200-step episode; the swing-up is around −150). `sac.train`
-# is the loop: act, store, update. Full size: 15,000 steps (about a minute on one core);
-# with `UGVLEARN_SMALL=1`, 2,500 steps, which shows only the start of learning.
+# policy scores about −1200 per 200-step episode; the swing-up is around −150).
+# `sac_loop.run_episode` is Algorithm 1's inner loop: act (uniformly at random for the first
+# `learning_starts` steps), step, store, update; `sac_loop.train` runs it episode after episode
+# (`ugvlearn.train` runs the same function on the rover). Full size: 15,000 steps (about a
+# minute on one core); with `UGVLEARN_SMALL=1`, 2,500 steps, which shows only the start.
 
 # %%
 steps = 2_500 if SMALL else 15_000
 env = Pendulum()
 pend = sac.SACAgent(env.observation_space.shape, env.action_space.low, env.action_space.high,
-                    sac.pendulum_config(seed=0, learning_starts=1000))
+                    sac_presets.pendulum_config(seed=0, learning_starts=1000))
 with one_thread:
-    log = sac.train(pend, env, steps)
+    log = sac_loop.train(pend, env, steps)
 plt.figure(figsize=(6, 3.5))
 plt.plot(log.episode_end_steps, log.episode_returns, "o-")
 plt.axhline(-200, color="gray", ls="--", label="-200")
@@ -232,6 +383,7 @@ plt.legend()
 plt.show()
 print("episode returns:", np.round(log.episode_returns, 0))
 assert len(log.episode_returns) == steps // 200
+assert pend.updates == steps - 1000 + 1  # one update per step from learning_starts on
 if not SMALL:
     assert np.mean(log.episode_returns[-10:]) > -400
 
@@ -240,29 +392,28 @@ if not SMALL:
 #
 # * The policy is a tanh-squashed Gaussian rescaled to the action box; its log-density uses
 #   the stable correction $2(\log 2 - u - \mathrm{softplus}(-2u))$ and includes $-\log s$.
-# * One update: target $y$ (Eq. 3, masked by *terminated* only) → critic loss (Eq. 3) →
-#   actor loss through the critics' action input (Eq. 4) → temperature loss on $\log\alpha$
-#   (Eq. 5) → polyak. Each is a module-level function in `ugvlearn.sac`.
-# * The recurrent agent (`gru_hidden > 0`) uses the same update on replayed *sequences*: the
-#   GRUs start from zero, warm up over `burn_in` masked steps and reset at episode starts.
+#   Its backward pass holds $\varepsilon$ fixed; the correction's gradient is $2\tanh u$.
+# * One update: target $y$ (Eq. 3, masked by *terminated* only) → critic loss (Eq. 3,
+#   `compute_loss_q` / `backward_q`) → actor loss through the critics' action input (Eq. 4,
+#   `compute_loss_pi` / `backward_pi`) → temperature loss on $\log\alpha$ (Eq. 5) → Adam and
+#   polyak (`SACAgent.update`).
+# * The recurrent agent trains on windows of `burn_in + seq_len + 1` observations: the GRUs
+#   start from zero, warm up over masked burn-in steps and reset at episode starts; every loss
+#   is a mask-weighted mean.
 #
-# ## Exercises (each cell checks your answer)
+# ## Exercises
+#
+# Answers, each checked by an assert: `tutorials/solutions/02_sac.py`.
 #
 # 1. Set a *high* target entropy (e.g. `+3`) and predict the sign of $dJ/d\log\alpha$ for the
-#    batch above. Check with `sac.temperature_loss`.
-# 2. Make transition 0 *truncated* instead of terminated: what must `critic_backup` receive?
-#    Compute its target with `terminated = 0` and compare with $r + \gamma(\ldots)$.
-# 3. Take the literal Eq. 5 (`on="alpha"`): show its gradient w.r.t. $\log\alpha$ is $\alpha$
-#    times the log-α version's.
-
-# %%
-_, g_high = sac.temperature_loss(math.log(alpha), logp_pi, +3.0)
-assert g_high < 0, "entropy below a high target: the gradient is negative, so alpha rises"
-y_trunc = sac.critic_backup(batch["reward"], np.zeros((1, 3)), q1_targ, q2_targ, logp_a2,
-                            alpha, gamma)
-assert np.isclose(y_trunc[0, 1], batch["reward"][0, 1] + gamma * (min(q1_targ[0, 1],
-                  q2_targ[0, 1]) - alpha * logp_a2[0, 1]))
-_, g_lit = sac.temperature_loss(math.log(alpha), logp_pi, -1.0, on="alpha")
-_, g_log = sac.temperature_loss(math.log(alpha), logp_pi, -1.0)
-assert np.isclose(g_lit, alpha * g_log)
-print("all exercise checks pass")
+#    batch of section 3. Check with `sac.temperature_loss`.
+# 2. Make transition 1 *truncated* instead of terminated: what must `critic_backup` receive?
+#    Compute its target and compare with $r + \gamma(\ldots)$ by hand.
+# 3. Eq. 5 as printed is $J = -\alpha\,\text{mean}(\log\pi + \bar{\mathcal H})$, on $\alpha$
+#    itself. Show (numerically) that its gradient w.r.t. $\log\alpha$ is $\alpha$ times the
+#    one `sac.temperature_loss` returns, so both move α the same way.
+# 4. In section 2's backward pass, the log-std's gradient has a term $-\bar\ell$. Which term of
+#    $\log p$ does it come from? Check it: with $\bar x = 0$, $\bar\ell = 1$ and
+#    $\varepsilon = 0$, what is $\overline{\log\sigma}$?
+# 5. How many transitions does a batch of section 4 train on? Count them from the mask of
+#    `buf.sample_sequences(4, 3, 2)` and explain each zero.
