@@ -17,73 +17,113 @@
 # from replayed sequences. `ugvlearn.evaluate` then compares the trained policy with the
 # planner at fixed settings on held-out maps.
 #
-# Here we train a *tiny* agent for a few hundred steps, read its logs, evaluate it, and look
-# at the figures. `ugvlearn train` (the laptop preset, about 25 minutes) is how the shipped
-# policy was made; the last section loads it.
+# Here we write Algorithm 1 down, train a *tiny* agent for a few hundred steps, check its logs
+# against the algorithm, evaluate it, and look at the figures. `ugvlearn train` (the laptop
+# preset, about 25 minutes) is how the shipped policy was made; the last section loads it.
+# The exercises' answers are in `tutorials/solutions/06_training.py`.
 
 # %%
+import math
 import os
 import tempfile
 
 import matplotlib.pyplot as plt
 import numpy as np
 
-from ugvlearn import evaluate, train
+from ugvlearn import evaluate, sac_loop, selection, train
 from ugvlearn import world as W
+from ugvlearn.runlog import read_csv
 
 SMALL = os.environ.get("UGVLEARN_SMALL") == "1"
 workdir = tempfile.mkdtemp(prefix="ugvlearn-tutorial-")
 
 # %% [markdown]
-# ## 1. The configuration
+# ## 1 · The math: Algorithm 1
+#
+# One run, for episodes $i = 0, 1, \ldots$ until `total_steps` environment steps:
+#
+# * **Curriculum (Eq. 7).** A new random map with $n_i = \min(\lceil n_0 + k\,i\rceil,
+#   n_{max})$ obstacles, its seed `world.training_seed(seed, i)` (never an evaluation seed).
+# * **Act, step, store** (lines 5-12). $o_0$ = `env.reset(...)`, $h_0 = 0$; then per control
+#   period $u_t, h_{t+1} = \pi_\phi(o_t, h_t)$ (uniform random for the first
+#   `learning_starts` steps of the run), $o_{t+1}, r_t$ = `env.step(u_t)` (Eq. 6 reward) and
+#   $(o_t, u_t, r_t, o_{t+1}, \text{terminated}, \text{truncated})$ into the replay. An
+#   observation is `(3, 42, 42)` in the laptop preset: `o_map` (obstacles), `o_path` (the
+#   straight line to the goal) and `o_plan` (the full-speed probe).
+# * **Learn** (lines 13-19). From step `learning_starts` on, `updates_per_step` SAC updates
+#   per environment step (Eq. 3-5 and polyak; a fraction carries over), each on a batch of
+#   `batch_size` windows `obs (burn_in + seq_len + 1, batch_size, 3, 42, 42)`.
+#
+# So after $N$ steps a run has made $\lfloor (N - \text{learning\_starts} + 1) \cdot
+# \text{updates\_per\_step} \rfloor$ updates. The code: `train.train` runs the outer loop
+# (curriculum, logs, checkpoints); the inner loop is `sac_loop.run_episode`, the same function
+# that `sac_loop.train` runs on a pendulum in tutorial 02.
+#
+# **Check** Eq. 7 by hand against `world.curriculum_n_obstacles`:
+
+# %%
+cfg = train.make_config("tiny", [f"total_steps={150 if SMALL else 600}"])
+c = cfg.curriculum
+for i in (0, 1, 100, 250, 1000):
+    n_i = min(math.ceil(c.n0 + c.k * i), c.n_max)
+    assert W.curriculum_n_obstacles(i, c) == n_i
+print(f"n0 = {c.n0}, k = {c.k}, n_max = {c.n_max}: n_i for episodes 0, 100, 250 =",
+      [W.curriculum_n_obstacles(i, c) for i in (0, 100, 250)])
+print("the inner loop:", sac_loop.run_episode.__doc__.splitlines()[0])
+
+# %% [markdown]
+# ## 2 · The configuration
 #
 # A run is described by one `TrainConfig`: the curriculum (Eq. 7), the SAC agent, the
 # environment. Presets give sensible values; any field can be overridden with `key=value`
 # strings, exactly as on the command line (`ugvlearn train --set total_steps=5000`).
 
 # %%
-cfg = train.make_config("tiny", [f"total_steps={150 if SMALL else 600}"])
 print("preset:", cfg.preset, "| steps:", cfg.total_steps)
 print("observation:", cfg.env.obs_size, "x", cfg.env.obs_size, "cells of",
       cfg.env.obs_resolution, "m")
 print("agent: conv channels", cfg.sac.channels, "GRU", cfg.sac.gru_hidden,
       "batch", cfg.sac.batch_size, "x", cfg.sac.seq_len, "steps")
-print("curriculum n_i for episodes 0, 100, 250:",
-      [W.curriculum_n_obstacles(i, cfg.curriculum) for i in (0, 100, 250)])
-assert W.curriculum_n_obstacles(1000, cfg.curriculum) == 250  # n_max
+assert train.apply_override(cfg, "sac.batch_size=8").sac.batch_size == 8
 
 # %% [markdown]
-# ## 2. Train
+# ## 3 · Train
 #
 # `train.train(run_dir, cfg)` writes the config, a CSV row per episode and per update,
-# checkpoints, and finally `policy.npz`. The first `learning_starts` steps act uniformly at
-# random to fill the replay.
+# checkpoints, and finally `policy.npz`. **Check** the logs against section 1: the episodes
+# add up to the steps, their obstacle counts follow Eq. 7, and the number of updates is the
+# formula's.
 
 # %%
 run_dir = os.path.join(workdir, "tiny-run")
 policy_path = train.train(run_dir, cfg, progress=False)
 print(sorted(os.listdir(run_dir)))
-episodes = train.read_csv(os.path.join(run_dir, "episodes.csv"))
-updates = train.read_csv(os.path.join(run_dir, "updates.csv"))
-print(f"{len(episodes['episode'])} episodes, {len(updates['update'])} updates")
-assert os.path.exists(policy_path) and episodes["step"][-1] >= cfg.total_steps
+episodes = read_csv(os.path.join(run_dir, "episodes.csv"))
+updates = read_csv(os.path.join(run_dir, "updates.csv"))
+N, ls, ups = int(episodes["step"][-1]), cfg.sac.learning_starts, cfg.sac.updates_per_step
+print(f"{len(episodes['episode'])} episodes, {N} steps, {len(updates['update'])} updates")
+assert os.path.exists(policy_path) and N >= cfg.total_steps
+assert episodes["steps"].sum() == N
+assert all(n == W.curriculum_n_obstacles(int(i), c)
+           for i, n in zip(episodes["episode"], episodes["n_obstacles"]))
+assert len(updates["update"]) == math.floor((N - ls + 1) * ups)
 
 # %% [markdown]
 # Every checkpoint also keeps the actor as `policies/policy-<step>.npz`. An RL policy changes a
 # lot from one checkpoint to the next, so the last one is not necessarily the best: with
-# `select_maps > 0` the run ends with *model selection*, scoring every snapshot on maps of the
-# `val` set (never the `test` maps of the evaluation) and copying the best to `policy.npz`.
+# `select_maps > 0` the run ends with *model selection* (`ugvlearn.selection`), scoring every
+# snapshot on maps of the `val` set (never the `test` maps of the evaluation) and copying the
+# best to `policy.npz`.
 
 # %%
-sel_cfg = train.apply_override(cfg, "select_maps=2")
-table = train.select_policy(run_dir, train.apply_override(sel_cfg, "select_workers=1"),
-                            progress=False)
+sel_cfg = train.apply_override(train.apply_override(cfg, "select_maps=2"), "select_workers=1")
+table = selection.select_policy(run_dir, sel_cfg, progress=False)
 for row in table:
     print(row)
 assert sum(r["selected"] for r in table) == 1
 
 # %% [markdown]
-# ## 3. Read the logs
+# ## 4 · Read the logs
 #
 # The per-update log has the three losses of Eq. 3-5, the temperature α and the policy's
 # entropy; the per-episode log has the outcome and the mean limits the agent chose.
@@ -103,12 +143,13 @@ plt.show()
 assert np.all(np.isfinite(updates["loss_q"])) and np.all(updates["alpha"] > 0)
 
 # %% [markdown]
-# ## 4. Evaluate against fixed parameters
+# ## 5 · Evaluate against fixed parameters
 #
 # On held-out maps (seeds that training never draws), the policy acts deterministically and
 # the planner also runs with fixed limits: the paper's baseline (1.5 m/s, 6 m/s²) and a grid.
-# The score is the success-weighted travel time: (straight distance / 4.5 m/s) / travel time
-# for a success, 0 for a failure.
+# The score of map $j$ is the success-weighted travel time,
+# $s_j = (d_j / 4.5\ \text{m/s}) / t_j$ for a success and 0 for a failure ($d_j$ the straight
+# start-goal distance), and a method's score is $\text{mean}_j\, s_j$.
 
 # %%
 ecfg = evaluate.EvalConfig(maps=2 if SMALL else 10, grid_v=(1.5, 3.0, 4.5), grid_a=(6.0,),
@@ -118,6 +159,7 @@ report = evaluate.evaluate(policy_path, cfg.env, ecfg, os.path.join(run_dir, "ev
                            progress=False)
 print(evaluate.format_table(report))
 assert set(report["summary"]) == {"policy", "fixed 1.5,6", "fixed 3,6", "fixed 4.5,6"}
+assert all(0 <= r["score"] <= r["success"] for r in report["summary"].values())
 
 # %% [markdown]
 # The figures the evaluation wrote: the trajectories (paper Fig. 7) and the speed / yaw-rate
@@ -133,7 +175,7 @@ for name in ("trajectories.png", "profiles.png"):
     plt.show()
 
 # %% [markdown]
-# ## 5. The shipped policy
+# ## 6 · The shipped policy
 #
 # A tiny agent after a few hundred steps has learned little. The policy that ships with the
 # package was trained by `ugvlearn train` (laptop preset: 30k steps, about 25 minutes);
@@ -159,7 +201,7 @@ shipped = demo.shipped_run()
 print("shipped run:", shipped)
 if shipped is not None:
     shipped_cfg = train.load_run_config(shipped)
-    log = train.read_csv(os.path.join(shipped, "episodes.csv"))
+    log = read_csv(os.path.join(shipped, "episodes.csv"))
     print(f"trained for {int(log['step'][-1])} steps in {log['wall_time'][-1] / 60:.1f} min")
     policy = load_policy(shipped)
     env = E.ParamControlEnv(shipped_cfg.env)
@@ -216,25 +258,23 @@ if shipped is not None:
 #
 # * A run is a directory: config, CSV logs, atomic checkpoints, the final policy.
 # * Algorithm 1 = curriculum map (Eq. 7) → act with the recurrent actor → step → store →
-#   SAC update (Eq. 3-5) → polyak.
+#   SAC update (Eq. 3-5) → polyak; `sac_loop.run_episode` is its inner loop, and the logs
+#   obey its arithmetic (steps, obstacle counts, number of updates).
 # * Evaluation pairs methods on the same held-out maps, so differences come with paired
 #   confidence intervals.
 #
 # ## Exercises
 #
-# 1. Resume: interrupt a run with `stop_after_steps` and resume it; check that the logs equal
-#    an uninterrupted run's (the test suite does exactly this).
-# 2. Train with `env.control_period=0.6`: how does the number of decisions per episode change?
+# Answers, each checked by an assert: `tutorials/solutions/06_training.py`.
+#
+# 1. Resume: interrupt the tiny run with `stop_after_steps` and resume it; check that the
+#    logs equal an uninterrupted run's.
+# 2. Train with `env.control_period=0.6` instead of 0.3: how does the number of decisions
+#    (steps) per episode change, for the same maps?
 # 3. Which fixed setting has the best score on your maps, and why not the fastest one?
-# 4. With `bench_policy_variants.py --variants a-low`, pin the shipped policy's a_max at
-#    6 m/s². Does its choice of a_max matter as much as its choice of v_max?
-# 5. Train the tiny agent above with `env.reward_progress` at 0 and at 0.074: how do the
-#    episodes' mean v_max in the log compare?
-
-# %%
-resumed = os.path.join(workdir, "resumed")
-train.train(resumed, cfg, progress=False, stop_after_steps=cfg.sac.learning_starts + 10)
-train.train(resumed, resume=True, progress=False)
-a = train.read_csv(os.path.join(resumed, "episodes.csv"))
-assert np.array_equal(a["reward"], episodes["reward"]), "resume must equal an uninterrupted run"
-print("resumed run == uninterrupted run:", True)
+# 4. Pin the shipped policy's a_max at 6 m/s² (keep its v_max): does its choice of a_max
+#    matter as much as its choice of v_max? (`benchmarks/bench_policy_variants.py --variants
+#    a-low` does this on many maps.)
+# 5. `env.reward_progress` is 0 in Eq. 6 and 0.074 in the laptop preset. Drive the same
+#    actions on the same map with both: how do the rewards compare, step for step, and over
+#    the episode?
