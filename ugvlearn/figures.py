@@ -1,5 +1,9 @@
 """The evaluation's figures (matplotlib): training curve (``paper.txt`` Fig. 5), trajectories
-(Fig. 7), velocity and yaw-rate profiles with the commanded limits (Fig. 8)."""
+(Fig. 7), velocity and yaw-rate profiles with the commanded limits (Fig. 8).
+
+Read :func:`write_all` (what ``evaluate`` calls), then the ``plot_*`` functions. It reads the
+training log with ``runlog.read_csv`` and never imports ``train``.
+"""
 
 from __future__ import annotations
 

@@ -15,7 +15,7 @@ from the history, which makes the task a POMDP for a recurrent agent. Episodes n
 they are truncated after ``max_episode_steps`` (200, like ``gymnasium.make("Pendulum-v1")``).
 ``reset(seed=s)`` draws ``theta ~ U(-pi, pi)``, ``theta_dot ~ U(-1, 1)`` from
 ``np.random.default_rng(s)``, the same generator Gymnasium seeds, so trajectories match it
-step for step (tested).
+step for step (tested). Read :class:`Pendulum` (``reset``, then ``step``).
 """
 
 from __future__ import annotations

@@ -5,11 +5,11 @@ One run, in the order of Algorithm 1::
     for episode i = 0, 1, ...:                       (until total_steps env steps)
         n_i = min(ceil(n0 + k i), n_max)              Eq. 7: a new random map, n_i obstacles
         o_0 = env.reset(map_seed = training_seed(seed, i), n_obstacles = n_i); h = 0
-        for t = 0, 1, ...:
+        for t = 0, 1, ...:                            (sac_loop.run_episode)
             u_t, h = actor(o_t, h)  (uniform random for the first learning_starts steps)
             o_t+1, r_t, done = env.step(u_t)           Eq. 6 reward
             replay <- (o_t, u_t, r_t, o_t+1, terminated, truncated)
-            every update_every steps: SAC updates (Eq. 3-5) and polyak (agent.update)
+            updates_per_step SAC updates (Eq. 3-5) and polyak (agent.update)
 
 A run lives in one directory::
 
@@ -30,6 +30,11 @@ half-written one. ``Ctrl-C`` finishes the current episode, checkpoints and exits
 ``Ctrl-C`` stops at once). Resuming restores the agent, its optimisers, the replay and every
 random generator, and truncates the logs to the checkpoint, so that an interrupted and resumed
 run gives bit for bit the result of one that was not interrupted.
+
+Read :func:`train` (the outer loop) and :func:`_run_episode` (one episode: Eq. 7, then
+``sac_loop.run_episode``), then :func:`save_checkpoint` / :func:`load_checkpoint`; the presets
+(:func:`laptop_preset` first) say what each run is. The CSV logs are ``runlog``'s, model
+selection is ``selection``'s, atomic writes are ``atomic``'s.
 """
 
 from __future__ import annotations
@@ -49,6 +54,7 @@ from ugvlearn import nn, sac, sac_loop, sac_presets
 from ugvlearn import world as W
 from ugvlearn.atomic import write_json_atomic, write_text_atomic
 from ugvlearn.env import EnvConfig, ParamControlEnv
+from ugvlearn.overrides import apply_override
 from ugvlearn.progress import progress_bar
 from ugvlearn.runlog import CsvLog, read_csv
 from ugvlearn.selection import select_policy
@@ -156,57 +162,6 @@ def make_config(preset: str = "laptop", overrides: typing.Sequence[str] = ()) ->
     return cfg
 
 
-def apply_override(obj, item: str):
-    """``apply_override(cfg, "sac.batch_size=32")`` -> a copy of ``cfg`` with that field set.
-
-    The value is parsed as JSON when it can be (numbers, true/false, null, [lists]) and taken
-    as a string otherwise; it must fit the type of the field's current value.
-    """
-    if "=" not in item:
-        raise ValueError(f"override {item!r} is not of the form key=value")
-    key, text = item.split("=", 1)
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError:
-        value = text
-    return _set_path(obj, key.strip().split("."), value, key)
-
-
-def _set_path(obj, path: list, value, key: str):
-    if not dataclasses.is_dataclass(obj):
-        raise ValueError(f"override {key!r}: {type(obj).__name__} has no fields")
-    names = {f.name for f in dataclasses.fields(obj)}
-    if path[0] not in names:
-        raise ValueError(f"override {key!r}: {type(obj).__name__} has no field {path[0]!r}; "
-                         f"fields: {sorted(names)}")
-    current = getattr(obj, path[0])
-    if len(path) > 1:
-        new = _set_path(current, path[1:], value, key)
-    else:
-        new = _coerce(current, value, key)
-    return dataclasses.replace(obj, **{path[0]: new})
-
-
-def _coerce(current, value, key: str):
-    """``value`` converted to the type of ``current`` (bool, int, float, str, tuple)."""
-    if current is None or value is None:
-        return value
-    kind = type(current)
-    if kind is bool:
-        if not isinstance(value, bool):
-            raise ValueError(f"override {key!r}: expected true or false, got {value!r}")
-        return value
-    if kind in (int, float) and isinstance(value, (int, float)) and not isinstance(value, bool):
-        if kind is int and value != int(value):
-            raise ValueError(f"override {key!r}: expected an integer, got {value!r}")
-        return kind(value)
-    if kind is tuple and isinstance(value, list):
-        return tuple(value)
-    if kind is str and isinstance(value, str):
-        return value
-    raise ValueError(f"override {key!r}: expected a value like {current!r}, got {value!r}")
-
-
 def config_to_dict(cfg: TrainConfig) -> dict:
     return dataclasses.asdict(cfg)
 
@@ -224,7 +179,7 @@ def _from_dict(cls, d):
             continue
         v, t = d[f.name], hints[f.name]
         if t is sac.SACConfig and isinstance(v, dict):
-            v = sac.SACConfig.from_dict(v)  # knows the SACConfig fields removed since
+            v = sac.SACConfig.from_dict(v)  # which drops fields removed since
         elif dataclasses.is_dataclass(t) and isinstance(v, dict):
             v = _from_dict(t, v)
         elif isinstance(v, list):
