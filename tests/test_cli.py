@@ -45,14 +45,14 @@ def test_the_shipped_run_is_the_laptop_preset_and_the_demo_evaluates_it(tmp_path
     import dataclasses
     import os
 
-    from ugvlearn import demo, train
+    from ugvlearn import demo, runlog, train
     from ugvlearn.drive import env_config_for, load_policy, load_run_env
 
     run = demo.shipped_run()
     assert run is not None, "no trained policy ships with the package"
     shipped = train.load_run_config(run)
     assert dataclasses.asdict(shipped) == dataclasses.asdict(train.make_config("laptop"))
-    log = train.read_csv(os.path.join(run, "episodes.csv"))
+    log = runlog.read_csv(os.path.join(run, "episodes.csv"))
     assert int(log["step"][-1]) >= shipped.total_steps
     policy = load_policy(run)
     assert policy.agent.obs_shape == (3, 42, 42) and load_run_env(run) == shipped.env

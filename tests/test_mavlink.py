@@ -608,10 +608,10 @@ def test_same_policy_env_vs_mavlink_and_the_policy_path(tmp_path, channels):
     With 3 channels the observation includes o_plan, the full-speed probe (a 3-channel policy
     without its run's config is refused: the probe's horizon is the run's)."""
     from ugvlearn import env as E
-    from ugvlearn import sac
+    from ugvlearn import sac, sac_presets
 
     agent = sac.SACAgent((channels, 42, 42), [-1, -1], [1, 1],
-                         sac.laptop_config(buffer_size=10, seed=3))
+                         sac_presets.small_conv_config(buffer_size=10, seed=3))
     (tmp_path / "run").mkdir()
     agent.save(tmp_path / "run" / "policy.npz")  # the layout `ugvlearn train` writes
     runner = D.load_policy(str(tmp_path / "run"))

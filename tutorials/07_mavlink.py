@@ -214,7 +214,7 @@ assert rep_fixed.stop.confirmed and not sim.armed and sim.mode == "hold"
 # that the whole `--policy` path runs and behaves the same in both worlds.
 
 # %%
-from ugvlearn import demo, sac  # noqa: E402
+from ugvlearn import demo, sac, sac_presets  # noqa: E402
 
 trained = os.environ.get("UGVLEARN_POLICY") or demo.shipped_run()
 if trained:
@@ -222,8 +222,8 @@ if trained:
     make_policy = lambda: D.load_policy(trained)  # noqa: E731
     env_cfg = D.load_run_env(trained)
 else:
-    agent = sac.SACAgent(sac.LAPTOP_OBS_SHAPE, [-1, -1], [1, 1],
-                         sac.laptop_config(buffer_size=10, seed=3))
+    agent = sac.SACAgent((2, 42, 42), [-1, -1], [1, 1],
+                         sac_presets.small_conv_config(buffer_size=10, seed=3))
     make_policy = lambda: sac.EpisodePolicy(agent)  # noqa: E731
     env_cfg = D.env_config_for(make_policy())
 port = free_port()

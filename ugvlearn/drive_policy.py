@@ -12,6 +12,7 @@ import dataclasses
 import json
 import os
 
+from ugvlearn import configs
 from ugvlearn import env as E
 
 
@@ -40,10 +41,11 @@ def load_run_env(path: str) -> E.EnvConfig | None:
                               "config.json")
     if not os.path.isfile(run_config):
         return None
-    from ugvlearn.train import config_from_dict
-
     with open(run_config, encoding="utf-8") as f:
-        return config_from_dict(json.load(f)).env
+        saved = json.load(f)
+    if not isinstance(saved.get("env"), dict):
+        raise ValueError(f"'{run_config}' is not a ugvlearn run config (no env part)")
+    return configs.from_dict(E.EnvConfig, configs.upgrade_env_dict(saved["env"]))
 
 
 def env_config_for(policy, base: E.EnvConfig | None = None) -> E.EnvConfig:

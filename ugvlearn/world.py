@@ -239,7 +239,7 @@ EVAL_SETS: dict[str, tuple[int, int, int]] = {
     "final": (7, 500, 250),
 }
 """Named held-out sets: name -> (set index, number of maps, number of obstacles).
-``val``: model selection (``train.select_policy``) and tuning. ``test``: a *development* set
+``val``: model selection (``selection.select_policy``) and tuning. ``test``: a *development* set
 (sessions 1-9 measured every change and chose presets on it, ``benchmarks/RESULTS.md``; kept
 for those tables, it is held out from nothing). ``bench``: the benchmarks' maps. ``final``:
 the maps the claims are measured on, and nothing else (``FINAL_SET``); index 7, not the next
@@ -248,7 +248,7 @@ so no development step can have seen these maps."""
 
 FINAL_SET = "final"
 """The held-out set the claims are measured on: model selection refuses it
-(``train.select_policy``), and nothing is tuned on it."""
+(``selection.select_policy``), and nothing is tuned on it."""
 
 
 def training_seed(run_seed: int, episode: int) -> int:
