@@ -18,6 +18,8 @@ file's ``produced_by``). :func:`seed_cache` copies them into the evaluation cach
 under the keys it computes and only drives the policy. If the env or the maps differ (another
 ``--maps``, a changed world), the keys differ too and everything is computed afresh.
 ``tests/test_cli.py`` checks the shipped results against a fresh computation on 2 maps.
+
+Read :func:`run` first; :func:`demo_evaluation` says which maps and settings.
 """
 
 from __future__ import annotations

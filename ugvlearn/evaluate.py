@@ -28,6 +28,10 @@ Fixed-setting and rule results do not depend on the policy; they are cached (``c
 under a key made of the env configuration, the map seeds and the method (for a rule: its
 name, version and parameters, :func:`ugvlearn.rules.rule_key`), so a second evaluation on
 the same maps only runs the policy.
+
+Read :func:`evaluate` first (what ``ugvlearn evaluate`` and ``train`` call), then
+:func:`run_method` (one method on every map, cached), :func:`episode_metrics`, :func:`summarize`
+and :func:`paired_ci`.
 """
 
 from __future__ import annotations

@@ -2,6 +2,8 @@
 
 The check every hand-written backward pass must pass: perturb one input entry at a time, see
 how a scalar loss moves, and compare with the analytic gradient entry by entry.
+
+Read :func:`numeric_gradient` first, then :func:`relative_error`.
 """
 
 from __future__ import annotations

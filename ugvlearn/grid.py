@@ -11,6 +11,8 @@ Convention (used everywhere in ugvlearn):
 
 The world frame is x east, y north, metres (ENU in the plane); ``ugvlearn.mavlink`` converts
 to and from NED in one place.
+
+Read :class:`OccupancyGrid` first: ``to_cell``, ``is_occupied``, then ``inflate``.
 """
 
 from __future__ import annotations

@@ -6,6 +6,8 @@
 spaces and passes ``gymnasium.utils.env_checker.check_env``; without it, :class:`Box` below
 gives the few methods ugvlearn uses (``shape``, ``dtype``, ``low``, ``high``, ``seed``,
 ``sample``, ``contains``), and ``EnvBase`` is ``object``.
+
+Read :func:`make_box` first.
 """
 
 from __future__ import annotations

@@ -16,6 +16,8 @@ they are truncated after ``max_episode_steps`` (200, like ``gymnasium.make("Pend
 ``reset(seed=s)`` draws ``theta ~ U(-pi, pi)``, ``theta_dot ~ U(-1, 1)`` from
 ``np.random.default_rng(s)``, the same generator Gymnasium seeds, so trajectories match it
 step for step (tested). Read :class:`Pendulum` (``reset``, then ``step``).
+
+Read :meth:`Pendulum.step` first.
 """
 
 from __future__ import annotations

@@ -1,7 +1,10 @@
 """Ray, the optional engine behind ``ugvlearn sweep`` and ``ugvlearn evaluate --backend ray``:
 importing it with a clear message when it is missing, joining a cluster or starting a local
 instance, and the environment every task runs in. Nothing else in the package imports Ray
-(``pip install -e '.[cluster]'`` installs it)."""
+(``pip install -e '.[cluster]'`` installs it).
+
+Read :func:`connect_ray` first.
+"""
 
 from __future__ import annotations
 

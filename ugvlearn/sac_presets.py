@@ -3,6 +3,8 @@
 Each returns a :class:`ugvlearn.sac.SACConfig`, with ``**overrides`` applied on top. The
 training presets of ``ugvlearn.train`` (``laptop``, ``paper``, ``tiny``) start from these and
 say in their own docstrings what they change.
+
+Read :func:`paper_config` first (Table 4).
 """
 
 from __future__ import annotations

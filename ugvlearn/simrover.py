@@ -29,6 +29,9 @@ drive a client with ``speedup = 1``; other values are for watching the sim in a 
 
 How each autopilot reads a setpoint: :mod:`ugvlearn.simrover_setpoints`; the test maps and the
 lidar: :mod:`ugvlearn.simrover_maps`.
+
+Read :class:`SimRover` first (``_loop`` and ``_step``: the vehicle at 50 Hz; ``_handle``: one
+MAVLink message), then :mod:`ugvlearn.ardurover` for the ArduPilot flavour.
 """
 
 from __future__ import annotations
