@@ -220,6 +220,11 @@ def test_two_seeds_by_two_settings(ray_local, alone, tmp_path):
     assert all(c["evaluated"] == 2 for c in summary["configurations"])
     assert sum(line.startswith("started  ") for line in lines) == 4
     assert sum(line.startswith("finished ") for line in lines) == 4
+    # two runs in flight on 2 CPUs: the third starts only once one has finished (else it
+    # takes the CPU a run lends Ray while it waits for its evaluation's episodes)
+    starts = [i for i, line in enumerate(lines) if line.startswith("started  ")]
+    ends = [i for i, line in enumerate(lines) if line.startswith("finished ")]
+    assert starts[2] > ends[0] and starts[3] > ends[1]
     on_disk = json.loads((tmp_path / "s" / "sweep.json").read_text())
     assert [r["name"] for r in on_disk["runs"]] == [r["name"] for r in summary["runs"]]
     for r in summary["runs"]:

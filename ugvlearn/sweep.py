@@ -335,14 +335,28 @@ def run_sweep(sweep_dir: str, sc: SweepConfig | None = None, *, resume: bool = F
     task = ray.remote(run_task).options(num_cpus=sc.cpus_per_run, max_retries=sc.max_retries,
                                         retry_exceptions=False,
                                         runtime_env=worker_runtime_env())
-    refs = {task.remote(r, sc, sweep_dir, token): r for r in todo}
-    pending, watch = list(refs), _StartWatch(todo, say)
+    # At most as many runs in flight as the cluster has slots: a run blocked on its
+    # evaluation lends its CPU to Ray, and a queued training task would take it, leaving the
+    # evaluation's episodes (Ray tasks too) to wait for a whole run.
+    slots = max(1, int(ray.cluster_resources().get("CPU", 1) // sc.cpus_per_run))
+    queue, refs, pending = list(todo), {}, []
+
+    def submit() -> None:
+        run = queue.pop(0)
+        ref = task.remote(run, sc, sweep_dir, token)
+        refs[ref] = run
+        pending.append(ref)
+
+    watch = _StartWatch(todo, say)
+    for _ in range(min(slots, len(queue))):
+        submit()
     bar = progress_bar(len(runs), progress, initial=len(runs) - len(todo), unit="run",
                        desc="sweep")
     t0, interrupted = time.perf_counter(), False
     try:
         try:
-            _collect(ray, pending, refs, results, bar, watch, say, sweep_dir, sc, runs)
+            _collect(ray, pending, refs, results, bar, watch, say, sweep_dir, sc, runs,
+                     queue=queue, submit=submit)
         except KeyboardInterrupt:
             interrupted = True
             _stop(ray, pending, refs, results, bar, watch, say, sweep_dir, sc, runs)
@@ -424,8 +438,10 @@ class _StartWatch:
             self.seen[run.name] = len(lines)
 
 
-def _collect(ray, pending: list, refs: dict, results: dict, bar, watch, say, *summary_args):
-    """Wait for the runs in ``pending`` (emptied as they end): a line and the summary each."""
+def _collect(ray, pending: list, refs: dict, results: dict, bar, watch, say, *summary_args,
+             queue=(), submit=None):
+    """Wait for the runs in ``pending`` (emptied as they end): a line and the summary each;
+    each run that ends makes room for the next of ``queue`` (``submit``)."""
     while pending:
         ready, pending[:] = ray.wait(pending, num_returns=1, timeout=1.0)
         watch.poll()
@@ -435,6 +451,8 @@ def _collect(ray, pending: list, refs: dict, results: dict, bar, watch, say, *su
             say(_end_line(run, results[run.name]))
             bar.update(1)
             write_summary(*summary_args, results)
+            if queue:
+                submit()
 
 
 def _stop(ray, pending: list, refs: dict, results: dict, bar, watch, say, *summary_args):
