@@ -1,4 +1,4 @@
-"""Speed of the paper's actor network (Table 3) in ugvlearn.nn, and in torch side by side.
+"""Speed of the paper's actor network (Table 3, ``nets.paper_actor``), and in torch side by side.
 
     python benchmarks/bench_nn.py [--repeats 7] [--threads 2] [--plain]
 
@@ -26,7 +26,7 @@ import tracemalloc
 
 import numpy as np
 
-from ugvlearn import nn, nn_fast
+from ugvlearn import nets, nn_fast
 
 
 def median_time(fn, repeats: int, warmup: int = 2) -> float:
@@ -173,9 +173,9 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     rng = np.random.default_rng(0)
-    net = nn.paper_actor(rng=rng)
+    net = nets.paper_actor(rng=rng)
     ours = numpy_cases(net, rng)
-    plain = numpy_cases(nn.paper_actor(rng=np.random.default_rng(0), fast=False), rng) \
+    plain = numpy_cases(nets.paper_actor(rng=np.random.default_rng(0), fast=False), rng) \
         if args.plain else None
     theirs = torch_cases(args.threads)
     print(f"paper actor: {net.num_params():,} parameters, float32; medians of "

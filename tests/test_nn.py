@@ -1,16 +1,19 @@
 """Tests of ugvlearn.nn (the plain layers: finite-difference gradients in float64, naive vs
-vectorised, Adam against a hand-computed step, state I/O and error cases) and of
+vectorised, state I/O and error cases), ugvlearn.nets (the networks and their builders),
+ugvlearn.optim (Adam against a hand-computed step), the .npz files of ugvlearn.atomic, and
 ugvlearn.nn_fast (equal to the plain layers; threads, workspace and shared patches)."""
 
+import ast
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ugvlearn import nn, nn_fast, sac
+from ugvlearn import atomic, nets, nn, nn_fast, optim, sac
 from ugvlearn.gradcheck import numeric_gradient, relative_error
 
 F64 = np.float64
@@ -110,8 +113,8 @@ def test_recurrent_net_gradients(fast):
     # seed chosen so that no ReLU input lies within 2*eps of its kink (finite differences
     # across a kink are meaningless); any seed checks the same code
     rng = np.random.default_rng(2)
-    net = nn.conv_gru_net((2, 9, 9), 1, rng=rng, channels=(3, 2), kernels=(3, 2),
-                          strides=(2, 1), fc=(6,), hidden=4, head=(5,), dtype=F64, fast=fast)
+    net = nets.conv_gru_net((2, 9, 9), 1, rng=rng, channels=(3, 2), kernels=(3, 2),
+                            strides=(2, 1), fc=(6,), hidden=4, head=(5,), dtype=F64, fast=fast)
     T, B = 4, 2
     obs = rng.standard_normal((T, B, 2, 9, 9))
     h0 = rng.standard_normal((B, 4))
@@ -171,8 +174,8 @@ def test_fast_and_plain_sac_networks_agree():
     for plain in (False, True):
         actor, critic, _ = sac.build_networks(obs_shape, A, _sac_config(plain),
                                               np.random.default_rng(1))
-        assert isinstance(actor, nn_fast.RecurrentNet) != plain
-        assert isinstance(critic.body, nn_fast.RecurrentNet) != plain
+        assert isinstance(actor, nets.FastRecurrentNet) != plain
+        assert isinstance(critic.body, nets.FastRecurrentNet) != plain
         pat = actor.input_patches(obs)
         assert (pat is None) == plain
         out, h, c = actor.forward(obs, None, starts, patches=pat)
@@ -214,31 +217,55 @@ def test_plain_agent_updates_like_the_fast_one():
 
 
 def test_from_plain_keeps_the_parameters_and_their_names():
-    plain = nn.conv_gru_net((2, 20, 20), 2, rng=np.random.default_rng(0), channels=(4, 4),
-                            kernels=(4, 3), strides=(2, 1), fc=(8,), hidden=5, head=(6,),
-                            fast=False)
-    fast = nn_fast.from_plain(plain)
+    plain = nets.conv_gru_net((2, 20, 20), 2, rng=np.random.default_rng(0), channels=(4, 4),
+                              kernels=(4, 3), strides=(2, 1), fc=(8,), hidden=5, head=(6,),
+                              fast=False)
+    fast = nets.from_plain(plain)
     assert list(fast.params) == list(plain.params)
     assert all(fast.params[k] is plain.params[k] for k in plain.params)
     assert [type(m).__name__ for m in fast.encoder.layers] == \
         ["Conv2d", "ReLU", "Conv2d", "ReLU", "ToNCHW", "Flatten"]
     assert [m.layout for m in fast.encoder.layers[::2][:2]] == ["NCHW->NHWC", "NHWC"]
-    built = nn.conv_gru_net((2, 20, 20), 2, rng=np.random.default_rng(0), channels=(4, 4),
-                            kernels=(4, 3), strides=(2, 1), fc=(8,), hidden=5, head=(6,))
+    built = nets.conv_gru_net((2, 20, 20), 2, rng=np.random.default_rng(0), channels=(4, 4),
+                              kernels=(4, 3), strides=(2, 1), fc=(8,), hidden=5, head=(6,))
     for k in plain.params:  # the builder's default is the fast net, same initial weights
         np.testing.assert_array_equal(built.params[k], plain.params[k])
     obs = np.random.default_rng(1).standard_normal((2, 3, 2, 20, 20)).astype(np.float32)
     np.testing.assert_allclose(fast.forward(obs)[0], plain.forward(obs)[0], rtol=1e-5,
                                atol=1e-6)
     with pytest.raises(ValueError, match="no NHWC version"):
-        nn_fast.from_plain(nn.RecurrentNet(nn.Sequential(plain.encoder.layers[0], nn.Tanh()),
-                                           nn.Sequential(), None, nn.Sequential()))
+        nets.from_plain(nets.RecurrentNet(nn.Sequential(plain.encoder.layers[0], nn.Tanh()),
+                                          nn.Sequential(), None, nn.Sequential()))
 
 
-def test_nn_alone_does_not_import_nn_fast():
-    """A student reading nn.py meets no machinery: importing it loads no nn_fast."""
-    code = "import sys, ugvlearn.nn; assert 'ugvlearn.nn_fast' not in sys.modules"
+def _package_imports(module: str) -> set:
+    """The ugvlearn modules that ``ugvlearn/<module>.py`` imports anywhere (at the top or
+    inside a function), read from its source."""
+    tree = ast.parse(Path(nn.__file__).with_name(f"{module}.py").read_text())
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module == "ugvlearn":
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("ugvlearn."):
+            names.add(node.module.split(".")[1])
+        elif isinstance(node, ast.Import):
+            names |= {a.name.split(".")[1] for a in node.names
+                      if a.name.startswith("ugvlearn.")}
+    return names
+
+
+def test_nn_alone_imports_nothing_else_and_the_nets_imports_go_one_way():
+    """A student reading nn.py meets no machinery: importing it in a fresh interpreter loads
+    no other ugvlearn module. The imports run nn <- nn_fast <- nets, never back (no cycle,
+    lazy imports included); optim needs only NumPy."""
+    code = ("import sys, ugvlearn.nn; loaded = sorted(m for m in sys.modules "
+            "if m.split('.')[0] == 'ugvlearn'); assert loaded == ['ugvlearn', 'ugvlearn.nn'], "
+            "loaded")
     subprocess.run([sys.executable, "-c", code], check=True)
+    assert _package_imports("nn") == set()
+    assert _package_imports("nn_fast") == {"nn"}
+    assert _package_imports("nets") == {"nn", "nn_fast"}
+    assert _package_imports("optim") == set()
 
 
 def test_shared_patches_give_the_same_results_and_check_their_geometry():
@@ -246,11 +273,11 @@ def test_shared_patches_give_the_same_results_and_check_their_geometry():
     im2col (``input_patches``): outputs and gradients are bit-identical to their own."""
     rng = np.random.default_rng(0)
     obs = rng.standard_normal((3, 2, 2, 20, 20)).astype(np.float32)  # (T, B, C, H, W)
-    nets = [nn.conv_gru_net((2, 20, 20), 2, rng=np.random.default_rng(s), channels=(4, 4),
-                            kernels=(4, 3), strides=(2, 1), fc=(8,), hidden=5, head=())
+    pair = [nets.conv_gru_net((2, 20, 20), 2, rng=np.random.default_rng(s), channels=(4, 4),
+                              kernels=(4, 3), strides=(2, 1), fc=(8,), hidden=5, head=())
             for s in (1, 2)]
-    pat = nets[0].input_patches(obs)
-    for net in nets:
+    pat = pair[0].input_patches(obs)
+    for net in pair:
         for T, p in ((3, pat), (2, pat.first(2 * 2))):  # the first T steps: the first rows
             out, _, cache = net.forward(obs[:T], patches=p)
             ref, _, ref_cache = net.forward(obs[:T])
@@ -264,15 +291,15 @@ def test_shared_patches_give_the_same_results_and_check_their_geometry():
             for k in g:
                 np.testing.assert_array_equal(g[k], net.grads[k], err_msg=k)
     with pytest.raises(ValueError, match="made from images"):
-        nets[0].forward(obs[:2], patches=pat)
-    other = nn.conv_gru_net((2, 20, 20), 2, rng=rng, channels=(4,), kernels=(5,),
-                            strides=(2,), fc=(8,), hidden=0, head=())
+        pair[0].forward(obs[:2], patches=pat)
+    other = nets.conv_gru_net((2, 20, 20), 2, rng=rng, channels=(4,), kernels=(5,),
+                              strides=(2,), fc=(8,), hidden=0, head=())
     with pytest.raises(ValueError, match="kernel 4, stride 2"):
         other.forward(obs, patches=pat)
     with pytest.raises(ValueError, match="n must be in"):
         pat.first(0)
     with pytest.raises(ValueError, match="expected dtype float32"):
-        nets[0].forward(obs, patches=pat._replace(cols=pat.cols.astype(np.float64)))
+        pair[0].forward(obs, patches=pat._replace(cols=pat.cols.astype(np.float64)))
 
 
 @pytest.mark.parametrize("layout", ["NHWC", "NCHW"])
@@ -293,8 +320,8 @@ def test_threads_give_bit_identical_results():
     """Splitting the conv copies over threads changes nothing: forward and every gradient of a
     conv net are bit-for-bit those of the one-thread run (batch big enough to be split)."""
     rng = np.random.default_rng(1)
-    net = nn.conv_gru_net((2, 84, 84), 2, rng=rng, channels=(8, 16, 16), fc=(16,), hidden=8,
-                          head=(8,))
+    net = nets.conv_gru_net((2, 84, 84), 2, rng=rng, channels=(8, 16, 16), fc=(16,), hidden=8,
+                            head=(8,))
     obs = (rng.random((2, 24, 2, 84, 84)) < 0.2).astype(np.float32)
     w = rng.standard_normal((2, 24, 2)).astype(np.float32)
     runs = []
@@ -318,7 +345,7 @@ def test_threads_give_bit_identical_results():
 def test_workspace_never_hands_out_live_memory():
     """Two forward passes, then both backward passes: each cache keeps its own patches."""
     rng = np.random.default_rng(0)
-    net = nn.conv_gru_net((2, 84, 84), 2, rng=rng, fc=(8,), hidden=0, head=())
+    net = nets.conv_gru_net((2, 84, 84), 2, rng=rng, fc=(8,), hidden=0, head=())
     a = rng.random((1, 4, 2, 84, 84)).astype(np.float32)
     b = rng.random((1, 4, 2, 84, 84)).astype(np.float32)
     w = np.ones((1, 4, 2), np.float32)
@@ -405,7 +432,7 @@ def test_gru_matches_naive(T, B, I, H, seed):
 
 def test_paper_actor_shapes_and_size():
     rng = np.random.default_rng(0)
-    net = nn.paper_actor(rng=rng)
+    net = nets.paper_actor(rng=rng)
     shapes = {k: v.shape for k, v in net.params.items()}
     assert shapes["encoder.0.weight"] == (32, 2, 8, 8)
     assert shapes["encoder.2.weight"] == (64, 32, 4, 4)
@@ -436,7 +463,7 @@ def test_default_init_bounds_follow_torch():
 def test_adam_matches_hand_computed_steps():
     p = {"w": np.array([1.0, -2.0])}
     g = {"w": np.array([0.5, -1.0])}
-    opt = nn.Adam(p, g, lr=0.1)
+    opt = optim.Adam(p, g, lr=0.1)
     opt.step()
     # step 1: m = 0.1 g, v = 0.001 g^2; m_hat = g, v_hat = g^2 -> p -= lr * g / (|g| + eps)
     np.testing.assert_allclose(p["w"], [1.0 - 0.1 * 0.5 / (0.5 + 1e-8),
@@ -453,7 +480,7 @@ def test_adam_matches_hand_computed_steps():
 def test_adam_clips_global_norm():
     p = {"a": np.zeros(2), "b": np.zeros(1)}
     g = {"a": np.array([3.0, 0.0]), "b": np.array([4.0])}
-    opt = nn.Adam(p, g, lr=1.0, max_grad_norm=1.0)
+    opt = optim.Adam(p, g, lr=1.0, max_grad_norm=1.0)
     assert opt.step() == pytest.approx(5.0)
     # Adam's first step is lr * sign(g) whatever the scale, but its moments see clipped grads
     np.testing.assert_allclose(opt.m["a"], [0.1 * 3 / 5, 0], rtol=1e-5)
@@ -464,7 +491,7 @@ def test_adam_state_round_trip():
     rng = np.random.default_rng(0)
     a, b = nn.Linear(3, 2, rng=rng), nn.Linear(3, 2, rng=rng)
     b.load_state_dict(a.state_dict())
-    oa, ob = nn.Adam(a.params, a.grads), nn.Adam(b.params, b.grads)
+    oa, ob = optim.Adam(a.params, a.grads), optim.Adam(b.params, b.grads)
     for g in a.grads.values():
         g[...] = 1.0
     oa.step()
@@ -484,13 +511,21 @@ def test_adam_state_round_trip():
 
 def test_save_load_round_trip(tmp_path):
     rng = np.random.default_rng(0)
-    net = nn.mlp_net(3, 2, rng=rng, fc=(4,), hidden=5)
+    net = nets.mlp_net(3, 2, rng=rng, fc=(4,), hidden=5)
     path = tmp_path / "w.npz"
-    nn.save_npz(path, net.state_dict())
-    other = nn.mlp_net(3, 2, rng=np.random.default_rng(1), fc=(4,), hidden=5)
-    other.load_state_dict(nn.load_npz(path))
+    atomic.save_npz(path, net.state_dict())
+    other = nets.mlp_net(3, 2, rng=np.random.default_rng(1), fc=(4,), hidden=5)
+    other.load_state_dict(atomic.load_npz(path))
     for k in net.params:
         np.testing.assert_array_equal(net.params[k], other.params[k])
+
+    class Unwritable:  # fails while save_npz is writing: the old file stays whole
+        def __array__(self, *args, **kwargs):
+            raise RuntimeError("cannot be an array")
+
+    with pytest.raises(RuntimeError, match="cannot be an array"):
+        atomic.save_npz(path, {"weight": np.zeros(3), "broken": Unwritable()})
+    assert set(atomic.load_npz(path)) == set(net.params)
     assert not list(tmp_path.glob("*.tmp"))
 
 
@@ -514,15 +549,15 @@ def test_load_npz_rejects_bad_files(tmp_path):
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a zip file at all")
     with pytest.raises(ValueError, match="not a readable .npz"):
-        nn.load_npz(bad)
+        atomic.load_npz(bad)
     good = tmp_path / "good.npz"
-    nn.save_npz(good, {"a": np.arange(1000.0)})
+    atomic.save_npz(good, {"a": np.arange(1000.0)})
     trunc = tmp_path / "trunc.npz"
     trunc.write_bytes(good.read_bytes()[:300])
     with pytest.raises(ValueError, match="trunc.npz"):
-        nn.load_npz(trunc)
+        atomic.load_npz(trunc)
     with pytest.raises(ValueError, match="no such file"):
-        nn.load_npz(tmp_path / "missing.npz")
+        atomic.load_npz(tmp_path / "missing.npz")
 
 
 def test_wrong_shape_and_dtype_errors():
@@ -541,7 +576,7 @@ def test_wrong_shape_and_dtype_errors():
     with pytest.raises(ValueError, match="starts"):
         gru.forward(np.zeros((5, 2, 3), np.float32), None, np.zeros((5, 3), bool))
     with pytest.raises(ValueError, match="too small"):
-        nn.conv_gru_net((2, 10, 10), 2, rng=rng)
+        nets.conv_gru_net((2, 10, 10), 2, rng=rng)
 
 
 # ------------------------------------------------------------------ torch cross-check
@@ -552,9 +587,9 @@ def test_matches_torch_autograd(fast):
     """Forward outputs and every gradient of the Table 3 layout equal torch's (float64)."""
     torch = pytest.importorskip("torch")
     rng = np.random.default_rng(0)
-    net = nn.conv_gru_net((2, 20, 20), 2, rng=rng, channels=(4, 6), kernels=(8, 3),
-                          strides=(4, 1), fc=(10,), hidden=7, head=(5,), final_tanh=True,
-                          dtype=F64, fast=fast)
+    net = nets.conv_gru_net((2, 20, 20), 2, rng=rng, channels=(4, 6), kernels=(8, 3),
+                            strides=(4, 1), fc=(10,), hidden=7, head=(5,), final_tanh=True,
+                            dtype=F64, fast=fast)
     p = {k: torch.tensor(v, requires_grad=True) for k, v in net.params.items()}
     T, B = 5, 3
     obs = rng.standard_normal((T, B, 2, 20, 20))

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ugvlearn import atomic, nn, replay, sac, sac_checkpoint, sac_loop, sac_presets
+from ugvlearn import atomic, optim, replay, sac, sac_checkpoint, sac_loop, sac_presets
 from ugvlearn import squashed_gaussian as sg
 from ugvlearn.pendulum import Pendulum
 
@@ -167,7 +167,7 @@ def test_alpha_falls_above_the_target_entropy_and_rises_below():
     for entropy, direction in ((4.0, -1), (-6.0, +1)):
         log_alpha = np.array([math.log(0.2)])
         grad = np.zeros(1)
-        opt = nn.Adam({"a": log_alpha}, {"a": grad}, lr=1e-2)
+        opt = optim.Adam({"a": log_alpha}, {"a": grad}, lr=1e-2)
         logp = np.full(64, -entropy)
         start = log_alpha[0]
         for _ in range(20):
@@ -544,7 +544,7 @@ def test_checkpoint_round_trip_and_clear_errors(tmp_path):
     (tmp_path / "cut.npz").write_bytes(data[: len(data) // 2])
     with pytest.raises(ValueError, match="cut.npz"):
         sac.SACAgent.load(tmp_path / "cut.npz")
-    nn.save_npz(tmp_path / "other.npz", {"x": np.zeros(3)})
+    atomic.save_npz(tmp_path / "other.npz", {"x": np.zeros(3)})
     with pytest.raises(ValueError, match="not a ugvlearn SAC checkpoint"):
         sac.SACAgent.load(tmp_path / "other.npz")
     (tmp_path / "text.npz").write_text("hello")
@@ -553,11 +553,11 @@ def test_checkpoint_round_trip_and_clear_errors(tmp_path):
     with pytest.raises(ValueError, match="no such file"):
         sac.SACAgent.load(tmp_path / "missing.npz")
     # a checkpoint from another version of the config (an unknown field) names the file
-    arrays = nn.load_npz(path)
+    arrays = atomic.load_npz(path)
     meta = json.loads(arrays["meta"].tobytes().decode())
     meta["config"]["no_such_field"] = 1
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-    nn.save_npz(tmp_path / "newer.npz", arrays)
+    atomic.save_npz(tmp_path / "newer.npz", arrays)
     with pytest.raises(ValueError, match=r"newer.npz.*unknown SACConfig fields \['no_such"):
         sac.SACAgent.load(tmp_path / "newer.npz")
 

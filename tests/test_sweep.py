@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import ugvlearn
-from ugvlearn import cli, evaluate, nn, raycluster, sweep, train
+from ugvlearn import atomic, cli, evaluate, raycluster, sweep, train
 from ugvlearn import world as W
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(ugvlearn.__file__)))
@@ -34,8 +34,8 @@ def rows(path, drop=("wall_time",)):
 
 def assert_same_training(run_a, run_b):
     """Bit for bit: every array of policy.npz, and both logs but for their wall times."""
-    a, b = nn.load_npz(os.path.join(run_a, "policy.npz")), \
-        nn.load_npz(os.path.join(run_b, "policy.npz"))
+    a, b = atomic.load_npz(os.path.join(run_a, "policy.npz")), \
+        atomic.load_npz(os.path.join(run_b, "policy.npz"))
     assert a.keys() == b.keys()
     for k in a:
         assert np.array_equal(a[k], b[k]), k

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from ugvlearn import nn, selection, train
+from ugvlearn import atomic, selection, train
 
 
 def small_config(**over):
@@ -39,7 +39,7 @@ def test_run_writes_logs_checkpoint_and_config(uninterrupted):
     cfg = train.load_run_config(str(run))
     assert cfg.total_steps == 160 and cfg.preset == "tiny"
     assert (run / (run / "LATEST").read_text().strip() / "replay.npz").exists()
-    assert nn.load_npz(policy)  # a readable .npz
+    assert atomic.load_npz(policy)  # a readable .npz
 
 
 def test_resume_equals_uninterrupted(uninterrupted, tmp_path):
@@ -51,7 +51,7 @@ def test_resume_equals_uninterrupted(uninterrupted, tmp_path):
     policy = train.train(str(run), resume=True, progress=False)
     assert rows(run / "episodes.csv") == rows(full / "episodes.csv")
     assert rows(run / "updates.csv") == rows(full / "updates.csv")
-    a, b = nn.load_npz(policy), nn.load_npz(full_policy)
+    a, b = atomic.load_npz(policy), atomic.load_npz(full_policy)
     assert a.keys() == b.keys()
     for k in a:
         if k != "meta":

@@ -14,8 +14,9 @@
 # The paper's agent (Table 3) is a convolutional encoder, fully connected layers, a GRU and
 # a fully connected head. This notebook builds each piece from `ugvlearn.nn` (the plain
 # layers, written to be read), looks inside its forward and backward passes, checks every
-# gradient numerically, and finally assembles the Table 3 actor. The last section shows that
-# `ugvlearn.nn_fast`, what the trainer runs, gives the same numbers faster.
+# gradient numerically, and finally assembles the Table 3 actor (`ugvlearn.nets`) and trains
+# it a few steps (`ugvlearn.optim.Adam`). The last section shows that `ugvlearn.nn_fast`,
+# what the trainer runs, gives the same numbers faster.
 #
 # Every layer in `ugvlearn.nn` is a pair of functions:
 #
@@ -33,7 +34,7 @@ import time
 import matplotlib.pyplot as plt
 import numpy as np
 
-from ugvlearn import nn
+from ugvlearn import nets, nn, optim
 from ugvlearn.gradcheck import numeric_gradient, relative_error
 
 SMALL = os.environ.get("UGVLEARN_SMALL") == "1"
@@ -199,12 +200,12 @@ assert max(errors.values()) < 1e-6
 #
 # The module classes wrap the pairs: each has `params` and `grads` dicts (same keys,
 # torch-style names), `forward(x) -> (y, cache)` and `backward(dy, cache)`, which
-# **accumulates** into `grads` (call `zero_grad()` first). `RecurrentNet` chains an
+# **accumulates** into `grads` (call `zero_grad()` first). `nets.RecurrentNet` chains an
 # encoder, fully connected layers, a GRU and a head over (T, B) sequences: the shape of
 # Table 3. `fast=False` builds it from the plain layers above:
 
 # %%
-actor = nn.paper_actor(rng=np.random.default_rng(0), fast=False)
+actor = nets.paper_actor(rng=np.random.default_rng(0), fast=False)
 print(actor.encoder)
 print(f"{actor.num_params():,} parameters")
 Tn, Bn = (2, 2) if SMALL else (8, 4)
@@ -215,11 +216,11 @@ assert out.shape == (Tn, Bn, 2) and np.all(np.abs(out) <= 1)
 assert actor.params["pre.0.weight"].shape == (512, 3136)  # 64 * 7 * 7 features
 
 # %% [markdown]
-# One training step: forward, a loss gradient, backward, Adam. Here the "loss" pulls the
-# first action of every step towards +0.5; a few Adam steps move it there.
+# One training step: forward, a loss gradient, backward, Adam (`ugvlearn.optim`). Here the
+# "loss" pulls the first action of every step towards +0.5; a few Adam steps move it there.
 
 # %%
-opt = nn.Adam(actor.params, actor.grads, lr=1e-3)
+opt = optim.Adam(actor.params, actor.grads, lr=1e-3)
 target = 0.5
 for step in range(3 if SMALL else 20):
     out, _, cache = actor.forward(obs)
@@ -237,17 +238,17 @@ assert loss < first_loss
 # %% [markdown]
 # ## 5. The same numbers, faster: `ugvlearn.nn_fast`
 #
-# The trainer builds its networks with the default `fast=True`: `nn_fast.from_plain` turns
-# the plain net into one with the same layers and the same parameter arrays, computed in an
+# The trainer builds its networks with the default `fast=True`: `nets.from_plain` rebuilds
+# the plain net from `nn_fast`'s layers, sharing the same parameter arrays, computed in an
 # NHWC layout (one convolution's GEMM output is the next one's input), with reused buffers,
 # in-place ReLUs and one im2col shared by the SAC agent's five networks. The outputs agree
 # to float32 rounding; `SACConfig.plain_nn = True` (`ugvlearn train --set
 # sac.plain_nn=true`) trains with the plain layers instead.
 
 # %%
-plain = nn.paper_actor(rng=np.random.default_rng(1), fast=False)
-fast = nn.paper_actor(rng=np.random.default_rng(1))
-print(type(fast).__module__, fast.encoder.layers[0])
+plain = nets.paper_actor(rng=np.random.default_rng(1), fast=False)
+fast = nets.paper_actor(rng=np.random.default_rng(1))
+print(type(fast).__name__, fast.encoder.layers[0])
 times = {}
 for name, net in (("plain", plain), ("fast", fast)):
     t0 = time.perf_counter()
@@ -270,7 +271,7 @@ np.testing.assert_allclose(fast.grads["encoder.0.weight"], plain.grads["encoder.
 # * A GRU over a sequence is one GEMM for all input projections, then a loop over time;
 #   BPTT runs the loop backwards, and `starts` cuts both the memory and its gradient.
 # * Finite differences in float64 check every gradient to ~1e-8.
-# * `nn_fast` computes the same networks faster; the plain ones are a flag away.
+# * `nn_fast` computes the same layers faster; the plain ones are a flag away.
 #
 # ## Exercises
 #

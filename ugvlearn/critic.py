@@ -4,14 +4,15 @@ Read :class:`Critic`: ``features`` runs the body (conv encoder, then fc + GRU fo
 critic) once over a window of observations, and ``q`` scores any action from those features,
 so that one body pass serves the replayed action, the policy's action and (target critic) the
 next action. ``backward_q`` and ``backward_features`` are their backward passes.
-``sac.build_networks`` assembles two of them from ``nn``'s layers.
+``sac.build_networks`` assembles two of them (a body from ``nets``' builders, a head of
+``nn``'s layers).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from ugvlearn import nn
+from ugvlearn import nets, nn
 
 
 class Critic(nn.Module):
@@ -22,7 +23,7 @@ class Critic(nn.Module):
     output. Params are ``"body.<...>"`` and ``"head.<...>"``.
     """
 
-    def __init__(self, body: nn.RecurrentNet, head: nn.Sequential):
+    def __init__(self, body: nets.RecurrentNet, head: nn.Sequential):
         self.body, self.head = body, head
         self.params = {**{f"body.{k}": v for k, v in body.params.items()},
                        **{f"head.{k}": v for k, v in head.params.items()}}
@@ -31,7 +32,7 @@ class Critic(nn.Module):
 
     def features(self, obs, starts=None, patches=None):
         """obs (T, B, *obs_shape) -> (features (T, B, F), cache); ``patches``: see
-        ``nn.RecurrentNet.forward``."""
+        ``nets.RecurrentNet.forward``."""
         f, _, cache = self.body.forward(obs, None, starts, patches=patches)
         return f, cache
 

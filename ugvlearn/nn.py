@@ -7,9 +7,11 @@ Read ``linear_forward`` and ``linear_backward`` first; every layer is such a pai
 
 Then the convolution (``im2col`` -> one matrix product -> ``col2im``, beside the loops of
 ``conv2d_forward_naive``), the GRU (``gru_forward``, ``gru_backward``, beside
-``gru_forward_naive``), the modules that wrap the pairs (``Linear``, ``Conv2d``, ``ReLU``,
-``Tanh``, ``Flatten``, ``Sequential``, ``GRU``, ``RecurrentNet``), the builders of the
-paper's networks (``conv_gru_net``, ``paper_actor``), ``Adam`` and ``.npz`` files.
+``gru_forward_naive``) and the modules that wrap the pairs (``Linear``, ``Conv2d``, ``ReLU``,
+``Tanh``, ``Flatten``, ``Sequential``, ``GRU``). The networks built from them (``RecurrentNet``
+and the builders of the paper's networks) are in ``ugvlearn.nets``, Adam in
+``ugvlearn.optim``, ``.npz`` files in ``ugvlearn.atomic``. This module imports no other
+module of the package.
 
 Conventions: PyTorch's layouts and equations (``Linear.weight`` (out, in), ``Conv2d.weight``
 (O, C, kh, kw), images NCHW, GRU gate order (r, z, n)), so weights can be exchanged with
@@ -19,16 +21,13 @@ what backward needs travels in the cache. ``backward`` **accumulates** into ``gr
 loss through a critic), ``input_grad=False`` only the parameters'. float32 by default, float64
 for gradient checks; an input of another dtype than the parameters is a ``ValueError``.
 
-``ugvlearn.nn_fast`` computes the same networks faster (tested equal); the builders return
-its networks unless ``fast=False``. References: CS231n (im2col), Cho et al. 2014 and torch's
+``ugvlearn.nn_fast`` computes the same layers faster (tested equal); ``nets``' builders
+use them unless ``fast=False``. References: CS231n (im2col), Cho et al. 2014 and torch's
 ``nn.GRU`` documentation (the GRU's (G1)-(G4)).
 """
 
 from __future__ import annotations
 
-import os
-import tempfile
-import zipfile
 from typing import NamedTuple
 
 import numpy as np
@@ -333,7 +332,7 @@ class Module:
 
 
 def zeros_like_params(params: dict) -> dict:
-    """A zero array shaped like each parameter (gradients, Adam's moments)."""
+    """A zero array shaped like each parameter (the gradients)."""
     return {k: np.zeros_like(v) for k, v in params.items()}
 
 
@@ -490,229 +489,3 @@ class GRU(Module):
         dx, dh0, grads = gru_backward(dhs, cache)
         self.accumulate_grads(grads)
         return dx, dh0
-
-
-class RecurrentNetCache(NamedTuple):
-    T: int
-    B: int
-    enc: list  # encoder caches
-    pre: list  # pre-GRU caches
-    gru: GRUCache | None
-    head: list  # head caches
-
-
-class RecurrentNet(Module):
-    """encoder -> pre -> GRU -> head over (T, B) sequences: the shape of the paper's actor
-    (Table 3). The ``encoder`` (convolutions) reads every observation, fully connected ``pre``
-    layers follow, the GRU carries memory through time, fully connected ``head`` layers end.
-    ``gru=None`` is a feed-forward net (T is one more batch axis). Each part is a
-    ``Sequential`` (possibly empty); params are ``"encoder.<...>"``, ``"pre.<...>"``,
-    ``"gru.<...>"``, ``"head.<...>"``."""
-
-    def __init__(self, encoder: Sequential, pre: Sequential, gru: GRU | None, head: Sequential):
-        self.encoder, self.pre, self.gru, self.head = encoder, pre, gru, head
-        parts = {"encoder": encoder, "pre": pre, "gru": gru, "head": head}
-        self.params = {f"{name}.{k}": v for name, m in parts.items() if m is not None
-                       for k, v in m.params.items()}
-        self.grads = {f"{name}.{k}": v for name, m in parts.items() if m is not None
-                      for k, v in m.grads.items()}
-
-    @property
-    def hidden_size(self) -> int:
-        return 0 if self.gru is None else self.gru.hidden_size
-
-    def initial_state(self, batch: int) -> np.ndarray | None:
-        """Zero hidden state (B, H), or None for a feed-forward net."""
-        return None if self.gru is None else self.gru.initial_state(batch)
-
-    def input_patches(self, obs) -> None:
-        """None: a plain net shares nothing (``nn_fast.RecurrentNet`` returns its first
-        convolution's patches of obs, for other nets' ``forward(..., patches=...)``)."""
-        return None
-
-    def encoder_input(self, x, patches):
-        """What the encoder reads: the images x (T*B, *obs_shape); ``patches`` must be None."""
-        if patches is not None:
-            raise ValueError("a plain RecurrentNet takes no patches (see nn_fast)")
-        return x
-
-    def forward(self, obs, h0=None, starts=None, patches=None):
-        """obs (T, B, *obs_shape), h0 (B, H) or None (zeros), starts (T, B) bool or None,
-        patches: see :meth:`encoder_input`. Returns out (T, B, D), h_last (B, H) (None without
-        a GRU), cache: RecurrentNetCache."""
-        if obs.ndim < 3:
-            raise ValueError(f"RecurrentNet obs: expected (T, B, *obs_shape), received "
-                             f"shape {obs.shape}")
-        T, B = obs.shape[:2]
-        x = self.encoder_input(obs.reshape(T * B, *obs.shape[2:]), patches)
-        f, c_enc = self.encoder.forward(x)
-        p, c_pre = self.pre.forward(f)
-        c_gru, h_last = None, None
-        if self.gru is not None:
-            hs, c_gru = self.gru.forward(p.reshape(T, B, -1), h0, starts)
-            h_last, p = hs[-1], hs.reshape(T * B, -1)
-        out, c_head = self.head.forward(p)
-        return out.reshape(T, B, -1), h_last, RecurrentNetCache(T, B, c_enc, c_pre, c_gru,
-                                                                c_head)
-
-    def backward(self, dout, cache: RecurrentNetCache) -> None:
-        """Backpropagate dout (T, B, D) into every parameter's grads (not into obs)."""
-        T, B = cache.T, cache.B
-        d = self.head.backward(dout.reshape(T * B, -1), cache.head)
-        if self.gru is not None:
-            d = self.gru.backward(d.reshape(T, B, -1), cache.gru)[0].reshape(T * B, -1)
-        d = self.pre.backward(d, cache.pre, input_grad=bool(self.encoder.params))
-        if self.encoder.params:
-            self.encoder.backward(d, cache.enc, input_grad=False)
-
-
-# ============================================================================ builders
-
-
-def conv_gru_net(obs_shape=(2, 84, 84), out_dim=2, *, rng: np.random.Generator,
-                 channels=(32, 64, 64), kernels=(8, 4, 3), strides=(4, 2, 1), fc=(512, 256),
-                 hidden=512, head=(256, 128), final_tanh=False, dtype=np.float32,
-                 fast: bool = True) -> RecurrentNet:
-    """The paper's network family (Table 3), every size a parameter: obs (T, B, C, H, W) ->
-    [Conv + ReLU] x len(channels) -> Flatten -> [Linear + ReLU] x len(fc) -> GRU(hidden)
-    (none if 0) -> [Linear + ReLU] x len(head) -> Linear(out_dim) [-> Tanh].
-
-    ``fast``: the same net, same parameters, from ``nn_fast.from_plain`` (the trainer's
-    default); ``False``: this module's plain layers."""
-    C, H, W = obs_shape
-    conv, c_in = [], C
-    for c_out, k, s in zip(channels, kernels, strides):
-        conv += [Conv2d(c_in, c_out, k, s, rng=rng, dtype=dtype), ReLU()]
-        c_in, H, W = c_out, conv_output_size(H, k, s), conv_output_size(W, k, s)
-        if H < 1 or W < 1:
-            raise ValueError(f"observation {obs_shape} is too small for the conv stack")
-    return _mlp_gru(Sequential(*conv, Flatten()), c_in * H * W, fc, hidden, head, out_dim,
-                    final_tanh, rng, dtype, fast)
-
-
-def mlp_net(in_dim, out_dim, *, rng: np.random.Generator, fc=(256, 256), hidden=0, head=(),
-            final_tanh=False, dtype=np.float32, fast: bool = True) -> RecurrentNet:
-    """:func:`conv_gru_net` without the convolutions, on flat observations (T, B, in_dim)."""
-    return _mlp_gru(Sequential(), in_dim, fc, hidden, head, out_dim, final_tanh, rng, dtype,
-                    fast)
-
-
-def _mlp_gru(encoder, n_in, fc, hidden, head, out_dim, final_tanh, rng, dtype, fast):
-    pre = []
-    for n in fc:
-        pre += [Linear(n_in, n, rng=rng, dtype=dtype), ReLU()]
-        n_in = n
-    gru = None
-    if hidden:
-        gru, n_in = GRU(n_in, hidden, rng=rng, dtype=dtype), hidden
-    post = []
-    for n in head:
-        post += [Linear(n_in, n, rng=rng, dtype=dtype), ReLU()]
-        n_in = n
-    post += [Linear(n_in, out_dim, rng=rng, dtype=dtype)] + ([Tanh()] if final_tanh else [])
-    net = RecurrentNet(encoder, Sequential(*pre), gru, Sequential(*post))
-    if not fast:
-        return net
-    from ugvlearn import nn_fast  # nn_fast builds on this module: imported only when asked
-
-    return nn_fast.from_plain(net)
-
-
-def paper_actor(out_dim: int = 2, *, rng: np.random.Generator, final_tanh: bool = True,
-                dtype=np.float32, fast: bool = True) -> RecurrentNet:
-    """The actor of Table 3: Conv(2->32, k8, s4), Conv(32->64, k4, s2), Conv(64->64, k3, s1)
-    (each + ReLU), Flatten (64*7*7 = 3136), Linear 3136->512, 512->256 (+ReLU), GRU(256 ->
-    512), Linear 512->256, 256->128 (+ReLU), 128->out_dim (+Tanh). A SAC actor has out_dim =
-    2*dim(A) and no Tanh (the policy squashes)."""
-    return conv_gru_net((2, 84, 84), out_dim, rng=rng, final_tanh=final_tanh, dtype=dtype,
-                        fast=fast)
-
-
-# ============================================================================ Adam, .npz files
-
-
-class Adam:
-    """Adam (Kingma & Ba 2015), torch's ``optim.Adam`` without weight decay, updating
-    ``params`` in place; per parameter p with gradient g at step t:
-
-        m <- b1 m + (1 - b1) g;    v <- b2 v + (1 - b2) g^2
-        p <- p - lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 - b2^t) + eps)
-
-    ``max_grad_norm``: if set, the grads are first scaled so that their global L2 norm (over
-    this optimiser's parameters) is at most this; ``step`` returns the norm before."""
-
-    def __init__(self, params: dict, grads: dict, lr: float = 1e-3, betas=(0.9, 0.999),
-                 eps: float = 1e-8, max_grad_norm: float | None = None):
-        if set(params) != set(grads):
-            raise ValueError("Adam: params and grads must have the same keys")
-        if not lr > 0:
-            raise ValueError(f"Adam: lr must be positive, received {lr}")
-        self.params, self.grads = params, grads
-        self.lr, self.betas, self.eps, self.max_grad_norm = lr, betas, eps, max_grad_norm
-        self.t, self.m, self.v = 0, zeros_like_params(params), zeros_like_params(params)
-
-    def step(self) -> float:
-        """Apply one update from the current grads; returns the global grad norm (unclipped)."""
-        norm = float(np.sqrt(sum(float(np.vdot(g, g)) for g in self.grads.values())))
-        scale = 1.0
-        if self.max_grad_norm is not None and norm > self.max_grad_norm:
-            scale = self.max_grad_norm / (norm + 1e-6)
-        self.t += 1
-        b1, b2 = self.betas
-        step_size, root_c2 = self.lr / (1 - b1 ** self.t), np.sqrt(1 - b2 ** self.t)
-        for k, p in self.params.items():
-            g = self.grads[k] if scale == 1.0 else self.grads[k] * scale
-            m, v = self.m[k], self.v[k]
-            m *= b1
-            m += (1 - b1) * g
-            v *= b2
-            v += (1 - b2) * g * g
-            p -= (step_size * m / (np.sqrt(v) / root_c2 + self.eps)).astype(p.dtype)
-        return norm
-
-    def state_dict(self) -> dict:
-        """Flat dict of arrays: ``t``, ``m.<key>``, ``v.<key>`` (savable with save_npz)."""
-        return {"t": np.array(self.t), **{f"m.{k}": v.copy() for k, v in self.m.items()},
-                **{f"v.{k}": v.copy() for k, v in self.v.items()}}
-
-    def load_state_dict(self, state: dict) -> None:
-        """Restore :meth:`state_dict`; a key or shape mismatch is a ``ValueError``."""
-        mine = self.state_dict()
-        if set(state) != set(mine):
-            raise ValueError(f"Adam state mismatch: missing {sorted(set(mine) - set(state))}, "
-                             f"unexpected {sorted(set(state) - set(mine))}")
-        for key, buf in mine.items():
-            if np.shape(state[key]) != buf.shape:
-                raise ValueError(f"Adam state: '{key}' has shape {np.shape(state[key])}, "
-                                 f"expected {buf.shape}")
-        self.t = int(state["t"])
-        for k in self.m:
-            self.m[k][...], self.v[k][...] = state[f"m.{k}"], state[f"v.{k}"]
-
-
-def save_npz(path, arrays: dict) -> None:
-    """Write a dict of arrays to ``path`` (.npz) atomically (a temp file, then a rename): a
-    crash mid-write leaves any previous file at ``path`` intact."""
-    path = os.fspath(path)
-    fd, tmp = tempfile.mkstemp(suffix=".npz.tmp", dir=os.path.dirname(os.path.abspath(path)))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **{k: np.asarray(v) for k, v in arrays.items()})
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def load_npz(path) -> dict:
-    """The dict of arrays in ``path`` (``allow_pickle=False``); a missing, truncated or
-    foreign file is a ``ValueError`` naming it."""
-    path = os.fspath(path)
-    if not os.path.exists(path):
-        raise ValueError(f"cannot load '{path}': no such file")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            return {k: data[k] for k in data.files}
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
-        raise ValueError(f"cannot load '{path}': not a readable .npz archive ({e})") from e

@@ -1,16 +1,17 @@
-"""The networks of ``ugvlearn.nn``, computed faster: same layers, same parameter arrays, the
-same numbers (tests/test_nn.py checks them against the plain layers). The trainer uses these.
+"""The layers of ``ugvlearn.nn``, computed faster: same parameter arrays, the same numbers
+(tests/test_nn.py checks them against the plain layers). The trainer's networks use these.
 
-Read ``nn`` first; then ``from_plain``, which turns a plain network into a fast one, then
-``Conv2d`` and ``conv2d_gemm_forward``. What makes them faster than ``nn``:
+Read ``nn`` first; then ``Conv2d`` and ``conv2d_gemm_forward``. ``nets.from_plain`` rebuilds a
+plain network from these layers (this module imports only ``nn``). What makes them
+faster than ``nn``:
 
 * **NHWC inside the conv stack.** Patches are read in (kh, kw, C) order, so one convolution's
   GEMM output (N*Ho*Wo, O) *is* the next convolution's input; no transpose between layers.
   The first layer reads the NCHW observations directly; ``ToNCHW`` before the ``Flatten``
   restores torch's feature order, so the weights stay exchangeable.
 * **One im2col for several nets.** The SAC agent's five networks start with the same
-  convolution of the same observations: ``RecurrentNet.input_patches`` builds the patches
-  once (``Patches``) and ``forward(obs, patches=...)`` reads them.
+  convolution of the same observations: ``nets.FastRecurrentNet.input_patches`` builds the
+  patches once (``Patches``) and ``forward(obs, patches=...)`` reads them.
 * **No patch-gradient matrix.** ``conv2d_input_grad`` computes dx with one small GEMM and
   one strided add per kernel offset instead of ``col2im(dy W_mat^T)``.
 * **Reused memory.** ``Workspace`` hands the big temporaries (patches, conv outputs and
@@ -399,55 +400,3 @@ class ToNCHW(nn.ReLU):
 
     def backward(self, dy, cache, param_grads=True, input_grad=True):
         return np.ascontiguousarray(dy.transpose(0, 2, 3, 1)) if input_grad else None
-
-
-class RecurrentNet(nn.RecurrentNet):
-    """``nn.RecurrentNet`` whose first convolution can read patches shared between nets."""
-
-    def input_patches(self, obs) -> Patches | None:
-        """The first convolution's im2col of obs (T, B, *obs_shape): a :class:`Patches` with
-        cols (T*B*Ho*Wo, kh*kw*C), to share with other nets that start with the same
-        convolution (``forward(obs, patches=...)``); None when the encoder does not start
-        with a fast convolution."""
-        first = self.encoder.layers[0] if self.encoder.layers else None
-        if not isinstance(first, Conv2d):
-            return None
-        return first.patches(obs.reshape(-1, *obs.shape[2:]))
-
-    def encoder_input(self, x, patches):
-        """The images x (T*B, *obs_shape), or ``patches`` (``input_patches`` of the same
-        images, by this or another net) for the first convolution to read instead."""
-        if patches is None:
-            return x
-        if patches.x_shape != x.shape:
-            raise ValueError(f"RecurrentNet patches: made from images {patches.x_shape}, "
-                             f"obs holds {x.shape}")
-        return patches
-
-
-def from_plain(net: nn.RecurrentNet) -> RecurrentNet:
-    """The same network, sharing ``net``'s parameter arrays, in the fast layers: convolutions
-    in NHWC (the first reads NCHW) and a ``ToNCHW`` before their ``Flatten``, ReLUs after a
-    Linear or Conv2d in place. Same outputs and gradients (bit for bit where the arithmetic
-    is the same: everything but the convolutions)."""
-    return RecurrentNet(_fast_layers(net.encoder), _fast_layers(net.pre), net.gru,
-                        _fast_layers(net.head))
-
-
-def _fast_layers(seq: nn.Sequential) -> nn.Sequential:
-    layers, nhwc = [], False
-    for m in seq.layers:
-        if type(m) is nn.Conv2d:
-            first = not any(isinstance(x, Conv2d) for x in layers)
-            layers.append(Conv2d(m, "NCHW->NHWC" if first else "NHWC"))
-            nhwc = True
-        elif type(m) is nn.ReLU and layers and isinstance(layers[-1], (Conv2d, nn.Linear)):
-            layers.append(ReLU())
-        elif type(m) is nn.Flatten and nhwc:
-            layers += [ToNCHW(), m]
-            nhwc = False
-        elif nhwc and type(m) is not nn.ReLU:
-            raise ValueError(f"from_plain: no NHWC version of {m!r} after a convolution")
-        else:
-            layers.append(m)
-    return nn.Sequential(*layers)

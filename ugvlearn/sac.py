@@ -27,7 +27,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ugvlearn import nn, sac_checkpoint
+from ugvlearn import nets, nn, optim, sac_checkpoint
 from ugvlearn.critic import Critic
 from ugvlearn.replay import ReplayBuffer, SequenceReplayBuffer
 from ugvlearn.squashed_gaussian import (
@@ -260,14 +260,14 @@ def build_networks(obs_shape, action_dim: int, cfg: "SACConfig", rng: np.random.
 
     def trunk(out_dim, fc, hidden, head):
         if cfg.conv:
-            return nn.conv_gru_net(tuple(obs_shape), out_dim, rng=rng, channels=cfg.channels,
-                                   kernels=cfg.kernels, strides=cfg.strides,
-                                   fc=fc, hidden=hidden, head=head, dtype=dtype, fast=fast)
+            return nets.conv_gru_net(tuple(obs_shape), out_dim, rng=rng, channels=cfg.channels,
+                                     kernels=cfg.kernels, strides=cfg.strides,
+                                     fc=fc, hidden=hidden, head=head, dtype=dtype, fast=fast)
         if len(obs_shape) != 1:
             raise ValueError(f"an MLP agent needs flat observations, received {obs_shape}; "
                              "set conv=True for images")
-        return nn.mlp_net(obs_shape[0], out_dim, rng=rng, fc=fc, hidden=hidden, head=head,
-                          dtype=dtype, fast=fast)
+        return nets.mlp_net(obs_shape[0], out_dim, rng=rng, fc=fc, hidden=hidden, head=head,
+                            dtype=dtype, fast=fast)
 
     actor = trunk(2 * A, cfg.fc, cfg.gru_hidden, cfg.head)
     critics = []
@@ -396,11 +396,11 @@ class SACAgent:
         self.log_alpha = np.array([math.log(cfg.alpha0)], dtype=np.float64)
         self.log_alpha_grad = np.zeros(1)
         self.target_entropy = float(-A if cfg.target_entropy is None else cfg.target_entropy)
-        self.actor_opt = nn.Adam(self.actor.params, self.actor.grads, cfg.actor_lr)
-        self.critic1_opt = nn.Adam(self.critic1.params, self.critic1.grads, cfg.critic_lr)
-        self.critic2_opt = nn.Adam(self.critic2.params, self.critic2.grads, cfg.critic_lr)
-        self.alpha_opt = nn.Adam({"log_alpha": self.log_alpha},
-                                 {"log_alpha": self.log_alpha_grad}, cfg.alpha_lr)
+        self.actor_opt = optim.Adam(self.actor.params, self.actor.grads, cfg.actor_lr)
+        self.critic1_opt = optim.Adam(self.critic1.params, self.critic1.grads, cfg.critic_lr)
+        self.critic2_opt = optim.Adam(self.critic2.params, self.critic2.grads, cfg.critic_lr)
+        self.alpha_opt = optim.Adam({"log_alpha": self.log_alpha},
+                                    {"log_alpha": self.log_alpha_grad}, cfg.alpha_lr)
         buffer_cls = SequenceReplayBuffer if cfg.recurrent else ReplayBuffer
         self.buffer = buffer_cls(cfg.buffer_size, self.obs_shape, A,
                                  obs_dtype=np.dtype(cfg.obs_dtype),

@@ -8,9 +8,9 @@ Read :func:`save_agent` and :func:`load_agent` (what ``sac.SACAgent.save`` and
     meta           uint8 bytes of a JSON object: format, config, obs_shape, low, high,
                    updates, rng (the agent's bit-generator state), actor_only
 
-The file is written atomically (``nn.save_npz``), read with ``allow_pickle=False``, and the
-agent's config also goes, as JSON, to ``<path>.json`` beside it. This module knows the file,
-not the agent's class: it reads the agent's public attributes and imports only ``nn`` and
+The file is written atomically (``atomic.save_npz``), read with ``allow_pickle=False``, and
+the agent's config also goes, as JSON, to ``<path>.json`` beside it. This module knows the
+file, not the agent's class: it reads the agent's public attributes and imports only
 ``atomic`` (``sac`` imports it, not the other way round).
 """
 
@@ -22,8 +22,7 @@ import os
 
 import numpy as np
 
-from ugvlearn import nn
-from ugvlearn.atomic import write_text_atomic
+from ugvlearn.atomic import load_npz, save_npz, write_text_atomic
 
 FORMAT = "ugvlearn.sac/1"
 """Written into every checkpoint's meta; :func:`read` refuses any other."""
@@ -63,7 +62,7 @@ def write(path, named: dict, log_alpha: np.ndarray, meta: dict, config_json: str
     arrays["log_alpha"] = log_alpha.copy()
     meta = {"format": FORMAT, **meta}
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-    nn.save_npz(path, arrays)
+    save_npz(path, arrays)
     write_text_atomic(os.fspath(path) + ".json", config_json)
 
 
@@ -73,7 +72,7 @@ def read(path) -> tuple[dict, dict]:
     A missing, truncated or foreign file, corrupt metadata or another format raise
     ``ValueError`` naming the file.
     """
-    arrays = nn.load_npz(path)
+    arrays = load_npz(path)
     if "meta" not in arrays or arrays["meta"].dtype != np.uint8:
         raise ValueError(f"'{path}' is not a ugvlearn SAC checkpoint (no 'meta' entry)")
     try:

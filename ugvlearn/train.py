@@ -50,9 +50,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ugvlearn import configs, nn, sac, sac_loop, sac_presets
+from ugvlearn import configs, sac, sac_loop, sac_presets
 from ugvlearn import world as W
-from ugvlearn.atomic import write_json_atomic, write_text_atomic
+from ugvlearn.atomic import load_npz, save_npz, write_json_atomic, write_text_atomic
 from ugvlearn.env import EnvConfig, ParamControlEnv
 from ugvlearn.overrides import apply_override
 from ugvlearn.progress import progress_bar
@@ -218,7 +218,7 @@ def save_checkpoint(run_dir: str, agent: sac.SACAgent, state: RunState) -> str:
     os.makedirs(tmp)
     agent.save(os.path.join(tmp, "agent.npz"))
     arrays, scalars = agent.buffer.state()
-    nn.save_npz(os.path.join(tmp, "replay.npz"), arrays)
+    save_npz(os.path.join(tmp, "replay.npz"), arrays)
     write_json_atomic(os.path.join(tmp, "state.json"),
                 {"run": dataclasses.asdict(state), "replay": scalars})
     shutil.rmtree(final, ignore_errors=True)
@@ -241,7 +241,7 @@ def load_checkpoint(run_dir: str) -> tuple[sac.SACAgent, RunState]:
         agent = sac.SACAgent.load(os.path.join(folder, "agent.npz"))
         with open(os.path.join(folder, "state.json")) as f:
             meta = json.load(f)
-        agent.buffer.load_state(nn.load_npz(os.path.join(folder, "replay.npz")),
+        agent.buffer.load_state(load_npz(os.path.join(folder, "replay.npz")),
                                 meta["replay"])
         state = RunState(**meta["run"])
     except (OSError, KeyError, TypeError, json.JSONDecodeError) as e:
