@@ -19,7 +19,7 @@
 #
 # Here we write Algorithm 1 down, train a *tiny* agent for a few hundred steps, check its logs
 # against the algorithm, evaluate it, and look at the figures. `ugvlearn train` (the laptop
-# preset, about 25 minutes) is how the shipped policy was made; the last section loads it.
+# preset, 45-55 minutes on 2 cores) is how the shipped policy was made; the last section loads it.
 # The exercises' answers are in `tutorials/solutions/06_training.py`.
 
 # %%
@@ -178,12 +178,21 @@ for name in ("trajectories.png", "profiles.png"):
 # ## 6 · The shipped policy
 #
 # A tiny agent after a few hundred steps has learned little. The policy that ships with the
-# package was trained by `ugvlearn train` (laptop preset: 30k steps, about 25 minutes);
-# `ugvlearn demo` evaluates it. Its full results are in `benchmarks/RESULTS.md`: on 200 test
-# maps it is 58 % faster than the baseline at 98 % success (the baseline: 99.5 %), and its
-# success-weighted score (0.663) is above every fixed setting's (the best: 0.625; paired
-# 95 % CI of the difference [+0.004, +0.071]). Three more seeds of the same preset also beat
-# every fixed setting's score, at 94, 94 and 98 % success (RL runs vary a lot; RESULTS.md).
+# package was trained by `ugvlearn train` (laptop preset: 30k steps; 45-55 minutes on a 2-core
+# machine with selection and evaluation); `ugvlearn demo` evaluates it.
+#
+# *The paper's claim* is about the baseline only: about 28 % shorter travel than fixed
+# (1.5 m/s, 6 m/s²). *Ours*, measured on maps no development step chose by
+# (`benchmarks/RESULTS.md` has every table, with paired 95 % CIs): four training seeds of the
+# laptop preset, on the 100 `val` maps, drive 58-60 % faster than the baseline, at 95 % success
+# each against its 99 %, with scores 0.647-0.670 against its 0.280. That is the paper's claim
+# with room to spare, paid for with 4 points of success. Against the strongest comparators it is
+# a lesson: the hand-written rule `probe-2.5` (full speed unless the probe channel the agent
+# sees is marked, then 2.5 m/s) scores 0.649 at 97 % -- a tie with the learned policy -- and the
+# rule `replan` (the fastest of four speeds whose own plan passes) 0.705 at 98 %, above every
+# seed. The laptop preset departs from the paper in six ways (probe channel, two speeds,
+# collision -20, a progress reward, gamma 0.95, other learning rates: `train.laptop_preset`'s
+# docstring says why and what each did).
 #
 # Its observation has a third channel, the *probe* (`env.plan_horizon`): the plan the planner
 # would make at full speed from the current state, drawn −1 where it needs more lateral grip
@@ -239,8 +248,8 @@ if shipped is not None:
 # beyond; in the profiles figure's three maps its a_max falls to about 6 m/s² (gentler plans)
 # along the obstacle-near stretches. Fixed settings cannot do this: a fast one slides in the
 # sharp swerves, a slow one wastes the open stretches. A hand-written rule that goes full speed
-# unless the probe is marked, then 2.5 m/s, reaches the goal more often (99 %, RESULTS.md): the
-# agent has not learned all there is to learn.
+# unless the probe is marked, then 2.5 m/s, reaches the goal more often (97 % on `val`, against
+# the policy's 95 %) at the same score: the agent has not learned more than that rule knows.
 #
 # Three changes from the paper made this policy (RESULTS.md, sessions 6-9). First, the time a
 # faster step saves was invisible to the critics: the goal is rarely inside the window, so it

@@ -92,8 +92,9 @@ class TrainConfig:
 
 
 def laptop_preset() -> TrainConfig:
-    """Sized to train on a 2-core laptop in under 30 minutes (26.4 measured in all, selection
-    and evaluation included, with another job on the second core; ``benchmarks/RESULTS.md``):
+    """Sized to train on a 2-core laptop: 26.4 minutes in all on the machine of session 9
+    (Intel), 45-55 on this project's current 2-core AMD machine (two seeds side by side),
+    selection and evaluation included (``benchmarks/RESULTS.md``):
     ``sac_presets.small_conv_config``'s networks on the paper's 8.4 m window at 0.2 m per cell
     (42 x 42), 30k env steps, one SAC update every other step.
 
@@ -119,6 +120,11 @@ def laptop_preset() -> TrainConfig:
       decisive, slowing to about 3.2 m/s where 2.5 was needed. The fast speed is 4.0, not the
       top of the range: braking on the tyres' 3.4 m/s^2 plus one control period of reaction
       takes 3.5 m at 4.0 m/s, inside the 4.2 m the observation shows ahead, but 4.3 m at 4.5.
+
+    The paper claims only a shorter travel time than the fixed baseline (about 28 %); this
+    preset's four seeds reach 58-60 % at 95 % success (the baseline 99 %) on the ``val`` maps,
+    and tie the hand-written rule ``probe-2.5`` that reads the same probe channel, while the
+    rule ``replan`` beats them (``benchmarks/RESULTS.md``, issue 20).
 
     The evaluation always reports outcomes, never these rewards. The run ends with model
     selection: the actor of each of its 10 checkpoints is scored on 50 ``val`` maps and the
