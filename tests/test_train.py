@@ -1,6 +1,7 @@
 """Training (Algorithm 1): logs, checkpoints, resume == uninterrupted, errors."""
 
 import csv
+import dataclasses
 import json
 
 import numpy as np
@@ -256,3 +257,15 @@ def test_imports_go_one_way():
                            ("ugvlearn.sac", "ugvlearn.env")):
         code = f"import sys, {module}; assert {banned!r} not in sys.modules"
         subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_an_override_through_a_none_config_starts_from_its_defaults():
+    """`--set env.planner.extras=false` switches the trainer to the plain EGO planner although
+    the presets leave `env.planner` None (the planner's defaults)."""
+    from ugvlearn import planner as P
+
+    assert train.make_config("tiny").env.planner is None
+    cfg = train.make_config("tiny", ["env.planner.extras=false"])
+    assert cfg.env.planner == dataclasses.replace(P.PlannerConfig(), extras=False)
+    with pytest.raises(ValueError, match="int has no fields"):
+        train.make_config("tiny", ["seed.x=1"])

@@ -2,13 +2,16 @@
 
 Read :func:`apply_override`: ``apply_override(cfg, "sac.batch_size=32")`` returns a copy of
 ``cfg`` with that field set; dotted keys reach nested dataclasses, and the value must fit the
-type of the field's current value (:func:`_coerce`).
+type of the field's current value (:func:`_coerce`). A key that goes through a field left
+``None`` whose type is a dataclass (``env.planner``: ``PlannerConfig | None``) starts from
+that dataclass's defaults: ``--set env.planner.extras=false`` is the plain EGO planner.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import typing
 
 
 def apply_override(obj, item: str):
@@ -36,6 +39,8 @@ def _set_path(obj, path: list, value, key: str):
                          f"fields: {sorted(names)}")
     current = getattr(obj, path[0])
     if len(path) > 1:
+        if current is None:
+            current = _default_of(type(obj), path[0], key)
         new = _set_path(current, path[1:], value, key)
     else:
         new = _coerce(current, value, key)
@@ -60,3 +65,13 @@ def _coerce(current, value, key: str):
     if kind is str and isinstance(value, str):
         return value
     raise ValueError(f"override {key!r}: expected a value like {current!r}, got {value!r}")
+
+
+def _default_of(cls, name: str, key: str):
+    """The default instance of the dataclass among field ``name``'s types (``X | None``)."""
+    hint = typing.get_type_hints(cls)[name]
+    kinds = [t for t in typing.get_args(hint) or (hint,) if dataclasses.is_dataclass(t)]
+    if len(kinds) != 1:
+        raise ValueError(f"override {key!r}: {cls.__name__}.{name} is None and has no "
+                         "config type to start from")
+    return kinds[0]()
