@@ -91,18 +91,16 @@ def test_masks_and_mode_numbers_match_the_mavlink_spec():
     assert MP.mode_name(MP.AUTOPILOT_PX4, 393216) == "offboard"
 
 
-class Arc:
-    """A quarter circle of radius 5 m from (0, 0) heading east, turning left, at 2 m/s."""
+Arc = SP.ArcTrajectory    # a quarter circle of radius 5 m from (0, 0) heading east, 2 m/s
 
-    duration = 0.5 * math.pi * 5.0 / 2.0
 
-    def position(self, t):
-        a = 2.0 * np.asarray(t, float) / 5.0
-        return np.stack([5.0 * np.sin(a), 5.0 * (1 - np.cos(a))], axis=-1)
-
-    def velocity(self, t):
-        a = 2.0 * np.asarray(t, float) / 5.0
-        return 2.0 * np.stack([np.cos(a), np.sin(a)], axis=-1)
+def test_arc_trajectory_velocity_is_the_derivative_of_its_position():
+    arc = SP.ArcTrajectory()
+    t = np.linspace(0.0, arc.duration, 7)
+    h = 1e-6
+    fd = (arc.position(t + h) - arc.position(t - h)) / (2 * h)
+    np.testing.assert_allclose(arc.velocity(t), fd, atol=1e-6)
+    np.testing.assert_allclose(arc.position(arc.duration), [5.0, 5.0], atol=1e-12)
 
 
 def rover_at(p, yaw=0.0, speed=0.0):

@@ -107,18 +107,7 @@ assert np.isclose(MP.ned_yaw_to_world(MP.world_yaw_to_ned(0.7)), 0.7)
 # speed loop (it overshoots a ramp by ~20 %).
 
 # %%
-class Arc:
-    """A plan: a quarter circle of radius 5 m from (0, 0) heading east, turning left, 2 m/s."""
-
-    duration = 0.5 * np.pi * 5.0 / 2.0
-
-    def position(self, t):
-        a = 2.0 * np.asarray(t, float) / 5.0
-        return np.stack([5.0 * np.sin(a), 5.0 * (1 - np.cos(a))], axis=-1)
-
-    def velocity(self, t):
-        a = 2.0 * np.asarray(t, float) / 5.0
-        return 2.0 * np.stack([np.cos(a), np.sin(a)], axis=-1)
+Arc = SP.ArcTrajectory    # a quarter circle of radius 5 m from (0, 0) heading east, 2 m/s
 
 
 cfg = M.ClientConfig()
@@ -130,7 +119,7 @@ for form in (SP.FORM_TRAJECTORY, SP.FORM_HEADING):
 ap = SP.trajectory_setpoint(SP.FORM_HEADING, Arc(), 0.0, rover, cfg)
 assert ap.type_mask & MP.IGNORE_ACC == MP.IGNORE_ACC and ap.type_mask & MP.IGNORE_POS
 assert np.degrees(np.arctan2(ap.velocity[1], ap.velocity[0])) > 5      # it turns with the plan
-stop = SP.trajectory_setpoint(SP.FORM_HEADING, Arc(), Arc.duration, rover, cfg)
+stop = SP.trajectory_setpoint(SP.FORM_HEADING, Arc(), Arc().duration, rover, cfg)
 print("at the end:", stop.type_mask, stop.velocity, "yaw", stop.yaw)
 assert stop.type_mask == MP.MASK_VEL_YAW and not stop.velocity.any()
 

@@ -240,3 +240,32 @@ class LineTrajectory:
     def acceleration(self, t) -> np.ndarray:
         """(2,) m/s^2 at time ``t``."""
         return self._s(t)[2] * self._dir()
+
+
+@dataclass(frozen=True)
+class ArcTrajectory:
+    """A left-turning circular arc from (0, 0) heading +x at constant speed (for tests and
+    the tutorial: where the plan's direction differs from the rover's heading).
+
+    ``position(t) = r (sin(v t / r), 1 - cos(v t / r))``, ``velocity(t) = v (cos, sin)(v t /
+    r)``, each (..., 2) world; no ``acceleration`` (the trajectory form then sends zero).
+
+    Attributes:
+        radius: metres. speed: m/s. angle: radians turned by the end (pi / 2: a quarter).
+    """
+
+    radius: float = 5.0
+    speed: float = 2.0
+    angle: float = 0.5 * math.pi
+
+    @property
+    def duration(self) -> float:
+        return self.angle * self.radius / self.speed
+
+    def position(self, t):
+        a = self.speed * np.asarray(t, float) / self.radius
+        return np.stack([self.radius * np.sin(a), self.radius * (1 - np.cos(a))], axis=-1)
+
+    def velocity(self, t):
+        a = self.speed * np.asarray(t, float) / self.radius
+        return self.speed * np.stack([np.cos(a), np.sin(a)], axis=-1)

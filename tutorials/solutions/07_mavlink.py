@@ -81,18 +81,7 @@ assert lead.velocity_lead == W.ControllerConfig().speed_lookahead
 # a goal at 90° would be circled, never reached (issue 18).
 
 # %%
-class Arc:
-    """A quarter circle of radius 5 m from (0, 0) heading east, turning left, 2 m/s."""
-
-    duration = 0.5 * np.pi * 5.0 / 2.0
-
-    def position(self, t):
-        a = 2.0 * np.asarray(t, float) / 5.0
-        return np.stack([5.0 * np.sin(a), 5.0 * (1 - np.cos(a))], axis=-1)
-
-    def velocity(self, t):
-        a = 2.0 * np.asarray(t, float) / 5.0
-        return 2.0 * np.stack([np.cos(a), np.sin(a)], axis=-1)
+Arc = SP.ArcTrajectory    # a quarter circle of radius 5 m from (0, 0) heading east, 2 m/s
 
 
 moving = MP.VehicleState(0.0, np.zeros(2), np.array([2.0, 0.0]), 0.0, 0.0, 0.0)
