@@ -44,20 +44,28 @@ def from_dict(cls, d: dict):
     return cls(**kwargs)
 
 
+def drop_removed(d: dict, removed: dict, since: str, what: str, exempt=()) -> dict:
+    """A copy of the saved config ``d`` without the fields of ``removed`` (path tuple -> the
+    one value whose behaviour remains). Each must hold that value, unless its path is in
+    ``exempt``; else ``ValueError`` naming them and ``since``, the last commit that has them."""
+    d = {k: dict(v) if isinstance(v, dict) else v for k, v in d.items()}
+    bad = {}
+    for path, kept in removed.items():
+        holder = d if len(path) == 1 else d.get(path[0], {})
+        if path[-1] in holder:
+            value = holder.pop(path[-1])
+            if value != kept and path not in exempt:
+                bad[".".join(path)] = value
+    if bad:
+        held = ", ".join(f"{k} = {v!r}" for k, v in bad.items())
+        raise ValueError(f"{what}: {list(bad)} were removed after commit {since} ({held}: "
+                         "load it with that commit)")
+    return d
+
+
 def upgrade_env_dict(env: dict) -> dict:
     """A saved env config (dict) without the options of :data:`REMOVED_ENV_OPTIONS`, each of
     which must hold the value whose behaviour remains (``plan_probe`` may be anything when
     there is no third channel); else ``ValueError`` naming them."""
-    env = dict(env)
-    if isinstance(env.get("world"), dict):
-        env["world"] = dict(env["world"])
-    bad = []
-    for path, kept in REMOVED_ENV_OPTIONS.items():
-        holder = env if len(path) == 1 else env.get(path[0], {})
-        if path[-1] in holder and holder.pop(path[-1]) != kept and not (
-                path == ("plan_probe",) and not env.get("plan_horizon")):
-            bad.append(".".join(path))
-    if bad:
-        raise ValueError(f"this run uses env options removed after commit 08f2ded "
-                         f"({', '.join(bad)}); load it with that commit")
-    return env
+    exempt = () if env.get("plan_horizon") else (("plan_probe",),)
+    return drop_removed(env, REMOVED_ENV_OPTIONS, "08f2ded", "run config", exempt)
