@@ -1,7 +1,7 @@
 """How much a trained policy leaves on the table (issue 6, criteria 2 and 3): its own actions
 against the same actions made more decisive, on the held-out maps.
 
-    python benchmarks/bench_policy_variants.py RUN [--maps 200] [--workers 2]
+    python benchmarks/bench_policy_variants.py RUN [--set-name test] [--maps N] [--workers 2]
         [--variants asis a-low snap a-low+snap] [--snap-at 3.5] [--snap-low 2.5]
 
 Runs the policy of ``RUN`` (``policy.npz`` and its ``config.json``) deterministically, as
@@ -68,14 +68,18 @@ def run_map(args) -> dict:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run")
-    ap.add_argument("--maps", type=int, default=200)
+    ap.add_argument("--set-name", default=EVAL.eval_set,
+                    choices=sorted(set(W.EVAL_SETS) - {"final"}),
+                    help="the map set (default: test, a development set; final is for claims, "
+                         "not for ideas)")
+    ap.add_argument("--maps", type=int, default=None, help="its first N maps (default: all)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     ap.add_argument("--snap-at", type=float, default=3.5)
     ap.add_argument("--snap-low", type=float, default=2.5)
     args = ap.parse_args(argv)
-    seeds = W.evaluation_seeds(EVAL.eval_set, args.maps)
-    print(f"{args.run}, {args.maps} test maps; snap: v_max >= {args.snap_at:g} -> top, "
+    seeds = W.evaluation_seeds(args.set_name, args.maps)
+    print(f"{args.run}, {len(seeds)} {args.set_name} maps; snap: v_max >= {args.snap_at:g} -> top, "
           f"else {args.snap_low:g}")
     print("| variant | success | travel s | score | mean v_max | mean a_max |")
     print("|---|---|---|---|---|---|")

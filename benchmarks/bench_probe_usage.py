@@ -4,7 +4,7 @@
 
 Runs the policy of ``RUN`` (``policy.npz`` and its ``config.json``) deterministically on the
 first ``--maps`` held-out ``test`` maps and, before every step, asks whether the plan at full
-speed is safe (bench_adaptive's test: "ok" and under 3 m/s^2 of lateral acceleration for 2 s).
+speed is safe (``rules.plan_is_safe``: "ok" and under 3 m/s^2 of lateral acceleration for 2 s).
 Prints the mean commanded v_max and a_max where it is safe and where it is not, and v_max by
 the rover's clearance to the nearest obstacle.
 """
@@ -15,12 +15,12 @@ import argparse
 import dataclasses
 
 import numpy as np
-from bench_adaptive import plan_is_safe
 
 from ugvlearn import env as E
 from ugvlearn import train
 from ugvlearn import world as W
 from ugvlearn.drive import load_policy
+from ugvlearn.rules import plan_is_safe
 
 
 def main(argv=None):
