@@ -38,7 +38,7 @@ def test_python_dash_m_is_the_same_command():
 
 
 def test_the_shipped_run_is_the_laptop_preset_and_the_demo_evaluates_it(tmp_path, capsys):
-    """The package ships the run `ugvlearn train` (laptop preset) produced; `ugvlearn demo`
+    """The package ships a run `ugvlearn train` (laptop preset) produced; `ugvlearn demo`
     compares its policy with the baseline, the best fixed setting and the rules, reading their
     results from the shipped precomputed ones (no fixed or rule episode is driven: the cache
     holds no more than what was copied), and writes the table and figures."""
@@ -51,7 +51,10 @@ def test_the_shipped_run_is_the_laptop_preset_and_the_demo_evaluates_it(tmp_path
     run = demo.shipped_run()
     assert run is not None, "no trained policy ships with the package"
     shipped = train.load_run_config(run)
-    assert dataclasses.asdict(shipped) == dataclasses.asdict(train.make_config("laptop"))
+    # the seed chosen on `val` among the preset's training seeds 0-3 (benchmarks/RESULTS.md)
+    assert shipped.seed in range(4)
+    assert dataclasses.asdict(shipped) == dataclasses.asdict(
+        train.make_config("laptop", [f"seed={shipped.seed}"]))
     log = runlog.read_csv(os.path.join(run, "episodes.csv"))
     assert int(log["step"][-1]) >= shipped.total_steps
     policy = load_policy(run)

@@ -92,11 +92,10 @@ class TrainConfig:
 
 
 def laptop_preset() -> TrainConfig:
-    """Sized to train on a 2-core laptop: 26.4 minutes in all on the machine of session 9
-    (Intel), 45-55 on this project's current 2-core AMD machine (two seeds side by side),
-    selection and evaluation included (``benchmarks/RESULTS.md``):
-    ``sac_presets.small_conv_config``'s networks on the paper's 8.4 m window at 0.2 m per cell
-    (42 x 42), 30k env steps, one SAC update every other step.
+    """Sized to train on a 2-core laptop: 22 minutes in all on this project's 2-core AMD
+    machine with another job on the second core, selection and evaluation included
+    (``benchmarks/RESULTS.md``): ``sac_presets.small_conv_config``'s networks on the paper's
+    8.4 m window at 0.2 m per cell (42 x 42), 18k env steps, one SAC update every other step.
 
     Departures from the paper, each from measured runs (see ``benchmarks/RESULTS.md``):
 
@@ -105,8 +104,9 @@ def laptop_preset() -> TrainConfig:
       it needs more than 3 m/s^2 of lateral grip (the tyres give 3.4) or is not "ok". The
       paper's two channels do not show when speed is about to make the rover slide, and
       agents trained on them only tied the best fixed setting;
-    * 30k steps at 0.5 updates per step: twice the experience of 15k steps for the same
-      number of (costly) updates;
+    * 18k steps at 0.5 updates per step: more experience for the same number of (costly)
+      updates. Runs of 30k steps chose snapshots of steps 15-21k on ``val``, and their last 12k
+      steps took 15 of 37 training minutes; the 18k runs are those runs' first 18k steps, bit for bit;
     * the actor learns at 3e-4 and the critics at 1e-3 (Table 4: 1e-3 and 1e-4);
     * a collision costs -20 instead of Eq. 6's -1. Eq. 6 prices a crash like a few seconds
       of driving, and an agent maximising it drives as fast as the riskiest fixed setting;
@@ -127,7 +127,7 @@ def laptop_preset() -> TrainConfig:
     rule ``replan`` beats them (``benchmarks/RESULTS.md``, issue 20).
 
     The evaluation always reports outcomes, never these rewards. The run ends with model
-    selection: the actor of each of its 10 checkpoints is scored on 50 ``val`` maps and the
+    selection: the actor of each of its 6 checkpoints is scored on 50 ``val`` maps and the
     best becomes ``policy.npz``. How it compares with the fixed settings, seed by seed, is in
     ``benchmarks/RESULTS.md``. ``info_timing`` is on as the shipped run recorded it (training
     and evaluation turn it off: wall-clock times are not part of a result)."""
@@ -136,7 +136,7 @@ def laptop_preset() -> TrainConfig:
                     plan_horizon=2.0, plan_grip=3.0, info_timing=True)
     agent = sac_presets.small_conv_config(actor_lr=3e-4, critic_lr=1e-3, updates_per_step=0.5,
                                           gamma=0.95)
-    return TrainConfig(preset="laptop", total_steps=30_000, checkpoint_every=3_000,
+    return TrainConfig(preset="laptop", total_steps=18_000, checkpoint_every=3_000,
                        select_maps=50, env=env, sac=agent)
 
 
