@@ -19,7 +19,7 @@
 #
 # Here we write Algorithm 1 down, train a *tiny* agent for a few hundred steps, check its logs
 # against the algorithm, evaluate it, and look at the figures. `ugvlearn train` (the laptop
-# preset, 45-55 minutes on 2 cores) is how the shipped policy was made; the last section loads it.
+# preset, about 25 minutes on 2 cores) is how the shipped policy was made; the last section loads it.
 # The exercises' answers are in `tutorials/solutions/06_training.py`.
 
 # %%
@@ -178,8 +178,9 @@ for name in ("trajectories.png", "profiles.png"):
 # ## 6 · The shipped policy
 #
 # A tiny agent after a few hundred steps has learned little. The policy that ships with the
-# package was trained by `ugvlearn train` (laptop preset: 30k steps; 45-55 minutes on a 2-core
-# machine with selection and evaluation); `ugvlearn demo` evaluates it.
+# package was trained by `ugvlearn train --set seed=2` (laptop preset: 18k steps; 22-26 minutes
+# on a 2-core machine with selection and evaluation; seed 2 of 0-3, chosen on `val`);
+# `ugvlearn demo` evaluates it.
 #
 # *The paper's claim* is about the baseline only: about 28 % shorter travel than fixed
 # (1.5 m/s, 6 m/s²). *Ours*, measured on maps no development step chose by
@@ -242,12 +243,12 @@ if shipped is not None:
 # What it learned: it drives at its fast speed, 4.0 m/s, most of the time, and takes the slow
 # one where the probe shows a swerve that full speed would make the rover slide through. On
 # the first 50 test maps (`python benchmarks/bench_probe_usage.py ugvlearn/data/laptop`) the
-# probe is marked at 33 % of the steps; there the policy's v_max averages 3.43 m/s (the slow
-# speed at about two steps in five), against 3.76 m/s (one in six) where it is clear. By the
-# rover's clearance to the nearest obstacle, v_max is 3.59 within 1 m, 3.66 at 1-2 m and 3.73
-# beyond; in the profiles figure's three maps its a_max falls to about 6 m/s² (gentler plans)
-# along the obstacle-near stretches. Fixed settings cannot do this: a fast one slides in the
-# sharp swerves, a slow one wastes the open stretches. A hand-written rule that goes full speed
+# probe is marked at 38 % of the steps; there the policy's v_max averages 3.64 m/s (the slow
+# speed at about one step in four), against 4.00 m/s (never the slow one) where it is clear,
+# and its a_max 8.5 m/s² against 9.6 (gentler plans where the probe is marked). By the rover's
+# clearance to the nearest obstacle, v_max is 3.77 within 1 m, 3.86 at 1-2 m and 3.97 beyond.
+# Fixed settings cannot do this: a fast one slides in the sharp swerves, a slow one wastes the
+# open stretches. A hand-written rule that goes full speed
 # unless the probe is marked, then 2.5 m/s, reaches the goal more often (97 % on `val`, against
 # the policy's 95 %) at the same score: the agent has not learned more than that rule knows.
 #
