@@ -183,17 +183,20 @@ for name in ("trajectories.png", "profiles.png"):
 # `ugvlearn demo` evaluates it.
 #
 # *The paper's claim* is about the baseline only: about 28 % shorter travel than fixed
-# (1.5 m/s, 6 m/s²). *Ours*, measured on maps no development step chose by
-# (`benchmarks/RESULTS.md` has every table, with paired 95 % CIs): four training seeds of the
-# laptop preset, on the 100 `val` maps, drive 58-60 % faster than the baseline, at 95 % success
-# each against its 99 %, with scores 0.647-0.670 against its 0.280. That is the paper's claim
-# with room to spare, paid for with 4 points of success. Against the strongest comparators it is
-# a lesson: the hand-written rule `probe-2.5` (full speed unless the probe channel the agent
-# sees is marked, then 2.5 m/s) scores 0.649 at 97 % -- a tie with the learned policy -- and the
-# rule `replan` (the fastest of four speeds whose own plan passes) 0.705 at 98 %, above every
-# seed. The laptop preset departs from the paper in six ways (probe channel, two speeds,
-# collision -20, a progress reward, gamma 0.95, other learning rates: `train.laptop_preset`'s
-# docstring says why and what each did).
+# (1.5 m/s, 6 m/s²). *Ours*, measured on the 500 held-out `final` maps that nothing was chosen
+# by (`benchmarks/RESULTS.md` has every table, with paired 95 % CIs): four training seeds of
+# the laptop preset drive 56-60 % shorter than the baseline, at 95.0-96.6 % success against
+# its 98.6 %, with scores 0.625-0.684 against its 0.279 and the best fixed setting's 0.609
+# (4.0 m/s, 8 m/s², at 83 % success). That is the paper's claim with room to spare, paid for
+# with 2-3.6 points of success. Against the strongest comparators it is a lesson: the
+# hand-written rule `probe-2.5` (full speed unless the probe channel the agent sees is marked,
+# then 2.5 m/s) scores 0.654 at 97.2 %, which three seeds of four match or beat (the shipped
+# one by +0.030), and the rule `replan` (the fastest of four speeds whose own plan passes)
+# 0.712 at 98.4 %, above every seed. The goal we set ourselves, all of that with success
+# within 2 points of the baseline in 3 seeds of 4, is met by one seed. The laptop preset departs
+# from the paper in six ways (probe channel, two speeds, collision -20, a progress reward,
+# gamma 0.95, other learning rates: `train.laptop_preset`'s docstring says why and what each
+# did), and trains 18k steps instead of about 30k, to stay under 30 minutes.
 #
 # Its observation has a third channel, the *probe* (`env.plan_horizon`): the plan the planner
 # would make at full speed from the current state, drawn −1 where it needs more lateral grip

@@ -104,9 +104,10 @@ def laptop_preset() -> TrainConfig:
       it needs more than 3 m/s^2 of lateral grip (the tyres give 3.4) or is not "ok". The
       paper's two channels do not show when speed is about to make the rover slide, and
       agents trained on them only tied the best fixed setting;
-    * 18k steps at 0.5 updates per step: more experience for the same number of (costly)
-      updates. Runs of 30k steps chose snapshots of steps 15-21k on ``val``, and their last 12k
-      steps took 15 of 37 training minutes; the 18k runs are those runs' first 18k steps, bit for bit;
+    * 18k steps at 0.5 updates per step (9k updates: experience costs less than updates).
+      Runs of 30k steps chose snapshots of steps 15-21k on ``val``, and their last 12k
+      steps took 15 of 37 training minutes; the 18k runs are those runs' first 18k steps, bit for
+      bit. The cost, on 100 ``val`` maps: a mean score of 0.645 over seeds 0-3, against 0.660;
     * the actor learns at 3e-4 and the critics at 1e-3 (Table 4: 1e-3 and 1e-4);
     * a collision costs -20 instead of Eq. 6's -1. Eq. 6 prices a crash like a few seconds
       of driving, and an agent maximising it drives as fast as the riskiest fixed setting;
@@ -121,10 +122,12 @@ def laptop_preset() -> TrainConfig:
       top of the range: braking on the tyres' 3.4 m/s^2 plus one control period of reaction
       takes 3.5 m at 4.0 m/s, inside the 4.2 m the observation shows ahead, but 4.3 m at 4.5.
 
-    The paper claims only a shorter travel time than the fixed baseline (about 28 %); this
-    preset's four seeds reach 58-60 % at 95 % success (the baseline 99 %) on the ``val`` maps,
-    and tie the hand-written rule ``probe-2.5`` that reads the same probe channel, while the
-    rule ``replan`` beats them (``benchmarks/RESULTS.md``, issue 20).
+    The paper claims only a shorter travel time than the fixed baseline (about 28 %). On the
+    500 held-out ``final`` maps this preset's four seeds (0-3) drive 56-60 % shorter at
+    95.0-96.6 % success (the baseline 98.6 %), score 0.625-0.684 against the best fixed
+    setting's 0.609 and the hand-written rule ``probe-2.5``'s 0.654 (which reads the same probe
+    channel; 3 of 4 seeds at or above it), and lose to the rule ``replan`` (0.712). Success
+    within 2 points of the baseline holds for 1 seed of 4 (``benchmarks/RESULTS.md``, issue 20).
 
     The evaluation always reports outcomes, never these rewards. The run ends with model
     selection: the actor of each of its 6 checkpoints is scored on 50 ``val`` maps and the
