@@ -46,7 +46,7 @@ def init_worker(run: str) -> None:
 
 
 def run_map(args) -> dict:
-    """One test map with the policy's actions post-processed by ``variant``."""
+    """One held-out map with the policy's actions post-processed by ``variant``."""
     variant, seed, snap_at, snap_low = args
     env_cfg = _WORKER["env_cfg"]
     env, policy = E.ParamControlEnv(env_cfg), EpisodePolicy(_WORKER["agent"])

@@ -19,7 +19,8 @@
 #
 # Here we write Algorithm 1 down, train a *tiny* agent for a few hundred steps, check its logs
 # against the algorithm, evaluate it, and look at the figures. `ugvlearn train` (the laptop
-# preset, about 25 minutes on 2 cores) is how the shipped policy was made; the last section loads it.
+# preset, about 25 minutes on 2 cores) is how the shipped policy was made; the last section
+# loads it.
 # The exercises' answers are in `tutorials/solutions/06_training.py`.
 
 # %%
@@ -251,9 +252,9 @@ if shipped is not None:
 # and its a_max 8.5 m/s² against 9.6 (gentler plans where the probe is marked). By the rover's
 # clearance to the nearest obstacle, v_max is 3.77 within 1 m, 3.86 at 1-2 m and 3.97 beyond.
 # Fixed settings cannot do this: a fast one slides in the sharp swerves, a slow one wastes the
-# open stretches. A hand-written rule that goes full speed
-# unless the probe is marked, then 2.5 m/s, reaches the goal more often (97 % on `val`, against
-# the policy's 95 %) at the same score: the agent has not learned more than that rule knows.
+# open stretches. A hand-written rule that goes full speed unless the probe is marked, then
+# 2.5 m/s, reaches the goal more often (97 % on `val`, against the policy's 95 %) at about the
+# same score: the agent has not learned more than that rule knows.
 #
 # Three changes from the paper made this policy (RESULTS.md, sessions 6-9). First, the time a
 # faster step saves was invisible to the critics: the goal is rarely inside the window, so it
