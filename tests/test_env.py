@@ -214,30 +214,69 @@ def test_a_probe_that_is_not_ok_is_drawn_all_minus_one():
     assert (obs[2] == -1).sum() >= 40 and not (obs[2] == 1).any()
 
 
+class CircleTrajectory:
+    """A circle of radius 2 m at 3 m/s: 4.5 m/s^2 of lateral acceleration all along."""
+
+    duration = 10.0
+
+    def _w(self, t):
+        return 1.5 * np.asarray(t, float)
+
+    def position(self, t):
+        w = self._w(t)
+        return 2.0 * np.column_stack([np.cos(w), np.sin(w)])
+
+    def velocity(self, t):
+        w = self._w(t)
+        return 3.0 * np.column_stack([-np.sin(w), np.cos(w)])
+
+    def acceleration(self, t):
+        w = self._w(t)
+        return -4.5 * np.column_stack([np.cos(w), np.sin(w)])
+
+
 def test_plan_trace_marks_what_needs_more_grip():
     """A circle of radius 2 m at 3 m/s needs 4.5 m/s^2 lateral: marked -1 above 4, not above 5."""
-    class Circle:
-        duration = 10.0
-
-        def _w(self, t):
-            return 1.5 * np.asarray(t, float)
-
-        def position(self, t):
-            w = self._w(t)
-            return 2.0 * np.column_stack([np.cos(w), np.sin(w)])
-
-        def velocity(self, t):
-            w = self._w(t)
-            return 3.0 * np.column_stack([-np.sin(w), np.cos(w)])
-
-        def acceleration(self, t):
-            w = self._w(t)
-            return -4.5 * np.column_stack([np.cos(w), np.sin(w)])
-
-    pts, v = E.plan_trace(Circle(), E.EnvConfig(plan_horizon=1.0, plan_grip=4.0))
+    pts, v = E.plan_trace(CircleTrajectory(), E.EnvConfig(plan_horizon=1.0, plan_grip=4.0))
     assert pts.shape == (11, 2) and np.all(v == -1.0)
-    _, v = E.plan_trace(Circle(), E.EnvConfig(plan_horizon=1.0, plan_grip=5.0))
+    _, v = E.plan_trace(CircleTrajectory(), E.EnvConfig(plan_horizon=1.0, plan_grip=5.0))
     assert np.all(v == 1.0)
+
+
+def test_plan_is_safe_is_what_o_plan_draws_all_plus_one():
+    """A plan is safe iff its status is "ok" and o_plan would mark none of its first
+    plan_horizon seconds -1: the 4.5 m/s^2 circle is safe under a 5 m/s^2 grip, not 4."""
+    circle = PlanResult(CircleTrajectory(), "ok", "ok", time_s=0.0)
+    assert E.plan_is_safe(circle, E.EnvConfig(plan_horizon=1.0, plan_grip=5.0))
+    assert not E.plan_is_safe(circle, E.EnvConfig(plan_horizon=1.0, plan_grip=4.0))
+    failed = PlanResult(CircleTrajectory(), "infeasible", "limits_exceeded", time_s=0.0)
+    assert not E.plan_is_safe(failed, E.EnvConfig(plan_horizon=1.0, plan_grip=5.0))
+
+
+def test_the_plan_check_plans_again_slower_where_the_plan_is_not_safe():
+    """With plan_check = 2.5 the step follows the agent's plan where it is safe, and plans
+    again at 2.5 m/s where it is not (here: every plan above 3.5 m/s is "infeasible");
+    at or below 2.5 m/s, or with the check off, the agent's plan is followed as it is."""
+    calls = []
+
+    def picky(state, goal, grid, v_max, a_max, previous=None, config=None):
+        calls.append(v_max)
+        r = straight_planner(state, goal, grid, v_max, a_max)
+        return r if v_max <= 3.5 else PlanResult(r.trajectory, "infeasible", "test", 0.0)
+
+    checked = E.EnvConfig(plan_horizon=1.0, plan_check=2.5)
+    for config, v_agent, planned in [(checked, 4.0, [4.0, 2.5]), (checked, 3.0, [3.0]),
+                                     (checked, 2.0, [2.0]),
+                                     (E.EnvConfig(plan_horizon=1.0), 4.0, [4.0])]:
+        env = E.ParamControlEnv(config, replan=picky)
+        env.reset(seed=0, options={"world_map": corridor_map()})
+        calls.clear()
+        *_, info = env.step(E.params_to_action(v_agent, 6.0, config))
+        assert calls == pytest.approx(planned + [4.5])             # then the probe
+        assert info["v_max"] == pytest.approx(planned[-1]) == env.v_max
+        assert env.plan.status == ("infeasible" if planned[-1] > 3.5 else "ok")
+    with pytest.raises(ValueError, match="plan_horizon"):
+        E.ParamControlEnv(E.EnvConfig(plan_check=2.5))
 
 
 # ------------------------------------------------------------------------------ reward
