@@ -268,6 +268,39 @@ if shipped is not None:
 # 3.5 m from 4.0 m/s, inside the 4.2 m of map the observation shows ahead, but 4.3 m from 4.5.
 
 # %% [markdown]
+# ## 7 · Seeds, not one run: `ugvlearn sweep`
+#
+# One run is one draw: four seeds of the laptop preset scored 0.625-0.684 on the same `final`
+# maps. A claim needs several seeds, and `ugvlearn sweep` trains them all, each as its own
+# `ugvlearn train` run and its own [Ray](https://docs.ray.io) task (an optional extra: `pip
+# install -e '.[cluster]'`): one run per core on a laptop, or across a cluster with
+# `--address`. On this 2-core machine the laptop preset's four seeds took 46 minutes as a sweep
+# against 90 by hand, one after another (`benchmarks/RESULTS.md`). Every task runs with one
+# BLAS thread and its run's own seed, so a run inside a sweep is the run trained alone, bit
+# for bit (`tests/test_sweep.py` checks it). The sweep writes `sweep.md`: every run's
+# figures and, per configuration, the mean and 95 % CI over the seeds. **Check** it with two
+# tiny seeds: the configuration's score is the mean of its runs' scores, with the Student-t
+# interval of `evaluate.mean_ci`.
+
+# %%
+from ugvlearn import raycluster, sweep  # noqa: E402  (neither imports Ray before it runs)
+
+try:
+    ray = raycluster.import_ray()
+except raycluster.RayMissing as missing:
+    print(missing)
+else:
+    sc = sweep.SweepConfig(preset="tiny", seeds=(0, 1), sets=("total_steps=60", "eval_maps=1"),
+                           cache_dir=os.path.join(workdir, "cache"))
+    summary = sweep.run_sweep(os.path.join(workdir, "sweep"), sc, progress=False, say=print)
+    ray.shutdown()
+    scores = [r["figures"]["score"] for r in summary["runs"]]
+    (conf,) = summary["configurations"]
+    assert [r["status"] for r in summary["runs"]] == ["finished"] * 2
+    assert np.allclose(conf["score"], evaluate.mean_ci(scores), equal_nan=True)
+    print(open(os.path.join(workdir, "sweep", "sweep.md")).read())
+
+# %% [markdown]
 # ## Summary
 #
 # * A run is a directory: config, CSV logs, atomic checkpoints, the final policy.
@@ -276,6 +309,8 @@ if shipped is not None:
 #   obey its arithmetic (steps, obstacle counts, number of updates).
 # * Evaluation pairs methods on the same held-out maps, so differences come with paired
 #   confidence intervals.
+# * Claims rest on several seeds: `ugvlearn sweep` trains them as Ray tasks, each run the run
+#   trained alone, and reports the mean and CI over seeds.
 #
 # ## Exercises
 #
