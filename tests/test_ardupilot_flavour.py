@@ -251,6 +251,33 @@ def test_arming_refused_gives_the_autopilot_reason(tmp_path):
     assert took < 12
 
 
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_signal_while_waiting_to_arm_ends_at_once(tmp_path, sig):
+    """Session 13: a Ctrl-C during the drive's start-up was lost on SITL (the drive had been
+    started with SIGINT ignored). Here SIGINT arrives ignored at start-up too, and the signal
+    comes while the drive retries a refused arming: it ends at once, never armed."""
+    with tcp_simrover(S.demo_map(), S.SimRoverConfig(autopilot="ardupilot", arm_delay=60)
+                      ) as (sim, url):
+        proc = subprocess.Popen([sys.executable, "-m", "ugvlearn.drive", "--connect", url,
+                                 "--goal", "10,6", "--fixed", "1.5,6", "--wait-ready", "60",
+                                 "--csv", str(tmp_path / "t.csv")],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+        try:
+            wait_until(lambda: any(e == S.ARM_REFUSED_TEXT for _, e in sim.events), 30.0)
+            proc.send_signal(sig)
+            t_sig = time.monotonic()
+            out, _ = proc.communicate(timeout=20)
+            took = time.monotonic() - t_sig
+        finally:
+            proc.kill()
+        assert not sim.armed and sim.mode == "hold"
+    assert proc.returncode == 128 + sig, out
+    assert "Traceback" not in out
+    assert f"interrupted ({sig.name}): stopped, HOLD and disarm confirmed" in out
+    assert took < 5.0
+
+
 def test_mode_refused_is_one_line(tmp_path):
     with tcp_simrover(S.demo_map(), S.SimRoverConfig(autopilot="ardupilot", guided_delay=60)
                       ) as (sim, url):
@@ -277,6 +304,26 @@ def test_wrong_port_and_silent_port_are_one_line_each(tmp_path):
                       "--connect-timeout", "1"])
     assert proc.returncode == 3 and len(lines(proc)) == 1
     assert "no vehicle HEARTBEAT" in proc.stdout and "Traceback" not in proc.stdout
+
+
+def test_signal_while_connecting_is_one_line(tmp_path):
+    """SIGTERM while the drive waits for a heartbeat (its own heartbeats reach our socket, so
+    it is connecting): one line, exit 143, no traceback."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as silent:
+        silent.bind(("127.0.0.1", 0))
+        silent.settimeout(30.0)
+        proc = subprocess.Popen([sys.executable, "-m", "ugvlearn.drive", "--connect",
+                                 f"udpout:127.0.0.1:{silent.getsockname()[1]}", "--goal", "5,0",
+                                 "--connect-timeout", "30"],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        try:
+            silent.recv(1024)                                  # the drive's first heartbeat
+            proc.send_signal(signal.SIGTERM)
+            out, _ = proc.communicate(timeout=10)
+        finally:
+            proc.kill()
+    assert proc.returncode == 143, out
+    assert out.splitlines() == ["interrupted (SIGTERM): while connecting; nothing was commanded"]
 
 
 def drive_in_background(url, tmp_path, *extra):

@@ -348,22 +348,34 @@ def test_killed_client_rover_stops_within_failsafe_timeout(autopilot, limit):
         sim.stop()
 
 
-def test_ctrl_c_stops_holds_and_disarms(tmp_path):
-    """SIGINT to ``python -m ugvlearn.drive`` mid-drive: stop, HOLD, disarm, exit 130."""
+def ignore_sigint():
+    """What a non-interactive shell does to a job it starts with ``&``."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@pytest.mark.parametrize("sig,started_ignoring", [(signal.SIGINT, False),
+                                                  (signal.SIGINT, True),
+                                                  (signal.SIGTERM, False)],
+                         ids=["SIGINT", "SIGINT-started-ignored", "SIGTERM"])
+def test_ctrl_c_stops_holds_and_disarms(tmp_path, sig, started_ignoring):
+    """SIGINT to ``python -m ugvlearn.drive`` mid-drive: stop, HOLD, disarm, exit 130. Also
+    when it was started with SIGINT ignored (session 13: such a drive drove on to its goal),
+    and for SIGTERM (exit 143)."""
     port = free_port()
     sim = S.SimRover(f"udpout:127.0.0.1:{port}", open_map()).start()
     proc = subprocess.Popen([sys.executable, "-m", "ugvlearn.drive", "--connect",
                              f"udpin:127.0.0.1:{port}", "--goal", "55,6", "--fixed", "1.5,6",
                              "--csv", str(tmp_path / "t.csv")],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=ignore_sigint if started_ignoring else None)
     try:
         wait_until(lambda: sim.world.state.v > 1.2, 20.0)
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         stopped = wait_until(lambda: sim.world.state.v < 0.05, 3.0)
         out, _ = proc.communicate(timeout=15)
-        print(f"Ctrl-C: rover stopped {stopped:.2f} s after SIGINT")
-        assert proc.returncode == 130, out
-        assert "interrupted" in out
+        print(f"{sig.name}: rover stopped {stopped:.2f} s after the signal")
+        assert proc.returncode == 128 + sig, out
+        assert f"interrupted ({sig.name}): stopped, HOLD and disarm confirmed" in out
         assert not sim.armed and sim.mode == "hold"
         assert stopped < 1.0                                         # no failsafe needed
         assert (tmp_path / "t.csv").read_text().count("\n") > 10      # track written

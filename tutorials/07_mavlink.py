@@ -428,7 +428,7 @@ assert what.confirmed and what.stopped and math.isclose(what.seconds, 3.2)
 #   chosen v_max / a_max, the cross-track error to the plan and the commanded speed.
 # * **Exit status** (`drive.EXIT_CODES`): 0 stopped inside the goal radius, 1 not reached in
 #   `--max-time`, 2 bad arguments, 3 no link, 4 arming or mode refused, 5 a fault stopped the
-#   drive, 6 the stop was not confirmed, 130 Ctrl-C.
+#   drive, 6 the stop was not confirmed, 130 Ctrl-C, 143 SIGTERM, 129 SIGHUP.
 #
 # Parameters that matter (rover.parm values): `WP_SPEED` 5 m/s (caps GUIDED speed),
 # `ATC_ACCEL_MAX` 1 m/s² (and `ATC_DECEL_MAX` 0 = the same: the speed ramp the plans respect),
@@ -472,7 +472,8 @@ else:
 #   `FS_GCS_TIMEOUT`, `FS_ACTION = 2` (Hold) — GCS failsafe is *off* by default.
 # * Client side: telemetry older than 0.5 s, a lost heartbeat or TCP link → a clear error and
 #   the stop sequence (zero velocity until stopped, HOLD, disarm, retried until confirmed or
-#   `--stop-deadline`); a geofence and a speed clamp on every setpoint; Ctrl-C → the same.
+#   `--stop-deadline`); a geofence and a speed clamp on every setpoint; Ctrl-C, `kill` and a
+#   closed terminal → the same (`drive_signals`: heard even where the shell ignored SIGINT).
 #
 # **Checklist before the first real drive**
 #

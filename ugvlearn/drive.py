@@ -18,8 +18,10 @@ step functions (:func:`env.o_plan`, :func:`env.render_observation`,
 Inside ``goal_radius`` it stops; the drive has reached the goal only once the rover stands
 still inside the radius (if it stops outside, it plans on). Every way out -- the goal, the
 time limit, a planner error, a watchdog stop, Ctrl-C -- ends in the client's stop sequence
-(zero velocity, HOLD, disarm). A CSV track (:data:`TRACK_COLUMNS`) is written at the
-telemetry rate. The same loop drives ``ugvlearn simrover`` and a real rover.
+(zero velocity, HOLD, disarm); ``ugvlearn drive`` treats SIGTERM and SIGHUP as a Ctrl-C, and
+hears a Ctrl-C even where its shell had it ignored (:mod:`ugvlearn.drive_signals`). A CSV
+track (:data:`TRACK_COLUMNS`) is written at the telemetry rate. The same loop drives
+``ugvlearn simrover`` and a real rover.
 
 ``ugvlearn drive`` exits with one of :data:`EXIT_CODES`, and prints one line for each error.
 """
@@ -44,6 +46,7 @@ from ugvlearn import planner as P
 from ugvlearn import world as W
 from ugvlearn.drive_maps import FileMap, ScanMap, shift_map
 from ugvlearn.drive_policy import env_config_for, load_policy, load_run_env
+from ugvlearn.drive_signals import stop_on_signals
 from ugvlearn.mavlink_link import load_signing_key
 from ugvlearn.mavlink_stop import StopReport
 
@@ -54,7 +57,9 @@ EXIT_CODES = {0: "goal reached, rover stopped inside the goal radius",
               4: "the vehicle refused to arm or to change mode",
               5: "stopped by a fault during the drive (stale telemetry, lost link, geofence)",
               6: "the stop could not be confirmed: HOLD or disarm not acknowledged",
-              130: "interrupted (Ctrl-C); rover stopped"}
+              129: "SIGHUP (terminal closed); rover stopped",
+              130: "interrupted (Ctrl-C, SIGINT); rover stopped",
+              143: "SIGTERM (kill); rover stopped"}
 """What each exit status of ``ugvlearn drive`` means."""
 
 
@@ -392,24 +397,26 @@ def run(args: argparse.Namespace) -> int:
     if not logging.getLogger().handlers:           # the watchdog's alarms, one line each
         logging.basicConfig(level=logging.WARNING, format="ugvlearn drive: %(message)s")
     client = M.RoverClient(args.connect, cc, signing_key=key)
-    try:
-        client.connect(config.ready_timeout)
-    except MP.MavlinkError as e:
-        print(f"ugvlearn drive: {e}")
-        return 3
-    try:
-        with client:
-            report = _run_connected(client, args, wm, policy, config)
-    except KeyboardInterrupt:
-        print("interrupted: " + (client.stop_report.describe() if client.stop_report
-                                 else "stopped"))
-        return 130
-    except MP.CommandError as e:
-        print(f"ugvlearn drive: {e}")
-        return 4
-    except MP.MavlinkError as e:
-        print(f"ugvlearn drive: {e}")
-        return 5
+    with stop_on_signals() as caught:       # Ctrl-C, kill, hang-up: all end in a stop
+        try:
+            try:
+                client.connect(config.ready_timeout)
+            except MP.MavlinkError as e:
+                print(f"ugvlearn drive: {e}")
+                return 3
+            with client:
+                report = _run_connected(client, args, wm, policy, config)
+        except KeyboardInterrupt:
+            print(f"interrupted ({caught.name}): " + (
+                client.stop_report.describe() if client.stop_report
+                else "while connecting; nothing was commanded"))
+            return caught.exit_status
+        except MP.CommandError as e:
+            print(f"ugvlearn drive: {e}")
+            return 4
+        except MP.MavlinkError as e:
+            print(f"ugvlearn drive: {e}")
+            return 5
     print(f"track written to {args.csv}")
     if report.stop is not None:
         print(report.stop.describe())
