@@ -2,7 +2,7 @@
 against the same actions made more decisive, on the held-out maps.
 
     python benchmarks/bench_policy_variants.py RUN [--set-name test] [--maps N] [--workers 2]
-        [--variants asis a-low snap a-low+snap check] [--snap-at 3.5] [--snap-low 2.5]
+        [--variants asis a-low snap a-low+snap] [--snap-at 3.5] [--snap-low 2.5]
 
 Runs the policy of ``RUN`` (``policy.npz`` and its ``config.json``) deterministically, as
 ``ugvlearn evaluate`` does, and post-processes each action before the env sees it:
@@ -12,10 +12,7 @@ Runs the policy of ``RUN`` (``policy.npz`` and its ``config.json``) deterministi
 * ``snap``: v_max set to the top of its range where the policy asks for at least
   ``--snap-at`` m/s, and to ``--snap-low`` elsewhere: the policy's v_max read as a risk score
   and turned into the two speeds of the probe-2.5 rule (``bench_adaptive.py``);
-* ``a-low+snap``: both;
-* ``check``: the actions as they are, in the env with ``plan_check = --snap-low``: where the
-  plan at the policy's v_max is not safe as ``o_plan`` judges the probe, the step plans again
-  at ``--snap-low`` (``env.check_plan``; the env's research option, here after training).
+* ``a-low+snap``: both.
 
 None of these is a policy the library ships: they measure whether the learned v_max ranks
 the situations well but is not decisive enough, and whether its a_max costs success. Prints
@@ -35,7 +32,7 @@ from ugvlearn import evaluate, train
 from ugvlearn import world as W
 from ugvlearn.sac import EpisodePolicy, SACAgent
 
-VARIANTS = ("asis", "a-low", "snap", "a-low+snap", "check")
+VARIANTS = ("asis", "a-low", "snap", "a-low+snap")
 EVAL = evaluate.EvalConfig()  # the maps' obstacle count and the score's v_limit
 
 
@@ -52,8 +49,6 @@ def run_map(args) -> dict:
     """One held-out map with the policy's actions post-processed by ``variant``."""
     variant, seed, snap_at, snap_low = args
     env_cfg = _WORKER["env_cfg"]
-    if variant == "check":
-        env_cfg = dataclasses.replace(env_cfg, plan_check=snap_low)
     env, policy = E.ParamControlEnv(env_cfg), EpisodePolicy(_WORKER["agent"])
     v_hi, a_lo = env_cfg.v_max_range[1], env_cfg.a_max_range[0]
 

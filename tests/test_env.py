@@ -243,42 +243,6 @@ def test_plan_trace_marks_what_needs_more_grip():
     assert np.all(v == 1.0)
 
 
-def test_plan_is_safe_is_what_o_plan_draws_all_plus_one():
-    """A plan is safe iff its status is "ok" and o_plan would mark none of its first
-    plan_horizon seconds -1: the 4.5 m/s^2 circle is safe under a 5 m/s^2 grip, not 4."""
-    circle = PlanResult(CircleTrajectory(), "ok", "ok", time_s=0.0)
-    assert E.plan_is_safe(circle, E.EnvConfig(plan_horizon=1.0, plan_grip=5.0))
-    assert not E.plan_is_safe(circle, E.EnvConfig(plan_horizon=1.0, plan_grip=4.0))
-    failed = PlanResult(CircleTrajectory(), "infeasible", "limits_exceeded", time_s=0.0)
-    assert not E.plan_is_safe(failed, E.EnvConfig(plan_horizon=1.0, plan_grip=5.0))
-
-
-def test_the_plan_check_plans_again_slower_where_the_plan_is_not_safe():
-    """With plan_check = 2.5 the step follows the agent's plan where it is safe, and plans
-    again at 2.5 m/s where it is not (here: every plan above 3.5 m/s is "infeasible");
-    at or below 2.5 m/s, or with the check off, the agent's plan is followed as it is."""
-    calls = []
-
-    def picky(state, goal, grid, v_max, a_max, previous=None, config=None):
-        calls.append(v_max)
-        r = straight_planner(state, goal, grid, v_max, a_max)
-        return r if v_max <= 3.5 else PlanResult(r.trajectory, "infeasible", "test", 0.0)
-
-    checked = E.EnvConfig(plan_horizon=1.0, plan_check=2.5)
-    for config, v_agent, planned in [(checked, 4.0, [4.0, 2.5]), (checked, 3.0, [3.0]),
-                                     (checked, 2.0, [2.0]),
-                                     (E.EnvConfig(plan_horizon=1.0), 4.0, [4.0])]:
-        env = E.ParamControlEnv(config, replan=picky)
-        env.reset(seed=0, options={"world_map": corridor_map()})
-        calls.clear()
-        *_, info = env.step(E.params_to_action(v_agent, 6.0, config))
-        assert calls == pytest.approx(planned + [4.5])             # then the probe
-        assert info["v_max"] == pytest.approx(planned[-1]) == env.v_max
-        assert env.plan.status == ("infeasible" if planned[-1] > 3.5 else "ok")
-    with pytest.raises(ValueError, match="plan_horizon"):
-        E.ParamControlEnv(E.EnvConfig(plan_check=2.5))
-
-
 # ------------------------------------------------------------------------------ reward
 def test_reward_goal():
     env = E.ParamControlEnv(replan=straight_planner)

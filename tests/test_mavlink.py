@@ -652,46 +652,6 @@ def test_same_policy_env_vs_mavlink_and_the_policy_path(tmp_path, channels):
     assert rel <= 0.10 and corr >= 0.9
 
 
-def test_the_drive_checks_the_policys_plan_as_the_env_does(monkeypatch):
-    """With its run's plan_check (2.5 m/s), the deploy loop plans again at 2.5 m/s where the
-    plan at the policy's v_max is not safe (env.check_plan; here every plan above 3.5 m/s
-    is "infeasible"), and records 2.5 as the step's v_max; fixed limits are never checked."""
-    from types import SimpleNamespace
-
-    from ugvlearn import env as E
-    from ugvlearn.bspline import UniformBSpline
-    from ugvlearn.planner import PlanResult
-
-    planned = []
-
-    def picky_plan_from(p, v, goal, grid, v_max, a_max, *rest):
-        planned.append(v_max)
-        q = np.asarray(p) + np.arange(-1, 30)[:, None] * np.array([0.1 * v_max, 0.0])
-        return PlanResult(UniformBSpline(q, 0.1), "ok" if v_max <= 3.5 else "infeasible",
-                          "test", time_s=0.0)
-
-    monkeypatch.setattr(E, "plan_from", picky_plan_from)
-    wm = open_map()
-    cfg = E.EnvConfig(plan_horizon=1.0, plan_check=2.5)
-    client = SimpleNamespace(limits=SimpleNamespace(speed=None, accel=None, decel=None),
-                             config=SimpleNamespace(max_speed=10.0))
-    state = SimpleNamespace(position=wm.start.copy(), velocity=np.zeros(2))
-    known = D.FileMap(wm.grid, 5.0, 0.25)
-
-    def step(policy, fixed):
-        planned.clear()
-        return D._step(client, known, state, wm.goal, policy, fixed, None, 0.0,
-                       D.DriveConfig(env=cfg))
-
-    plan = step(lambda obs: E.params_to_action(4.0, 6.0, cfg), None)
-    assert planned == pytest.approx([4.5, 4.0, 2.5]) and plan.status == "ok"  # probe first
-    assert plan.limits == pytest.approx((2.5, 6.0))
-    plan = step(lambda obs: E.params_to_action(3.0, 6.0, cfg), None)
-    assert planned == pytest.approx([4.5, 3.0]) and plan.limits == pytest.approx((3.0, 6.0))
-    plan = step(None, (4.0, 6.0))
-    assert planned == [4.0] and plan.status == "infeasible" and plan.limits == (4.0, 6.0)
-
-
 def test_failsafe_parameters_are_read_checked_and_live():
     with sim_and_client("px4", open_map()) as (sim, client):
         client.connect()

@@ -4,7 +4,7 @@
                                        setting and the rules on 20 held-out maps
     ugvlearn train [--preset laptop] [--set key=value ...] [--run DIR] [--resume DIR]
     ugvlearn evaluate RUN [--set-name test|val|final|bench] [--maps N] [--workers 2] [--grid]
-                      [--no-rules] [--plan-check V] [--backend process|ray]
+                      [--no-rules] [--backend process|ray]
     ugvlearn sweep [--preset laptop] --seeds 0-3 [--set key=v1,v2 ...] [--address ADDR]
                    [--cpus-per-run 1] [--grid] [--out DIR] [--resume DIR]
     ugvlearn simrover [--autopilot px4|ardupilot] [--map SEED|FILE] [--listen HOST:PORT]
@@ -77,10 +77,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     ecfg = evaluate.EvalConfig(maps=maps, workers=args.workers, eval_set=args.set_name,
                                backend=args.backend)
     out = args.out or os.path.join(args.run, "eval")
-    env = cfg.env
-    if args.plan_check is not None:
-        env = dataclasses.replace(env, plan_check=args.plan_check)
-    report = evaluate.evaluate(policy, env, ecfg, out,
+    report = evaluate.evaluate(policy, cfg.env, ecfg, out,
                                cache_dir=os.path.join("runs", ".cache"),
                                episodes_csv=os.path.join(args.run, "episodes.csv"),
                                include_grid=args.grid, include_rules=not args.no_rules,
@@ -185,9 +182,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-rules", action="store_true",
                    help="leave out the rules probe-2.5, probe-levels and replan (default: "
                         "run them, cached like the fixed settings)")
-    p.add_argument("--plan-check", type=float, metavar="V",
-                   help="run the policy with the env's plan check at V m/s (EnvConfig."
-                        "plan_check: its unsafe plans made again at V; default: the run's)")
     p.add_argument("--out", help="output directory (default: RUN/eval)")
     p.add_argument("--backend", choices=("process", "ray"), default="process",
                    help="run the episodes in a local process pool (default) or as Ray tasks "

@@ -12,8 +12,7 @@ step functions (:func:`env.o_plan`, :func:`env.render_observation`,
 4. replan from the rover's (p, v) and the previous plan's acceleration on the known map
    inflated by the rover radius -> trajectory -> :meth:`RoverClient.follow` (streamed at
    20 Hz by the client; the trajectory's time 0 is the instant of the telemetry sample it
-   was planned from); with the env's ``plan_check``, an unsafe plan of the policy's v_max is
-   made again slower (:func:`env.check_plan`).
+   was planned from).
 
 Inside ``goal_radius`` it stops; the drive has reached the goal only once the rover stands
 still inside the radius (if it stops outside, it plans on). Every way out -- the goal, the
@@ -283,15 +282,8 @@ def _step(client, known, st: MP.VehicleState, goal, policy, fixed, plan, t_plan:
                                    st.velocity, goal - origin, cfg, trace)
         v_max, a_max = E.action_to_params(policy(obs), cfg)
     v, a = plan_limits(v_max, a_max, client, known.sensing_range, config)
-
-    def plan_at(v_max_planned: float):
-        return E.plan_from(st.position, st.velocity, goal, grid, v_max_planned, a, previous,
-                           t_plan, config.planner)
-
-    result = plan_at(v)
-    if policy is not None:                 # the env's plan check, if its config has one
-        v_checked, result = E.check_plan(v, result, cfg, plan_at)
-        v_max = v_max if v_checked == v else v_checked
+    result = E.plan_from(st.position, st.velocity, goal, grid, v, a, previous, t_plan,
+                         config.planner)
     return _Plan(result, (v_max, a_max))
 
 

@@ -5,9 +5,7 @@ Read first :meth:`ParamControlEnv.step`, then :func:`render_observation`. One st
 1. map the agent's tanh output ``u in [-1, 1]^2`` linearly to ``(v_max, a_max)`` (and v_max to
    the nearest of ``EnvConfig.v_max_levels``, if given): :func:`action_to_params`;
 2. replan from the rover's current state with those limits on the rover's *known* map
-   inflated by its radius (:func:`plan_from`, which calls ``ugvlearn.planner.replan``), and
-   with ``EnvConfig.plan_check`` again slower where that plan is not safe
-   (:func:`ugvlearn.env_probe.check_plan`);
+   inflated by its radius (:func:`plan_from`, which calls ``ugvlearn.planner.replan``);
 3. drive the rover along the new trajectory for a fixed ``control_period`` (``world.World``:
    bicycle + L1 + speed PI at 50 Hz, re-sensing, collisions against the *true* map);
 4. return the observation ``o_t = (o_map, o_path)``, the reward of Eq. 6 and the flags.
@@ -43,9 +41,7 @@ import numpy as np
 from ugvlearn import planner as P
 from ugvlearn import world as W
 from ugvlearn.env_probe import (  # noqa: F401  (re-exported: env.probe_trace, ...)
-    check_plan,
     o_plan,
-    plan_is_safe,
     plan_trace,
     probe_limits,
     probe_trace,
@@ -111,13 +107,6 @@ class EnvConfig:
     it changes is *when* the agent learns that speed pays (the window rarely shows the goal).
     ``0.1 / (v_max_range[1] * control_period)`` (0.074) pays back the step cost at full speed
     straight at the goal."""
-    plan_check: float = 0.0
-    """If > 0, a hand-written shield around the agent (not in the paper; a research option,
-    ``benchmarks/RESULTS.md`` session 13): where the plan made at the agent's v_max is not
-    safe as ``o_plan`` judges the probe (:func:`ugvlearn.env_probe.plan_is_safe`), the step
-    plans again at ``plan_check`` m/s, as the ``replan`` rule of ``ugvlearn.rules`` tries a
-    slower candidate (:func:`ugvlearn.env_probe.check_plan`; needs ``plan_horizon > 0``; 0:
-    off, the agent's plan is followed)."""
 
 
 
@@ -284,8 +273,6 @@ class ParamControlEnv(EnvBase):
         n_sub = c.control_period / c.rover.dt
         if c.control_period <= 0 or abs(n_sub - round(n_sub)) > 1e-6:
             raise ValueError("control_period must be a positive multiple of rover.dt")
-        if c.plan_check > 0 and c.plan_horizon <= 0:
-            raise ValueError("plan_check needs plan_horizon > 0 (the seconds it checks)")
         s = self.config.obs_size
         self.observation_space = make_box(-1.0, 1.0, (observation_channels(c), s, s),
                                           np.float32)
@@ -333,8 +320,6 @@ class ParamControlEnv(EnvBase):
         # always followed: on "failed" the planner returns an emergency stop (braking at
         # a_max), on "infeasible" its best trajectory or a stop
         self.plan = self.plan_from_here(self.v_max, self.a_max)
-        self.v_max, self.plan = check_plan(self.v_max, self.plan, self.config,
-                                           lambda v: self.plan_from_here(v, self.a_max))
         path = trajectory_to_path(self.plan.trajectory, self.config.path_sample_dt)
         drive = self.world.drive(path, self.config.control_period)
         self.steps += 1
@@ -409,7 +394,7 @@ def travel_score(world_map, time: float, v_limit: float) -> float:
 
 FIXED_SETTING_IGNORES = ("obs_size", "obs_resolution", "heading_horizon", "plan_horizon",
                          "plan_grip", "reward_collision", "reward_progress", "info_timing",
-                         "v_max_levels", "plan_check")
+                         "v_max_levels")
 """The :class:`EnvConfig` fields a fixed (v_max, a_max) or a rule (``ugvlearn.rules``) does
 not depend on: it reads no observation and no reward (a rule calls the probe itself), and
 chooses its own v_max, never snapped to ``v_max_levels`` (the baseline's 1.5 m/s would become

@@ -1,6 +1,5 @@
 """The probe of ``EnvConfig.plan_horizon``, beside :mod:`ugvlearn.env`: the plan at full speed
-that the third observation channel ``o_plan`` draws, and the plan check of
-``EnvConfig.plan_check`` that judges a plan the same way. Shared by
+that the third observation channel ``o_plan`` draws. Shared by
 :class:`~ugvlearn.env.ParamControlEnv` and the deploy loop (``ugvlearn.drive``); ``env``
 re-exports every name.
 
@@ -46,24 +45,6 @@ def probe_trace(result, config: EnvConfig):
     trajectory, all -1 if its status is not "ok"."""
     points, values = plan_trace(result.trajectory, config)
     return points, values if result.status == "ok" else -np.ones_like(values)
-
-
-def plan_is_safe(result, config: EnvConfig) -> bool:
-    """Whether ``o_plan`` would draw the planner result ``result`` all +1: its status "ok"
-    and its lateral acceleration under ``plan_grip`` (if set) over its first
-    ``plan_horizon`` seconds (:func:`probe_trace`)."""
-    return bool(np.all(probe_trace(result, config)[1] > 0))
-
-
-def check_plan(v_max: float, result, config: EnvConfig, plan_at) -> tuple:
-    """``EnvConfig.plan_check``, shared by :class:`ParamControlEnv` and ``ugvlearn.drive``:
-    ``(v_max, result)`` as given where the check is off, ``v_max <= plan_check`` or
-    :func:`plan_is_safe` holds; else ``(plan_check, plan_at(plan_check))``, ``plan_at(v)``
-    being the planner result at v_max ``v`` from the same state."""
-    v_safe = config.plan_check
-    if v_safe <= 0 or v_max <= v_safe or plan_is_safe(result, config):
-        return v_max, result
-    return v_safe, plan_at(v_safe)
 
 
 def o_plan(config: EnvConfig, probe, plan=None, clock: float = 0.0):
