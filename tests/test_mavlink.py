@@ -652,37 +652,6 @@ def test_same_policy_env_vs_mavlink_and_the_policy_path(tmp_path, channels):
     assert rel <= 0.10 and corr >= 0.9
 
 
-def test_the_drive_adds_the_rule_as_the_env_does(monkeypatch):
-    """With its run's rule_residual, the deploy loop reads u_0 = 0 as the probe-levels rule's
-    level: 4.0 m/s where the probe is "ok" (here every plan up to 4.5 m/s), 2.5 where it is
-    not; without the option u_0 = 0 is 2.75 m/s, snapped to 2.5."""
-    from types import SimpleNamespace
-
-    from ugvlearn import env as E
-    from ugvlearn.bspline import UniformBSpline
-    from ugvlearn.planner import PlanResult
-
-    def plan_from(status):
-        def planner(p, v, goal, grid, v_max, a_max, *rest):
-            q = np.asarray(p) + np.arange(-1, 30)[:, None] * np.array([0.1 * v_max, 0.0])
-            return PlanResult(UniformBSpline(q, 0.1), status, "test", time_s=0.0)
-        return planner
-
-    wm = open_map()
-    client = SimpleNamespace(limits=SimpleNamespace(speed=None, accel=None, decel=None),
-                             config=SimpleNamespace(max_speed=10.0))
-    state = SimpleNamespace(position=wm.start.copy(), velocity=np.zeros(2))
-    known = D.FileMap(wm.grid, 5.0, 0.25)
-    for rule, status, v_max in [(True, "ok", 4.0), (True, "infeasible", 2.5),
-                                (False, "ok", 2.5)]:
-        monkeypatch.setattr(E, "plan_from", plan_from(status))
-        cfg = D.DriveConfig(env=E.EnvConfig(plan_horizon=1.0, v_max_levels=(2.5, 4.0),
-                                            rule_residual=rule))
-        plan = D._step(client, known, state, wm.goal, lambda obs: np.zeros(2), None, None,
-                       0.0, cfg)
-        assert plan.limits[0] == v_max, (rule, status)
-
-
 def test_failsafe_parameters_are_read_checked_and_live():
     with sim_and_client("px4", open_map()) as (sim, client):
         client.connect()

@@ -18,13 +18,13 @@ RULE_ENV = E.fixed_setting_config(dataclasses.replace(LAPTOP, info_timing=False)
 levels."""
 
 
-def corridor_state(*obstacles, config=RULE_ENV):
+def corridor_state(*obstacles):
     """An env at the start of a 30 m x 14 m map, rover at (2, 7) facing +x, goal (25, 7),
     with the given obstacle rows ``[kind, x, y, a, b, yaw]`` (all within sensing range)."""
     rows = np.array(obstacles, float).reshape(-1, 6)
     wm = W.WorldMap(W.rasterise(rows, W.MapConfig(width=30.0, height=14.0)),
                     np.array([2.0, 7.0]), np.array([25.0, 7.0]), 0.0, rows)
-    env = E.ParamControlEnv(config)
+    env = E.ParamControlEnv(RULE_ENV)
     env.reset(seed=0, options={"world_map": wm})
     return env
 
@@ -97,25 +97,6 @@ def test_the_rules_on_real_states_open_map_fast_wall_ahead_slow():
     assert R.PROBE_2_5(post) == 2.5 and R.REPLAN(post) == 3.5    # replan: the fastest safe
     action = R.RulePolicy(R.REPLAN, post)(None)
     assert E.action_to_params(action, post.config) == pytest.approx((3.5, 6.0), abs=1e-5)
-
-
-def test_the_rule_residual_is_the_levels_rule_at_zero_and_flips_past_half_the_gap():
-    """EnvConfig.rule_residual: at u_0 = 0 the agent drives what probe-levels chooses (4.0 on
-    the open map, 2.5 before the wall); |u_0| = 0.3 keeps it, 0.5 flips it (the gap between
-    the levels' u_0 is 0.86)."""
-    cfg = dataclasses.replace(LAPTOP, rule_residual=True, info_timing=False)
-    wall = [W.BOX, 5.5, 7.0, 0.4, 3.0, 0.0]
-    for obstacles, rule_level in [((), 4.0), ((wall,), 2.5)]:
-        assert R.levels_rule(LAPTOP)(corridor_state(*obstacles)) == rule_level
-        for u0, level in [(0.0, rule_level), (0.3, rule_level), (-0.3, rule_level),
-                          (0.5, 4.0), (-0.5, 2.5)]:
-            env = corridor_state(*obstacles, config=cfg)
-            *_, info = env.step([u0, -1.0])
-            assert info["v_max"] == level, (obstacles, u0)
-    off = corridor_state(config=dataclasses.replace(LAPTOP, info_timing=False))
-    assert off.step([0.0, -1.0])[-1]["v_max"] == 2.5              # no rule: 2.75 -> 2.5
-    with pytest.raises(ValueError, match="rule_residual"):
-        E.ParamControlEnv(dataclasses.replace(RULE_ENV, rule_residual=True))
 
 
 def test_comparators_and_their_cache_keys():

@@ -280,7 +280,7 @@ def _step(client, known, st: MP.VehicleState, goal, policy, fixed, plan, t_plan:
             trace = (trace[0] - origin, trace[1])
         obs = E.render_observation(known.occupied, known.grid.resolution, st.position - origin,
                                    st.velocity, goal - origin, cfg, trace)
-        v_max, a_max = E.action_to_params(E.rule_residual(policy(obs), trace, cfg), cfg)
+        v_max, a_max = E.action_to_params(policy(obs), cfg)
     v, a = plan_limits(v_max, a_max, client, known.sensing_range, config)
     result = E.plan_from(st.position, st.velocity, goal, grid, v, a, previous, t_plan,
                          config.planner)

@@ -3,8 +3,7 @@
 Read first :meth:`ParamControlEnv.step`, then :func:`render_observation`. One step:
 
 1. map the agent's tanh output ``u in [-1, 1]^2`` linearly to ``(v_max, a_max)`` (and v_max to
-   the nearest of ``EnvConfig.v_max_levels``, if given): :func:`action_to_params` (with the
-   research option ``EnvConfig.rule_residual``, u_0 first added to a rule's choice);
+   the nearest of ``EnvConfig.v_max_levels``, if given): :func:`action_to_params`;
 2. replan from the rover's current state with those limits on the rover's *known* map
    inflated by its radius (:func:`plan_from`, which calls ``ugvlearn.planner.replan``);
 3. drive the rover along the new trajectory for a fixed ``control_period`` (``world.World``:
@@ -46,7 +45,6 @@ from ugvlearn.env_probe import (  # noqa: F401  (re-exported: env.probe_trace, .
     plan_trace,
     probe_limits,
     probe_trace,
-    rule_residual,
 )
 from ugvlearn.gym_compat import EnvBase, gymnasium, make_box
 
@@ -63,12 +61,6 @@ class EnvConfig:
     """If given, the speeds (m/s) v_max is snapped to, the nearest after the linear map of
     ``v_max_range`` (empty: the paper's continuous v_max; the laptop preset's (2.5, 4.0): a
     careful and a fast speed). Fixed settings are never snapped (:func:`fixed_setting_config`)."""
-    rule_residual: bool = False
-    """If true, u_0 is a correction of the hand-written rule ``probe-levels``: the agent at
-    u_0 = 0 drives the rule's level, the top of ``v_max_levels`` where the probe it sees is
-    all +1 and the bottom elsewhere (:func:`ugvlearn.env_probe.rule_residual`; not in the
-    paper, a research option, ``benchmarks/RESULTS.md`` session 14; needs ``plan_horizon``
-    and two levels)."""
     control_period: float = 0.3
     """Seconds the rover drives between two actions, a multiple of ``rover.dt`` (a baseline
     episode at 1.5 m/s over 30-35 m then takes about 80-110 steps)."""
@@ -281,8 +273,6 @@ class ParamControlEnv(EnvBase):
         n_sub = c.control_period / c.rover.dt
         if c.control_period <= 0 or abs(n_sub - round(n_sub)) > 1e-6:
             raise ValueError("control_period must be a positive multiple of rover.dt")
-        if c.rule_residual and (c.plan_horizon <= 0 or len(c.v_max_levels) < 2):
-            raise ValueError("rule_residual needs plan_horizon > 0 and two v_max_levels")
         s = self.config.obs_size
         self.observation_space = make_box(-1.0, 1.0, (observation_channels(c), s, s),
                                           np.float32)
@@ -291,7 +281,6 @@ class ParamControlEnv(EnvBase):
             self.np_random = np.random.default_rng()  # pragma: no cover
         self.world: W.World | None = None
         self.plan = None
-        self._trace = None                 # the o_plan of the last observation
 
     # ------------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -326,7 +315,6 @@ class ParamControlEnv(EnvBase):
         """
         if self.world is None:
             raise RuntimeError("call reset() before step()")
-        action = rule_residual(action, self._trace, self.config)
         self.v_max, self.a_max = action_to_params(action, self.config)
         d_before = self._distance_to_goal()
         # always followed: on "failed" the planner returns an emergency stop (braking at
@@ -376,10 +364,9 @@ class ParamControlEnv(EnvBase):
         """The observation of the current state, (C, S, S) float32, as ``reset`` and ``step``
         return it (with ``o_plan``: one planner call, the probe)."""
         s = self.world.state
-        self._trace = o_plan(self.config, self.probe)
+        plan = o_plan(self.config, self.probe)
         return render_observation(self.world.known.occupied, self.world.map.grid.resolution,
-                                  s.p, s.velocity, self.world.map.goal, self.config,
-                                  self._trace)
+                                  s.p, s.velocity, self.world.map.goal, self.config, plan)
 
     def _info(self) -> dict:
         s, w = self.world.state, self.world
@@ -407,7 +394,7 @@ def travel_score(world_map, time: float, v_limit: float) -> float:
 
 FIXED_SETTING_IGNORES = ("obs_size", "obs_resolution", "heading_horizon", "plan_horizon",
                          "plan_grip", "reward_collision", "reward_progress", "info_timing",
-                         "v_max_levels", "rule_residual")
+                         "v_max_levels")
 """The :class:`EnvConfig` fields a fixed (v_max, a_max) or a rule (``ugvlearn.rules``) does
 not depend on: it reads no observation and no reward (a rule calls the probe itself), and
 chooses its own v_max, never snapped to ``v_max_levels`` (the baseline's 1.5 m/s would become

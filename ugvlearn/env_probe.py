@@ -1,6 +1,5 @@
 """The probe of ``EnvConfig.plan_horizon``, beside :mod:`ugvlearn.env`: the plan at full speed
-that the third observation channel ``o_plan`` draws, and the research option
-``EnvConfig.rule_residual`` that reads it (:func:`rule_residual`). Shared by
+that the third observation channel ``o_plan`` draws. Shared by
 :class:`~ugvlearn.env.ParamControlEnv` and the deploy loop (``ugvlearn.drive``); ``env``
 re-exports every name.
 
@@ -57,22 +56,3 @@ def o_plan(config: EnvConfig, probe, plan=None, clock: float = 0.0):
     if config.plan_horizon <= 0:
         return None
     return probe_trace(probe(), config)
-
-
-def rule_residual(action, trace, config: EnvConfig) -> np.ndarray:
-    """``EnvConfig.rule_residual``: the agent's u_0 read as a correction of the rule
-    ``probe-levels`` (``ugvlearn.rules``), which drives the top of ``v_max_levels`` where the
-    probe is safe and the bottom elsewhere. ``trace`` is this state's ``o_plan`` (points,
-    values) or None. Off: ``action`` as it is. On: ``u_0 + u_rule``, ``u_rule`` being the
-    u_0 of the rule's level, where "safe" is what the agent sees: the probe drawn all +1.
-
-    At u_0 = 0 the agent drives the rule's level; to flip it, |u_0| must exceed half the
-    distance between the two levels' u_0 (0.43 for 2.5 / 4.0 m/s in [1, 4.5])."""
-    u = np.array(action, dtype=float)
-    if not config.rule_residual or u.shape != (2,):
-        return u                                  # action_to_params checks the shape
-    safe = trace is not None and bool(np.all(trace[1] > 0))
-    level = max(config.v_max_levels) if safe else min(config.v_max_levels)
-    v0, v1 = config.v_max_range
-    u[0] = np.clip(u[0], -1.0, 1.0) + 2.0 * (level - v0) / (v1 - v0) - 1.0
-    return u
