@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import signal
 import socket
 import subprocess
 import sys
@@ -22,6 +23,11 @@ def free_port(kind=socket.SOCK_DGRAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def ignore_sigint():
+    """What a non-interactive shell does to a job it starts with ``&`` (a ``preexec_fn``)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def wait_until(pred, timeout, step=0.01):

@@ -23,6 +23,7 @@ from rover_helpers import (
     course,
     drive_cli,
     free_port,
+    ignore_sigint,
     read_track,
     tcp_simrover,
     wait_until,
@@ -262,7 +263,7 @@ def test_signal_while_waiting_to_arm_ends_at_once(tmp_path, sig):
                                  "--goal", "10,6", "--fixed", "1.5,6", "--wait-ready", "60",
                                  "--csv", str(tmp_path / "t.csv")],
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+                                preexec_fn=ignore_sigint)
         try:
             wait_until(lambda: any(e == S.ARM_REFUSED_TEXT for _, e in sim.events), 30.0)
             proc.send_signal(sig)

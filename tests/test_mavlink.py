@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 import pytest
+from rover_helpers import ignore_sigint
 
 from ugvlearn import drive as D
 from ugvlearn import mavlink as M
@@ -346,11 +347,6 @@ def test_killed_client_rover_stops_within_failsafe_timeout(autopilot, limit):
         proc.kill()
         proc.wait(timeout=5)
         sim.stop()
-
-
-def ignore_sigint():
-    """What a non-interactive shell does to a job it starts with ``&``."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 @pytest.mark.parametrize("sig,started_ignoring", [(signal.SIGINT, False),

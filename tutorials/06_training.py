@@ -195,10 +195,11 @@ for name in ("trajectories.png", "profiles.png"):
 # one by +0.030), and the rule `replan` (the fastest of four speeds whose own plan passes)
 # 0.712 at 98.4 %, above every seed. The goal we set ourselves, all of that with success
 # within 2 points of the baseline in 3 seeds of 4, is met by one seed; the ideas tried on `val`
-# to close the gap (a shield, the rule as a prior, ...: RESULTS.md, sessions 12-14) did not. The laptop preset departs
-# from the paper in six ways (probe channel, two speeds, collision -20, a progress reward,
-# gamma 0.95, other learning rates: `train.laptop_preset`'s docstring says why and what each
-# did), and trains 18k steps instead of about 30k, to stay under 30 minutes.
+# to close the gap (a shield, the rule as a prior, ...: RESULTS.md, sessions 12-14) did not.
+# The laptop preset departs from the paper in six ways (probe channel, two speeds, collision
+# -20, a progress reward, gamma 0.95, other learning rates: `train.laptop_preset`'s docstring
+# says why and what each did), and trains 18k steps instead of about 30k, to stay under 30
+# minutes.
 #
 # Its observation has a third channel, the *probe* (`env.plan_horizon`): the plan the planner
 # would make at full speed from the current state, drawn −1 where it needs more lateral grip

@@ -275,7 +275,7 @@ def _step(client, known, st: MP.VehicleState, goal, policy, fixed, plan, t_plan:
         origin = np.asarray(known.grid.origin, dtype=float)
         trace = E.o_plan(cfg, lambda: E.plan_from(
             st.position, st.velocity, goal, grid, *E.probe_limits(cfg), previous, t_plan,
-            config.planner), previous, t_plan)
+            config.planner))
         if trace is not None:
             trace = (trace[0] - origin, trace[1])
         obs = E.render_observation(known.occupied, known.grid.resolution, st.position - origin,

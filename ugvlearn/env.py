@@ -109,7 +109,6 @@ class EnvConfig:
     straight at the goal."""
 
 
-
 REWARD_GOAL, REWARD_COLLISION, REWARD_TIMEOUT, REWARD_STEP = 1.0, -1.0, -1.0, -0.1
 """Eq. 6 of ``paper.txt`` (the collision reward is ``EnvConfig.reward_collision``, default
 ``REWARD_COLLISION``)."""

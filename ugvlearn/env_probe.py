@@ -47,12 +47,10 @@ def probe_trace(result, config: EnvConfig):
     return points, values if result.status == "ok" else -np.ones_like(values)
 
 
-def o_plan(config: EnvConfig, probe, plan=None, clock: float = 0.0):
+def o_plan(config: EnvConfig, probe):
     """What the third channel draws, shared by :class:`ParamControlEnv` and the deploy loop
     (``ugvlearn.drive``): None without ``plan_horizon``, else the :func:`probe_trace` of
-    ``probe()``, a callable that plans at :func:`probe_limits` from here (called only then).
-    ``plan`` and ``clock`` are not read (the followed plan and its time: what the channel drew
-    before it became the probe; ``drive`` still passes them)."""
+    ``probe()``, a callable that plans at :func:`probe_limits` from here (called only then)."""
     if config.plan_horizon <= 0:
         return None
     return probe_trace(probe(), config)
