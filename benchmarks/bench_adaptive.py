@@ -1,6 +1,8 @@
 """How much can *any* state-dependent choice of v_max gain over a fixed one in this world?
 
     python benchmarks/bench_adaptive.py [--maps 50] [--set test] [--workers 2]
+    python benchmarks/bench_adaptive.py --preset ardupilot --set val --maps 60 --fixed 3 4 4.5 \
+        --rules rollout-known --candidates 4.0 2.5     # the ArduPilot vehicle, at its levels
 
 Before asking a learned policy to beat every fixed setting (issue 6), this measures what
 hand-written rules get on the same held-out maps and env as ``ugvlearn evaluate`` (laptop
@@ -51,10 +53,12 @@ from ugvlearn.episodes import fixed_setting_config, travel_score
 from ugvlearn.grid import OccupancyGrid
 from ugvlearn.rules import CANDIDATES, GRIP_MARGIN, peak_lateral_acceleration
 
-# the laptop preset's world. The rules read no observation (they call env.probe() themselves)
-# and choose v_max themselves, so they drive in the env of a fixed setting (no levels)
-ENV = dataclasses.replace(fixed_setting_config(train.make_config("laptop").env),
-                          n_obstacles=250)
+
+def preset_env(preset: str = "laptop"):
+    """The preset's world. The rules read no observation (they call env.probe() themselves)
+    and choose v_max themselves, so they drive in the env of a fixed setting (no levels)."""
+    return dataclasses.replace(fixed_setting_config(train.make_config(preset).env),
+                               n_obstacles=250)
 
 
 def rule_nearest(env) -> float:
@@ -132,11 +136,12 @@ def rule_visible(env, margin: float = 0.5, tau: float = 0.4, brake: float = 3.0)
     return min(float(np.clip(v, 1.5, 4.5)), rules.REPLAN(env))
 
 
-def rule_rollout(env, known_only: bool) -> float:
-    for v in CANDIDATES:
+def rule_rollout(env, known_only: bool, candidates=CANDIDATES) -> float:
+    """The fastest of ``candidates`` (fastest first) that :func:`_survives`."""
+    for v in candidates:
         if _survives(env, v, known_only):
             return v
-    return CANDIDATES[-1]
+    return candidates[-1]
 
 
 RULES = {"nearest": rule_nearest, "plan": rule_plan, "replan": rules.REPLAN,
@@ -150,12 +155,17 @@ RULES = {"nearest": rule_nearest, "plan": rule_plan, "replan": rules.REPLAN,
 
 def episode(job) -> tuple[bool, float, float, float]:
     """(reached, travel time, score, mean v_max) of one rule on one map."""
-    seed, rule, config = job
+    seed, rule, config, candidates = job
     env = ParamControlEnv(config)
     env.reset(seed=int(seed) % 2**31, options={"map_seed": int(seed), "n_obstacles": 250})
     done, vs = False, []
     while not done:
-        v = rule if isinstance(rule, float) else RULES[rule](env)
+        if isinstance(rule, float):
+            v = rule
+        elif rule.startswith("rollout-"):
+            v = rule_rollout(env, rule == "rollout-known", candidates)
+        else:
+            v = RULES[rule](env)
         vs.append(v)
         _, _, term, trunc, info = env.step(params_to_action(v, 6.0, config))
         done = term or trunc
@@ -172,15 +182,22 @@ def main(argv=None):
     ap.add_argument("--fixed", type=float, nargs="*", default=[1.5, 2.0, 2.5, 3.0, 3.5, 4.0,
                                                                4.5])
     ap.add_argument("--rules", nargs="*", default=list(RULES))
+    ap.add_argument("--preset", default="laptop", help="whose env (train.PRESETS)")
+    ap.add_argument("--candidates", type=float, nargs="+", default=list(CANDIDATES),
+                    help="the speeds the rollout rules try, fastest first")
     args = ap.parse_args(argv)
-    config = ENV
+    config = preset_env(args.preset)
+    candidates = tuple(sorted(args.candidates, reverse=True))
     seeds = world.evaluation_seeds(args.set, args.maps)
-    print(f"{args.maps} maps of set {args.set!r}, 250 obstacles, a_max 6, sensing all around")
+    print(f"{args.maps} maps of set {args.set!r}, 250 obstacles, a_max 6, sensing all around, "
+          f"the {args.preset} preset's env (vehicle {config.vehicle}); rollouts try "
+          f"{', '.join(f'{v:g}' for v in candidates)} m/s")
     print("| rule | success | travel time of successes (s) | score | mean v_max |")
     print("|---|---|---|---|---|")
     with ProcessPoolExecutor(args.workers) as pool:
         for rule in [float(v) for v in args.fixed] + list(args.rules):
-            out = list(pool.map(episode, [(s, rule, config) for s in seeds], chunksize=2))
+            out = list(pool.map(episode, [(s, rule, config, candidates) for s in seeds],
+                                chunksize=2))
             ok = np.array([o[0] for o in out])
             t = np.array([o[1] for o in out])
             name = f"fixed {rule:g}" if isinstance(rule, float) else rule

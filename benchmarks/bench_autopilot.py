@@ -1,4 +1,4 @@
-"""Issue 18's scenario table: ``ugvlearn drive`` on an autopilot, and the paper's Fig. 11 check.
+"""Issue 18's scenario table: ``ugvlearn drive`` on an autopilot, and simrover checked against it.
 
 For goals at 0, 45, 90, 135 and 180 degrees to the rover's heading (15 m away), in open space
 and through a course of cylinders (``simrover.course_map``), with ``--fixed 1.5,6``,
@@ -6,8 +6,9 @@ and through a course of cylinders (``simrover.course_map``), with ``--fixed 1.5,
 what a user checks: the exit status, the travel time, where and how fast the rover is
 afterwards (read back from the autopilot), the top speed, the median cross-track error to the
 plan and the least clearance to the map. With ``--twin`` each course is also driven on
-``simrover --autopilot ardupilot`` from the same pose (sim against real: travel times within
-10 %, speed profiles correlated >= 0.9).
+``simrover --autopilot ardupilot`` from the same pose (our test double against the
+autopilot: travel times within 10 %, speed profiles correlated >= 0.9). The paper's Fig. 11
+(the world the policy was trained in against the vehicle) is ``benchmarks/sim_to_real.py``.
 
     # ArduPilot Rover SITL running (loopback only) on tcp:127.0.0.1:5760, its EKF settled:
     python benchmarks/bench_autopilot.py --connect tcp:127.0.0.1:5760 --twin
@@ -80,8 +81,8 @@ def stop_run(url: str, monitor: str, how: str, workdir) -> dict:
 
     threading.Thread(target=sample, daemon=True).start()
     cmd = [sys.executable, "-m", "ugvlearn", "drive", "--connect", url, "--goal",
-           f"{goal[0]:.2f},{goal[1]:.2f}", "--fixed", "3,6", "--csv",
-           os.path.join(workdir, "stop.csv")]
+           f"{goal[0]:.2f},{goal[1]:.2f}", "--fixed", "3,6", "--out",
+           os.path.join(workdir, "stop")]
     if how == "max-time":
         cmd += ["--max-time", "10"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

@@ -23,6 +23,7 @@ import numpy as np
 
 from ugvlearn import sac, sac_loop, sac_presets, train
 from ugvlearn.env import ParamControlEnv
+from ugvlearn.fast.agent import accelerate
 from ugvlearn.pendulum import Pendulum
 
 
@@ -50,7 +51,7 @@ def fill_rover_like(agent: sac.SACAgent, steps: int, rng: np.random.Generator) -
 
 
 def bench_update(name: str, cfg: sac.SACConfig, repeats: int, obs_shape=(2, 84, 84)) -> float:
-    agent = sac.SACAgent(obs_shape, [1.0, 6.0], [4.5, 10.0], cfg)
+    agent = accelerate(sac.SACAgent(obs_shape, [1.0, 6.0], [4.5, 10.0], cfg))  # as trained
     fill_rover_like(agent, 200, np.random.default_rng(0))
     agent.update()  # warm-up
     times = []
@@ -68,8 +69,8 @@ def bench_update(name: str, cfg: sac.SACConfig, repeats: int, obs_shape=(2, 84, 
 def bench_pendulum(recurrent: bool, steps: int, seed: int, every: int) -> list:
     env = Pendulum(observe_velocity=not recurrent)
     cfg = sac_presets.pendulum_config(recurrent, seed=seed)
-    agent = sac.SACAgent(env.observation_space.shape, env.action_space.low,
-                         env.action_space.high, cfg)
+    agent = accelerate(sac.SACAgent(env.observation_space.shape, env.action_space.low,
+                                    env.action_space.high, cfg))
     label = "GRU, no velocity" if recurrent else "MLP"
     t0 = time.perf_counter()
     rows, next_report = [], every

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import signal
 import socket
 import subprocess
@@ -83,6 +84,23 @@ class SpeedLog:
         return np.array(self._rows).reshape(-1, 5)
 
 
+def load_benchmark(name: str):
+    """The script ``benchmarks/NAME.py`` as a module (loaded as ``python benchmarks/NAME.py``
+    loads it: its folder first on the path)."""
+    import importlib.util
+
+    folder = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks")
+    sys.path.insert(0, folder)
+    try:
+        spec = importlib.util.spec_from_file_location(f"_bench_{name}",
+                                                      os.path.join(folder, f"{name}.py"))
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+    finally:
+        sys.path.remove(folder)
+
+
 def drive_cli(args: list[str], timeout: float = 120.0, **popen) -> subprocess.CompletedProcess:
     """``python -m ugvlearn drive ARGS`` as a user runs it: stdout and stderr together."""
     return subprocess.run([sys.executable, "-m", "ugvlearn", "drive", *args], capture_output=True,
@@ -91,7 +109,7 @@ def drive_cli(args: list[str], timeout: float = 120.0, **popen) -> subprocess.Co
 
 def read_track(path) -> np.ndarray:
     """The drive's CSV track, (k, len(TRACK_COLUMNS))."""
-    return np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    return drive.read_track(path)
 
 
 SITL_YAW = math.radians(95)
@@ -124,6 +142,21 @@ def read_pose(url: str, ready: float = 90.0):
         time.sleep(0.5)                         # SITL takes the next client on the same port
 
 
+def read_ardupilot_params(url: str, ready: float = 90.0):
+    """The ``guided.ArduRoverParams`` an ArduPilot autopilot at ``url`` runs with (each field
+    read back from it), so that a simrover twin drives with the same parameters."""
+    from ugvlearn import guided
+    from ugvlearn.autopilot.mavlink import client as mavlink
+
+    client = mavlink.RoverClient(url, mavlink.ClientConfig(connect_timeout=20.0)).connect(ready)
+    try:
+        values = {name: client.read_param(name) for name in guided.ArduRoverParams.__annotations__}
+    finally:
+        client.close()
+        time.sleep(0.5)
+    return guided.params_from({k: v for k, v in values.items() if v is not None})
+
+
 def run_course(url: str, angle: float, mode: str, use_map: bool, workdir, distance=15.0,
                max_speed=4.5, seed=None, pose=None) -> dict:
     """Drive a :func:`course` (goal at ``angle`` deg to the rover's heading, obstacles if
@@ -139,14 +172,14 @@ def run_course(url: str, angle: float, mode: str, use_map: bool, workdir, distan
                 int(angle) if seed is None else seed)
     save_map(workdir / "course.npz", wm)
     kind, _, value = mode.partition(" ")
-    args = ["--connect", url, "--map", str(workdir / "course.npz"), "--csv",
-            str(workdir / "track.csv"), "--max-time", "90", "--max-speed", str(max_speed),
+    args = ["--connect", url, "--map", str(workdir / "course.npz"), "--out",
+            str(workdir / "track"), "--max-time", "90", "--max-speed", str(max_speed),
             "--wait-ready", "90", f"--{kind}", value]
     t0 = time.monotonic()
     proc = drive_cli(args, timeout=240)
     wall = time.monotonic() - t0
     end_p, _, end_v = read_pose(url)
-    track = read_track(workdir / "track.csv")
+    track = read_track(workdir / "track" / "track.csv")
     world = World(wm)
     inside = np.hypot(*(track[:, 1:3] - wm.goal).T) <= 0.5
     return dict(angle=angle, mode=mode, map=use_map, exit=proc.returncode, wall=wall,

@@ -3,10 +3,11 @@ Rover SITL (``tcp:127.0.0.1:5760``): the behaviours of issue 18's table, each ch
 a user would meet it (the CLI in a subprocess, its exit status and output, the vehicle's own
 state). ``tests/test_ardupilot_sitl.py`` drives the real autopilot through the same.
 
-The GUIDED model itself (``ugvlearn.autopilot.simrover.ardupilot``) is checked first against the
+The GUIDED model itself (``ugvlearn.guided``) is checked first against the
 facts measured on SITL (``benchmarks/RESULTS.md``).
 """
 
+import json
 import math
 import os
 import signal
@@ -29,14 +30,14 @@ from rover_helpers import (
     wait_until,
 )
 
-from ugvlearn import world
+from ugvlearn import guided, world
 from ugvlearn.autopilot.drive import loop as drive
 from ugvlearn.autopilot.mavlink import client as mavlink
 from ugvlearn.autopilot.mavlink import protocol
-from ugvlearn.autopilot.simrover import ardupilot
 from ugvlearn.autopilot.simrover import targets as sim_targets
 from ugvlearn.autopilot.simrover import vehicle as simrover
 from ugvlearn.demo import shipped_run
+from ugvlearn.grid import OccupancyGrid
 
 SHIPPED = shipped_run()
 DT = 0.02
@@ -46,9 +47,9 @@ DT = 0.02
 def run_model(target, steps, v0=0.0, params=None):
     """Drive the model's SITL rover from (0, 0) heading east at ``v0``; returns (k, 3)
     [x, y, speed] per 50 Hz step."""
-    ctl = ardupilot.GuidedController(params)
+    ctl = guided.GuidedController(params)
     ctl.desired_speed = ctl.throttle = 0.0
-    rover = simrover.sitl_rover_config(ardupilot.SitlRover())
+    rover = simrover.sitl_rover_config(guided.SitlRover())
     st = world.RoverState(p=np.zeros(2), yaw=0.0, v=v0)
     if v0 > 0:                              # in steady state at v0: throttle and desired speed
         ctl.desired_speed, ctl.throttle = v0, v0 * 0.05
@@ -64,7 +65,7 @@ def run_model(target, steps, v0=0.0, params=None):
 def test_model_speed_loop_overshoots_a_ramp_as_sitl_does():
     """SITL: a 2.0 m/s heading + speed target peaks at about 2.45 m/s (rover.parm's cruise
     throttle is too high for its rover); the desired speed ramps at ATC_ACCEL_MAX."""
-    r = run_model(ardupilot.GuidedTarget("heading", yaw=0.0, speed=2.0), 600)
+    r = run_model(guided.GuidedTarget("heading", yaw=0.0, speed=2.0), 600)
     assert 2.3 <= r[:, 2].max() <= 2.6
     assert abs(r[-1, 2] - 2.0) < 0.05                        # the integrator catches up
     t_half = np.argmax(r[:, 2] > 1.0) * DT
@@ -72,11 +73,11 @@ def test_model_speed_loop_overshoots_a_ramp_as_sitl_does():
 
 
 def test_model_stop_brakes_at_the_accel_limit_and_hold_coasts():
-    stop = run_model(ardupilot.GuidedTarget("stop"), 250, v0=2.0)
+    stop = run_model(guided.GuidedTarget("stop"), 250, v0=2.0)
     t_stop = np.argmax(stop[:, 2] < 0.2) * DT
     assert 1.5 <= t_stop <= 2.6                              # 2 m/s at 1 m/s^2, + the lag
     assert stop[np.argmax(stop[:, 2] < 0.2), 0] <= 2.0 ** 2 / 2 + 0.6
-    coast = run_model(ardupilot.GuidedTarget("coast"), 50, v0=2.0)
+    coast = run_model(guided.GuidedTarget("coast"), 50, v0=2.0)
     assert coast[-1, 2] > 1.0                                # HOLD is no brake
 
 
@@ -84,10 +85,10 @@ def test_model_position_target_is_not_a_brake():
     """SITL: a position target at the rover's own position while it drives at 3 m/s (the old
     stop) made it speed up to 3.96 m/s, stop 12.3 m on, turn round and come back; a point 5 m
     behind a rover at 2 m/s is driven back to at up to WP_SPEED."""
-    hold = run_model(ardupilot.GuidedTarget("position", position=(0.0, 0.0)), 1000, v0=3.0)
+    hold = run_model(guided.GuidedTarget("position", position=(0.0, 0.0)), 1000, v0=3.0)
     assert 3.7 <= hold[:, 2].max() <= 4.4 and hold[:, 0].max() > 8.0
     assert np.hypot(*hold[-1, :2]) < 3.0 and hold[-1, 2] < 0.2       # came back, stopped
-    back = run_model(ardupilot.GuidedTarget("position", position=(-5.0, 0.0)), 600, v0=2.0)
+    back = run_model(guided.GuidedTarget("position", position=(-5.0, 0.0)), 600, v0=2.0)
     assert back[:, 2].max() > 3.5 and back[-1, 0] < -2.0             # turned round
 
 
@@ -117,8 +118,8 @@ def arrive(tmp_path, angle, fixed=None, policy=None, density=0.06, max_speed=4.5
     world.save_map(tmp_path / "course.npz", wm)
     with tcp_simrover(wm) as (sim, url):
         log = SpeedLog(sim)
-        args = ["--connect", url, "--map", str(tmp_path / "course.npz"), "--csv",
-                str(tmp_path / "t.csv"), "--max-time", "60", "--max-speed", str(max_speed),
+        args = ["--connect", url, "--map", str(tmp_path / "course.npz"), "--out",
+                str(tmp_path / "t"), "--max-time", "60", "--max-speed", str(max_speed),
                 *extra]
         args += ["--fixed", fixed] if fixed else ["--policy", policy]
         proc = drive_cli(args, timeout=120)
@@ -126,7 +127,7 @@ def arrive(tmp_path, angle, fixed=None, policy=None, density=0.06, max_speed=4.5
         rows = log.stop()
         state = (sim.armed, sim.mode, sim.world.state.v, np.array(sim.world.state.p))
         clearance = min(sim.world.clearance(p) for p in rows[:, 1:3])
-    return proc, state, read_track(tmp_path / "t.csv"), rows, clearance, wm
+    return proc, state, read_track(tmp_path / "t" / "track.csv"), rows, clearance, wm
 
 
 def check_arrival(proc, state, track, rows, clearance, wm, max_speed):
@@ -164,6 +165,16 @@ def test_shipped_policy_through_a_map_stops_at_the_goal(tmp_path):
     proc, state, track, rows, clearance, wm = arrive(tmp_path, 0, policy=SHIPPED, seed=3)
     out = check_arrival(proc, state, track, rows, clearance, wm, max_speed=4.5)
     assert "planning with v_max <= 2.29 m/s and a_max <= 0.75 m/s^2" in out   # the limits
+    assert "ATC_DECEL_MAX 0 (= ATC_ACCEL_MAX, 1 m/s^2)" in out        # read as ArduPilot does
+    caps = [ln for ln in out.splitlines() if ln.startswith("caps:")]   # no silent flattening
+    assert len(caps) == 1 and "the policy's levels 2.5, 4 m/s plan at 2.29 m/s" in caps[0]
+    assert "the policy can still choose 1 speed(s)" in caps[0]
+    progress = [ln for ln in out.splitlines() if ln.startswith("t ") and "planned" in ln]
+    assert progress and all("planned v_max 2.29" in ln or "planned v_max  nan" in ln
+                            for ln in progress)
+    assert any("(chose 4.00" in ln for ln in progress)          # what the policy asked for
+    planned = column(track, "v_plan")
+    assert np.nanmax(planned) <= 2.2913 and np.nanmax(column(track, "v_max")) == 4.0
     reached = np.argmax(np.hypot(*(rows[:, 1:3] - wm.goal).T) <= 0.5)
     assert rows[reached:, 3].max() <= rows[reached, 3] + 0.05               # no speed-up
 
@@ -203,7 +214,7 @@ def test_timeout_stops_like_a_stop(tmp_path):
     with tcp_simrover(wm) as (sim, url):
         log = SpeedLog(sim)
         proc = drive_cli(["--connect", url, "--map", str(tmp_path / "m.npz"), "--fixed", "3,6",
-                          "--max-time", "6", "--csv", str(tmp_path / "t.csv")])
+                          "--max-time", "6", "--out", str(tmp_path / "t")])
         time.sleep(1.0)
         rows = log.stop()
         assert proc.returncode == 1, proc.stdout + proc.stderr
@@ -218,7 +229,7 @@ def test_ctrl_c_stops_within_the_braking_distance(tmp_path):
         log = SpeedLog(sim)
         proc = subprocess.Popen([sys.executable, "-m", "ugvlearn", "drive", "--connect", url,
                                  "--map", str(tmp_path / "m.npz"), "--fixed", "3,6",
-                                 "--csv", str(tmp_path / "t.csv")],
+                                 "--out", str(tmp_path / "t")],
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         try:
             wait_until(lambda: sim.world.state.v > 2.0, 30.0)
@@ -246,7 +257,7 @@ def test_arming_refused_gives_the_autopilot_reason(tmp_path):
                       ) as (sim, url):
         t0 = time.monotonic()
         proc = drive_cli(["--connect", url, "--goal", "10,6", "--fixed", "1.5,6",
-                          "--csv", str(tmp_path / "t.csv")])
+                          "--out", str(tmp_path / "t")])
         took = time.monotonic() - t0
         assert not sim.armed
     out = proc.stdout + proc.stderr
@@ -268,7 +279,7 @@ def test_signal_while_waiting_to_arm_ends_at_once(tmp_path, sig):
                       ) as (sim, url):
         proc = subprocess.Popen([sys.executable, "-m", "ugvlearn", "drive", "--connect", url,
                                  "--goal", "10,6", "--fixed", "1.5,6", "--wait-ready", "60",
-                                 "--csv", str(tmp_path / "t.csv")],
+                                 "--out", str(tmp_path / "t")],
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                 preexec_fn=ignore_sigint)
         try:
@@ -291,7 +302,7 @@ def test_mode_refused_is_one_line(tmp_path):
                                                                    guided_delay=60)
                       ) as (sim, url):
         proc = drive_cli(["--connect", url, "--goal", "10,6", "--fixed", "1.5,6",
-                          "--csv", str(tmp_path / "t.csv")])
+                          "--out", str(tmp_path / "t")])
     out = proc.stdout + proc.stderr
     assert proc.returncode == 4, out
     assert "Traceback" not in out
@@ -337,8 +348,8 @@ def test_signal_while_connecting_is_one_line(tmp_path):
 
 def drive_in_background(url, tmp_path, *extra):
     return subprocess.Popen([sys.executable, "-m", "ugvlearn", "drive", "--connect", url,
-                             "--goal", "0,40", "--fixed", "2,6", "--csv",
-                             str(tmp_path / "t.csv"), *extra],
+                             "--goal", "0,40", "--fixed", "2,6", "--out",
+                             str(tmp_path / "t"), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
@@ -396,6 +407,55 @@ def test_killed_autopilot_is_reported_and_retried_until_the_deadline(tmp_path):
     assert took < 4 + 2.5 + 2
 
 
+def test_a_rover_within_its_radius_of_a_known_obstacle_has_collided(tmp_path):
+    """A rover closer to a known obstacle than its radius is a collision: the drive says so in
+    one line, stops (HOLD, disarm) and exits 7, whatever the planner still makes of it."""
+    wm = course(density=0.0)
+    hit = wm.obstacles[:0].tolist() + [[world.CYLINDER, *(wm.start + [0.3, 0.0]), 0.4, 0, 0]]
+    blocked = world.WorldMap(world.rasterise(np.array(hit) - [0, *wm.grid.origin, 0, 0, 0],
+                                             world.MapConfig(width=wm.grid.size[0],
+                                                             height=wm.grid.size[1])),
+                             wm.start, wm.goal, wm.start_yaw, np.array(hit))
+    blocked = world.WorldMap(OccupancyGrid(blocked.grid.occupied, 0.1, wm.grid.origin),
+                             wm.start, wm.goal, wm.start_yaw, np.array(hit))
+    world.save_map(tmp_path / "hit.npz", blocked)
+    with tcp_simrover(wm) as (sim, url):
+        proc = drive_cli(["--connect", url, "--map", str(tmp_path / "hit.npz"), "--fixed",
+                          "1.5,6", "--out", str(tmp_path / "t")])
+        assert not sim.armed and sim.mode == "hold"
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 7, out
+    assert sum(ln.startswith("COLLISION: the rover is") for ln in out.splitlines()) == 1
+    assert "stopped, HOLD and disarm confirmed" in out and "Traceback" not in out
+    record = json.loads((tmp_path / "t" / "drive.json").read_text())
+    assert record["outcome"] == "collision" and record["exit_status"] == 7
+    assert record["min_clearance"] <= 0.25
+
+
+def test_no_plan_from_here_stops_instead_of_waiting_for_max_time(tmp_path):
+    """A goal the planner can never reach (inside an obstacle): after ``no_plan_timeout``
+    (5 s) without an "ok" plan the drive says "no plan from here", stops and exits 8, long
+    before --max-time."""
+    wm = course(density=0.0)
+    goal = wm.start + [8.0, 0.0]
+    ring = [[world.CYLINDER, *goal, 1.0, 0, 0]]
+    local = np.array(ring) - [0, *wm.grid.origin, 0, 0, 0]
+    g = world.rasterise(local, world.MapConfig(width=wm.grid.size[0], height=wm.grid.size[1]))
+    closed = world.WorldMap(OccupancyGrid(g.occupied, 0.1, wm.grid.origin), wm.start, goal,
+                            wm.start_yaw, np.array(ring))
+    world.save_map(tmp_path / "closed.npz", closed)
+    with tcp_simrover(wm) as (sim, url):
+        t0 = time.monotonic()
+        proc = drive_cli(["--connect", url, "--map", str(tmp_path / "closed.npz"), "--fixed",
+                          "1.5,6", "--max-time", "60"])
+        took = time.monotonic() - t0
+        assert not sim.armed
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 8, out
+    assert sum(ln.startswith("no plan from here") for ln in out.splitlines()) == 1
+    assert took < 20
+
+
 # ------------------------------------------------------------------- maps, goals, limits
 def test_negative_goal_and_map_placement(tmp_path):
     """``--goal -10,3`` works; ``--map-at-rover`` puts a map's start where the rover is."""
@@ -413,10 +473,10 @@ def test_negative_goal_and_map_placement(tmp_path):
     start = course(density=0.0)                    # an open map: the rover starts at (0, 0)
     with tcp_simrover(start) as (sim, url):
         proc = drive_cli(["--connect", url, "--map", str(tmp_path / "demo.npz"),
-                          "--map-at-rover", "--fixed", "1.5,6", "--csv", str(tmp_path / "t.csv")])
+                          "--map-at-rover", "--fixed", "1.5,6", "--out", str(tmp_path / "t")])
         assert proc.returncode == 0, proc.stdout + proc.stderr
         assert np.hypot(*(sim.world.state.p - [10.0, 0.0])) <= 0.5     # the moved goal
-    track = read_track(tmp_path / "t.csv")
+    track = read_track(tmp_path / "t" / "track.csv")
     ys = column(track, "y")
     assert ys.min() < -0.5 or ys.max() > 0.9          # went round the moved cylinder
 
@@ -431,7 +491,7 @@ def test_policy_file_uses_its_runs_env_config():
 
 
 def test_limits_are_read_printed_and_planned_within(tmp_path):
-    params = ardupilot.ArduRoverParams(WP_SPEED=2.0, ATC_ACCEL_MAX=0.5)
+    params = guided.ArduRoverParams(WP_SPEED=2.0, ATC_ACCEL_MAX=0.5)
     with tcp_simrover(course(density=0.0), simrover.SimRoverConfig(autopilot="ardupilot",
                                                             ardupilot=params)) as (sim, url):
         client = mavlink.RoverClient(url, mavlink.ClientConfig(connect_timeout=5.0)).connect()
@@ -446,7 +506,7 @@ def test_limits_are_read_printed_and_planned_within(tmp_path):
         assert client.obstacle_distance is not None             # ArduPilot sends none
         client.close()
         proc = drive_cli(["--connect", url, "--goal", "-1.3,14.9", "--fixed", "4,6",
-                          "--max-time", "3", "--csv", str(tmp_path / "t.csv")])
+                          "--max-time", "3", "--out", str(tmp_path / "t")])
     out = proc.stdout
     assert "autopilot limits: WP_SPEED 2 m/s, ATC_ACCEL_MAX 0.5 m/s^2" in out
     assert out.count("no OBSTACLE_DISTANCE") == 1 and "sees no obstacles" in out

@@ -3,8 +3,10 @@
 Skipped unless the machine has one (CI has none; ``tests/test_ardupilot_flavour.py`` checks
 the same against ``simrover --autopilot ardupilot`` there). Two ways to give it one:
 
-* ``UGVLEARN_ARDUPILOT_SITL=tcp:127.0.0.1:5760``: a running SITL (its EKF settled). The
-  arrival scenarios (issue 18 criterion 1) and stopping (2) run against it.
+* ``UGVLEARN_ARDUPILOT_SITL=tcp:127.0.0.1:5760``: a running SITL (its EKF settled), started
+  with ``ugvlearn/data/ardupilot/ugvlearn.parm`` after rover.parm among its defaults. The
+  arrival scenarios (issue 18 criterion 1), stopping (2) and a course of the paper's
+  real-world test (§V-C) run against it, the policies with the one shipped for ArduPilot.
 * ``UGVLEARN_ARDUROVER=/path/to/ardurover`` (and ``UGVLEARN_ARDUPILOT_DEFAULTS=.../rover.parm``):
   the tests start their own instance (``-I 7``, TCP port 5830) to also check arming refused
   right after boot, a frozen (SIGSTOP / SIGCONT) and a killed autopilot (4; a refused
@@ -29,6 +31,8 @@ import pytest
 from rover_helpers import (
     course,
     drive_cli,
+    load_benchmark,
+    read_ardupilot_params,
     read_pose,
     run_course,
     speed_correlation,
@@ -37,11 +41,13 @@ from rover_helpers import (
 )
 
 from ugvlearn.autopilot.mavlink import client as mavlink
+from ugvlearn.autopilot.simrover.vehicle import SimRoverConfig
 from ugvlearn.demo import shipped_run
 
 SITL_URL = os.environ.get("UGVLEARN_ARDUPILOT_SITL")
 ARDUROVER = os.environ.get("UGVLEARN_ARDUROVER")
-SHIPPED = shipped_run()
+SHIPPED = shipped_run("ardupilot")
+"""The policy trained for this vehicle (the `ardupilot` preset)."""
 
 needs_sitl = pytest.mark.skipif(not SITL_URL, reason="set UGVLEARN_ARDUPILOT_SITL=tcp:HOST:PORT "
                                 "to a running ArduPilot Rover SITL")
@@ -81,19 +87,21 @@ def test_sitl_arrives(tmp_path, angle, mode, use_map):
 @pytest.mark.parametrize("angle,mode,use_map", [(90, "fixed 1.5,6", False),
                                                 (90, f"policy {SHIPPED}", True)])
 def test_sitl_and_simrover_agree(tmp_path, angle, mode, use_map):
-    """The paper's Fig. 11 check, sim against real: the same course from the same pose on
-    SITL and on ``simrover --autopilot ardupilot``: travel times within 10 %, speed
+    """Our test double against the autopilot (the paper's Fig. 11, the training env against
+    it, is ``test_sitl_sim_to_real_on_a_course_of_the_paper``): the same course from the same
+    pose on SITL and on ``simrover --autopilot ardupilot``: travel times within 10 %, speed
     profiles correlated >= 0.9. (On a turn-round or a close call between two ways round an
     obstacle SITL differs from itself by more than that from one run to the next; these two
     courses it repeats: benchmarks/RESULTS.md.) What is checked is that the twin tells the
     truth, arrival or not: the policy's course, from the pose earlier tests leave SITL in, can
     end stuck at a narrow gap on both (the planner fails there on the partly sensed map), and
     then both must end stuck at the same place; arrivals are ``test_sitl_arrives``'s."""
+    twin = SimRoverConfig(autopilot="ardupilot", ardupilot=read_ardupilot_params(SITL_URL))
     pose = read_pose(SITL_URL)
     real = run_course(SITL_URL, angle, mode, use_map, tmp_path, pose=pose)
     p, yaw, _ = pose
-    with tcp_simrover(course(p, yaw, angle, 15.0, 0.06 if use_map else 0.0, int(angle))
-                      ) as (_, url):
+    with tcp_simrover(course(p, yaw, angle, 15.0, 0.06 if use_map else 0.0, int(angle)),
+                      twin) as (_, url):
         sim = run_course(url, angle, mode, use_map, tmp_path, pose=pose)
     diff = (sim["travel"] - real["travel"]) / real["travel"]
     corr = speed_correlation(real["track"], sim["track"])
@@ -110,6 +118,31 @@ def test_sitl_and_simrover_agree(tmp_path, angle, mode, use_map):
 
 
 @needs_sitl
+@pytest.mark.parametrize("name", ["two obstacles"])
+def test_sitl_sim_to_real_on_a_course_of_the_paper(tmp_path, name):
+    """The paper's real-world test and its sim-to-real check (§V-C, §V-D) on one of its
+    courses, one run per mode, as ``benchmarks/sim_to_real.py`` drives all three courses three
+    times (needs SITL with ``ugvlearn/data/ardupilot/ugvlearn.parm`` among its defaults): the
+    ArduPilot policy reaches the goal clear of the obstacles, >= 20 % faster than the baseline
+    and >= 5 % faster than its slowest level, and its twin in the training env takes within
+    10 % of its time with a speed profile correlated >= 0.9."""
+    from ugvlearn.autopilot import sim_to_real as s2r
+    from ugvlearn.env import ugvlearn_autopilot
+
+    script = load_benchmark("sim_to_real")
+    policy = shipped_run("ardupilot")
+    script.main(["drive", "--connect", SITL_URL, "--courses", name, "--runs", "1",
+                 "--policy", policy, "--out", str(tmp_path)])
+    recs = s2r.read_records(str(tmp_path))
+    assert recs[0].meta["limits"]["ATC_ACCEL_MAX"] == ugvlearn_autopilot().ATC_ACCEL_MAX, \
+        "start SITL with ugvlearn.parm among its defaults"
+    script.main(["env", "--policy", policy, "--out", str(tmp_path)])
+    print(s2r.format_tables(s2r.read_records(str(tmp_path))))
+    [row] = s2r.criteria(s2r.read_records(str(tmp_path)))
+    assert row["met"], row
+
+
+@needs_sitl
 def test_sitl_max_speed_and_goal_means_stopped(tmp_path):
     row = run_course(SITL_URL, 0, "fixed 4,6", False, tmp_path, distance=20.0, max_speed=2.0)
     report(row)
@@ -122,7 +155,7 @@ def test_sitl_ctrl_c_stops_holds_and_disarms(tmp_path):
     goal = p + 40.0 * np.array([math.cos(yaw), math.sin(yaw)])
     proc = subprocess.Popen([sys.executable, "-m", "ugvlearn", "drive", "--connect", SITL_URL,
                              "--goal", f"{goal[0]:.2f},{goal[1]:.2f}", "--fixed", "3,6",
-                             "--csv", str(tmp_path / "t.csv")], stdout=subprocess.PIPE,
+                             "--out", str(tmp_path / "t")], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     time.sleep(9.0)
     proc.send_signal(signal.SIGINT)
@@ -178,7 +211,7 @@ def test_own_sitl_boot_refusal_freeze_and_kill(own_sitl, tmp_path):
     one whose autopilot is killed is reported at once and ends unconfirmed (exit 6)."""
     proc, url = own_sitl
     r = drive_cli(["--connect", url, "--goal", "0,10", "--fixed", "1.5,6", "--connect-timeout",
-                   "30", "--wait-ready", "30", "--csv", str(tmp_path / "a.csv")], timeout=120)
+                   "30", "--wait-ready", "30", "--out", str(tmp_path / "a")], timeout=120)
     out = r.stdout + r.stderr
     print(out[-600:])
     assert "Traceback" not in out
@@ -191,7 +224,7 @@ def test_own_sitl_boot_refusal_freeze_and_kill(own_sitl, tmp_path):
     def drive(*extra):
         return subprocess.Popen([sys.executable, "-m", "ugvlearn", "drive", "--connect", url,
                                  "--goal", "0,40", "--fixed", "2,6", "--wait-ready", "60",
-                                 "--csv", str(tmp_path / "b.csv"), *extra],
+                                 "--out", str(tmp_path / "b"), *extra],
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
     d = drive()

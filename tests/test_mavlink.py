@@ -6,6 +6,7 @@ run in daemon threads (or subprocesses) and stop by themselves.
 """
 
 import contextlib
+import json
 import math
 import os
 import signal
@@ -141,7 +142,8 @@ def test_ardupilot_heading_aims_ahead_not_along_the_plan_now():
     cfg = mavlink.ClientConfig()
     sp = setpoints.trajectory_setpoint(H, Arc(), 0.0, rover_at([0, 0], 0, 2.0), cfg)
     heading = math.degrees(math.atan2(sp.velocity[1], sp.velocity[0]))
-    assert math.isclose(heading, math.degrees(0.2))   # the chord to the point 1 s (2 m) ahead
+    chord = 2.0 * cfg.aim_time / 5.0 / 2     # to the point aim_time s (2 m/s) ahead on r = 5 m
+    assert math.isclose(heading, math.degrees(chord))
     sp = setpoints.trajectory_setpoint(T, Arc(), 0.0, rover_at([0, 0], 0, 2.0), cfg)
     assert abs(sp.velocity[1]) < 1e-9           # PX4 gets the plan itself (position + v)
 
@@ -271,7 +273,7 @@ def test_drive_ten_metres_around_an_obstacle(autopilot, map_source, tmp_path):
         assert client.flavour == autopilot and client.vehicle_type == 10
         known = drive.FileMap(wm.grid, 5.0, 0.25) if map_source == "file" else None
         rep = drive.drive(client, wm.goal, fixed=(1.5, 6.0), known=known,
-                      config=drive.DriveConfig(max_time=40.0), csv_path=tmp_path / "t.csv",
+                      config=drive.DriveConfig(max_time=40.0), out_dir=tmp_path / "t",
                       print_fn=None)
         wall = time.monotonic() - t0
         print(f"{autopilot}: travel {rep.travel_time:.2f} s, error {rep.final_error:.3f} m, "
@@ -289,7 +291,7 @@ def test_drive_ten_metres_around_an_obstacle(autopilot, map_source, tmp_path):
         assert rate >= 10.0                                          # the issue's floor
         assert sim.rates[protocol.MSG_LOCAL_POSITION_NED] == 20.0           # interval honoured
         assert not any("ACC_IGNORE" in e for _, e in sim.events)
-        header = (tmp_path / "t.csv").read_text().splitlines()[0]
+        header = (tmp_path / "t" / "track.csv").read_text().splitlines()[0]
         assert header == ",".join(drive.TRACK_COLUMNS)
 
 
@@ -307,9 +309,12 @@ def test_cli_functions_drive_a_subprocess_simrover(tmp_path):
         drive.add_arguments(p)
         args = p.parse_args(["--connect", f"udpout:127.0.0.1:{port}", "--map",
                              str(tmp_path / "demo.npz"), "--fixed", "1.5,6",
-                             "--csv", str(tmp_path / "track.csv"), "--max-time", "30"])
+                             "--out", str(tmp_path / "track"), "--max-time", "30"])
         assert drive.run(args) == 0
-        track = np.loadtxt(tmp_path / "track.csv", delimiter=",", skiprows=1)
+        track = drive.read_track(tmp_path / "track" / "track.csv")
+        record = json.loads((tmp_path / "track" / "drive.json").read_text())
+        assert record["outcome"] == "goal" and record["exit_status"] == 0
+        assert record["autopilot"] == "ardupilot" and record["fixed"] == [1.5, 6.0]
         assert np.hypot(track[-1, 1] - 15.0, track[-1, 2] - 6.0) <= 0.5
     finally:
         sim.terminate()
@@ -372,7 +377,7 @@ def test_ctrl_c_stops_holds_and_disarms(tmp_path, sig, started_ignoring):
     sim = simrover.SimRover(f"udpout:127.0.0.1:{port}", open_map()).start()
     proc = subprocess.Popen([sys.executable, "-m", "ugvlearn", "drive", "--connect",
                              f"udpin:127.0.0.1:{port}", "--goal", "55,6", "--fixed", "1.5,6",
-                             "--csv", str(tmp_path / "t.csv")],
+                             "--out", str(tmp_path / "t")],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             preexec_fn=ignore_sigint if started_ignoring else None)
     try:
@@ -385,7 +390,7 @@ def test_ctrl_c_stops_holds_and_disarms(tmp_path, sig, started_ignoring):
         assert f"interrupted ({sig.name}): stopped, HOLD and disarm confirmed" in out
         assert not sim.armed and sim.mode == "hold"
         assert stopped < 1.0                                         # no failsafe needed
-        assert (tmp_path / "t.csv").read_text().count("\n") > 10      # track written
+        assert (tmp_path / "t" / "track.csv").read_text().count("\n") > 10   # track written
     finally:
         proc.kill()
         proc.wait(timeout=5)

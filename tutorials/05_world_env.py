@@ -14,14 +14,17 @@
 # %% [markdown]
 # # 05 · The world and the POMDP: random forests, a PX4-style rover, and why speed is risky
 #
-# The paper trains its agent in Gazebo + Swarm Playground + PX4 (the paper's §IV-C). Here the
-# whole simulator is four small modules, and the POMDP that joins it to the planner a fifth:
+# The paper (*Real-Time Parameter Control for Trajectory Generation Using Reinforcement
+# Learning With Zero-Shot Sim-to-Real Transfer*; `docs/paper.md`) trains its agent in Gazebo +
+# Swarm Playground + PX4 (§IV-C). Here the whole simulator is a few small modules, and the
+# POMDP that joins it to the planner one more:
 #
 # | module | what it is |
 # |---|---|
 # | `ugvlearn.world` | maps (Eq. 7), the evaluation sets, the kinematic rover, collisions |
 # | `ugvlearn.control` | PX4's L1 guidance and speed PI, which make the rover follow a path |
 # | `ugvlearn.sensing` | the known map: every obstacle within 5 m, as the paper's map server |
+# | `ugvlearn.guided` | ArduPilot Rover's GUIDED mode on SITL's rover: the autopilot's vehicle |
 # | `ugvlearn.env` | the POMDP `ParamControlEnv`: action → planner → rover → observation, Eq. 6 |
 #
 # This notebook walks through:
@@ -31,7 +34,8 @@
 #    and a picture of why going fast cuts (or overshoots) corners;
 # 3. the observation channels `o_map`, `o_path` and the laptop preset's `o_plan`;
 # 4. the reward of Eq. 6 and one baseline episode (v_max = 1.5 m/s, a_max = 6 m/s², the
-#    paper's EGO-Planner setting) with its velocity and yaw-rate plots.
+#    paper's EGO-Planner setting) with its velocity and yaw-rate plots;
+# 5. the autopilot's vehicle: the same env on ArduPilot Rover's GUIDED mode.
 #
 # Each section gives the math, runs the code (imported from `ugvlearn`, never re-defined
 # here) and checks it with asserts. The exercises at the end have their solutions apart, in
@@ -47,10 +51,15 @@ import numpy as np
 from ugvlearn import control, world
 from ugvlearn.env import EnvConfig, ParamControlEnv, action_to_params, params_to_action
 from ugvlearn.episodes import FixedParamPolicy, rollout
+from ugvlearn.planner import PlannerConfig
 
 SMALL = os.environ.get("UGVLEARN_SMALL") == "1"
 N_OBSTACLES = 120 if SMALL else 250
 rng = np.random.default_rng(0)
+# the column of each quantity in a drive's trace, by the names of world.TRACE_COLUMNS: t (s),
+# x, y (m), yaw (rad), v (m/s), yaw_rate (rad/s); trace[:, COL["v"]] is the speed
+COL = {name: i for i, name in enumerate(world.TRACE_COLUMNS)}
+XY = [COL["x"], COL["y"]]
 
 # %% [markdown]
 # ## 1 · A random map and the curriculum
@@ -79,11 +88,12 @@ ax[0].imshow(g.occupied, origin="lower", extent=g.extent, cmap="Greys")
 ax[0].plot(*wm.start, "go", label="start")
 ax[0].plot(*wm.goal, "r*", ms=12, label="goal")
 ax[0].legend()
-ax[0].set_title(f"random map, {wm.n_obstacles} obstacles")
+ax[0].set(title=f"random map, {wm.n_obstacles} obstacles", xlabel="x, east (m)",
+          ylabel="y, north (m)")
 episodes = np.arange(400)
 ax[1].plot(episodes, [world.curriculum_n_obstacles(i) for i in episodes])
 ax[1].set_xlabel("training episode i")
-ax[1].set_ylabel("n_i")
+ax[1].set_ylabel("n_i, obstacles on the map")
 ax[1].set_title("Eq. 7: n_i = min(ceil(n0 + k i), n_max)")
 plt.show()
 
@@ -130,7 +140,9 @@ assert max(train_seeds) < world.EVAL_SEED_BASE <= held_out.min()
 # $\zeta = 0.75$): aim at the point of the path $L_1 = \zeta T V / \pi$ ahead;
 # $a_{lat} = 4 \zeta^2 V^2 \sin\eta / L_1$, $\delta = \arctan(L\,a_{lat} / V^2)$, with $\eta$
 # the angle from the heading to that point. **Speed PI** on the trajectory's speed setpoint.
-# `world.World.drive(path, duration)` runs both at 50 Hz (`control.PathTracker`).
+# `world.World.drive(path, duration)` runs both at 50 Hz (`control.PathTracker`) and returns
+# a `DriveResult` whose `trace` has one row per 50 Hz step; its columns are named in
+# `world.TRACE_COLUMNS` (t, x, y, yaw, v, yaw_rate), and `COL` above looks them up by name.
 #
 # The L1 distance grows linearly with speed, and the grip radius $v^2 / (\mu g)$
 # quadratically. Below: the same right-angle corner driven at three speeds.
@@ -155,25 +167,31 @@ def drive_corner(speed, mu=rover.mu):
     w = world.World(empty, rover=world.RoverConfig(mu=mu))
     w.state = world.RoverState(p=np.array([5.0, 5.0]), yaw=0.0, v=speed)
     res = w.drive(world.Path(corner, np.full(len(corner), speed)), 30.0 / speed)
-    err = np.linalg.norm(res.trace[:, None, 1:3] - corner[None], axis=2).min(axis=1)
+    err = np.linalg.norm(res.trace[:, None, XY] - corner[None], axis=2).min(axis=1)
     return res, err.max()
 
 
-fig, axes = plt.subplots(1, 2, figsize=(12, 6))
-errors, slid = {}, {}
+fig, axes = plt.subplots(1, 2, figsize=(12, 6.5))
+errors, slid, near_corner = {}, {}, []
 for ax, mu, title in ((axes[0], 5.0, "L1 alone (mu = 5: grip never runs out)"),
                       (axes[1], rover.mu, f"L1 + grip limit (mu = {rover.mu})")):
     ax.plot(corner[:, 0], corner[:, 1], "k--", label="path")
     for v in (1.0, 2.5, 4.0):
         res, errors[mu, v] = drive_corner(v, mu)
         slid[mu, v] = res.slid
-        ax.plot(res.trace[:, 1], res.trace[:, 2],
-                label=f"{v} m/s: max error {errors[mu, v]:.2f} m, sliding {res.slid} steps")
-    ax.set_xlim(14, 24)
-    ax.set_ylim(2, 12)
+        xy = res.trace[:, XY]
+        ax.plot(*xy.T, label=f"{v} m/s: max error {errors[mu, v]:.2f} m, sliding {res.slid} steps")
+        near_corner.append(xy[xy[:, 0] > 14])                # what the rover did at the corner
     ax.set_aspect("equal")
-    ax.legend(fontsize=8)
-    ax.set_title(title)
+    ax.set(title=title, xlabel="x, east (m)", ylabel="y, north (m)")
+box = np.vstack(near_corner + [corner[corner[:, 0] > 14]])   # every trace fits the same box
+lo, hi = box.min(axis=0) - 0.5, box.max(axis=0) + 0.5
+half = (hi - lo).max() / 2
+for ax in axes:
+    ax.set_xlim((lo[0] + hi[0]) / 2 - half, (lo[0] + hi[0]) / 2 + half)
+    ax.set_ylim(max(lo[1], 2.0), max(lo[1], 2.0) + 2 * half)
+    ax.legend(fontsize=8, loc="upper left")
+plt.tight_layout()
 plt.show()
 
 # %% [markdown]
@@ -240,15 +258,20 @@ print("position", info["position"].round(2), "speed %.2f m/s" % info["speed"],
 fig, ax = plt.subplots(1, 3, figsize=(14, 4.5))
 ext = [-4.2, 4.2, -4.2, 4.2]
 ax[0].imshow(obs[0], origin="lower", cmap="Greys", extent=ext)
-ax[0].set_title("o_map (known obstacles)")
+ax[0].set_title("o_map (known obstacles: black)")
 im = ax[1].imshow(obs[1], origin="lower", cmap="bwr_r", vmin=-1, vmax=1, extent=ext)
-fig.colorbar(im, ax=ax[1], fraction=0.046)
+fig.colorbar(im, ax=ax[1], fraction=0.046, label="cell value")
 ax[1].set_title("o_path (+1 to goal, -1 heading 1 s)")
+for a in ax[:2]:
+    a.set(xlabel="east of the rover (m)", ylabel="north of the rover (m)")
 known, truth = env.world.known.occupied, env.world.map.grid.occupied
 ax[2].imshow(truth.astype(float) * 0.3 + known * 0.7, origin="lower", cmap="Greys",
              extent=env.world.map.grid.extent)
-ax[2].plot(*info["position"], "bo")
-ax[2].set_title("true map (grey) and known map (black)")
+ax[2].plot(*info["position"], "bo", label="rover")
+ax[2].legend(fontsize=8)
+ax[2].set(title="true map (grey) and known map (black)", xlabel="x, east (m)",
+          ylabel="y, north (m)")
+plt.tight_layout()
 plt.show()
 
 # %% [markdown]
@@ -281,8 +304,11 @@ probe = env3.probe()
 print("obs", obs3.shape, "- probe:", probe.status, "- cells +1:", int((obs3[2] == 1).sum()),
       "-1:", int((obs3[2] == -1).sum()))
 fig, ax = plt.subplots(figsize=(4.5, 4.5))
-ax.imshow(obs3[0] * 0.4 + obs3[2], origin="lower", cmap="bwr_r", vmin=-1, vmax=1, extent=ext)
-ax.set_title("o_map (pale) and o_plan, the full-speed probe")
+im = ax.imshow(obs3[0] * 0.4 + obs3[2], origin="lower", cmap="bwr_r", vmin=-1, vmax=1,
+               extent=ext)
+fig.colorbar(im, ax=ax, fraction=0.046, label="0.4 o_map + o_plan")
+ax.set(title="o_map (pale) and o_plan, the full-speed probe", xlabel="east of the rover (m)",
+       ylabel="north of the rover (m)")
 plt.show()
 assert obs3.shape == (3, 84, 84) and np.array_equal(obs3[:2], obs2)
 assert np.array_equal(env3.world.state.p, env2.world.state.p)
@@ -302,6 +328,12 @@ assert np.any(obs3[2] != 0)
 #
 # so an episode that reaches the goal after $T$ steps returns $1 - 0.1\,(T - 1)$. The paper's
 # baseline is EGO-Planner with fixed $(v_{max}, a_{max}) = (1.5, 6.0)$.
+#
+# **How fast is "v_max = 1.5"?** Not 1.5 m/s: the planner times its initial path to cruise at
+# $v_{max}$ / `PlannerConfig.ts_factor` $= 1.5 / 1.2 = 1.25$ m/s (notebook 04, section 1: EGO's
+# margin below the limit), and only where it bends a plan around an obstacle may the plan get
+# faster, up to $v_{max}$. The rover follows the plan's speed. So the baseline cruises at
+# about 1.25 m/s, and the agent's $v_{max}$ of 4.5 m/s means a cruise of about 3.75 m/s.
 
 # %%
 levels = EnvConfig(v_max_levels=(2.5, 4.0))
@@ -327,23 +359,77 @@ ax[0].imshow(wmap.grid.occupied, origin="lower", extent=wmap.grid.extent, cmap="
 ax[0].plot(tr[:, 1], tr[:, 2], "b-")
 ax[0].plot(*wmap.start, "go")
 ax[0].plot(*wmap.goal, "r*", ms=12)
-ax[0].set_title(f"baseline path ({result.outcome})")
-ax[1].plot(tr[:, 0], tr[:, 4], label="speed (m/s)")
-ax[1].plot(tr[:, 0], tr[:, 5], label="yaw rate (rad/s)", alpha=0.7)
-ax[1].axhline(1.5, color="k", ls=":", label="v_max")
-ax[1].set_xlabel("time (s)")
-ax[1].legend()
-ax[1].set_title("velocity and yaw rate")
+ax[0].set(title=f"baseline path ({result.outcome})", xlabel="x, east (m)",
+          ylabel="y, north (m)")
+cruise_plan = 1.5 / PlannerConfig().ts_factor                 # the initial path's speed
+ax[1].plot(tr[:, COL["t"]], tr[:, COL["v"]], label="speed (m/s)")
+ax[1].plot(tr[:, COL["t"]], tr[:, COL["yaw_rate"]], label="yaw rate (rad/s)", alpha=0.7)
+ax[1].axhline(1.5, color="k", ls=":", label="v_max = 1.5 m/s")
+ax[1].axhline(cruise_plan, color="g", ls="--", label=f"v_max / 1.2 = {cruise_plan:.2f} m/s")
+ax[1].set(xlabel="time (s)", ylabel="speed (m/s), yaw rate (rad/s)",
+          title="velocity and yaw rate")
+ax[1].legend(fontsize=8)
 plt.show()
+t_, v_ = tr[:, COL["t"]], tr[:, COL["v"]]
+cruising = v_[(t_ > 3.0) & (t_ < t_[-1] - 3.0)]               # without start and stop
+print(f"speed while cruising: median {np.median(cruising):.2f} m/s, max {v_.max():.2f} m/s")
 
 # %% [markdown]
-# **Check:** the return is Eq. 6's, the speed stays near v_max (the PI overshoots a little),
-# and every replan was timed.
+# **Check:** the return is Eq. 6's; the rover cruises at about $v_{max}/1.2$ = 1.25 m/s, not at
+# $v_{max}$; its speed stays below $v_{max}$ but for the speed PI's small overshoot; and every
+# replan was timed.
 
 # %%
 if result.outcome == "goal":
     assert math.isclose(result.ret, 1.0 - 0.1 * (result.steps - 1))
-assert tr[:, 4].max() <= 1.5 * 1.15 and np.all(result.planner_times > 0)
+assert abs(np.median(cruising) - cruise_plan) < 0.05 * cruise_plan      # measured: 1.25
+assert v_.max() <= 1.5 * 1.15 and np.all(result.planner_times > 0)
+
+# %% [markdown]
+# ## 5 · The autopilot's vehicle: `EnvConfig(vehicle="ardupilot")`
+#
+# The rover above is the paper's: PX4's L1 loop on a bicycle with grip. The trained policy is
+# driven on a real autopilot too (tutorial 07), and a policy drives best on the vehicle it was
+# trained on. `vehicle="ardupilot"` swaps in ArduPilot Rover's GUIDED mode on SITL's rover
+# (`ugvlearn.guided`, with the parameters of `ugvlearn/data/ardupilot/ugvlearn.parm`): the
+# client aims a heading + speed target 0.6 s ahead on the plan, ArduPilot's speed PI ramps at
+# `ATC_ACCEL_MAX` / `ATC_DECEL_MAX`, its steering follows the heading error at `ATC_STR_ANG_P`,
+# and the plans are capped as `ugvlearn drive` caps them on that autopilot
+# (`guided.ardupilot_caps`: WP_SPEED, 75 % of the ramps, a stop within the sensing range). The
+# speed lag and turn-rate constants that are no ArduPilot parameter were fitted to logs of
+# SITL (`benchmarks/fit_vehicle.py`). `info["v_plan"]`, `info["a_plan"]` are the limits the
+# planner got; `info["v_max"]`, `info["a_max"]` those chosen.
+
+# %%
+from ugvlearn.env import planned_limits  # noqa: E402
+
+fast = FixedParamPolicy(4.0, 6.0)
+runs = {}
+for vehicle in ("px4", "ardupilot"):
+    cfg = EnvConfig(vehicle=vehicle, clearance_margin=0.1 if vehicle == "ardupilot" else 0.0)
+    e = ParamControlEnv(cfg)
+    runs[vehicle] = rollout(e, fast, seed=3, options={"n_obstacles": N_OBSTACLES})
+    print(f"{vehicle:>9}: chose (4.0, 6.0), planned with {planned_limits(4.0, 6.0, cfg)}: "
+          f"{runs[vehicle].outcome} in {runs[vehicle].time:.1f} s")
+fig, ax = plt.subplots(figsize=(8, 3.5))
+for vehicle, r in runs.items():
+    ax.plot(r.trace[:, COL["t"]], r.trace[:, COL["v"]], label=vehicle)
+ax.set(xlabel="time (s)", ylabel="speed (m/s)")
+ax.legend()
+ax.set_title("the same map and choice on the two vehicles")
+plt.show()
+
+# %% [markdown]
+# **Check:** on the ArduPilot vehicle a_max is capped at 75 % of `ATC_ACCEL_MAX` (3 m/s²),
+# v_max not (WP_SPEED 5 m/s; a stop from 4.58 m/s fits in the sensing range at 75 % of
+# `ATC_DECEL_MAX` 4 m/s²), and its speed ramps up more slowly than the PX4 rover's.
+
+# %%
+cfg_a = EnvConfig(vehicle="ardupilot")
+assert planned_limits(4.0, 6.0, cfg_a) == (4.0, 2.25)
+assert planned_limits(4.0, 6.0, EnvConfig()) == (4.0, 6.0)
+t_px4, t_ap = (np.argmax(runs[v].trace[:, COL["v"]] > 3.0) for v in ("px4", "ardupilot"))
+assert runs["ardupilot"].trace[t_ap, COL["t"]] > runs["px4"].trace[t_px4, COL["t"]]
 
 # %% [markdown]
 # ## Summary
@@ -359,6 +445,19 @@ assert tr[:, 4].max() <= 1.5 * 1.15 and np.all(result.planner_times > 0)
 #   true map (`World.in_collision`, a distance transform).
 # * `env.ParamControlEnv` is the POMDP: action in [−1, 1]² → (v_max, a_max) → replan → drive
 #   0.3 s → `(2, 84, 84)` observation (3 channels with the probe) and the reward of Eq. 6.
+# * `EnvConfig(vehicle="ardupilot")` drives the plans on ArduPilot Rover's GUIDED mode
+#   (`ugvlearn.guided`), capped as the autopilot's limits require: the vehicle that the
+#   `ardupilot` preset trains for and `ugvlearn drive` drives on SITL.
+# * A fixed $v_{max}$ is a limit, not a speed: the planner cruises at $v_{max}/1.2$
+#   (`ts_factor`), the baseline at 1.25 m/s.
+#
+# ## What you should now be able to do
+#
+# * say why speed is risky for this rover: grip, look-ahead and braking distance, and find
+#   where grip runs out (exercises 1 and 2);
+# * read an observation channel cell by cell (exercise 3);
+# * tell which settings of the env change a fixed setting's drive and which only change what
+#   the agent sees, and predict the speed a fixed $v_{max}$ cruises at (exercise 4).
 #
 # ## Exercises
 #
@@ -370,6 +469,8 @@ assert tr[:, 4].max() <= 1.5 * 1.15 and np.all(result.planner_times > 0)
 #    rover slide? Find it by bisection between 0.5 and 4 m/s.
 # 3. Show that the −1 line of `o_path` has `round(v * 1 s / 0.1 m) + 1` cells for a rover at
 #    a cell centre heading north at speed `v` (try 2 m/s).
-# 4. `episodes.fixed_setting_config` says what a fixed (v_max, a_max) ignores. Which fields of the
-#    laptop preset's env config (`train.make_config("laptop").env`) does it change, and why
-#    may it change each of them without changing a fixed setting's result?
+# 4. The laptop preset's env draws the probe channel (`plan_horizon=2.0, plan_grip=3.0`,
+#    section 3) and snaps $v_{max}$ to `v_max_levels=(2.5, 4.0)` (section 4). Drive the
+#    baseline `FixedParamPolicy(1.5, 6.0, cfg)` with `rollout` on the same map in three envs:
+#    the default one, one with the probe, one with the levels. Which setting changes the
+#    baseline's drive, which does not, and why?

@@ -33,13 +33,14 @@
 #
 # The client knows nothing of the simulator, so the same loop drives a real autopilot: it is checked
 # against ArduPilot Rover SITL (section 9), the simulator's ArduPilot flavour reproduces what that
-# check found (`ugvlearn.autopilot.simrover.ardupilot`), and this is our version of the paper's
+# check found (`ugvlearn.guided`), and this is our version of the paper's
 # zero-shot sim-to-real path.
 
 # %%
 import math
 import os
 import socket
+import tempfile
 import time
 
 import matplotlib.pyplot as plt
@@ -98,11 +99,12 @@ assert np.isclose(protocol.ned_yaw_to_world(protocol.world_yaw_to_ned(0.7)), 0.7
 #
 # The heading cannot be the plan's direction "now": every replan starts at the rover's pose,
 # so that direction is where the rover already points, and a rover asked for a goal at 90°
-# would never turn. We aim instead at the plan point `aim_time` = 1 s ahead (a
-# pure pursuit on the plan). The speed is the plan's, read 0.33 s ahead (the env's tracker
-# reads its speed setpoint just as far ahead, so the rover gets the feed-forward it was
-# trained with), plus `speed_gain` × (planned − measured speed), which holds back ArduPilot's
-# speed loop (it overshoots a ramp by ~20 %).
+# would never turn. We aim instead at the plan point `aim_time` = 0.6 s ahead, and at least
+# `aim_distance` = 0.6 m away (a pure pursuit on the plan; 1 s cut the corners of dense
+# maps). The speed is the plan's, read 0.33 s ahead (the env's tracker reads its speed
+# setpoint just as far ahead, so the rover gets the feed-forward it was trained with), plus
+# `speed_gain` × (planned − measured speed), which holds back ArduPilot's speed loop (it
+# overshoots a ramp by ~20 %).
 
 # %%
 Arc = setpoints.ArcTrajectory    # a quarter circle of radius 5 m from (0, 0) heading east, 2 m/s
@@ -180,7 +182,7 @@ assert on_cylinder.any()
 # confirmed by the vehicle's heartbeat (`rep.stop`).
 
 # %%
-rep_fixed = drive.drive(client, wm.goal, fixed=(1.5, 6.0), csv_path="track_fixed.csv")
+rep_fixed = drive.drive(client, wm.goal, fixed=(1.5, 6.0))
 client.close()
 sim.stop()
 ref_fixed = episodes.rollout(env.ParamControlEnv(), episodes.FixedParamPolicy(1.5, 6.0),
@@ -263,18 +265,18 @@ plt.show()
 # ## 7. ArduPilot: what a real autopilot does with a setpoint
 #
 # `simrover --autopilot ardupilot` runs a model of ArduPilot Rover's GUIDED mode
-# (`ugvlearn.autopilot.simrover.ardupilot`), built from ArduPilot's source and checked against its
+# (`ugvlearn.guided`), built from ArduPilot's source and checked against its
 # SITL: the desired speed ramps at `ATC_ACCEL_MAX` (1 m/s² by default), the speed loop overshoots a
 # ramp, a heading + speed target is dropped after 3 s, HOLD cuts the throttle (the rover coasts),
 # and a position target is driven to at `WP_SPEED`. Three ways to "stop" a rover that drives at 2
 # m/s, in the model:
 
 # %%
-from ugvlearn.autopilot.simrover import ardupilot  # noqa: E402
+from ugvlearn import guided  # noqa: E402
 
 
 def model_run(target, v0=2.0, seconds=6.0):
-    ctl, body = ardupilot.GuidedController(), simrover.sitl_rover_config(ardupilot.SitlRover())
+    ctl, body = guided.GuidedController(), simrover.sitl_rover_config(guided.SitlRover())
     ctl.desired_speed, ctl.throttle = v0, 0.05 * v0            # cruising at v0
     st, speeds = world.RoverState(p=np.zeros(2), yaw=0.0, v=v0), []
     for _ in range(int(seconds / 0.02)):
@@ -285,9 +287,9 @@ def model_run(target, v0=2.0, seconds=6.0):
 
 
 t = np.arange(1, 301) * 0.02
-runs = {"zero velocity (our stop)": model_run(ardupilot.GuidedTarget("stop")),
-        "HOLD mode (coasts)": model_run(ardupilot.GuidedTarget("coast")),
-        "position 1 m behind (the old stop)": model_run(ardupilot.GuidedTarget("position",
+runs = {"zero velocity (our stop)": model_run(guided.GuidedTarget("stop")),
+        "HOLD mode (coasts)": model_run(guided.GuidedTarget("coast")),
+        "position 1 m behind (the old stop)": model_run(guided.GuidedTarget("position",
                                                                         position=(-1.0, 0.0)))}
 for name, v in runs.items():
     plt.plot(t, v, label=name)
@@ -311,7 +313,8 @@ assert runs["position 1 m behind (the old stop)"].max() > 2.5     # it speeds up
 # %%
 course = sim_maps.course_map(np.zeros(2), np.radians(95), np.radians(90), 10.0 if SMALL else 15.0,
                       seed=1)
-world.save_map("course.npz", course)
+workdir = tempfile.mkdtemp(prefix="ugvlearn-tutorial07-")     # files of this notebook
+world.save_map(os.path.join(workdir, "course.npz"), course)   # what `drive --map` reads
 port = free_port()
 with simrover.SimRover(f"tcpin:127.0.0.1:{port}", course,
                 simrover.SimRoverConfig(autopilot="ardupilot")) as sim:
@@ -326,6 +329,8 @@ print(f"cross-track error to the plan: median {np.nanmedian(xt):.3f} m")
 plt.imshow(course.grid.occupied, origin="lower", extent=course.grid.extent, cmap="Greys")
 plt.plot(rep_ap.track[:, 1], rep_ap.track[:, 2], label="rover")
 plt.plot(*course.goal, "r*", ms=12, label="goal")
+plt.xlabel("x east (m)")
+plt.ylabel("y north (m)")
 plt.legend()
 plt.show()
 
@@ -407,16 +412,20 @@ assert what.confirmed and what.stopped and math.isclose(what.seconds, 3.2)
 # ## 9. Driving ArduPilot Rover SITL end to end
 #
 # ArduPilot's software-in-the-loop build runs the real autopilot code against a simulated
-# rover. Build it from ArduPilot's source (outside this repository: `./waf configure --board
-# sitl && ./waf rover`). **Its TCP ports listen on every interface** unless you change
-# that: make them loopback-only before running it (the listen socket in
-# `libraries/AP_HAL_SITL/UARTDriver.cpp` binds `INADDR_ANY`), or run it where no network can
-# reach it. Then, from a scratch directory:
+# rover. Build it outside this repository as ArduPilot's SITL setup guide describes. **Its TCP
+# ports listen on every interface** unless you change that: make them loopback-only before
+# running it (the listen socket in `libraries/AP_HAL_SITL/UARTDriver.cpp` binds `INADDR_ANY`),
+# or run it where no network can reach it. Then, from a scratch directory, start it with its
+# rover defaults followed by ours (later files win), and drive:
 #
 # ```bash
-# ardurover --model rover --defaults Tools/autotest/default_params/rover.parm -I0   # TCP 5760
+# ardurover --model rover --defaults ROVER_PARM,UGVLEARN_PARM -I0      # TCP 5760
 # ugvlearn drive --connect tcp:127.0.0.1:5760 --wait-ready 90 --goal=-10,12 --fixed 1.5,6
 # ```
+#
+# where `ROVER_PARM` is ArduPilot's `Tools/autotest/default_params/rover.parm` and
+# `UGVLEARN_PARM` is our `ugvlearn/data/ardupilot/ugvlearn.parm` (the vehicle the ardupilot
+# policy was trained for: section 10).
 #
 # * **Wait for the EKF.** SITL starts its main loop only when a client connects to 5760; its
 #   EKF has an origin ~20 s later and accepts arming ~30-60 s after boot. Before that,
@@ -425,18 +434,21 @@ assert what.confirmed and what.stopped and math.isclose(what.seconds, 3.2)
 # * **Positions** are relative to the EKF origin (where the rover booted), x east / y north
 #   in our frame. A map file is placed with `--map-offset DX,DY` (where its (0, 0) lies) or
 #   `--map-at-rover` (its start where the rover stands); `--goal` is in the autopilot's frame.
-# * **Read the track.** `drive_track.csv` has time, position, velocity, yaw, yaw rate, the
-#   chosen v_max / a_max, the cross-track error to the plan and the commanded speed.
+# * **Read the record.** `--out DIR` writes `DIR/track.csv` (time, position, velocity, yaw,
+#   yaw rate, the chosen and the planned v_max / a_max, the cross-track error, the commanded
+#   speed and the clearance to the known map) and `DIR/drive.json` (how it ended).
 # * **Exit status** (`drive.EXIT_CODES`): 0 stopped inside the goal radius, 1 not reached in
 #   `--max-time`, 2 bad arguments, 3 no link, 4 arming or mode refused, 5 a fault stopped the
-#   drive, 6 the stop was not confirmed, 130 Ctrl-C, 143 SIGTERM, 129 SIGHUP.
+#   drive, 6 the stop was not confirmed, 7 a collision with the known map, 8 no plan from
+#   here for `no_plan_timeout` s, 130 Ctrl-C, 143 SIGTERM, 129 SIGHUP.
 #
-# Parameters that matter (rover.parm values): `WP_SPEED` 5 m/s (caps GUIDED speed),
-# `ATC_ACCEL_MAX` 1 m/s² (and `ATC_DECEL_MAX` 0 = the same: the speed ramp the plans respect),
-# `ATC_STR_RAT_MAX` 120 °/s and `ATC_TURN_MAX_G` 0.6 (turns), `CRUISE_SPEED` 5 /
-# `CRUISE_THROTTLE` 30 % (the throttle feed-forward: too much for SITL's rover, hence the
-# overshoot), `FS_GCS_ENABLE` 0 (the GCS failsafe is *off*). With `UGVLEARN_ARDUPILOT_SITL`
-# set, `tests/test_ardupilot_sitl.py` drives it through the scenarios of
+# Parameters that matter (`ugvlearn.parm` values over rover.parm's): `WP_SPEED` 5 m/s (caps
+# GUIDED speed), `ATC_ACCEL_MAX` 3 / `ATC_DECEL_MAX` 4 m/s² (the speed ramp the plans respect;
+# rover.parm's 1 and 0 = "as ATC_ACCEL_MAX"), `ATC_STR_ANG_P` 4 and `ATC_STR_ACC_MAX` 360 °/s²
+# (how hard it turns to a heading), `CRUISE_SPEED` 5 / `CRUISE_THROTTLE` 25 % (the throttle
+# feed-forward), `FS_GCS_ENABLE` 1 with `FS_GCS_TIMEOUT` 2 s (hold if our client falls
+# silent; rover.parm has it off). With `UGVLEARN_ARDUPILOT_SITL` set,
+# `tests/test_ardupilot_sitl.py` drives it through the scenarios of
 # `benchmarks/RESULTS.md`; the cell below drives a running SITL once.
 
 # %%
@@ -457,7 +469,68 @@ else:
     print("UGVLEARN_ARDUPILOT_SITL is not set: no SITL drive here")
 
 # %% [markdown]
-# ## 10. What changes on a real rover
+# ## 10. Sim-to-real, measured: the paper's Fig. 11 from recorded drives
+#
+# The paper's second claim (§V-D, Fig. 11) is that the policy drives the real vehicle as it
+# drove in training: the same velocity and yaw-rate pattern along the same course. Here the
+# "vehicle" is ArduPilot Rover SITL with `ugvlearn.parm`, and the training world is the env
+# with `vehicle="ardupilot"` (tutorial 05, section 5), the world the shipped ArduPilot policy
+# (`ugvlearn/data/ardupilot/run`) was trained in. `ugvlearn.autopilot.sim_to_real` lays out
+# the paper's three courses (§V-C: one obstacle on 14 m, two on 15 m, two widely spaced) ahead
+# of the rover, and reads *records*: a folder per drive with `drive.json`, `track.csv` and the
+# course, as `ugvlearn drive --out` writes them. `benchmarks/sim_to_real.py` drove each course
+# three times per mode on SITL and then the same course from the same start in the env; the
+# records ship in `benchmarks/data/sim2real/`. The check: for the policy, the env's mean
+# travel time within 10 % of SITL's, and the speed profiles over distance correlated >= 0.9.
+
+# %%
+import ugvlearn  # noqa: E402
+from ugvlearn.autopilot import sim_to_real as s2r  # noqa: E402
+
+recorded = os.path.join(os.path.dirname(os.path.dirname(ugvlearn.__file__)), "benchmarks",
+                        "data", "sim2real")
+records = s2r.read_records(recorded) if os.path.isdir(recorded) else []
+print(f"{len(records)} recorded drives under {recorded}")
+for row in s2r.criteria(records):
+    print(f"{row['course']:>14}: env vs SITL time {row['env vs vehicle']:+.1%}, speed "
+          f"correlation {row['speed correlation']:.3f}, policy {row['vs baseline']:.0%} "
+          f"shorter than the baseline")
+    assert abs(row["env vs vehicle"]) <= 0.10 and row["speed correlation"] >= 0.9
+if records:
+    s2r.plot_sim_to_real(records)
+    plt.show()
+
+# %% [markdown]
+# The env's half of that comparison is cheap to redo here: drive the first recorded SITL run
+# of the one-obstacle course again in the env, from the same start, with the shipped policy,
+# and compare its speed profile with the SITL record's.
+
+# %%
+from ugvlearn.autopilot.drive.policy import load_policy, load_run_env  # noqa: E402
+
+ardupilot_run = demo.shipped_run("ardupilot")
+sitl_runs = s2r.group(records, world="sitl", course="one obstacle", mode="policy")
+if ardupilot_run and sitl_runs:
+    real = sitl_runs[0]
+    twin_root = os.path.join(workdir, "twin")
+    twin_dir = s2r.record_dir(twin_root, "env", "one obstacle", "policy", 0)
+    s2r.env_record(twin_dir, load_run_env(ardupilot_run), real.world_map,
+                   load_policy(ardupilot_run))
+    twin = s2r.read_records(twin_root)[0]
+    corr = s2r.correlation(real, twin)
+    print(f"SITL {real.travel_time:.2f} s, env now {twin.travel_time:.2f} s, speed "
+          f"correlation {corr:.3f}")
+    fig, ax = plt.subplots(figsize=(8, 3.2))
+    for rec, label in ((real, "ArduPilot SITL (recorded)"), (twin, "env (driven now)")):
+        ax.plot(*s2r.profile(rec, "speed"), label=label)
+    ax.set(xlabel="along the course (m)", ylabel="speed (m/s)",
+           title="the policy on the one-obstacle course")
+    ax.legend()
+    plt.show()
+    assert abs(twin.travel_time / real.travel_time - 1) <= 0.10 and corr >= 0.9
+
+# %% [markdown]
+# ## 11. What changes on a real rover
 #
 # **PX4 parameters** (the paper's Table 1, legacy `rover_pos_control`): `GND_L1_PERIOD 1.0`,
 # `GND_L1_DAMPING 0.75`, `GND_MAX_ANG 0.7854`, `GND_WHEEL_BASE 0.31`, `GND_SP_CTRL_MODE 1`
@@ -496,12 +569,20 @@ else:
 #   changes.
 # * NED ↔ world is one swap of axes plus `yaw_world = pi/2 - yaw_ned`, done in one place.
 # * PX4 gets position + velocity + acceleration (3072); ArduPilot gets velocity only (3527)
-#   aimed 1 s ahead on the plan, because it refuses acceleration and lets a position override
+#   aimed 0.6 s ahead on the plan, because it refuses acceleration and lets a position override
 #   a velocity; a stop is a zero velocity, never a position.
 # * The autopilot's limits (`WP_SPEED`, `ATC_ACCEL_MAX`) are read and planned within.
 # * Travel time and speed profile through MAVLink match the direct simulation (within a few
 #   per cent, correlation ≈ 0.99 here).
 # * Safety is layered: client watchdog, then the vehicle's own failsafes.
+#
+# ## What you should now be able to do
+#
+# * compute an autopilot's mode number from its MAVLink fields by hand (exercise 1);
+# * explain how a plan becomes setpoints: the speed lead and the heading's aim point
+#   (exercises 2 and 3);
+# * say what the stop sequence does when the telemetry stops (exercise 4);
+# * read what the autopilot refuses and what its failsafe does (exercises 5 and 6).
 #
 # ## Exercises
 #

@@ -13,10 +13,11 @@ compares fixed settings only.
 The fixed settings and the rules do not depend on the policy, and on the demo's 20 maps they
 take minutes to drive (8 min of CPU, 5 min wall on 2 cores), so their results ship too:
 ``ugvlearn/data/demo_results.json``, written by :func:`write_precomputed` (command in the
-file's ``produced_by``). :func:`seed_cache` copies them into the evaluation cache
-(``runs/.cache``, as ``ugvlearn evaluate`` uses) before the evaluation, which then finds them
-under the keys it computes and only drives the policy. If the env or the maps differ (another
-``--maps``, a changed world), the keys differ too and everything is computed afresh.
+file's ``produced_by``). :func:`seed_cache` copies them into the evaluation cache (the user's
+cache directory, ``plumbing.cachedir``, as ``ugvlearn evaluate`` uses) before the evaluation,
+which then finds them under the keys it computes and only drives the policy. If the env or the
+maps differ (another ``--maps``, a changed world), the keys differ too and everything is
+computed afresh.
 ``tests/test_cli.py`` checks the shipped results against a fresh computation on 2 maps.
 
 Read :func:`run` first; :func:`demo_evaluation` says which maps and settings.
@@ -31,15 +32,23 @@ from importlib import resources
 
 from ugvlearn import evaluate, world
 from ugvlearn.env import EnvConfig
+from ugvlearn.plumbing import cachedir
 from ugvlearn.plumbing.progress import progress_bar
 
 MAPS = 20
 """Held-out maps of the demo (the first of the ``test`` set)."""
 
 
-def shipped_run() -> str | None:
-    """Folder of the shipped laptop run, or None if this installation has none."""
-    path = resources.files("ugvlearn") / "data" / "laptop"
+SHIPPED_RUNS = {"px4": ("laptop",), "ardupilot": ("ardupilot", "run")}
+"""Where each vehicle's shipped run lies under ``ugvlearn/data/``: ``px4`` the laptop preset's
+(the env's PX4-style rover, the paper's; the demo's), ``ardupilot`` the ardupilot preset's
+(ArduPilot Rover with ``ugvlearn/data/ardupilot/ugvlearn.parm``: ``train.ardupilot_preset``)."""
+
+
+def shipped_run(vehicle: str = "px4") -> str | None:
+    """Folder of the run shipped for ``vehicle`` (:data:`SHIPPED_RUNS`), or None if this
+    installation has none."""
+    path = resources.files("ugvlearn").joinpath("data", *SHIPPED_RUNS[vehicle])
     return str(path) if (path / "policy.npz").is_file() else None
 
 
@@ -84,7 +93,8 @@ def write_precomputed(path: str | None = None, maps: int = MAPS, workers: int = 
     evaluation cache on the way."""
     env, cfg, seeds = demo_evaluation(maps, workers)
     methods = {**evaluate.fixed_methods(cfg), **evaluate.rule_methods(env)}
-    bar = progress_bar(len(methods) * len(seeds), True, unit="episode", desc="precompute")
+    to_drive = evaluate.uncached(env, methods, seeds, cfg, cache_dir)
+    bar = progress_bar(len(to_drive) * len(seeds), True, unit="episode", desc="precompute")
     try:
         results = evaluate.cached_results(env, methods, seeds, cfg, cache_dir, bar)
     finally:
@@ -105,17 +115,19 @@ def write_precomputed(path: str | None = None, maps: int = MAPS, workers: int = 
 
 
 def run(out: str = "runs/demo", maps: int = MAPS, workers: int = 2, progress: bool = True,
-        cache_dir: str = os.path.join("runs", ".cache")) -> int:
+        cache_dir: str | None = None) -> int:
     """Evaluate, print the short table (the policy, the baseline, the best fixed setting, the
     rules, the paired CIs) and write the full one and the figures to ``out``; the fixed
-    settings and rules are read from (and stored in) ``cache_dir``."""
+    settings and rules are read from (and stored in) ``cache_dir`` (default: the user's cache
+    directory, :func:`cachedir.cache_dir`)."""
+    cache_dir = cache_dir or cachedir.cache_dir()
     run_dir = shipped_run()
     if run_dir is None:
         print("no trained policy ships with this installation: comparing fixed settings")
         cfg = evaluate.EvalConfig(maps=maps, workers=workers, grid_v=(1.5, 2.5, 3.5, 4.5),
                                   grid_a=(6.0, 10.0))
         report = evaluate.evaluate(None, EnvConfig(), cfg, out, progress=progress)
-        print(evaluate.format_table(report))
+        print(evaluate.format_table(report, aligned=True))
     else:
         env, cfg, _ = demo_evaluation(maps, workers)
         seed_cache(cache_dir)
@@ -123,6 +135,9 @@ def run(out: str = "runs/demo", maps: int = MAPS, workers: int = 2, progress: bo
                                    out, cache_dir=cache_dir,
                                    episodes_csv=os.path.join(run_dir, "episodes.csv"),
                                    include_grid=True, include_rules=True, progress=progress)
-        print(evaluate.format_table(report, brief=True))
+        print(evaluate.format_table(report, brief=True, aligned=True))
+        print(f"the policy: {run_dir}, trained for the env's PX4-style rover (the paper's); "
+              "the one for ArduPilot Rover with ugvlearn.parm is "
+              f"{shipped_run('ardupilot') or 'not shipped here'}")
     print(f"table and figures written to {out}/ (the full table: {out}/table.md)")
     return 0

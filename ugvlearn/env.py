@@ -33,12 +33,14 @@ the goal (0 by default). Gymnasium is optional (``ugvlearn.plumbing.gym_compat``
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
+from importlib import resources
 
 import numpy as np
 
-from ugvlearn import planner
+from ugvlearn import guided, planner
 from ugvlearn.planner import PlannerConfig
 from ugvlearn.plumbing.gym_compat import EnvBase, gymnasium, make_box
 from ugvlearn.world import (
@@ -103,6 +105,20 @@ class EnvConfig:
     reward_collision: float = -1.0
     """Reward of a collision (Eq. 6: -1). Eq. 6 prices a crash like 20 steps of driving; a
     larger penalty makes the agent value safety more (see ``train.laptop_preset``)."""
+    vehicle: str = "px4"
+    """The vehicle the plans are driven on: "px4", the paper's (the kinematic bicycle with grip
+    of ``rover``, under the PX4-style L1 and speed control of ``controller``), or "ardupilot":
+    ArduPilot Rover's GUIDED mode on SITL's rover with the parameters ``autopilot``
+    (``ugvlearn.guided``: what ``ugvlearn drive`` drives on ArduPilot Rover SITL), its plans
+    capped as the drive caps them (``guided.ardupilot_caps``; ``rover`` gives the footprint's
+    radius only)."""
+    clearance_margin: float = 0.0
+    """Metres added to the rover's radius where the known map is inflated for the planner (0:
+    the paper's; the deploy loop adds 0.1, ``DriveConfig.clearance_margin``, as a real
+    autopilot tracks its plans to a few centimetres)."""
+    autopilot: guided.ArduRoverParams = field(default_factory=lambda: ugvlearn_autopilot())
+    """The ArduPilot parameters of the "ardupilot" vehicle (default: the project's
+    ``ugvlearn/data/ardupilot/ugvlearn.parm`` on top of SITL's rover.parm)."""
     reward_progress: float = 0.0
     """Reward per metre the rover came closer to the goal during the step, added to Eq. 6's
     (0: Eq. 6 alone): shaping by the potential ``-reward_progress * distance to goal`` (Ng et
@@ -111,6 +127,19 @@ class EnvConfig:
     it changes is *when* the agent learns that speed pays (the window rarely shows the goal).
     ``0.1 / (v_max_range[1] * control_period)`` (0.074) pays back the step cost at full speed
     straight at the goal."""
+
+
+VEHICLES = ("px4", "ardupilot")
+"""The values of ``EnvConfig.vehicle``."""
+AUTOPILOT_PARAMS = "data/ardupilot/ugvlearn.parm"
+"""The project's ArduPilot parameter file, in the package (``ugvlearn/``)."""
+
+
+@functools.lru_cache(maxsize=1)
+def ugvlearn_autopilot() -> guided.ArduRoverParams:
+    """The parameters of :data:`AUTOPILOT_PARAMS`, on top of rover.parm's."""
+    path = resources.files("ugvlearn") / AUTOPILOT_PARAMS
+    return guided.params_from(guided.read_parm(str(path)))
 
 
 REWARD_GOAL, REWARD_COLLISION, REWARD_TIMEOUT, REWARD_STEP = 1.0, -1.0, -1.0, -0.1
@@ -145,8 +174,9 @@ def params_to_action(v_max: float, a_max: float, config: EnvConfig) -> np.ndarra
 # ---------------------------------------------------------------------- the probe (o_plan)
 def probe_limits(config: EnvConfig) -> tuple[float, float]:
     """The (v_max, a_max) of the probe that ``o_plan`` draws: full speed, the top of
-    ``v_max_range``, at the bottom of ``a_max_range``."""
-    return config.v_max_range[1], config.a_max_range[0]
+    ``v_max_range``, at the bottom of ``a_max_range`` (as the vehicle allows:
+    :func:`planned_limits`)."""
+    return planned_limits(config.v_max_range[1], config.a_max_range[0], config)
 
 
 def plan_trace(traj, config: EnvConfig, dt: float = 0.1):
@@ -269,6 +299,38 @@ def render_observation(known: np.ndarray, map_resolution: float, p: np.ndarray,
 
 
 # --------------------------------------------------------------------------------- step
+def sitl_rover_config(vehicle: guided.SitlRover, radius: float = 0.25) -> RoverConfig:
+    """The :class:`world.RoverConfig` of ArduPilot SITL's rover: its turning circle, a motor
+    whose acceleration :class:`guided.GuidedController` computes, instant steering and no
+    grip limit (SITL's rover never slides); ``radius`` is the footprint on the map."""
+    return RoverConfig(wheel_base=vehicle.wheel_base, max_steer=vehicle.max_wheel_turn,
+                       max_steer_rate=100.0, max_accel=vehicle.max_accel,
+                       max_brake=2 * vehicle.max_accel, max_speed=vehicle.max_speed,
+                       mu=100.0, radius=radius)
+
+
+def make_world(world_map, config: EnvConfig) -> World:
+    """The world of one episode on ``world_map``, with the rover of ``config.vehicle``."""
+    c = config
+    inflation = c.rover.radius + c.clearance_margin
+    if c.vehicle == "px4":
+        return World(world_map, c.rover, c.controller, c.world, inflation=inflation)
+    if c.vehicle != "ardupilot":
+        raise ValueError(f"unknown vehicle {c.vehicle!r}; known: {', '.join(VEHICLES)}")
+    rover = sitl_rover_config(guided.SitlRover(), c.rover.radius)
+    tracker = guided.GuidedTracker(rover.dt, c.autopilot)
+    return World(world_map, rover, config=c.world, tracker=tracker, inflation=inflation)
+
+
+def planned_limits(v_max: float, a_max: float, config: EnvConfig) -> tuple[float, float]:
+    """The (v_max, a_max) the planner gets for the chosen ones: as chosen on the "px4"
+    vehicle; on "ardupilot", capped by :func:`guided.ardupilot_caps` as the drive caps them."""
+    if config.vehicle != "ardupilot":
+        return v_max, a_max
+    v_cap, a_cap = guided.ardupilot_caps(config.autopilot, config.world.sensing_range)
+    return min(v_max, v_cap), min(a_max, a_cap)
+
+
 def trajectory_to_path(traj, dt: float) -> Path:
     """Sample a planned trajectory (``.position(t)``, ``.velocity(t)``, ``.duration``) every
     ``dt`` seconds into a timed :class:`world.Path` (points (m, 2), speeds (m,), times (m,))."""
@@ -344,10 +406,9 @@ class ParamControlEnv(EnvBase):
                                             self.np_random.integers(0, EVAL_SEED_BASE)))
             n = int(options.get("n_obstacles", self.config.n_obstacles))
             wm = map_from_seed(self.map_seed, n, self.config.map)
-        c = self.config
-        self.world = World(wm, c.rover, c.controller, c.world)
+        self.world = make_world(wm, self.config)
         self.plan, self.steps = None, 0
-        self.v_max = self.a_max = float("nan")
+        self.v_max = self.a_max = self.v_plan = self.a_plan = float("nan")
         return self.observe(), self._info()
 
     def step(self, action):
@@ -363,8 +424,11 @@ class ParamControlEnv(EnvBase):
         d_before = self._distance_to_goal()
         # always followed: on "failed" the planner returns an emergency stop (braking at
         # a_max), on "infeasible" its best trajectory or a stop
-        self.plan = self.plan_from_here(self.v_max, self.a_max)
-        path = trajectory_to_path(self.plan.trajectory, self.config.path_sample_dt)
+        self.v_plan, self.a_plan = planned_limits(self.v_max, self.a_max, self.config)
+        self.plan = self.plan_from_here(self.v_plan, self.a_plan)
+        traj = self.plan.trajectory       # the PX4-style tracker follows it sampled, GUIDED whole
+        path = trajectory_to_path(traj, self.config.path_sample_dt) \
+            if self.config.vehicle == "px4" else traj
         drive = self.world.drive(path, self.config.control_period)
         self.steps += 1
         self.last_drive = drive
@@ -418,7 +482,8 @@ class ParamControlEnv(EnvBase):
         return {
             "position": s.p.copy(), "velocity": s.velocity, "speed": s.v, "heading": s.yaw,
             "yaw_rate": s.yaw_rate, "time": w.time, "step": self.steps,
-            "v_max": self.v_max, "a_max": self.a_max,
+            "v_max": self.v_max, "a_max": self.a_max,           # chosen
+            "v_plan": self.v_plan, "a_plan": self.a_plan,       # planned with (the caps applied)
             "goal": w.map.goal.copy(), "distance_to_goal": self._distance_to_goal(),
             "planner_status": None if res is None else res.status,
             "planner_reason": None if res is None else res.reason,

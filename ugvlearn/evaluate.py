@@ -21,8 +21,8 @@ successful runs, and the success-weighted travel time score (SPL-style)::
 
 where d_j is the straight start-goal distance and v_limit = 4.5 m/s the top of the action
 range, so 1.0 is the physical limit. Differences of two methods are *paired* over maps:
-mean_j (score_j^A - score_j^B) with a 95 % Student-t interval; the policy is paired with the
-baseline, the best fixed setting and every rule.
+mean_j (score_j^A - score_j^B) with a 95 % Student-t interval (within [-1, 1]; none on fewer
+than 3 maps); the policy is paired with the baseline, the best fixed setting and every rule.
 
 Fixed-setting and rule results do not depend on the policy; they are cached (``cache_dir``)
 under a key made of the env configuration, the map seeds and the method (for a rule: its
@@ -224,18 +224,28 @@ def summarize(metrics: list[dict]) -> dict:
             "mean_a_max": float(np.mean([m["mean_a_max"] for m in metrics]))}
 
 
+MIN_CI_SAMPLES = 3
+"""Fewer samples than this get a mean and no interval: with two, Student's t_0.975 is 12.7
+and the interval says nothing."""
+
+
 def paired_ci(a, b, level: float = 0.95) -> tuple[float, float, float]:
-    """Mean of the paired differences a - b and its Student-t ``level`` interval."""
-    return mean_ci(np.asarray(a, float) - np.asarray(b, float), level)
+    """Mean of the paired differences a - b of two scores in [0, 1] and its Student-t
+    ``level`` interval (:func:`mean_ci`, within [-1, 1], the range a difference can take)."""
+    return mean_ci(np.asarray(a, float) - np.asarray(b, float), level, bounds=(-1.0, 1.0))
 
 
-def mean_ci(x, level: float = 0.95) -> tuple[float, float, float]:
-    """Mean of the samples ``x`` and its Student-t ``level`` interval (nan with < 2)."""
+def mean_ci(x, level: float = 0.95, bounds=(-math.inf, math.inf)) -> tuple[float, float, float]:
+    """Mean of the samples ``x`` and its Student-t ``level`` interval, clipped to ``bounds``
+    (lo, hi): the range the mean can take (a rate: (0, 1)). Clipping costs no coverage: a mean
+    inside ``bounds`` is inside the interval exactly when it is inside the clipped one. With
+    fewer than :data:`MIN_CI_SAMPLES` samples the interval is (nan, nan)."""
     d = np.asarray(x, float)
-    if d.size < 2:
-        return float(d.mean()) if d.size else float("nan"), float("nan"), float("nan")
+    mean = float(d.mean()) if d.size else float("nan")
+    if d.size < MIN_CI_SAMPLES:
+        return mean, float("nan"), float("nan")
     half = stats.t.ppf(0.5 + level / 2, d.size - 1) * d.std(ddof=1) / np.sqrt(d.size)
-    return float(d.mean()), float(d.mean() - half), float(d.mean() + half)
+    return mean, float(max(mean - half, bounds[0])), float(min(mean + half, bounds[1]))
 
 
 def travel_time_reduction(a: list[dict], b: list[dict]) -> float:
@@ -264,6 +274,10 @@ def cache_key(env_config: EnvConfig, seeds, cfg: EvalConfig, method) -> str:
     world = {k: v for k, v in dataclasses.asdict(env_config).items()
              if k not in FIXED_SETTING_IGNORES}
     world["world"] = {**world["world"], **_KEY_WORLD_SENSOR}
+    if env_config.vehicle == "px4":      # its keys stay as they were before "ardupilot" came
+        del world["vehicle"], world["autopilot"]
+        if env_config.clearance_margin == 0.0:
+            del world["clearance_margin"]
     what = ["rule", *rule_key(method[1])] if method[0] == "rule" else list(method)
     blob = json.dumps([world, [int(s) for s in seeds],
                        cfg.n_obstacles, cfg.v_limit, what], sort_keys=True,
@@ -285,23 +299,41 @@ def rule_methods(env_config: EnvConfig) -> dict:
     return {rule_name(r): ("rule", r) for r in comparators(env_config)}
 
 
+def cache_path(cache_dir: str | None, env_config: EnvConfig, seeds, cfg: EvalConfig,
+               method) -> str | None:
+    """``cache_dir/<cache_key>.json``, where ``method``'s metrics on ``seeds`` are cached
+    (None without a cache)."""
+    if cache_dir is None:
+        return None
+    return os.path.join(cache_dir, f"{cache_key(env_config, seeds, cfg, method)}.json")
+
+
+def uncached(env_config: EnvConfig, methods: dict, seeds, cfg: EvalConfig,
+             cache_dir: str | None) -> dict:
+    """The ``methods`` ({name: method}) whose results are not in ``cache_dir``: the ones
+    :func:`cached_results` will drive."""
+    out = {}
+    for name, method in methods.items():
+        path = cache_path(cache_dir, env_config, seeds, cfg, method)
+        if path is None or not os.path.exists(path):
+            out[name] = method
+    return out
+
+
 def cached_results(env_config: EnvConfig, methods: dict, seeds, cfg: EvalConfig,
                    cache_dir: str | None, progress=None) -> dict:
     """{name: metrics list} of policy-free ``methods`` ({name: method}), each read from
     ``cache_dir/<cache_key>.json`` if there, else run in the env of a fixed setting
-    (``episodes.fixed_setting_config``: no probe in the observation, no v_max levels) and cached."""
+    (``episodes.fixed_setting_config``: no probe in the observation, no v_max levels) and
+    cached. ``progress`` counts the episodes driven (a bar of :func:`uncached`'s episodes)."""
     run_env = fixed_setting_config(env_config)
     out = {}
     for name, method in methods.items():
-        path = None
-        if cache_dir is not None:
-            path = os.path.join(cache_dir, f"{cache_key(env_config, seeds, cfg, method)}.json")
-            if os.path.exists(path):
-                with open(path) as f:
-                    out[name] = json.load(f)
-                if progress is not None:
-                    progress.update(len(seeds))
-                continue
+        path = cache_path(cache_dir, env_config, seeds, cfg, method)
+        if path is not None and os.path.exists(path):
+            with open(path) as f:
+                out[name] = json.load(f)
+            continue
         out[name] = run_method(run_env, method, seeds, cfg, progress=progress)
         if path is not None:
             cache_store(path, out[name])
@@ -354,21 +386,47 @@ def compare(results: dict, cfg: EvalConfig) -> dict:
     return report
 
 
-def format_table(report: dict, brief: bool = False) -> str:
+def pipe_table(header: list, rows: list, aligned: bool = False) -> list[str]:
+    """A Markdown pipe table as lines: ``| a | b |``, ``|---|---|``, then the rows.
+    ``aligned``: every column padded to its widest cell (columns of numbers to the right, the
+    others to the left), for a terminal; still Markdown."""
+    columns = list(zip(header, *rows))
+    widths = [max(len(c) for c in col) if aligned else 0 for col in columns]
+    numbers = [all(c[:1] in "0123456789+-" for c in col[1:]) for col in columns]
+
+    def line(cells) -> str:
+        return "| " + " | ".join(c.rjust(w) if num else c.ljust(w)
+                                 for c, w, num in zip(cells, widths, numbers)) + " |"
+
+    return [line(header), "|" + "|".join("-" * max(3, w + 2 * aligned) for w in widths) + "|",
+            *map(line, rows)]
+
+
+def format_ci(label: str, d: float, lo: float, hi: float) -> str:
+    """One line of a paired difference: the mean and its 95 % CI, or why it has none."""
+    if np.isnan(lo):
+        return f"{label} = {d:+.3f} (too few maps for an interval)"
+    return f"{label} = {d:+.3f}, 95 % CI [{lo:+.3f}, {hi:+.3f}] (paired over maps)"
+
+
+def format_table(report: dict, brief: bool = False, aligned: bool = False) -> str:
     """The comparison as a Markdown table, best score first, with the paired intervals
-    (``brief``: only the policy, the baseline, the best fixed setting and the rules)."""
+    (``brief``: only the policy, the baseline, the best fixed setting and the rules;
+    ``aligned``: columns padded for a terminal, :func:`pipe_table`)."""
     s = report["summary"]
-    lines = ["| method | success | collision | timeout | travel time (s) | speed (m/s) | "
-             "score | mean v_max | mean a_max |", "|---" * 9 + "|"]
+    header = ["method", "success", "collision", "timeout", "travel time (s)", "speed (m/s)",
+              "score", "mean v_max", "mean a_max"]
     shown = [n for n in s if not brief or not n.startswith("fixed")
              or n in (report["baseline"], report["best_fixed"])]
+    rows = []
     for name in sorted(shown, key=lambda n: -s[n]["score"]):
         r = s[name]
         tag = " (baseline)" if name == report["baseline"] else \
             " (best fixed)" if name == report["best_fixed"] else ""
-        lines.append(f"| {name}{tag} | {r['success']:.1%} | {r['collision']:.1%} | "
-                     f"{r['timeout']:.1%} | {r['travel_time']:.2f} | {r['speed']:.2f} | "
-                     f"{r['score']:.3f} | {r['mean_v_max']:.2f} | {r['mean_a_max']:.2f} |")
+        rows.append([f"{name}{tag}", f"{r['success']:.1%}", f"{r['collision']:.1%}",
+                     f"{r['timeout']:.1%}", f"{r['travel_time']:.2f}", f"{r['speed']:.2f}",
+                     f"{r['score']:.3f}", f"{r['mean_v_max']:.2f}", f"{r['mean_a_max']:.2f}"])
+    lines = pipe_table(header, rows, aligned)
     if "policy_vs_baseline" in report:
         pairs = [("baseline", report["policy_vs_baseline"])]
         if report["best_fixed"] != report["baseline"]:     # a grid was run
@@ -377,8 +435,7 @@ def format_table(report: dict, brief: bool = False) -> str:
         pairs += list(report.get("policy_vs_rules", {}).items())
         lines.append("")
         for label, (d, lo, hi) in pairs:
-            lines.append(f"score(policy) - score({label}) = {d:+.3f}, "
-                         f"95 % CI [{lo:+.3f}, {hi:+.3f}] (paired over maps)")
+            lines.append(format_ci(f"score(policy) - score({label})", d, lo, hi))
         lines.append(f"travel time vs baseline (maps both completed): "
                      f"{report['time_reduction_vs_baseline']:.1%} shorter; success "
                      f"{report['success_gap_vs_baseline']:+.1%} points")
@@ -397,6 +454,9 @@ def evaluate(policy_path: str | None, env_config: EnvConfig, cfg: EvalConfig, ou
              progress: bool = True) -> dict:
     """Run the comparison and write ``table.md``, ``results.json`` and the figures.
 
+    The policy is loaded first (an unreadable one stops before any episode); the progress bar
+    counts the episodes to drive (cached methods are not work: its title says how many).
+
     Args:
         policy_path: a ``policy.npz`` written by ``train`` (None: fixed settings only).
         env_config: the env the policy was trained in (its observation must match).
@@ -408,14 +468,21 @@ def evaluate(policy_path: str | None, env_config: EnvConfig, cfg: EvalConfig, ou
             so that ``ugvlearn train``'s and a sweep's evaluations stay as they were).
     Returns the report dict (see :func:`compare`).
     """
+    if policy_path is not None:
+        SACAgent.load(policy_path)    # an unreadable policy: its one line now, before any work
     env_config = evaluation_env(env_config, cfg)
     seeds = evaluation_seeds(cfg.eval_set, cfg.maps)
     grid_cfg = cfg if include_grid else dataclasses.replace(cfg, grid_v=(), grid_a=())
     methods = fixed_methods(grid_cfg)
     if include_rules:
         methods.update(rule_methods(env_config))
-    n_methods = len(methods) + (policy_path is not None)
-    bar = progress_bar(n_methods * len(seeds), progress, unit="episode", desc="evaluate")
+        if "rule probe-levels" not in methods:
+            print("rule probe-levels left out: this run has no v_max_levels to probe between")
+    to_drive = len(uncached(env_config, methods, seeds, grid_cfg, cache_dir))
+    cached = len(methods) - to_drive
+    desc = f"evaluate ({cached} of {len(methods)} methods cached)" if cached else "evaluate"
+    bar = progress_bar((to_drive + (policy_path is not None)) * len(seeds), progress,
+                       unit="episode", desc=desc)
     try:
         results = cached_results(env_config, methods, seeds, grid_cfg, cache_dir, bar)
         if policy_path is not None:

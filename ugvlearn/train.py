@@ -18,18 +18,24 @@ A run lives in one directory::
     RUN/updates.csv        one row per gradient step (losses, alpha, entropy)
     RUN/LATEST             name of the newest complete checkpoint folder
     RUN/ckpt-<step>/       agent.npz (+ .json), replay.npz, state.json
-    RUN/policies/          policy-<step>.npz: the actor at every checkpoint
+    RUN/policies/          policy-<step>.npz: the actor at every scheduled checkpoint
     RUN/policy.npz         the final actor (what ``evaluate``, ``demo`` and ``drive`` load):
                            the last one, or the best snapshot on validation maps
-                           (``select_maps`` > 0; ``RUN/selection.csv``)
+                           (``select_maps`` > 0; ``RUN/selection.csv``); written last, so
+                           that a run with a ``policy.npz`` is a finished run
 
-Checkpoints are taken at episode boundaries (the first one after every ``checkpoint_every``
-steps, and at the end), written into a fresh folder that ``LATEST`` points to only once it is
-complete: a killed process loses at most the steps since the last checkpoint, and never a
-half-written one. ``Ctrl-C`` finishes the current episode, checkpoints and exits (a second
-``Ctrl-C`` stops at once). Resuming restores the agent, its optimisers, the replay and every
-random generator, and truncates the logs to the checkpoint, so that an interrupted and resumed
-run gives bit for bit the result of one that was not interrupted.
+Checkpoints are taken at episode boundaries, on a schedule of the run's own: at the first
+episode end ``checkpoint_every`` steps after the last scheduled checkpoint
+(``RunState.checkpoint_step``), and at the end. Each is written into a fresh folder that
+``LATEST`` points to only once it is complete: a killed process loses at most the steps since
+the last checkpoint, and never a half-written one. ``Ctrl-C`` finishes the current episode,
+checkpoints and exits (a second ``Ctrl-C`` stops at once). That checkpoint is an extra one:
+it keeps no snapshot in ``policies/`` and leaves the schedule where it was. Resuming restores
+the agent, its optimisers, the replay, every random generator and the schedule, and truncates
+the logs to the checkpoint, so that an interrupted and resumed run gives bit for bit the
+result of one that was not interrupted: the same snapshots, the same ``selection.csv``, the
+same ``policy.npz``, wherever the interruption fell (model selection included: it starts
+again from the first snapshot).
 
 Read :func:`train` (the outer loop) and :func:`_run_episode` (one episode: Eq. 7, then
 ``sac_loop.learn_episode``), then :func:`save_checkpoint` / :func:`load_checkpoint`; the presets
@@ -56,7 +62,7 @@ from ugvlearn.fast.agent import accelerate
 from ugvlearn.plumbing import configs
 from ugvlearn.plumbing.atomic import load_npz, save_npz, write_json_atomic, write_text_atomic
 from ugvlearn.plumbing.overrides import apply_override
-from ugvlearn.plumbing.progress import progress_bar
+from ugvlearn.plumbing.progress import advance, progress_bar
 from ugvlearn.plumbing.runlog import CsvLog, read_csv
 from ugvlearn.selection import select_policy
 
@@ -73,7 +79,9 @@ class TrainConfig:
     total_steps: int = 20_000
     """Environment steps to train for (Algorithm 1's M episodes, counted in steps)."""
     seed: int = 0
-    """Seed of the run: maps (via ``world.training_seed``) and the agent."""
+    """Seed of the run: maps (via ``world.training_seed``) and the agent (:func:`make_agent`
+    gives it to the agent as ``sac.seed``, whatever that field holds; ``make_config`` refuses
+    an override of ``sac.seed``)."""
     checkpoint_every: int = 2_000
     """Checkpoint at the first episode end after every this many steps (and at the end)."""
     eval_maps: int = 200
@@ -144,6 +152,20 @@ def laptop_preset() -> TrainConfig:
                        select_maps=50, env=env, sac=agent)
 
 
+def ardupilot_preset() -> TrainConfig:
+    """The laptop preset on the vehicle ``ugvlearn drive`` drives: ArduPilot Rover's GUIDED
+    mode on SITL's rover with ``ugvlearn/data/ardupilot/ugvlearn.parm`` (``env.vehicle =
+    "ardupilot"``, ``ugvlearn.guided``), its map inflated by the deploy loop's 0.1 m margin
+    beyond the rover's radius, its plans capped as the deploy loop caps them (at most 4.58 m/s
+    and 2.25 m/s^2 with that file: a_max is not the policy's to choose on this vehicle). The
+    rest is :func:`laptop_preset`'s: what it departs from the paper in, and why, holds here
+    too (but the probe's grip mark, at 3 m/s^2 lateral, can fire only where a plan accelerates
+    near its 2.25 m/s^2 limit on both axes at once)."""
+    cfg = laptop_preset()
+    env = dataclasses.replace(cfg.env, vehicle="ardupilot", clearance_margin=0.1)
+    return dataclasses.replace(cfg, preset="ardupilot", env=env)
+
+
 def paper_preset() -> TrainConfig:
     """Table 3 networks and Table 4 values; 500 episodes are about 30,000 steps (Fig. 5)."""
     return TrainConfig(preset="paper", total_steps=30_000, checkpoint_every=5_000,
@@ -151,8 +173,13 @@ def paper_preset() -> TrainConfig:
 
 
 def tiny_preset() -> TrainConfig:
-    """A few hundred steps on small networks and small observations: for tests and CI."""
-    env = EnvConfig(obs_size=42, obs_resolution=0.2, max_steps=60)
+    """A smoke test, not an experiment: it checks in seconds that every stage of a run works
+    (training, checkpoints, resume, model selection, evaluation, sweeps), and the numbers of
+    its barely trained policy mean nothing. A few hundred steps on small networks, for tests
+    and CI. Its episodes may last 150 steps (45 s), so that its evaluation's table compares
+    with a baseline that arrives (1.5 m/s: 24-28 s on the first 20 ``test`` maps), and with
+    ``--grid`` with every fixed setting (1 m/s: up to 43 s)."""
+    env = EnvConfig(obs_size=42, obs_resolution=0.2, max_steps=150)
     cfg = sac_presets.small_conv_config(channels=(4, 4, 4), fc=(32,), gru_hidden=16,
                                         head=(16,), batch_size=4, seq_len=4, burn_in=2,
                                         buffer_size=2_000, learning_starts=50)
@@ -160,15 +187,27 @@ def tiny_preset() -> TrainConfig:
                        sac=cfg, env=env, curriculum=world.CurriculumConfig(n0=50, k=1, n_max=250))
 
 
-PRESETS = {"laptop": laptop_preset, "paper": paper_preset, "tiny": tiny_preset}
+PRESETS = {"laptop": laptop_preset, "ardupilot": ardupilot_preset, "paper": paper_preset,
+           "tiny": tiny_preset}
+
+
+SET_BY_THE_RUN = {"sac.seed": "seed"}
+"""Fields a run sets itself, each with the field to set instead: the agent's seed is the
+run's (:func:`make_agent`), so an override of ``sac.seed`` would be recorded and ignored."""
 
 
 def make_config(preset: str = "laptop", overrides: typing.Sequence[str] = ()) -> TrainConfig:
-    """A preset with ``key=value`` overrides applied (dotted keys reach nested configs)."""
+    """A preset with ``key=value`` overrides applied (dotted keys reach nested configs; the
+    keys of :data:`SET_BY_THE_RUN` are refused)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
     cfg = PRESETS[preset]()
     for item in overrides:
+        key = item.split("=", 1)[0].strip()
+        if key in SET_BY_THE_RUN:
+            use = SET_BY_THE_RUN[key]
+            raise ValueError(f"override {key!r}: the run sets it from {use!r}; set that "
+                             f"instead ({use}=N)")
         cfg = apply_override(cfg, item)
     return cfg
 
@@ -210,28 +249,39 @@ class RunState:
     wall_time: float = 0.0
     """Seconds of training wall time so far (across resumes)."""
     checkpoint_step: int = 0
-    """``step`` at the last checkpoint (the next is due ``checkpoint_every`` steps later)."""
+    """``step`` at the last scheduled checkpoint, the last that kept a snapshot (the next is
+    due at the first episode end ``checkpoint_every`` steps later). A Ctrl-C's checkpoint
+    leaves it alone: the schedule is the uninterrupted run's."""
 
 
-def save_checkpoint(run_dir: str, agent: sac.SACAgent, state: RunState) -> str:
+def save_checkpoint(run_dir: str, agent: sac.SACAgent, state: RunState,
+                    snapshot: bool = True) -> str:
     """Write a complete checkpoint folder, then point ``LATEST`` at it; remove older ones.
-    The actor alone is also kept, for good, as ``policies/policy-<step>.npz`` (a few hundred
-    kB each), so that every stage of training can be evaluated afterwards."""
+    With ``snapshot`` (every scheduled checkpoint; not a Ctrl-C's) the actor alone is also
+    kept, for good, as ``policies/policy-<step>.npz`` (a few hundred kB each), so that every
+    stage of training can be evaluated afterwards and model selection can choose among them.
+    """
     name = f"ckpt-{state.step:08d}"
-    os.makedirs(os.path.join(run_dir, "policies"), exist_ok=True)
-    agent.save(os.path.join(run_dir, "policies", f"policy-{state.step:08d}.npz"),
-               actor_only=True)
+    if snapshot:
+        os.makedirs(os.path.join(run_dir, "policies"), exist_ok=True)
+        agent.save(os.path.join(run_dir, "policies", f"policy-{state.step:08d}.npz"),
+                   actor_only=True)
     final = os.path.join(run_dir, name)
-    tmp = final + ".tmp"
-    shutil.rmtree(tmp, ignore_errors=True)
-    os.makedirs(tmp)
-    agent.save(os.path.join(tmp, "agent.npz"))
     arrays, scalars = agent.buffer.state()
-    save_npz(os.path.join(tmp, "replay.npz"), arrays)
-    write_json_atomic(os.path.join(tmp, "state.json"),
-                {"run": dataclasses.asdict(state), "replay": scalars})
-    shutil.rmtree(final, ignore_errors=True)
-    os.replace(tmp, final)
+    meta = {"run": dataclasses.asdict(state), "replay": scalars}
+    if os.path.isdir(final):
+        # this step has its checkpoint already (a Ctrl-C's at the run's last episode, then
+        # resumed): the same agent and replay, so only the run state is written (a folder
+        # that LATEST may name is never removed)
+        write_json_atomic(os.path.join(final, "state.json"), meta)
+    else:
+        tmp = final + ".tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        os.makedirs(tmp)
+        agent.save(os.path.join(tmp, "agent.npz"))
+        save_npz(os.path.join(tmp, "replay.npz"), arrays)
+        write_json_atomic(os.path.join(tmp, "state.json"), meta)
+        os.replace(tmp, final)
     write_text_atomic(os.path.join(run_dir, "LATEST"), name + "\n")
     for old in os.listdir(run_dir):
         if old.startswith("ckpt-") and old != name:
@@ -332,6 +382,7 @@ def train(run_dir: str, cfg: TrainConfig | None = None, *, resume: bool = False,
         return policy                          # interrupted: a checkpoint was saved
     if state.step != state.checkpoint_step or not os.path.exists(
             os.path.join(run_dir, "LATEST")):
+        state.checkpoint_step = state.step     # the end: always a scheduled checkpoint
         save_checkpoint(run_dir, agent, state)
     if cfg.select_maps > 0:
         select_policy(run_dir, cfg, progress=progress)
@@ -352,18 +403,19 @@ def _new_run(run_dir: str, cfg: TrainConfig) -> TrainConfig:
 
 def _train_episodes(run_dir: str, cfg: TrainConfig, env, agent: sac.SACAgent, state: RunState,
                     resume: bool, progress: bool, stop_after_steps: int | None) -> bool:
-    """Episodes of Algorithm 1 until ``total_steps``, each logged, with a checkpoint every
-    ``checkpoint_every`` steps; True when done, False when stopped early (Ctrl-C or
-    ``stop_after_steps``: after the episode under way, with a checkpoint)."""
+    """Episodes of Algorithm 1 until ``total_steps``, each logged, with a checkpoint (and a
+    snapshot) at the first episode end ``checkpoint_every`` steps after the last scheduled one;
+    True when done, False when stopped early (Ctrl-C or ``stop_after_steps``: after the
+    episode under way, with a checkpoint of its own that changes neither the snapshots nor the
+    schedule)."""
     episodes = CsvLog(os.path.join(run_dir, "episodes.csv"), EPISODE_FIELDS)
     updates = CsvLog(os.path.join(run_dir, "updates.csv"), UPDATE_FIELDS)
     if resume:
         episodes.truncate(state.episode_rows)
         updates.truncate(state.update_rows)
-    bar = progress_bar(cfg.total_steps, progress, initial=state.step, unit="step",
-                       desc="train")
+    bar = progress_bar(max(cfg.total_steps, state.step), progress, initial=state.step,
+                       unit="step", desc="train")    # the last episode ends past total_steps
     recent: list[dict] = [] if not resume else _recent_rows(episodes.path)
-    state.checkpoint_step = state.step
     t_start = time.perf_counter() - state.wall_time
     try:
         with _Interrupt() as interrupt:
@@ -380,11 +432,13 @@ def _train_episodes(run_dir: str, cfg: TrainConfig, env, agent: sac.SACAgent, st
                 state.episode_rows, state.update_rows = episodes.rows, updates.rows
                 stop = interrupt.requested or (
                     stop_after_steps is not None and state.step >= stop_after_steps)
-                if stop or state.step - state.checkpoint_step >= cfg.checkpoint_every:
+                scheduled = state.step - state.checkpoint_step >= cfg.checkpoint_every
+                if scheduled:
+                    state.checkpoint_step = state.step
+                if scheduled or stop:   # a stop's own checkpoint: no snapshot, same schedule
                     episodes.flush(sync=True)
                     updates.flush(sync=True)
-                    save_checkpoint(run_dir, agent, state)
-                    state.checkpoint_step = state.step
+                    save_checkpoint(run_dir, agent, state, snapshot=scheduled)
                 if stop:
                     if interrupt.requested:
                         print(f"saved a checkpoint at step {state.step}; continue with "
@@ -408,7 +462,7 @@ def _run_episode(env, agent: sac.SACAgent, cfg: TrainConfig, state: RunState,
 
     def on_step(info):
         params.append((info["v_max"], info["a_max"]))
-        bar.update(1)
+        advance(bar)
 
     def on_update(out):
         updates.write({"update": agent.updates, "step": state.step, **out})

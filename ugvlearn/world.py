@@ -21,6 +21,7 @@ World frame: x east, y north, metres; headings in radians, counter-clockwise fro
 from __future__ import annotations
 
 import math
+import zipfile
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -157,6 +158,19 @@ def rasterise(obstacles: np.ndarray, config: MapConfig) -> OccupancyGrid:
     return OccupancyGrid(occ, res, (0.0, 0.0))
 
 
+def placed_map(obstacles: np.ndarray, origin, config: MapConfig, start, goal,
+               yaw: float) -> WorldMap:
+    """A map of ``config``'s size whose lower-left corner is at ``origin`` (2,) in world
+    metres, with ``obstacles`` (n, 6) given in world metres: a course laid out wherever a rover
+    stands (the grid keeps ``origin``; ``obstacles`` are kept as given)."""
+    local = np.array(obstacles, dtype=float).reshape(-1, 6)
+    local[:, 1:3] -= origin
+    g = rasterise(local, config)
+    grid = OccupancyGrid(g.occupied, g.resolution, (float(origin[0]), float(origin[1])))
+    return WorldMap(grid=grid, start=np.asarray(start, float), goal=np.asarray(goal, float),
+                    start_yaw=float(yaw), obstacles=obstacles)
+
+
 def generate_map(rng: np.random.Generator, n_obstacles: int,
                  config: MapConfig | None = None) -> WorldMap:
     """Draw one random map with ``n_obstacles`` obstacles (the paper's Eq. 7).
@@ -191,7 +205,8 @@ def save_map(path, world_map: WorldMap) -> None:
 
 def load_map(path) -> WorldMap:
     """Read a map written by :func:`save_map` (``allow_pickle=False``); a file that is not one
-    raises ``ValueError`` naming the path and what is wrong."""
+    raises one ``ValueError`` line naming the path (never numpy's own words: for a foreign file
+    they suggest loading it unsafely, ``allow_pickle``)."""
     try:
         with np.load(path, allow_pickle=False) as z:
             grid = OccupancyGrid(z["occupied"].astype(bool), float(z["resolution"]),
@@ -201,9 +216,9 @@ def load_map(path) -> WorldMap:
                             obstacles=z["obstacles"])
     except FileNotFoundError:
         raise ValueError(f"no map file {str(path)!r}") from None
-    except (OSError, ValueError, KeyError, EOFError) as e:
-        raise ValueError(f"{str(path)!r} is not a map written by `ugvlearn simrover "
-                         f"--save-map` ({type(e).__name__}: {e})") from None
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        raise ValueError(f"{str(path)!r} is not a ugvlearn map (maps are .npz files written by "
+                         f"`ugvlearn simrover --save-map`)") from None
 
 
 # --- 2. Curriculum and evaluation sets -----------------------------------------------------------
@@ -428,26 +443,32 @@ class DriveResult:
 class World:
     """A :class:`WorldMap`, the rover on it and what the rover knows.
 
-    ``drive(path, duration)`` integrates the rover under its
-    :class:`~ugvlearn.control.PathTracker` at ``1 / rover.dt`` Hz, re-senses every
-    ``sense_period``, and tests the circular footprint against the *true* map at every step.
+    ``drive(path, duration)`` integrates the rover under its tracker (a
+    :class:`~ugvlearn.control.PathTracker` unless one is given: anything with ``set_path``,
+    ``command(state) -> (steer, accel, info)`` and ``clock``) at ``1 / rover.dt`` Hz, re-senses
+    every ``sense_period``, and tests the circular footprint against the *true* map at every
+    step.
 
     Attributes: ``map`` (:class:`WorldMap`), ``state`` (:class:`RoverState`), ``time`` (s
     driven), ``tracker`` (:class:`~ugvlearn.control.PathTracker`; its ``clock``: s since the
     path was set), ``known`` (:class:`~ugvlearn.sensing.KnownMap`) and ``truth``, the grid
-    collisions are tested against (``map.grid`` unless :meth:`set_truth` replaced it).
+    collisions are tested against (``map.grid`` unless :meth:`set_truth` replaced it). The
+    known map is inflated for the planner by ``inflation`` metres (default: the rover's
+    radius).
     """
 
     def __init__(self, world_map: WorldMap, rover: RoverConfig | None = None,
-                 controller: ControllerConfig | None = None, config: WorldConfig | None = None):
+                 controller: ControllerConfig | None = None, config: WorldConfig | None = None,
+                 tracker=None, inflation: float | None = None):
         self.map = world_map
         self.rover = rover or RoverConfig()
         self.config = config or WorldConfig()
-        self.tracker = PathTracker(self.rover, controller)
+        self.tracker = tracker or PathTracker(self.rover, controller)
         self.state = RoverState(p=np.asarray(world_map.start, float).copy(),
                                 yaw=world_map.start_yaw)
         self.time = 0.0
-        self.known = KnownMap(world_map.grid, self.config.sensing_range, self.rover.radius)
+        self.known = KnownMap(world_map.grid, self.config.sensing_range,
+                              self.rover.radius if inflation is None else inflation)
         self._since_sense = 0.0
         self.set_truth(world_map.grid)
         self.known.sense(self.state.p)

@@ -17,11 +17,13 @@
 # Each answer rebuilds what it needs from `ugvlearn` and checks itself with asserts.
 
 # %%
-import dataclasses
-
 import numpy as np
 
-from ugvlearn import env, episodes, train, world
+from ugvlearn import env, episodes, world
+from ugvlearn.planner import PlannerConfig
+
+COL = {name: i for i, name in enumerate(world.TRACE_COLUMNS)}   # trace columns by name
+XY = [COL["x"], COL["y"]]
 
 leg1 = np.column_stack([np.linspace(5, 20, 151), np.full(151, 5.0)])
 leg2 = np.column_stack([np.full(151, 20.0), np.linspace(5, 20, 151)])
@@ -35,7 +37,7 @@ def drive_corner(speed, rover=None):
     w = world.World(empty, rover=rover)
     w.state = world.RoverState(p=np.array([5.0, 5.0]), yaw=0.0, v=speed)
     res = w.drive(world.Path(corner, np.full(len(corner), speed)), 30.0 / speed)
-    err = np.linalg.norm(res.trace[:, None, 1:3] - corner[None], axis=2).min(axis=1)
+    err = np.linalg.norm(res.trace[:, None, XY] - corner[None], axis=2).min(axis=1)
     return res, err.max()
 
 
@@ -84,22 +86,37 @@ assert (o[1] == -1).sum() == round(2.0 * 1.0 / 0.1) + 1
 assert np.argwhere(o[1] == -1)[:, 1].tolist() == [42] * 21          # one column, north
 
 # %% [markdown]
-# ## 4 · What a fixed setting ignores
+# ## 4 · What changes a fixed setting's drive
 #
-# `fixed_setting_config` resets the fields of `episodes.FIXED_SETTING_IGNORES` to their defaults.
-# For the laptop preset that changes the observation's size and resolution (a fixed setting
-# reads no observation), `plan_horizon` and `plan_grip` (the probe is only drawn, never
-# followed: dropping it saves a planner call per step), the rewards (metrics are outcomes,
-# not returns), `info_timing` (wall clock) and `v_max_levels` (snapping would turn the
-# baseline's 1.5 m/s into 2.5: this one *would* change the result, which is why it goes).
+# The probe does not: it is drawn into the observation, which a fixed setting never reads,
+# and the rover follows the plan of the chosen limits either way (section 3 showed the same
+# for ten steps; here for a whole episode, trace for trace). The levels do: the env snaps the
+# action's $v_{max}$ to the nearest level, so the baseline's 1.5 m/s becomes 2.5 m/s, and the
+# rover cruises at about $2.5 / 1.2 = 2.08$ m/s instead of $1.5 / 1.2 = 1.25$ m/s (the
+# planner's `ts_factor`). That is why `episodes.fixed_setting_config` resets both (and the
+# other fields of `episodes.FIXED_SETTING_IGNORES`) before a fixed setting is scored: the
+# probe only costs a planner call per step, the levels would change the result.
 
 # %%
-laptop = train.make_config("laptop").env
-a = dataclasses.asdict(laptop)
-b = dataclasses.asdict(episodes.fixed_setting_config(laptop))
-changed = sorted(k for k in a if a[k] != b[k])
-print("changed:", changed)
-assert set(changed) <= set(episodes.FIXED_SETTING_IGNORES)
-assert {"plan_horizon", "v_max_levels", "reward_collision", "obs_size"} <= set(changed)
-assert env.action_to_params(env.params_to_action(1.5, 6.0, laptop), laptop)[0] == 2.5
+def cruise(result):
+    """Median speed (m/s) of a drive, its first and last 3 s (start, stop) left out."""
+    t, v = result.trace[:, COL["t"]], result.trace[:, COL["v"]]
+    return float(np.median(v[(t > 3.0) & (t < t[-1] - 3.0)]))
+
+
+n_obstacles = 120
+configs = {"default": env.EnvConfig(), "probe": env.EnvConfig(plan_horizon=2.0, plan_grip=3.0),
+           "levels": env.EnvConfig(v_max_levels=(2.5, 4.0))}
+runs = {name: episodes.rollout(env.ParamControlEnv(cfg), episodes.FixedParamPolicy(1.5, 6.0, cfg),
+                               seed=3, options={"n_obstacles": n_obstacles})
+        for name, cfg in configs.items()}
+for name, r in runs.items():
+    print(f"{name:8s}: {r.outcome} in {r.time:.1f} s, v_max applied "
+          f"{np.unique(r.actions[:, 0].round(2))} m/s, cruising at {cruise(r):.2f} m/s")
+ts_factor = PlannerConfig().ts_factor
+assert np.array_equal(runs["probe"].trace, runs["default"].trace)        # the probe: no change
+assert np.all(runs["levels"].actions[:, 0] == 2.5)                       # 1.5 snapped to 2.5
+assert runs["levels"].time < runs["default"].time
+assert abs(cruise(runs["default"]) - 1.5 / ts_factor) < 0.05 * 1.5 / ts_factor
+assert abs(cruise(runs["levels"]) - 2.5 / ts_factor) < 0.1 * 2.5 / ts_factor
 print("all exercise checks passed")

@@ -75,8 +75,10 @@ assert lead.velocity_lead == world.ControllerConfig().speed_lookahead
 # %% [markdown]
 # ## 3. Aiming almost at the rover
 #
-# With `aim_time = aim_distance = 0.1` the aim point is 0.2 m ahead on the arc, so the heading
-# is almost the plan's direction at the rover: about 1° of turn instead of about 11°. Since
+# With `aim_time = aim_distance = 0.1` the aim point is 0.2 m ahead on the arc (0.1 s at 2 m/s),
+# so the heading is almost the plan's direction at the rover: about 1° of turn instead of about
+# 7° (the default aims 0.6 s, 1.2 m, ahead: the chord of an arc of 1.2 m on a radius of 5 m
+# turns by half its angle, 0.12 rad). Since
 # every replan starts at the rover's pose, that direction is where the rover already points:
 # a goal at 90° would be circled, never reached (issue 18).
 
@@ -91,8 +93,11 @@ for name, cfg in (("default", mavlink.ClientConfig()),
     v = setpoints.trajectory_setpoint(setpoints.FORM_HEADING, Arc(), 0.0, moving, cfg).velocity
     headings[name] = math.degrees(math.atan2(v[1], v[0]))
     print(f"{name}: heading {headings[name]:.1f} deg")
-assert math.isclose(headings["default"], math.degrees(0.2))     # the chord 2 m ahead
-assert headings["short"] < 1.5 < 10 < headings["default"]
+configs = {"default": mavlink.ClientConfig(),
+           "short": mavlink.ClientConfig(aim_time=0.1, aim_distance=0.1)}
+for name, cfg in configs.items():             # the chord to the point aim_time * 2 m/s ahead
+    assert math.isclose(headings[name], math.degrees(cfg.aim_time * 2.0 / 5.0 / 2)), name
+assert headings["short"] < 1.5 < 5 < headings["default"]
 
 # %% [markdown]
 # ## 4. A stop with frozen telemetry

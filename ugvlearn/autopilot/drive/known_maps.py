@@ -4,7 +4,8 @@ Read :class:`FileMap` first (a given map file, revealed within the sensing range
 then :class:`ScanMap` (the obstacles seen in OBSTACLE_DISTANCE, accumulated on a grid) and
 :func:`shift_map` (a map file placed in the autopilot's local frame). Both maps offer what
 :func:`ugvlearn.autopilot.drive.loop.drive` uses: ``update(state, scan)``, ``occupied`` (ny, nx),
-``grid``, ``inflated_grid()`` and ``sensing_range`` (m).
+``grid``, ``inflated_grid()``, ``sensing_range`` (m) and ``clearance(p)``, the distance to the
+nearest known obstacle (what decides a collision).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ class FileMap:
         self.known = KnownMap(grid, sensing_range, rover_radius)
         self.grid = grid
         self.sensing_range = sensing_range
+        self._distance = grid.distance_to_obstacle()      # (ny, nx) m, the file's obstacles
 
     @classmethod
     def for_world(cls, grid: OccupancyGrid, world: WorldConfig, rover_radius: float):
@@ -45,6 +47,13 @@ class FileMap:
     def inflated_grid(self) -> OccupancyGrid:
         """The known map inflated by the rover radius, for the planner."""
         return self.known.inflated_grid
+
+    def clearance(self, p) -> float:
+        """Metres from ``p`` (2,) to the nearest obstacle of the map file (cell centres; inf
+        off the map or without obstacles)."""
+        ix, iy = self.grid.to_cell(np.asarray(p, dtype=float))
+        ny, nx = self._distance.shape
+        return float(self._distance[iy, ix]) if 0 <= ix < nx and 0 <= iy < ny else math.inf
 
 
 class ScanMap:
@@ -95,6 +104,20 @@ class ScanMap:
         if self._inflated is None:
             self._inflated = self.grid.inflate(self.rover_radius)
         return self._inflated
+
+    def clearance(self, p, within: float = 1.0) -> float:
+        """Metres from ``p`` (2,) to the nearest obstacle seen (cell centres), looked for
+        ``within`` metres around it (inf: none there)."""
+        g, p = self.grid, np.asarray(p, dtype=float)
+        lo = g.to_cell(p - within)
+        hi = g.to_cell(p + within) + 1
+        lo, hi = np.maximum(lo, 0), np.minimum(hi, [g.occupied.shape[1], g.occupied.shape[0]])
+        iy, ix = np.nonzero(g.occupied[lo[1]:hi[1], lo[0]:hi[0]])
+        if len(ix) == 0:
+            return math.inf
+        centres = np.asarray(g.origin) + (np.column_stack([ix + lo[0], iy + lo[1]]) + 0.5) * \
+            g.resolution
+        return float(np.min(np.hypot(*(centres - p).T)))
 
 
 def shift_map(world_map: WorldMap, offset) -> WorldMap:

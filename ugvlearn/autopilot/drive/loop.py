@@ -8,19 +8,24 @@ step functions (:func:`env.o_plan`, :func:`env.render_observation`,
 2. known map: a given map file revealed within ``sensing_range`` (like ``world.KnownMap``),
    or the obstacles seen in OBSTACLE_DISTANCE accumulated on a grid (:class:`ScanMap`);
 3. observation -> policy -> (v_max, a_max) (``--fixed`` skips the policy), then capped by
-   what the autopilot allows (:func:`plan_limits`);
+   what the autopilot allows (:func:`plan_caps`, the env's "ardupilot" caps too); the
+   start-up says in one line what the policy can still choose where a cap bites, and every
+   progress line shows the limits the planner was given;
 4. replan from the rover's (p, v) and the previous plan's acceleration on the known map
    inflated by the rover radius -> trajectory -> :meth:`RoverClient.follow` (streamed at
    20 Hz by the client; the trajectory's time 0 is the instant of the telemetry sample it
    was planned from).
 
 Inside ``goal_radius`` it stops; the drive has reached the goal only once the rover stands
-still inside the radius (if it stops outside, it plans on). Every way out -- the goal, the
-time limit, a planner error, a watchdog stop, Ctrl-C -- ends in the client's stop sequence
-(zero velocity, HOLD, disarm); ``ugvlearn drive`` treats SIGTERM and SIGHUP as a Ctrl-C, and
-hears a Ctrl-C even where its shell had it ignored (:mod:`ugvlearn.autopilot.drive.signals`). A CSV
-track (:data:`TRACK_COLUMNS`) is written at the telemetry rate. The same loop drives
-``ugvlearn simrover`` and a real rover.
+still inside the radius (if it stops outside, it plans on). A rover within its radius of a
+known obstacle has collided, and a drive without an "ok" plan for ``no_plan_timeout``
+seconds stops ("no plan from here"). Every way out -- the goal, a collision, no plan, the
+time limit, a watchdog stop, Ctrl-C -- ends in the client's stop sequence (zero velocity,
+HOLD, disarm); ``ugvlearn drive`` treats SIGTERM and SIGHUP as a Ctrl-C, and hears a Ctrl-C
+even where its shell had it ignored (:mod:`ugvlearn.autopilot.drive.signals`). With ``--out
+DIR`` the drive is recorded there: the track (:data:`TRACK_COLUMNS`) at the telemetry rate
+and ``drive.json`` (:func:`write_record`). The same loop drives ``ugvlearn simrover`` and a
+real rover.
 
 ``ugvlearn drive`` exits with one of :data:`EXIT_CODES`, and prints one line for each error.
 """
@@ -32,12 +37,13 @@ import csv
 import dataclasses
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from ugvlearn import world
+from ugvlearn import guided, world
 from ugvlearn.autopilot.drive.known_maps import FileMap, ScanMap, shift_map
 from ugvlearn.autopilot.drive.policy import env_config_for, load_policy, load_run_env
 from ugvlearn.autopilot.drive.signals import stop_on_signals
@@ -54,6 +60,7 @@ from ugvlearn.env import (
     render_observation,
 )
 from ugvlearn.planner import PlannerConfig
+from ugvlearn.plumbing.atomic import write_json_atomic
 
 EXIT_CODES = {0: "goal reached, rover stopped inside the goal radius",
               1: "goal not reached in --max-time (rover stopped)",
@@ -62,6 +69,9 @@ EXIT_CODES = {0: "goal reached, rover stopped inside the goal radius",
               4: "the vehicle refused to arm or to change mode",
               5: "stopped by a fault during the drive (stale telemetry, lost link, geofence)",
               6: "the stop could not be confirmed: HOLD or disarm not acknowledged",
+              7: "collision: the rover came within its radius of a known obstacle (stopped)",
+              8: "no plan from here: the planner found no safe plan for no_plan_timeout s "
+                 "(stopped)",
               129: "SIGHUP (terminal closed); rover stopped",
               130: "interrupted (Ctrl-C, SIGINT); rover stopped",
               143: "SIGTERM (kill); rover stopped"}
@@ -101,6 +111,8 @@ class DriveConfig:
     ArduPilot EKF settles ~20-60 s after boot)."""
     progress_period: float = 1.0
     """Seconds between two progress lines (0: silent)."""
+    no_plan_timeout: float = 5.0
+    """Stop ("no plan from here") after this many seconds without an "ok" plan."""
 
     @property
     def period(self) -> float:
@@ -119,19 +131,63 @@ class DriveConfig:
 
 
 # ------------------------------------------------------------------------------- limits
+def plan_caps(client: mavlink.RoverClient, sensing_range: float | None,
+              config: DriveConfig) -> tuple[list, list]:
+    """What bounds the plans on this autopilot: ([(v cap m/s, why)], [(a cap m/s^2, why)]),
+    from the client's ``max_speed`` and :func:`guided.plan_caps` of the autopilot's limits
+    (the env's "ardupilot" vehicle is capped by the same function)."""
+    lim = client.limits
+    speed = [(client.config.max_speed, "--max-speed")]
+    if lim.speed:
+        speed.append((lim.speed, "the autopilot's speed limit"))
+    if lim.decel and sensing_range:
+        v, _ = guided.plan_caps(None, None, lim.decel, sensing_range, config.accel_share,
+                                config.sensing_margin)
+        speed.append((v, f"stopping within the {sensing_range:g} m sensing range (less "
+                         f"{config.sensing_margin:g} m) at {config.accel_share:g} x the "
+                         f"deceleration {lim.decel:g} m/s^2"))
+    accel = []
+    if lim.accel:
+        accel.append((config.accel_share * lim.accel,
+                      f"{config.accel_share:g} x the acceleration {lim.accel:g} m/s^2"))
+    return speed, accel
+
+
 def plan_limits(v_max: float, a_max: float, client: mavlink.RoverClient,
                 sensing_range: float | None, config: DriveConfig) -> tuple[float, float]:
-    """(v, a) the planner gets for the chosen (v_max, a_max): no faster than the client's
-    ``max_speed`` and the autopilot's speed limit, no harder than its acceleration limit, and
-    slow enough to stop within the sensing range at its deceleration (``sensing_margin``),
-    both at ``accel_share`` of the autopilot's limits."""
-    lim = client.limits
-    v = min(v_max, client.config.max_speed, lim.speed or math.inf)
-    a = min(a_max, config.accel_share * lim.accel if lim.accel else math.inf)
-    if lim.decel and sensing_range:
-        decel = config.accel_share * lim.decel
-        v = min(v, math.sqrt(2 * decel * max(sensing_range - config.sensing_margin, 0.5)))
-    return v, a
+    """(v, a) the planner gets for the chosen (v_max, a_max): each no higher than any of
+    :func:`plan_caps`."""
+    speed, accel = plan_caps(client, sensing_range, config)
+    return min([v_max] + [c for c, _ in speed]), min([a_max] + [c for c, _ in accel])
+
+
+def choices_line(policy_env, fixed, client, sensing_range, config) -> str | None:
+    """One line saying what the policy (or ``fixed``) can still choose where a cap falls
+    below a value it can choose; None where no cap does. ``policy_env``: the policy's
+    EnvConfig (None: ``fixed``)."""
+    speed, accel = plan_caps(client, sensing_range, config)
+    v_cap, v_why = min(speed, default=(math.inf, ""))
+    a_cap, a_why = min(accel, default=(math.inf, ""))
+    if policy_env is None:
+        who, vs, a_lo, a_hi = "fixed", [float(fixed[0])], float(fixed[1]), float(fixed[1])
+    else:
+        who = "the policy"
+        vs = list(policy_env.v_max_levels) or list(policy_env.v_max_range)
+        a_lo, a_hi = policy_env.a_max_range
+    parts = []
+    if max(vs) > v_cap:
+        kept = sorted({round(min(v, v_cap), 2) for v in vs})
+        what = "levels" if policy_env is not None and policy_env.v_max_levels else "v_max"
+        parts.append(f"{who}'s {what} {', '.join(f'{v:g}' for v in vs)} m/s plan at "
+                     f"{', '.join(f'{v:g}' for v in kept)} m/s (cap {v_cap:.2f} m/s: {v_why})")
+    if a_hi > a_cap:
+        kept = sorted({round(min(a, a_cap), 2) for a in (a_lo, a_hi)})
+        parts.append(f"a_max {a_lo:g}-{a_hi:g} m/s^2 plans at "
+                     f"{'-'.join(f'{a:g}' for a in kept)} m/s^2 (cap {a_cap:.2f}: {a_why})")
+    if not parts:
+        return None
+    n = len({round(min(v, v_cap), 2) for v in vs})
+    return "caps: " + "; ".join(parts) + f"; {who} can still choose {n} speed(s)"
 
 
 def distance_to_curve(traj, p: np.ndarray, dt: float = 0.05) -> float:
@@ -146,14 +202,16 @@ class DriveReport:
     """What a drive did.
 
     Attributes:
-        outcome: "goal" (stopped inside ``goal_radius``), "timeout", "fault" or "interrupted".
+        outcome: "goal" (stopped inside ``goal_radius``), "timeout", "collision" (within the
+            rover's radius of a known obstacle), "no_plan" (no "ok" plan for
+            ``no_plan_timeout`` s), "fault" or "interrupted".
         travel_time: seconds from the first setpoint until first within ``goal_radius``
             (nan if never).
         final_error: metres from the goal after stopping.
         track: (k, len(TRACK_COLUMNS)) rows of :data:`TRACK_COLUMNS`.
         steps: number of replans. statuses: planner status -> count.
         fault: the watchdog's message, if any.
-        stop: the client's :class:`~ugvlearn.autopilot.mavlink.client.StopReport` of the final stop.
+        stop: the client's ``StopReport`` of the final stop.
     """
 
     outcome: str
@@ -165,15 +223,24 @@ class DriveReport:
     fault: str | None = None
     stop: StopReport | None = None
 
+    @property
+    def min_clearance(self) -> float:
+        """Metres from the rover's centre to the nearest known obstacle, least over the drive
+        (inf: none known)."""
+        c = self.track[:, TRACK_COLUMNS.index("clearance")]
+        return float(np.min(c)) if len(c) else math.inf
+
 
 TRACK_COLUMNS = ("time", "x", "y", "vx", "vy", "speed", "yaw", "yaw_rate", "v_max", "a_max",
-                 "cross_track", "cmd_speed")
-"""Columns of the CSV track: s since start, world m, m/s, m/s, rad, rad/s, the policy's (or
-fixed) m/s and m/s^2, metres to the plan being followed, the last commanded speed in m/s."""
+                 "v_plan", "a_plan", "cross_track", "cmd_speed", "clearance")
+"""Columns of the track (``track.csv`` of ``--out``): s since start, world m, m/s, m/s, rad,
+rad/s; the (v_max, a_max) the policy (or ``--fixed``) chose, m/s and m/s^2, and those the
+planner was given (the caps applied); metres to the plan being followed, the last commanded
+speed in m/s, metres to the nearest known obstacle."""
 
 
 def drive(client: mavlink.RoverClient, goal, policy=None, fixed=(1.5, 6.0), known=None,
-          config: DriveConfig | None = None, csv_path: str | None = None,
+          config: DriveConfig | None = None, out_dir: str | None = None,
           print_fn=print) -> DriveReport:
     """Drive a connected rover to ``goal`` (2,) world metres; see the module docstring.
 
@@ -183,7 +250,7 @@ def drive(client: mavlink.RoverClient, goal, policy=None, fixed=(1.5, 6.0), know
         policy: ``obs (C, S, S) -> action (2,) in [-1, 1]`` (e.g. :class:`sac.EpisodePolicy`),
             or None for the ``fixed`` (v_max, a_max).
         known: a :class:`FileMap` or :class:`ScanMap` (None: a ScanMap around start and goal).
-        csv_path: write the track there.
+        out_dir: write the track there (``track.csv``; :func:`write_record` adds the rest).
     Returns a :class:`DriveReport`; the rover has been through the stop sequence. Errors
     before the drive (arming or mode refused) raise ``mavlink.CommandError`` and
     ``KeyboardInterrupt`` is re-raised, both after the stop sequence.
@@ -199,7 +266,7 @@ def drive(client: mavlink.RoverClient, goal, policy=None, fixed=(1.5, 6.0), know
                                config.env.map.resolution, config.inflation)
     run = _Run(goal, policy, fixed, known, config)
     try:
-        _announce(client, known, config, say)
+        _announce(client, run, say)
         client.start_offboard()
         client.arm(config.ready_timeout)
         _drive_to_goal(client, run, say)
@@ -209,7 +276,7 @@ def drive(client: mavlink.RoverClient, goal, policy=None, fixed=(1.5, 6.0), know
         run.outcome = "interrupted"
         raise
     finally:
-        report = _finish(client, run, csv_path, say)
+        report = _finish(client, run, out_dir, say)
     return report
 
 
@@ -229,28 +296,23 @@ class _Run:
     fault: str | None = None
     travel: float = math.nan  # seconds to the goal radius
     plan: object = None  # the _Plan being followed
-    limits: tuple = (math.nan, math.nan)  # the (v_max, a_max) chosen for it
+    last_ok: float = 0.0  # s since start of the last "ok" plan
 
 
 def _drive_to_goal(client: mavlink.RoverClient, run: _Run, say) -> None:
-    """The loop of :func:`drive`, once per telemetry sample until the goal or the time limit:
-    record the track; inside the goal radius brake, and end once stopped there; every
-    ``period`` seconds replan (:func:`_step`) and follow the new plan; print progress."""
+    """The loop of :func:`drive`, once per telemetry sample until the goal, a collision, no
+    plan or the time limit: record the track; inside the goal radius brake, and end once
+    stopped there; every ``period`` seconds replan (:func:`_step`) and follow the plan."""
     config = run.config
     t_start = time.monotonic()
     next_step, next_print, last, plan_t0, braking = t_start, t_start, t_start, 0.0, False
     while True:
         st = client.wait_state(after=last, timeout=2 * client.config.telemetry_timeout)
-        last = st.time
+        last, t = st.time, st.time - t_start
         run.known.update(st, client.scan())
-        plan = run.plan
-        xt = math.nan if plan is None else distance_to_curve(plan.trajectory, st.position)
-        cmd = client.sent_speeds[-1] if client.sent_speeds else 0.0
-        run.rows.append((st.time - t_start, *st.position, *st.velocity, st.speed, st.yaw,
-                         st.yaw_rate, *run.limits, xt, cmd))
-        d = float(np.hypot(*(run.goal - st.position)))
+        d = _record(client, run, st, t)
         if d <= config.radius and math.isnan(run.travel):
-            run.travel = st.time - t_start
+            run.travel = t
         if d <= config.radius and not braking:
             client.stop()                     # brake inside the goal radius
             braking = True
@@ -259,29 +321,72 @@ def _drive_to_goal(client: mavlink.RoverClient, run: _Run, say) -> None:
                 run.outcome = "goal"
                 return
             braking = False                   # stopped outside: plan on
-        if st.time - t_start > config.max_time:
+        if _ended(run, t, say):
             return
         if st.time >= next_step and not braking:
-            run.plan = _step(client, run.known, st, run.goal, run.policy, run.fixed, plan,
+            run.plan = _step(client, run.known, st, run.goal, run.policy, run.fixed, run.plan,
                              st.time - plan_t0, config)
-            run.limits, plan_t0 = run.plan.limits, st.time
+            plan_t0 = st.time
             run.statuses[run.plan.status] = run.statuses.get(run.plan.status, 0) + 1
+            run.last_ok = t if run.plan.status == "ok" else run.last_ok
             client.follow(run.plan.trajectory, t0=st.time)
             run.steps += 1
             next_step = max(next_step + config.period, st.time)
         if config.progress_period and st.time >= next_print:
             next_print += config.progress_period
-            say(f"t {st.time - t_start:6.2f} s  pos ({st.position[0]:6.2f}, "
-                f"{st.position[1]:6.2f})  speed {st.speed:4.2f}  v_max {run.limits[0]:4.2f}  "
-                f"a_max {run.limits[1]:4.2f}  to goal {d:6.2f} m")
+            say(_progress(run, st, t, d))
 
 
-def _finish(client: mavlink.RoverClient, run: _Run, csv_path: str | None, say) -> DriveReport:
-    """The stop sequence, then the track (written to ``csv_path``) and the report."""
+def _record(client: mavlink.RoverClient, run: _Run, st, t: float) -> float:
+    """Append the track's row for telemetry sample ``st`` at ``t`` s; the distance to goal."""
+    plan = run.plan
+    xt = math.nan if plan is None else distance_to_curve(plan.trajectory, st.position)
+    chosen, planned = (plan.limits, plan.planned) if plan else ((math.nan,) * 2, (math.nan,) * 2)
+    cmd = client.sent_speeds[-1] if client.sent_speeds else 0.0
+    run.rows.append((t, *st.position, *st.velocity, st.speed, st.yaw, st.yaw_rate, *chosen,
+                     *planned, xt, cmd, run.known.clearance(st.position)))
+    return float(np.hypot(*(run.goal - st.position)))
+
+
+def _ended(run: _Run, t: float, say) -> bool:
+    """Whether the drive ends here: a collision, no plan for ``no_plan_timeout`` s, or
+    ``max_time`` (``run.outcome`` says which; the first two say so in one line)."""
+    c = run.config
+    clearance = run.rows[-1][-1]
+    if clearance <= c.env.rover.radius:
+        run.outcome = "collision"
+        say(f"COLLISION: the rover is {clearance:.2f} m from a known obstacle (its radius "
+            f"{c.env.rover.radius:g} m) at ({run.rows[-1][1]:.2f}, {run.rows[-1][2]:.2f}); "
+            "stopping")
+        return True
+    if run.steps and t - run.last_ok > c.no_plan_timeout:
+        run.outcome = "no_plan"
+        say(f"no plan from here: no safe plan for {t - run.last_ok:.1f} s "
+            f"({run.statuses}); stopping")
+        return True
+    return t > c.max_time
+
+
+def _progress(run: _Run, st, t: float, d: float) -> str:
+    """One progress line: where, how fast, and the limits the planner was given (the
+    chosen ones when a cap lowered them)."""
+    chosen, planned = (run.plan.limits, run.plan.planned) if run.plan else ((math.nan,) * 2,
+                                                                            (math.nan,) * 2)
+    capped = "" if np.allclose(chosen, planned, equal_nan=True) else \
+        f" (chose {chosen[0]:.2f}, {chosen[1]:.2f})"
+    return (f"t {t:6.2f} s  pos ({st.position[0]:6.2f}, {st.position[1]:6.2f})  speed "
+            f"{st.speed:4.2f}  planned v_max {planned[0]:4.2f}  a_max {planned[1]:4.2f}{capped}"
+            f"  to goal {d:6.2f} m")
+
+
+def _finish(client: mavlink.RoverClient, run: _Run, out_dir: str | None,
+            say) -> DriveReport:
+    """The stop sequence, then the track (written into ``out_dir``) and the report."""
     stop = client.stop_and_disarm("goal" if run.outcome == "goal" else run.outcome)
     track = np.array(run.rows, dtype=float).reshape(-1, len(TRACK_COLUMNS))
-    if csv_path:
-        write_csv(csv_path, track)
+    if out_dir:
+        os.makedirs(out_dir, exist_ok=True)
+        write_csv(os.path.join(out_dir, "track.csv"), track)
     try:
         err = float(np.hypot(*(run.goal - client.state().position)))
     except protocol.MavlinkError:
@@ -295,11 +400,12 @@ def _finish(client: mavlink.RoverClient, run: _Run, csv_path: str | None, say) -
 
 
 class _Plan:
-    """A planner result with the (v_max, a_max) the policy (or the fixed pair) chose."""
+    """A planner result with the (v_max, a_max) the policy (or the fixed pair) chose and
+    those it was planned with (the caps applied)."""
 
-    def __init__(self, result, limits):
+    def __init__(self, result, limits, planned):
         self.trajectory, self.status, self.limits = result.trajectory, result.status, limits
-        self.result = result
+        self.result, self.planned = result, planned
 
 
 def _step(client, known, st: protocol.VehicleState, goal, policy, fixed, plan, t_plan: float,
@@ -317,23 +423,29 @@ def _step(client, known, st: protocol.VehicleState, goal, policy, fixed, plan, t
         if trace is not None:
             trace = (trace[0] - origin, trace[1])
         obs = render_observation(known.occupied, known.grid.resolution, st.position - origin,
-                                   st.velocity, goal - origin, cfg, trace)
+                                 st.velocity, goal - origin, cfg, trace)
         v_max, a_max = action_to_params(policy(obs), cfg)
     v, a = plan_limits(v_max, a_max, client, known.sensing_range, config)
     result = plan_from(st.position, st.velocity, goal, grid, v, a, previous, t_plan,
-                         config.planner)
-    return _Plan(result, (v_max, a_max))
+                       config.planner)
+    return _Plan(result, (v_max, a_max), (v, a))
 
 
-def _announce(client: mavlink.RoverClient, known, config: DriveConfig, say) -> None:
-    """Read the autopilot's limits and failsafes and say what the drive will respect."""
+def _announce(client: mavlink.RoverClient, run: _Run, say) -> None:
+    """Read the autopilot's limits and failsafes and say what the drive will respect: the
+    limits, and in one line what the policy can still choose where a cap bites."""
     for w in client.check_failsafes():
         say(f"warning: {w}")
     lim = client.read_limits()
+    known, config = run.known, run.config
     if lim.params:
         v, a = plan_limits(math.inf, math.inf, client, known.sensing_range, config)
         say(f"autopilot limits: {lim.describe()}; planning with v_max <= {v:.2f} m/s "
             f"and a_max <= {a:.2f} m/s^2")
+    line = choices_line(None if run.policy is None else config.env, run.fixed, client,
+                        known.sensing_range, config)
+    if line:
+        say(line)
     if isinstance(known, ScanMap) and client.obstacle_distance:
         say(f"warning: no OBSTACLE_DISTANCE ({client.obstacle_distance}): without --map "
             "the planner sees no obstacles")
@@ -345,6 +457,15 @@ def write_csv(path: str, track: np.ndarray) -> None:
         w = csv.writer(f)
         w.writerow(TRACK_COLUMNS)
         w.writerows([[f"{x:.4f}" for x in row] for row in track])
+
+
+def read_track(path: str) -> np.ndarray:
+    """The (k, len(TRACK_COLUMNS)) track of a ``track.csv`` (:func:`write_csv`)."""
+    with open(path, encoding="utf-8") as f:
+        header = f.readline().strip().split(",")
+    if tuple(header) != TRACK_COLUMNS:
+        raise ValueError(f"{path}: not a drive track (columns {header})")
+    return np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
 
 
 # ------------------------------------------------------------------------------- the cli
@@ -383,7 +504,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="where the map's (0, 0) lies in the autopilot's local frame, metres")
     m.add_argument("--map-at-rover", action="store_true",
                    help="place the map so that its start is where the rover is")
-    parser.add_argument("--csv", default="drive_track.csv", help="track CSV path")
+    parser.add_argument("--out", default=None, metavar="DIR",
+                        help="record the drive in DIR: track.csv (TRACK_COLUMNS) and "
+                             "drive.json (what was driven, how it ended); default: no files")
     parser.add_argument("--max-time", type=float, default=120.0, metavar="S",
                         help="stop after S s of driving (default 120)")
     parser.add_argument("--max-speed", type=float, default=4.5, help="setpoint clamp, m/s")
@@ -398,6 +521,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stop-deadline", type=float, default=15.0, metavar="S",
                         help="seconds the stop sequence keeps trying to get HOLD and disarm "
                              "confirmed, also over a lost link (default 15)")
+    parser.add_argument("--label", default=None,
+                        help="a name for the drive, kept in drive.json (e.g. course and run)")
     parser.add_argument("--baud", type=int, default=57600)
     parser.add_argument("--signing-key", default=None, help="file with a MAVLink 2 key")
 
@@ -447,14 +572,37 @@ def run(args: argparse.Namespace) -> int:
         except protocol.MavlinkError as e:
             print(f"ugvlearn drive: {e}")
             return 5
-    print(f"track written to {args.csv}")
     if report.stop is not None:
         print(report.stop.describe())
+    status = exit_status(report)
+    if args.out:
+        write_record(args.out, args, report, status, client)
+        print(f"drive recorded in {args.out}")
+    return status
+
+
+def exit_status(report: DriveReport) -> int:
+    """The :data:`EXIT_CODES` status of a finished drive."""
     if report.stop is not None and not report.stop.confirmed:
         return 6
-    if report.outcome == "fault":
-        return 5
-    return 0 if report.outcome == "goal" else 1
+    return {"goal": 0, "fault": 5, "collision": 7, "no_plan": 8}.get(report.outcome, 1)
+
+
+def write_record(out_dir: str, args, report: DriveReport, status: int, client) -> None:
+    """``out_dir/drive.json``: what was driven (the command line's choices, the autopilot and
+    its limits), how it ended and its figures, beside the ``track.csv`` the drive wrote."""
+    rec = {"format": "ugvlearn.drive/1", "connect": args.connect, "map": args.map,
+           "goal": None if args.goal is None else list(args.goal),
+           "mode": "policy" if args.policy else "fixed", "policy": args.policy,
+           "fixed": list(args.fixed or (1.5, 6.0)), "label": args.label,
+           "autopilot": client.flavour, "limits": client.limits.params,
+           "max_speed": args.max_speed, "outcome": report.outcome, "exit_status": status,
+           "travel_time": report.travel_time, "final_error": report.final_error,
+           "min_clearance": report.min_clearance, "replans": report.steps,
+           "statuses": report.statuses}
+    write_json_atomic(os.path.join(out_dir, "drive.json"),
+                      {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                       for k, v in rec.items()})
 
 
 def _run_connected(client: mavlink.RoverClient, args, wm, policy, config) -> DriveReport:
@@ -477,7 +625,7 @@ def _run_connected(client: mavlink.RoverClient, args, wm, policy, config) -> Dri
                              f"{np.round(goal, 2)} is outside the geofence / map {fence} "
                              "(place the map with --map-offset or --map-at-rover)")
     client.config = dataclasses.replace(client.config, geofence=tuple(fence))
-    return drive(client, goal, policy, args.fixed or (1.5, 6.0), known, config, args.csv)
+    return drive(client, goal, policy, args.fixed or (1.5, 6.0), known, config, args.out)
 
 
 def join_negative_values(argv: list[str]) -> list[str]:

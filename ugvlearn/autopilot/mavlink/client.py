@@ -51,6 +51,7 @@ from ugvlearn.autopilot.mavlink import protocol, setpoints
 from ugvlearn.autopilot.mavlink.link import Link
 from ugvlearn.autopilot.mavlink.protocol import CommandError, MavlinkError, SafetyStop, VehicleState
 from ugvlearn.autopilot.mavlink.stop import StopReport, StopSequence, watchdog_fault
+from ugvlearn.guided import HeadingTargetConfig
 
 log = logging.getLogger("ugvlearn.autopilot.mavlink.client")
 
@@ -91,13 +92,13 @@ class ClientConfig:
     """Speed clamp on every setpoint in m/s (the paper's largest v_max)."""
     geofence: tuple[float, float, float, float] | None = None
     """(x_min, x_max, y_min, y_max) world metres; setpoints are kept inside; None: no fence."""
-    velocity_lead: float = 0.33
+    velocity_lead: float = HeadingTargetConfig.velocity_lead
     """Seconds ahead at which the plan's speed is read (feed-forward; the env tracker's)."""
-    aim_time: float = 1.0
+    aim_time: float = HeadingTargetConfig.aim_time
     """Heading form: seconds ahead on the plan of the point the heading aims at."""
-    aim_distance: float = 1.0
+    aim_distance: float = HeadingTargetConfig.aim_distance
     """Heading form: the aim point is at least this far (m) ahead, unless the plan ends first."""
-    speed_gain: float = 2.0
+    speed_gain: float = HeadingTargetConfig.speed_gain
     """Heading form: commanded speed += speed_gain * (planned speed - measured speed)."""
     stop_speed: float = 0.1
     """The rover counts as stopped below this speed in m/s."""

@@ -115,13 +115,19 @@ class AutopilotLimits:
     params: dict = field(default_factory=dict)
 
     def describe(self) -> str:
-        """One line: what was read."""
+        """One line: what was read, read as the autopilot reads it (ArduPilot's
+        ATC_DECEL_MAX 0 is "as ATC_ACCEL_MAX")."""
         if not self.params:
             return "no limits read"
         unit = dict(zip(LIMIT_PARAMS_ARDUPILOT, (" m/s", " m/s^2", " m/s^2", " deg/s", " g")))
         unit.update(zip(LIMIT_PARAMS_PX4, (" m/s", " m/s^2", " m/s^2", " deg/s")))
-        return ", ".join(f"{k} {'?' if v is None else f'{v:g}'}{unit.get(k, '')}"
-                         for k, v in self.params.items())
+        parts = []
+        for k, v in self.params.items():
+            text = f"{k} {'?' if v is None else f'{v:g}'}{unit.get(k, '')}"
+            if k == "ATC_DECEL_MAX" and v == 0 and self.decel:
+                text = f"{k} 0 (= ATC_ACCEL_MAX, {self.decel:g} m/s^2)"
+            parts.append(text)
+        return ", ".join(parts)
 
 
 def read_limits(read, autopilot: int) -> AutopilotLimits:

@@ -46,6 +46,8 @@ from ugvlearn.autopilot.mavlink.protocol import (
     MASK_VEL,
     MASK_VEL_YAW,
 )
+from ugvlearn.guided import HeadingTargetConfig, heading_target
+from ugvlearn.guided import aim_point as guided_aim_point
 
 
 @dataclass(frozen=True)
@@ -90,17 +92,18 @@ def stop_setpoint(position, yaw: float) -> Setpoint:
                     yaw=float(yaw))
 
 
+def heading_config(config) -> HeadingTargetConfig:
+    """The :class:`guided.HeadingTargetConfig` of a ``ClientConfig``: its aim point, speed
+    lead, speed gain and speed clamp."""
+    return HeadingTargetConfig(aim_time=config.aim_time, aim_distance=config.aim_distance,
+                               velocity_lead=config.velocity_lead,
+                               speed_gain=config.speed_gain, max_speed=config.max_speed)
+
+
 def aim_point(traj, t: float, position: np.ndarray, config) -> np.ndarray:
-    """(2,) the point of ``traj`` the heading aims at: ``config.aim_time`` s after ``t``, moved
-    on in 0.1 s steps until it is ``config.aim_distance`` m from ``position`` (2,) (or the
-    trajectory ends)."""
-    T = float(traj.duration)
-    tau = min(t + config.aim_time, T)
-    q = np.asarray(traj.position(tau), dtype=float).reshape(2)
-    while tau < T and np.hypot(*(q - position)) < config.aim_distance:
-        tau = min(tau + 0.1, T)
-        q = np.asarray(traj.position(tau), dtype=float).reshape(2)
-    return q
+    """(2,) the point of ``traj`` the heading aims at (:func:`guided.aim_point` with
+    ``config``'s ``aim_time`` and ``aim_distance``)."""
+    return guided_aim_point(traj, t, position, config.aim_time, config.aim_distance)
 
 
 def trajectory_setpoint(form: str, traj, t: float, state, config) -> Setpoint:
@@ -131,15 +134,12 @@ def trajectory_setpoint(form: str, traj, t: float, state, config) -> Setpoint:
     v_now = np.asarray(traj.velocity(t), dtype=float).reshape(2)
     s_now = float(np.hypot(*v_now))
     s_lead = float(np.hypot(*np.asarray(traj.velocity(min(t + config.velocity_lead, T)))))
-    if form == FORM_HEADING:
-        speed = max(s_lead + config.speed_gain * (s_now - state.speed), 0.0)
-        to_aim = aim_point(traj, t, position, config) - position
-        dist = float(np.hypot(*to_aim))
-        heading = np.array([math.cos(state.yaw), math.sin(state.yaw)])
-        past_end = dist < config.aim_distance and to_aim @ heading < 0   # end behind us
-        if t >= T or speed < 0.05 or dist < 1e-3 or past_end:
+    if form == FORM_HEADING:          # the vehicle model's own rule (guided.heading_target)
+        aim = heading_target(traj, t, position, state.yaw, state.speed, heading_config(config))
+        if aim is None:
             return stop_setpoint(position, state.yaw)
-        return Setpoint(MASK_VEL, p, to_aim / dist * speed)
+        heading, speed = aim
+        return Setpoint(MASK_VEL, p, speed * np.array([math.cos(heading), math.sin(heading)]))
     if t >= T or s_lead < 0.05:
         return stop_setpoint(position, state.yaw)
     direction = v_now / s_now if s_now > 1e-3 else np.zeros(2)

@@ -47,12 +47,7 @@ def course_map(start, yaw: float, angle: float, distance: float, density: float 
     side = np.array([-math.sin(yaw + angle), math.cos(yaw + angle)])
     blocker = np.array([[world.CYLINDER, *(0.5 * (start + goal) + 0.3 * side), 1.0, 0.0, 0.0]])
     obstacles = np.vstack([obstacles[clear], blocker if density > 0 else blocker[:0]])
-    local = obstacles.copy()
-    local[:, 1:3] -= origin
-    g = world.rasterise(local, cfg)
-    grid = OccupancyGrid(g.occupied, g.resolution, (float(origin[0]), float(origin[1])))
-    return world.WorldMap(grid=grid, start=start, goal=goal, start_yaw=float(yaw),
-                      obstacles=obstacles)
+    return world.placed_map(obstacles, origin, cfg, start, goal, yaw)
 
 
 def map_from_arg(spec: str | None, n_obstacles: int = 50) -> world.WorldMap:

@@ -2,7 +2,7 @@
 
 Read :func:`interpret` first (each autopilot's rules: which masks it takes, what overrides what),
 then :func:`guided_target` (ArduPilot's GUIDED reading, for
-:mod:`ugvlearn.autopilot.simrover.ardupilot`) and :func:`target_path` (PX4: a setpoint as the path
+:mod:`ugvlearn.guided`) and :func:`target_path` (PX4: a setpoint as the path
 the env's L1 tracker follows).
 
 Setpoint following (how a setpoint becomes a :class:`world.Path` for the L1 tracker):
@@ -26,9 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ugvlearn import world
+from ugvlearn import guided, world
 from ugvlearn.autopilot.mavlink import protocol
-from ugvlearn.autopilot.simrover import ardupilot
 
 
 @dataclass(frozen=True)
@@ -78,7 +77,7 @@ def interpret(msg, autopilot: int, now: float) -> tuple[Target | None, str | Non
 
 
 def guided_target(mask: int, p: np.ndarray, v: np.ndarray, yaw_ned: float, now: float
-                  ) -> tuple[ardupilot.GuidedTarget | None, str | None]:
+                  ) -> tuple[guided.GuidedTarget | None, str | None]:
     """ArduPilot Rover's reading of one SET_POSITION_TARGET_LOCAL_NED (``p``, ``v`` (2,)
     world): a mask that does not ignore the acceleration is refused ("set ACC_IGNORE in
     mask"); a position overrides the velocity; a velocity is a heading + speed target whose
@@ -88,12 +87,12 @@ def guided_target(mask: int, p: np.ndarray, v: np.ndarray, yaw_ned: float, now: 
     if (mask & protocol.IGNORE_ACC) != protocol.IGNORE_ACC:
         return None, "set ACC_IGNORE in mask"
     if use_pos:
-        return ardupilot.GuidedTarget("position", position=(float(p[0]), float(p[1])),
+        return guided.GuidedTarget("position", position=(float(p[0]), float(p[1])),
                                       time=now), None
     if use_vel:
         yaw = (protocol.ned_yaw_to_world(yaw_ned) if not mask & protocol.IGNORE_YAW
                else math.atan2(v[1], v[0]) if np.any(v) else math.pi / 2)
-        return ardupilot.GuidedTarget("heading", yaw=yaw, speed=float(np.hypot(*v)), time=now), None
+        return guided.GuidedTarget("heading", yaw=yaw, speed=float(np.hypot(*v)), time=now), None
     return None, "setpoint with neither position nor velocity"
 
 

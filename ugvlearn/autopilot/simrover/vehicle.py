@@ -31,7 +31,7 @@ How each autopilot reads a setpoint: :mod:`ugvlearn.autopilot.simrover.targets`;
 the lidar: :mod:`ugvlearn.autopilot.simrover.maps`.
 
 Read :class:`SimRover` first (``_loop`` and ``_step``: the vehicle at 50 Hz; ``_handle``: one
-MAVLink message), then :mod:`ugvlearn.autopilot.simrover.ardupilot` for the ArduPilot flavour.
+MAVLink message), then :mod:`ugvlearn.guided` for the ArduPilot flavour.
 """
 
 from __future__ import annotations
@@ -46,12 +46,6 @@ from dataclasses import dataclass, field
 from ugvlearn.autopilot.mavlink import protocol
 from ugvlearn.autopilot.mavlink.link import load_signing_key
 from ugvlearn.autopilot.mavlink.params import encode_param, param_value
-from ugvlearn.autopilot.simrover.ardupilot import (
-    ArduRoverParams,
-    GuidedController,
-    GuidedTarget,
-    SitlRover,
-)
 from ugvlearn.autopilot.simrover.maps import (
     demo_map,
     lidar_scan,
@@ -59,6 +53,15 @@ from ugvlearn.autopilot.simrover.maps import (
     obstacle_distance_cm,
 )
 from ugvlearn.autopilot.simrover.targets import Target, interpret, target_path
+from ugvlearn.env import sitl_rover_config
+from ugvlearn.guided import (
+    ArduRoverParams,
+    GuidedController,
+    GuidedTarget,
+    SitlRover,
+    params_from,
+    read_parm,
+)
 from ugvlearn.world import (
     ControllerConfig,
     RoverConfig,
@@ -108,16 +111,6 @@ def vehicle_params(autopilot: int, config: SimRoverConfig, world: World) -> dict
 
 
 # ---------------------------------------------------------------------------- the vehicle
-def sitl_rover_config(vehicle: SitlRover, radius: float = 0.25) -> RoverConfig:
-    """The :class:`world.RoverConfig` of ArduPilot SITL's rover: its turning circle, a motor
-    whose acceleration :class:`ardurover.GuidedController` computes, instant steering and no
-    grip limit (SITL's rover never slides); ``radius`` is the footprint on the map."""
-    return RoverConfig(wheel_base=vehicle.wheel_base, max_steer=vehicle.max_wheel_turn,
-                         max_steer_rate=100.0, max_accel=vehicle.max_accel,
-                         max_brake=2 * vehicle.max_accel, max_speed=vehicle.max_speed,
-                         mu=100.0, radius=radius)
-
-
 @dataclass(frozen=True)
 class SimRoverConfig:
     """The simulated vehicle's identity, link and failsafe parameters."""
@@ -322,7 +315,7 @@ class SimRover:
 
     def _guided_step(self) -> None:
         """ArduPilot: GUIDED follows its target (none: stop); HOLD, MANUAL and disarmed
-        coast with the throttle at zero (:mod:`ugvlearn.autopilot.simrover.ardupilot`)."""
+        coast with the throttle at zero (:mod:`ugvlearn.guided`)."""
         w, dt = self.world, self.world.rover.dt
         if not (self.armed and self.mode == "guided"):
             target = GuidedTarget("coast")
@@ -607,9 +600,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--obstacle-distance", choices=("on", "off"), default=None,
                         help="whether OBSTACLE_DISTANCE can be requested (default: PX4 on, "
                              "ArduPilot off, as the real ones)")
+    parser.add_argument("--params", metavar="FILE", default=None,
+                        help="an ArduPilot parameter file for the model (e.g. ugvlearn's "
+                             "ugvlearn/data/ardupilot/ugvlearn.parm; default: SITL's rover.parm)")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
-                        help="an ArduPilot parameter of the model, e.g. WP_SPEED=2 "
-                             "(repeatable; default: SITL's rover.parm)")
+                        help="an ArduPilot parameter of the model, e.g. WP_SPEED=2, after "
+                             "--params (repeatable)")
     parser.add_argument("--signing-key", default=None, help="file with a MAVLink 2 key")
     parser.add_argument("--allow-remote", action="store_true",
                         help="allow a non-loopback address (default: loopback only)")
@@ -624,19 +620,23 @@ def run(args: argparse.Namespace) -> int:
     if args.listen:
         url = (f"tcpin:{args.listen[4:]}" if args.listen.startswith("tcp:")
                else f"udpin:{args.listen}")
-    params = {}
+    params = read_parm(args.params) if args.params else {}
     for item in args.param:
         name, _, value = item.partition("=")
         if name not in ArduRoverParams.__annotations__:
             raise SystemExit(f"ugvlearn simrover: unknown --param {name!r}; one of "
                              + ", ".join(ArduRoverParams.__annotations__))
         params[name] = float(value)
+    failsafe = {k: v for k, v in (("gcs_failsafe", params.get("FS_GCS_ENABLE")),
+                                  ("gcs_timeout", params.get("FS_GCS_TIMEOUT"))) if v is not None}
+    if "gcs_failsafe" in failsafe:
+        failsafe["gcs_failsafe"] = bool(failsafe["gcs_failsafe"])
     cfg = SimRoverConfig(autopilot=args.autopilot, speedup=args.speedup,
                          system_id=args.system_id, arm_delay=args.arm_delay,
                          guided_delay=args.guided_delay,
                          obstacle_distance=None if args.obstacle_distance is None
                          else args.obstacle_distance == "on",
-                         ardupilot=ArduRoverParams(**params))
+                         ardupilot=params_from(params), **failsafe)
     sim = SimRover(url, wm, cfg, signing_key=load_signing_key(args.signing_key),
                    allow_remote=args.allow_remote)
     print(f"simrover ({args.autopilot}) on {url}: start {wm.start.round(2)}, "
