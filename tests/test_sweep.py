@@ -9,6 +9,7 @@ import csv
 import dataclasses
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -114,7 +115,8 @@ def test_summary_means_intervals_and_criteria(tmp_path):
     assert first["evaluated"] == 3 and second["failed"] == 1 and second["evaluated"] == 0
     m, lo, hi = first["success"]
     assert m == pytest.approx(np.mean([0.98, 0.975, 0.90])) and lo < m < hi
-    assert (m, lo, hi) == evaluate.mean_ci([0.98, 0.975, 0.90])
+    # Student-t over 3 seeds would reach 1.06: a success rate's interval stops at 100 %
+    assert hi == 1.0 and (m, lo, hi) == evaluate.mean_ci([0.98, 0.975, 0.90], bounds=(0, 1))
     assert first["meeting"] == {"success": 2, "faster": 2, "beats_fixed": None}
     assert s["runs"][0]["criteria"] == {"success": True, "faster": True, "beats_fixed": None}
     assert [c["computable"] for c in s["criteria"]] == [True, True, False]
@@ -127,6 +129,90 @@ def test_summary_means_intervals_and_criteria(tmp_path):
                               {runs[0].name: _result(0.98, 0.995, 0.5, (0.03, 0.01, 0.05))})
     assert s["runs"][0]["criteria"]["beats_fixed"] is True
     assert all(c["computable"] for c in s["criteria"])
+
+
+def squeeze(md):
+    """``md`` with every run of spaces one space (sweep.md pads its columns)."""
+    return re.sub(" +", " ", md)
+
+
+def tables(md):
+    """The pipe tables of a Markdown text, each as its list of lines."""
+    out, block = [], []
+    for line in md.splitlines() + [""]:
+        if line.startswith("|"):
+            block.append(line)
+        elif block:
+            out, block = out + [block], []
+    return out
+
+
+def test_two_seeds_get_a_mean_and_n_no_impossible_interval_and_aligned_columns(tmp_path):
+    """Issue 31: two seeds printed success `0.833 [-1.284, 2.951]`. With fewer than 3 seeds a
+    configuration shows its mean and n=2; every interval stays where the mean can be; success
+    is a percentage in every table; sweep.md names the method and its columns line up."""
+    sc = sweep_plan.SweepConfig(preset="tiny", seeds=(0, 1, 2), sets=("sac.gamma=0.99,0.9",))
+    runs = sweep_plan.plan_runs(str(tmp_path), sc)
+    results = {runs[0].name: _result(1.0, 1.0, 0.10), runs[1].name: _result(0.6667, 1.0, 0.9),
+               runs[3].name: _result(0.3, 1.0, 0.5), runs[4].name: _result(0.25, 1.0, 0.6),
+               runs[5].name: _result(0.05, 1.0, 0.99)}
+    s = sweep_summary.summarize_sweep(sc, runs, results)
+    two, three = s["configurations"]
+    assert two["evaluated"] == 2 and np.isnan(two["success"][1]) and np.isnan(two["score"][2])
+    assert two["success"][0] == pytest.approx(0.83335)
+    lo, hi = three["success"][1:]
+    assert lo == 0.0 and 0 < hi < 1                   # the raw Student-t goes below 0
+    assert three["time_reduction"][2] == 1.0           # "shorter than baseline": at most 100 %
+    md = sweep_summary.format_summary(s)
+    row = next(line for line in md.splitlines() if line.startswith("| sac.gamma=0.99 "))
+    assert "83.3% (n=2)" in row and "[" not in row
+    row = next(line for line in md.splitlines() if line.startswith("| sac.gamma=0.9 "))
+    assert "20.0% [0.0%, 52.9%]" in row and "0.100 [0.000, 0.264]" in row
+    assert "| 100.0% |" in squeeze(md)                 # a run's success: a percentage too
+    assert "Student-t over the seeds" in md and "fewer than 3 seeds" in md
+    assert len(tables(md)) == 2
+    for table in tables(md):
+        assert len({len(line) for line in table}) == 1, table
+        bars = {tuple(i for i, ch in enumerate(line) if ch == "|") for line in table}
+        assert len(bars) == 1, table
+
+
+def test_the_sweep_bar_counts_each_runs_steps_as_it_trains(tmp_path, monkeypatch):
+    """Issue 31: the sweep's bar sat at 0 % until a run ended. It counts training steps: each
+    run's logged steps (episodes.csv, at most its total) while it runs, all of them once it
+    has ended, none added for a stopped run."""
+    class Bar:
+        def __init__(self, total, enabled, initial=0, **kw):
+            self.total, self.n, self.postfix = total, initial, ""
+
+        def update(self, n):
+            self.n += n
+
+        def set_postfix_str(self, s):
+            self.postfix = s
+
+    monkeypatch.setattr(sweep_runs, "progress_bar", Bar)
+    sc = sweep_plan.SweepConfig(preset="tiny", seeds=(0, 1, 2), sets=("total_steps=240",))
+    runs = sweep_plan.plan_runs(str(tmp_path), sc)
+    header = "episode,step,n_obstacles,reward\n"
+    os.makedirs(runs[0].run_dir)
+    with open(os.path.join(runs[0].run_dir, "episodes.csv"), "w") as f:
+        f.write(header + "0,43,50,-0.8\n1,100,51,-1.0\n2,1")      # the last row half written
+    assert sweep_runs.logged_step(runs[0].run_dir) == 100
+    assert sweep_runs.logged_step(runs[1].run_dir) == 0
+    bar = sweep_runs.StepBar(runs, ended=[runs[2].name])
+    assert (bar.bar.total, bar.bar.n, bar.bar.postfix) == (720, 100 + 240, "1/3 runs ended")
+    with open(os.path.join(runs[0].run_dir, "episodes.csv"), "a") as f:
+        f.write("90,150,52,-1.0\n3,300,53,-0.5\n")    # training overshoots its total
+    os.makedirs(runs[1].run_dir)
+    with open(os.path.join(runs[1].run_dir, "episodes.csv"), "w") as f:
+        f.write(header + "0,60,50,-0.8\n")
+    bar.poll(runs[:2])
+    assert bar.bar.n == 240 + 60 + 240
+    bar.ended(runs[1], "interrupted")
+    assert bar.bar.n == 540 and bar.bar.postfix == "2/3 runs ended"
+    bar.ended(runs[0], "finished")
+    assert bar.bar.n == 540
 
 
 def test_a_run_comes_back_without_its_checkpoints(tmp_path):
@@ -238,7 +324,8 @@ def test_two_seeds_by_two_settings(ray_local, alone, tmp_path):
         scores = [r["figures"]["score"] for r in summary["runs"] if r["setting"] == c["setting"]]
         assert c["score"][0] == pytest.approx(np.mean(scores))
     md = (tmp_path / "s" / "sweep.md").read_text()
-    assert md.count("| c00-sac.gamma=0.99/seed-") == 2 and "| sac.gamma=0.9 | 2 | 2 | 0 |" in md
+    assert md.count("| c00-sac.gamma=0.99/seed-") == 2
+    assert "| sac.gamma=0.9 | 2 | 2 | 0 |" in squeeze(md)
     with pytest.raises(ValueError, match="already holds a sweep"):
         sweep_runs.run_sweep(str(tmp_path / "s"), sc, progress=False)
     with pytest.raises(ValueError, match="runs the runs it planned"):
@@ -364,10 +451,24 @@ def test_ray_episodes_give_the_process_pools_table(ray_local, alone, monkeypatch
         reports[backend] = evaluate.compare(results, ecfg)
     assert per_map["ray"] == per_map["process"]
     assert json.dumps(reports["ray"]) == json.dumps(reports["process"])
-    table = evaluate.format_table(reports["ray"])
-    assert table == evaluate.format_table(reports["process"]) and "| policy |" in table
+    table = evaluate.format_table(reports["ray"], aligned=True)     # as the command prints it
+    assert table == evaluate.format_table(reports["process"], aligned=True)
+    assert "| policy " in table
     seen = []
     monkeypatch.setattr(evaluate, "evaluate", lambda policy, env, ecfg, out, **kw:
                         seen.append(ecfg) or reports["ray"])
     assert cli.main(["evaluate", alone["short"], "--maps", "3", "--backend", "ray"]) == 0
     assert [c.backend for c in seen] == ["ray"] and table in capsys.readouterr().out
+
+
+def test_a_sweep_caches_where_the_other_commands_do_and_refuses_sac_seed(tmp_path,
+                                                                         monkeypatch):
+    """Issue 31: a sweep cached in `runs/.cache` under the current directory; it uses the
+    user's cache directory (`plumbing.cachedir`, here UGVLEARN_CACHE), as train, evaluate and
+    demo do. A `--set sac.seed=...` axis is refused, as `train` refuses it (the run's seed is
+    `seed`: `--seeds`)."""
+    monkeypatch.setenv("UGVLEARN_CACHE", str(tmp_path / "cache"))
+    assert sweep_plan.SweepConfig().cache_dir == str(tmp_path / "cache")
+    sc = sweep_plan.SweepConfig(preset="tiny", sets=("sac.seed=1,2",))
+    with pytest.raises(ValueError, match=r"'sac\.seed': the run sets it from 'seed'"):
+        sweep_plan.plan_runs(str(tmp_path / "s"), sc)

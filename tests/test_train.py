@@ -60,6 +60,82 @@ def test_resume_equals_uninterrupted(uninterrupted, tmp_path):
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
+SELECTING = {"select_maps": 2, "select_workers": 1}
+"""The tiny preset (300 steps, a checkpoint every 100) with model selection on 2 val maps."""
+
+
+@pytest.fixture(scope="module")
+def selected(tmp_path_factory):
+    """The uninterrupted run with model selection, and its episodes' last steps."""
+    run = tmp_path_factory.mktemp("runs") / "selected"
+    train.train(str(run), small_config(**SELECTING), progress=False)
+    return run, [int(r["step"]) for r in rows(run / "episodes.csv")]
+
+
+def assert_same_result(run, full):
+    """What an interruption must not change: the snapshots (names, then bytes), selection.csv
+    and policy.npz's bytes."""
+    def names(r):
+        return sorted(p.name for p in (r / "policies").iterdir())
+
+    assert names(run) == names(full)
+    for name in names(full):
+        assert (run / "policies" / name).read_bytes() == \
+            (full / "policies" / name).read_bytes(), name
+    assert (run / "selection.csv").read_text() == (full / "selection.csv").read_text()
+    assert (run / "policy.npz").read_bytes() == (full / "policy.npz").read_bytes()
+
+
+def interrupted_in_selection(run, monkeypatch):
+    """Resume ``run`` and stop it (as a Ctrl-C would) while model selection scores its
+    second snapshot: nothing of the selection is left."""
+    from ugvlearn import evaluate
+
+    real, calls = evaluate.run_method, []
+
+    def interrupted(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(evaluate, "run_method", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train.train(str(run), resume=True, progress=False)
+    monkeypatch.undo()
+    assert len(calls) == 2
+    assert not (run / "policy.npz").exists() and not (run / "selection.csv").exists()
+
+
+@pytest.mark.parametrize("where", ["between snapshots, at the last episode",
+                                   "at the scheduled checkpoints"])
+def test_an_interrupted_run_resumes_to_the_uninterrupted_result(selected, tmp_path,
+                                                                monkeypatch, where):
+    """Stopped (``stop_after_steps``, as a Ctrl-C stops: after the episode, with a checkpoint)
+    before the first snapshot, right after one, at the last episode, or right at the
+    scheduled checkpoints, and then in model selection, and resumed each time: the same
+    snapshots, selection.csv and policy.npz (bytes) as the uninterrupted run."""
+    full, ends = selected
+    snaps = sorted(int(p.stem[len("policy-"):]) for p in (full / "policies").glob("*.npz"))
+    assert len(snaps) == 3 and snaps[-1] == ends[-1]   # every 100 steps, and the end
+    if where.startswith("between"):
+        after_first = ends[ends.index(snaps[0]) + 1]
+        stops = [ends[0], after_first, ends[-1]]
+        assert ends[0] < snaps[0] < after_first < snaps[1]
+    else:
+        stops = snaps[:2]
+    run = tmp_path / "run"
+    train.train(str(run), small_config(**SELECTING), progress=False, stop_after_steps=stops[0])
+    for previous, stop in zip(stops, stops[1:]):
+        assert (run / "LATEST").read_text().strip() == f"ckpt-{previous:08d}"
+        train.train(str(run), resume=True, progress=False, stop_after_steps=stop)
+    assert (run / "LATEST").read_text().strip() == f"ckpt-{stops[-1]:08d}"
+    interrupted_in_selection(run, monkeypatch)
+    train.train(str(run), resume=True, progress=False)
+    assert_same_result(run, full)
+    assert rows(run / "episodes.csv") == rows(full / "episodes.csv")
+
+
 def test_snapshots_and_model_selection_on_validation_maps(uninterrupted, tmp_path,
                                                           monkeypatch):
     import shutil
@@ -251,3 +327,97 @@ def test_an_override_through_a_none_config_starts_from_its_defaults():
     assert cfg.env.planner == dataclasses.replace(planner.PlannerConfig(), extras=False)
     with pytest.raises(ValueError, match="int has no fields"):
         train.make_config("tiny", ["seed.x=1"])
+
+
+def test_the_tiny_presets_table_has_a_baseline_that_arrives():
+    """The smoke preset's episodes are long enough for its evaluation's comparators: the
+    baseline (1.5 m/s) and the slowest setting of the grid reach their goals on every one of
+    its evaluation maps (with 60 steps, 18 s, the baseline timed out on all of them and the
+    table read "0 %" and "nan% shorter")."""
+    from ugvlearn import evaluate, world
+
+    cfg = train.make_config("tiny")
+    ecfg = evaluate.EvalConfig(maps=cfg.eval_maps, workers=1)
+    seeds = world.evaluation_seeds(ecfg.eval_set, cfg.eval_maps)
+    for v in (ecfg.baseline[0], min(ecfg.grid_v)):
+        metrics = evaluate.run_method(cfg.env, ("fixed", v, ecfg.baseline[1]), seeds, ecfg)
+        assert [m["outcome"] for m in metrics] == ["goal"] * cfg.eval_maps, v
+    base = evaluate.summarize(metrics)
+    assert base["success"] == 1 and np.isfinite(base["travel_time"])
+
+
+def test_no_criterion_is_met_against_a_baseline_that_never_arrived(tmp_path):
+    """A sweep's criteria against the baseline cannot tell (None, never met) where the
+    baseline reached no goal: its travel time, and the policy's reduction of it, are nan."""
+    from ugvlearn.sweep import plan as sweep_plan
+    from ugvlearn.sweep import summary as sweep_summary
+
+    def result(base_success, base_time):
+        policy = {"success": 1.0, "travel_time": 12.0, "score": 0.5}
+        base = {"success": base_success, "travel_time": base_time, "score": 0.1}
+        reduction = 1 - 12.0 / base_time if base_success else float("nan")
+        report = {"summary": {"policy": policy, "fixed 1.5,6": base}, "baseline": "fixed 1.5,6",
+                  "best_fixed": "fixed 1.5,6", "success_gap_vs_baseline": 1.0 - base_success,
+                  "time_reduction_vs_baseline": reduction,
+                  "policy_vs_baseline": (0.4, 0.3, 0.5), "policy_vs_best_fixed": None}
+        return {"status": "finished", "report": report, "steps": 300, "train_wall": 1.0,
+                "task_wall": 2.0}
+
+    sc = sweep_plan.SweepConfig(preset="tiny", seeds=(0, 1))
+    runs = sweep_plan.plan_runs(str(tmp_path), sc)
+    s = sweep_summary.summarize_sweep(sc, runs, {runs[0].name: result(0.0, float("nan")),
+                                                 runs[1].name: result(1.0, 25.0)})
+    assert s["runs"][0]["criteria"] == {"success": None, "faster": None, "beats_fixed": None}
+    assert s["runs"][1]["criteria"] == {"success": True, "faster": True, "beats_fixed": None}
+    assert s["configurations"][0]["meeting"] == {"success": 1, "faster": 1, "beats_fixed": None}
+
+
+# ============================================================================ issue 31
+
+
+def test_sac_seed_is_refused_naming_the_runs_seed(capsys):
+    """Issue 31: `--set sac.seed=5` was accepted, recorded in config.json and ignored (the
+    agent gets the run's `seed`). It is refused in one line that names the field to set;
+    the shipped run's config.json, which holds a `sac.seed`, still loads."""
+    from ugvlearn import cli, demo
+    from ugvlearn.env import ParamControlEnv
+
+    with pytest.raises(ValueError, match=r"'sac\.seed': the run sets it from 'seed'"):
+        train.make_config("tiny", ["sac.seed=5"])
+    assert cli.main(["train", "--preset", "tiny", "--set", "sac.seed=5", "--no-eval"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "(seed=N)" in err
+    cfg = train.make_config("tiny", ["seed=5"])
+    assert train.make_agent(cfg, ParamControlEnv(cfg.env)).config.seed == 5
+    shipped = train.load_run_config(demo.shipped_run())
+    assert shipped.sac.seed != shipped.seed         # the field that was never the seed
+
+
+class FakeBar:
+    """A progress bar that records how far past its total it ever went."""
+
+    def __init__(self, total, enabled=True, initial=0, **kwargs):
+        self.total, self.n, self.past = total, initial, 0
+
+    def update(self, n=1):
+        self.n += n
+        self.past = max(self.past, self.n - self.total)
+
+    def set_postfix_str(self, s):
+        pass
+
+    def close(self):
+        pass
+
+
+def test_the_training_bar_ends_at_its_total(tmp_path, monkeypatch):
+    """Issue 31: the bar ran past its total (299/300, then "301it ... 304it" with no total):
+    the last episode ends past total_steps. The bar's total grows to the last step instead."""
+    bars = []
+    monkeypatch.setattr(train, "progress_bar", lambda *a, **kw: bars.append(FakeBar(*a, **kw))
+                        or bars[-1])
+    run = tmp_path / "r"
+    train.train(str(run), small_config(total_steps=60), progress=True)
+    last = int(rows(run / "episodes.csv")[-1]["step"])
+    assert last > 60                              # the case of the issue: an overshoot
+    assert len(bars) == 1 and bars[0].n == bars[0].total == last and bars[0].past == 0

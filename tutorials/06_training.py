@@ -279,8 +279,10 @@ if shipped is not None:
 # BLAS thread and its run's own seed, so a run inside a sweep is the run trained alone, bit
 # for bit (`tests/test_sweep.py` checks it). The sweep writes `sweep.md`: every run's
 # figures and, per configuration, the mean and 95 % CI over the seeds. **Check** it with two
-# tiny seeds: the configuration's score is the mean of its runs' scores, with the Student-t
-# interval of `evaluate.mean_ci`.
+# tiny seeds: the configuration's score is the mean of its runs' scores, as
+# `evaluate.mean_ci` computes it; with fewer than `evaluate.MIN_CI_SAMPLES` (3) seeds there is
+# no interval (nan), and `sweep.md` shows "n=2" in its place instead of a Student-t interval
+# that two samples cannot support.
 
 # %%
 from ugvlearn.plumbing import raycluster  # noqa: E402  (neither imports Ray before it runs)
@@ -313,6 +315,15 @@ else:
 #   confidence intervals.
 # * Claims rest on several seeds: `ugvlearn sweep` trains them as Ray tasks, each run the run
 #   trained alone, and reports the mean and CI over seeds.
+#
+# ## What you should now be able to do
+#
+# * interrupt and resume a run and show that it is the same run (exercise 1);
+# * say how an env setting changes what the agent decides and how often (exercise 2);
+# * read the fixed-setting table and explain why the fastest setting is not the best
+#   (exercise 3);
+# * measure how much each of the policy's choices matters (exercise 4);
+# * compare the paper's reward (Eq. 6) with the shaped one, step for step (exercise 5).
 #
 # ## Exercises
 #

@@ -36,26 +36,40 @@ def ewma(x, alpha: float = 0.05) -> np.ndarray:
     return y
 
 
-def plot_training_curve(episodes: dict, path: str) -> None:
-    """Episode reward and success against env steps, raw and EW-smoothed (Fig. 5)."""
+EWMA_ALPHA = 0.05
+"""Weight of the newest episode in the smoothed training curves (:func:`ewma`): about the
+last 1 / alpha = 20 episodes."""
+
+
+def plot_training_curve(episodes: dict, path: str):
+    """Episode return, success and the commanded v_max against env steps, raw and smoothed
+    (:func:`ewma`) (Fig. 5); returns the (closed) figure."""
     step, reward = episodes["step"], episodes["reward"]
     success = (episodes["outcome"] == "goal").astype(float)
-    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
-    ax[0].plot(step, reward, ".", alpha=0.3, label="episode")
-    ax[0].plot(step, ewma(reward), lw=2, label="EW-smoothed")
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
+    ax[0].plot(step, reward, ".", alpha=0.3, label="one episode")
+    ax[0].plot(step, ewma(reward, EWMA_ALPHA), lw=2, label="smoothed")
     ax[0].set_xlabel("environment step")
-    ax[0].set_ylabel("episode return")
-    ax[0].legend()
-    ax[1].plot(step, ewma(success), lw=2, color="C2", label="success (EW)")
-    ax[1].plot(step, ewma(episodes["mean_v_max"] / 4.5), lw=2, color="C3",
-               label="mean v_max / 4.5 (EW)")
-    ax[1].set_ylim(0, 1.05)
+    ax[0].set_ylabel("episode return (sum of rewards)")
+    ax[0].set_title("Return", fontsize=10)
+    ax[0].legend(fontsize=8)
+    ax[1].plot(step, 100 * ewma(success, EWMA_ALPHA), lw=2, color="C2",
+               label="success (episodes reaching the goal)")
+    ax[1].plot(step, 100 * ewma(episodes["mean_v_max"] / 4.5, EWMA_ALPHA), lw=2, color="C3",
+               label="mean commanded v_max (as % of 4.5 m/s)")
+    ax[1].set_ylim(0, 105)
     ax[1].set_xlabel("environment step")
-    ax[1].legend()
+    ax[1].set_ylabel("% (smoothed)")
+    ax[1].set_title("Success and speed", fontsize=10)
+    ax[1].legend(fontsize=8, loc="lower right")
     fig.suptitle("Training")
-    fig.tight_layout()
+    fig.text(0.5, 0.01, f"smoothed: exponentially weighted moving average over episodes, "
+                        f"α = {EWMA_ALPHA:g} (about the last {1 / EWMA_ALPHA:.0f} episodes)",
+             ha="center", fontsize=8)
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    return fig
 
 
 def _episode(env, policy, seed, n_obstacles):
@@ -119,31 +133,45 @@ def write_all(out_dir, env_config, seeds, cfg, policy_path=None, episodes_csv=No
     return paths
 
 
-def plot_trajectories(runs, path: str) -> None:
-    """The maps with each method's driven path (Fig. 7)."""
-    fig, axes = plt.subplots(1, len(runs), figsize=(5 * len(runs), 5), squeeze=False)
+_PATH_STYLES = ({"lw": 5.0, "alpha": 0.45, "zorder": 2},    # the baseline: wide, below
+                {"lw": 1.6, "zorder": 3})                    # the policy: thin, on top
+"""Line styles of the methods drawn on a map, in order: where two paths coincide, the first
+shows around the second."""
+
+
+def plot_trajectories(runs, path: str):
+    """The maps with each method's driven path, the start and the goal (Fig. 7); the legend
+    below each map, where it hides nothing. Returns the (closed) figure."""
+    fig, axes = plt.subplots(1, len(runs), figsize=(5 * len(runs), 6.2), squeeze=False)
     for ax, (seed, wm, res) in zip(axes[0], runs):
         ax.imshow(wm.grid.occupied, origin="lower", extent=wm.grid.extent, cmap="Greys",
                   interpolation="nearest")
         for i, (label, r) in enumerate(res.items()):
-            ax.plot(r.trace[:, 1], r.trace[:, 2], lw=1.8, color=f"C{i}",
-                    label=f"{label}: {r.outcome}, {r.time:.1f} s")
-        ax.plot(*wm.start, "go")
-        ax.plot(*wm.goal, "r*", ms=12)
+            ax.plot(r.trace[:, 1], r.trace[:, 2], color=f"C{i}",
+                    label=f"{label}: {r.outcome}, {r.time:.1f} s",
+                    **_PATH_STYLES[min(i, len(_PATH_STYLES) - 1)])
+        ax.plot(*wm.start, "o", color="g", ms=8, zorder=4, label="start")
+        ax.plot(*wm.goal, "*", color="r", ms=14, zorder=4, label="goal")
+        ax.plot([], [], "s", color="k", ms=6, label="obstacle")
         centre = (wm.start + wm.goal) / 2
         half = np.abs(wm.goal - wm.start).max() / 2 + 3.0  # a square window around both
         ax.set_xlim(centre[0] - half, centre[0] + half)
         ax.set_ylim(centre[1] - half, centre[1] + half)
-        ax.set_title(f"map {seed}")
-        ax.legend(fontsize=8, loc="best")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.set_title(f"map seed {seed}")
+        ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2)
+    fig.suptitle("Paths driven on held-out maps (baseline v,a: fixed v_max in m/s, a_max in "
+                 "m/s²)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")     # with the legends below the maps
     plt.close(fig)
+    return fig
 
 
-def plot_profiles(runs, path: str, sigma_s: float = 0.2) -> None:
+def plot_profiles(runs, path: str, sigma_s: float = 0.2):
     """Speed and yaw rate (Gaussian-filtered) against time, obstacle-near stretches shaded,
-    and the commanded v_max / a_max (Fig. 8)."""
+    and the commanded v_max / a_max (Fig. 8); returns the (closed) figure."""
     fig, axes = plt.subplots(4, len(runs), figsize=(5 * len(runs), 10), squeeze=False,
                              sharex="col")
     for col, (seed, wm, res) in enumerate(runs):
@@ -166,9 +194,12 @@ def plot_profiles(runs, path: str, sigma_s: float = 0.2) -> None:
         ax_vmax.set_ylabel("commanded v_max (m/s)")
         ax_amax.set_ylabel("commanded a_max (m/s²)")
         ax_amax.set_xlabel("time (s)")
-        ax_v.set_title(f"map {seed}\n(grey: {list(res)[-1]} within {NEAR_OBSTACLE:g} m "
+        ax_v.set_title(f"map seed {seed}\n(grey: {list(res)[-1]} within {NEAR_OBSTACLE:g} m "
                        f"of an obstacle)", fontsize=9)
         ax_v.legend(fontsize=8)
-    fig.tight_layout()
+    fig.text(0.5, 0.005, f"speed and yaw rate Gaussian-smoothed (σ = {sigma_s:g} s); baseline "
+                         "v,a: fixed v_max in m/s, a_max in m/s²", ha="center", fontsize=8)
+    fig.tight_layout(rect=(0, 0.015, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    return fig

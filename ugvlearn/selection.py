@@ -27,9 +27,12 @@ def select_policy(run_dir: str, cfg, progress: bool = True) -> list[dict]:
     necessarily the best. Every snapshot ``RUN/policies/policy-<step>.npz`` runs
     deterministically on the first ``cfg.select_maps`` maps of the ``SELECTION_SET``
     (``val``, densest level); the one with the highest mean score (success-weighted travel
-    time, as ``evaluate``) is copied to ``RUN/policy.npz`` (atomically), and the table goes to
-    ``RUN/selection.csv``. Returns its rows: step, success, travel_time, score, selected.
-    A selection set that is ``world.FINAL_SET`` raises ``ValueError`` before any episode.
+    time, as ``evaluate``) is copied to ``RUN/policy.npz`` and the table goes to
+    ``RUN/selection.csv``, each atomically, the table first. Returns its rows: step, success,
+    travel_time, score, selected. Interrupted, it leaves ``policy.npz`` as it was (a
+    training run has none yet); run again, it scores every snapshot again (its episodes are
+    deterministic: the same table, the same choice). A selection set that is
+    ``world.FINAL_SET`` raises ``ValueError`` before any episode.
     """
     if SELECTION_SET == world.FINAL_SET:
         raise ValueError(f"model selection may not read the {world.FINAL_SET!r} maps: they "
@@ -58,14 +61,15 @@ def select_policy(run_dir: str, cfg, progress: bool = True) -> list[dict]:
         bar.close()
     best = max(range(len(rows)), key=lambda i: (rows[i]["score"], rows[i]["step"]))
     rows[best]["selected"] = 1
-    for ext in (".json", ""):                   # the config beside it, then the weights
-        copy_file_atomic(os.path.join(folder, snaps[best] + ext),
-                         os.path.join(run_dir, "policy.npz" + ext))
     table = os.path.join(run_dir, "selection.csv")
-    if os.path.exists(table):
-        os.remove(table)
-    log = CsvLog(table, list(rows[0]))
+    if os.path.exists(table + ".tmp"):
+        os.remove(table + ".tmp")
+    log = CsvLog(table + ".tmp", list(rows[0]))
     for row in rows:
         log.write(row)
     log.close()
+    os.replace(table + ".tmp", table)           # the table, then the config, then the weights:
+    for ext in (".json", ""):                   # a run with a policy.npz is a finished run
+        copy_file_atomic(os.path.join(folder, snaps[best] + ext),
+                         os.path.join(run_dir, "policy.npz" + ext))
     return rows

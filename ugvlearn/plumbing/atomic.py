@@ -74,4 +74,5 @@ def load_npz(path) -> dict:
         with np.load(path, allow_pickle=False) as data:
             return {k: data[k] for k in data.files}
     except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
-        raise ValueError(f"cannot load '{path}': not a readable .npz archive ({e})") from e
+        # numpy's own message may suggest allow_pickle=True: never pass that on to a user
+        raise ValueError(f"cannot load '{path}': not a readable .npz archive") from e

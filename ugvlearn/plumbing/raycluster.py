@@ -28,7 +28,12 @@ def import_ray(command: str = "ugvlearn sweep"):
 
 def connect_ray(address: str | None = None):
     """Ray, initialised once: the cluster at ``address`` (or ``RAY_ADDRESS``), else a local
-    instance with every CPU of this machine; quiet, no dashboard."""
+    instance with every CPU of this machine; quiet, no dashboard.
+
+    Ray's token authentication (on unless ``RAY_AUTH_MODE=disabled``, in Ray 2.61) is Ray's
+    business: a local instance creates ``~/.ray/auth_token`` if no token exists ("Generated
+    new authentication token"), and joining a cluster needs the head's token on this machine
+    (``ray get-auth-token`` there)."""
     ray = import_ray()
     if ray.is_initialized():               # a test's instance, or inside a task
         return ray

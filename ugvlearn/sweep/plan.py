@@ -12,9 +12,10 @@ import itertools
 import os
 import re
 import typing
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from ugvlearn import train
+from ugvlearn.plumbing import cachedir
 
 
 @dataclass
@@ -29,8 +30,10 @@ class SweepConfig:
     """The ``key=v1,v2,...`` overrides; one with several values is an axis of the sweep."""
     grid: bool = False
     """Evaluate every run against the 8 x 3 fixed grid too (else against the baseline only)."""
-    cache_dir: str = os.path.join("runs", ".cache")
-    """Where the fixed settings' evaluation results are cached (as for ``ugvlearn train``)."""
+    cache_dir: str = field(default_factory=cachedir.cache_dir)
+    """Where the fixed settings' evaluation results are cached (as for ``ugvlearn train``: the
+    user's cache directory, or ``UGVLEARN_CACHE``). On a cluster every worker writes there: a
+    path on a filesystem they share lets the runs share their results."""
     cpus_per_run: int = 1
     """CPUs that each run's task reserves (Ray's ``num_cpus``)."""
     max_retries: int = 3

@@ -200,7 +200,8 @@ def run_sweep(sweep_dir: str, sc: SweepConfig | None = None, *, resume: bool = F
         sc: what to run (with ``resume``: None for the sweep's own; its ``cpus_per_run`` and
             ``max_retries`` may differ, the rest must not).
         address: the Ray cluster to join (None: ``RAY_ADDRESS``, else a local instance).
-        progress: the overall bar.  say: where the one-line messages go (``tqdm.write``).
+        progress: the overall bar (:class:`StepBar`, in training steps).
+        say: where the one-line messages go (``tqdm.write``).
     """
     sweep_dir = os.path.abspath(sweep_dir)
     sc, runs, results = _open_sweep(sweep_dir, sc, resume)
@@ -231,8 +232,7 @@ def run_sweep(sweep_dir: str, sc: SweepConfig | None = None, *, resume: bool = F
     watch = _StartWatch(todo, say)
     for _ in range(min(slots, len(queue))):
         submit()
-    bar = progress_bar(len(runs), progress, initial=len(runs) - len(todo), unit="run",
-                       desc="sweep")
+    bar = StepBar(runs, ended=[r.name for r in runs if r not in todo], enabled=progress)
     t0, interrupted = time.perf_counter(), False
     try:
         try:
@@ -312,6 +312,62 @@ def _token(sweep_dir: str) -> str:
         return f.read().strip()
 
 
+def logged_step(run_dir: str) -> int:
+    """The env step of the run's last logged episode (the last complete line of its
+    episodes.csv; 0: none yet), read from the end of the file: a long log costs no more."""
+    try:
+        with open(os.path.join(run_dir, "episodes.csv"), "rb") as f:
+            header = f.readline().decode().strip().split(",")
+            f.seek(max(f.seek(0, os.SEEK_END) - 4096, 0))
+            lines = f.read().decode(errors="replace").split("\n")[:-1]   # complete lines
+        return int(float(lines[-1].split(",")[header.index("step")]))
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+class StepBar:
+    """The sweep's progress bar, in training steps: a run counts the steps logged in its
+    episodes.csv (:func:`logged_step`, at most its ``total_steps``) while it runs, and all its
+    steps once it has ended (finished, failed or stopped), so the bar moves while the first
+    runs train and ends at its total; its postfix counts the runs that have ended. A stopped
+    run keeps its logged steps. (A worker that cannot see the sweep directory writes its log
+    elsewhere: its run moves the bar only when it ends.)"""
+
+    def __init__(self, runs: list, ended: list, enabled: bool = True):
+        self.total = {r.name: r.config.total_steps for r in runs}
+        self.done = {r.name: self.total[r.name] if r.name in ended
+                     else min(logged_step(r.run_dir), self.total[r.name]) for r in runs}
+        self.ended_runs = set(ended)
+        self.bar = progress_bar(sum(self.total.values()), enabled,
+                                initial=sum(self.done.values()), unit="step", desc="sweep")
+        self._postfix()
+
+    def poll(self, running) -> None:
+        """Read the steps of the ``running`` runs from their logs."""
+        for run in running:
+            self._advance(run.name, logged_step(run.run_dir))
+
+    def ended(self, run: SweepRun, status: str) -> None:
+        """The run's task has ended with ``status``: all its steps are done (no more to wait
+        for) unless it was stopped ("interrupted")."""
+        self.ended_runs.add(run.name)
+        if status != "interrupted":
+            self._advance(run.name, self.total[run.name])
+        self._postfix()
+
+    def _advance(self, name: str, step: int) -> None:
+        step = min(step, self.total[name])
+        if step > self.done[name]:
+            self.bar.update(step - self.done[name])
+            self.done[name] = step
+
+    def _postfix(self) -> None:
+        self.bar.set_postfix_str(f"{len(self.ended_runs)}/{len(self.total)} runs ended")
+
+    def close(self) -> None:
+        self.bar.close()
+
+
 class _StartWatch:
     """Says when a run's task starts, from the lines it appends to its attempts file."""
 
@@ -345,11 +401,12 @@ def _collect(ray, pending: list, refs: dict, results: dict, bar, watch, say, *su
     while pending:
         ready, pending[:] = ray.wait(pending, num_returns=1, timeout=1.0)
         watch.poll()
+        bar.poll(refs[ref] for ref in pending)
         for ref in ready:
             run = refs[ref]
             results[run.name] = _result_of(ray, ref, run)
             say(_end_line(run, results[run.name]))
-            bar.update(1)
+            bar.ended(run, results[run.name]["status"])
             write_summary(*summary_args, results)
             if queue:
                 submit()

@@ -1,5 +1,6 @@
 """The table of a sweep (``sweep.md``, ``sweep.json``): every run's figures and, per
-configuration, the mean and 95 % CI over seeds and the seeds meeting each criterion.
+configuration, the mean and 95 % CI over seeds (Student-t, clipped to the possible range,
+none under 3 seeds: :data:`CI_METHOD`) and the seeds meeting each criterion.
 
 Read :func:`summarize_sweep`, then :func:`format_summary`; :data:`CRITERIA` are the criteria a
 run's evaluation is checked against.
@@ -8,6 +9,7 @@ run's evaluation is checked against.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import typing
 from dataclasses import dataclass
@@ -43,6 +45,17 @@ CRITERIA = (
 )
 """The laptop preset's criteria (README, ``benchmarks/RESULTS.md``), per seed."""
 
+SEED_STATS = {"success": ((0.0, 1.0), "{:.1%}"), "travel_time": ((0.0, math.inf), "{:.2f}"),
+              "score": ((0.0, 1.0), "{:.3f}"), "time_reduction": ((-math.inf, 1.0), "{:.1%}")}
+"""The figures a configuration averages over its seeds: {key: (the range its mean can take,
+so the bounds of its interval; how sweep.md writes it)}."""
+
+CI_METHOD = ("95 % CI: Student-t over the seeds (a seed is one training run, the unit that "
+             "varies), clipped to the range the mean can take (success and shorter-than-baseline "
+             "at most 100 %, score in [0, 1], time >= 0; clipping loses no coverage); none with "
+             f"fewer than {evaluate.MIN_CI_SAMPLES} seeds (n = seeds evaluated).")
+"""sweep.md's note on its intervals (:func:`ugvlearn.evaluate.mean_ci`)."""
+
 
 def run_figures(result: dict) -> dict | None:
     """A finished run's figures from its evaluation report (None: it was not evaluated)."""
@@ -60,9 +73,14 @@ def run_figures(result: dict) -> dict | None:
 
 
 def criteria_of(figures: dict | None, grid: bool) -> dict:
-    """{criterion: True / False, or None where this evaluation cannot tell}."""
+    """{criterion: True / False, or None where this evaluation cannot tell: no evaluation, a
+    criterion that needs the grid without it, or one of the two against the baseline (those
+    without the grid) where the baseline reached no goal: its travel time is undefined (nan),
+    and being within 2 points of its 0 % success says nothing. None is never met."""
+    no_baseline = figures is not None and figures["baseline_success"] == 0
     return {c.key: None if figures is None or (c.needs_grid and not grid)
-            else bool(c.holds(figures)) for c in CRITERIA}
+            or (no_baseline and not c.needs_grid) else bool(c.holds(figures))
+            for c in CRITERIA}
 
 
 def summarize_sweep(sc: SweepConfig, runs: list, results: dict) -> dict:
@@ -80,8 +98,8 @@ def summarize_sweep(sc: SweepConfig, runs: list, results: dict) -> dict:
     for setting in dict.fromkeys(r["setting"] for r in rows):
         mine = [r for r in rows if r["setting"] == setting]
         done = [r["figures"] for r in mine if r["figures"] is not None]
-        stats = {k: evaluate.mean_ci([f[k] for f in done])
-                 for k in ("success", "travel_time", "score", "time_reduction")}
+        stats = {k: evaluate.mean_ci([f[k] for f in done], bounds=bounds)
+                 for k, (bounds, _) in SEED_STATS.items()}
         meeting = {k: sum(bool(r["criteria"][k]) for r in mine) if k in computable else None
                    for k in (c.key for c in CRITERIA)}
         configs.append({"setting": setting, "runs": len(mine), "evaluated": len(done),
@@ -92,14 +110,19 @@ def summarize_sweep(sc: SweepConfig, runs: list, results: dict) -> dict:
                          for c in CRITERIA]}
 
 
-def _ci(stat) -> str:
+def _mean_cell(key: str, stat, n: int) -> str:
+    """A configuration's mean of ``key`` over its ``n`` seeds, with its interval if it has
+    one (else "n=2")."""
     m, lo, hi = stat
-    return "-" if np.isnan(m) else f"{m:.3f}" if np.isnan(lo) else \
-        f"{m:.3f} [{lo:.3f}, {hi:.3f}]"
+    fmt = SEED_STATS[key][1].format
+    if np.isnan(m):
+        return "-"
+    return f"{fmt(m)} (n={n})" if np.isnan(lo) else f"{fmt(m)} [{fmt(lo)}, {fmt(hi)}]"
 
 
 def format_summary(summary: dict) -> str:
-    """sweep.md: the runs, the configurations and the criteria, as Markdown."""
+    """sweep.md: the runs, the configurations and the criteria, as Markdown tables whose
+    columns line up (``ugvlearn sweep`` prints it)."""
     sc = summary["sweep"]
     crit = summary["criteria"]
     yes = [c for c in crit if c["computable"]]
@@ -109,20 +132,20 @@ def format_summary(summary: dict) -> str:
              "Criteria, per seed: " + "; ".join(f"**{c['key']}**: {c['text']}" for c in crit)
              + ". Computable here: " + ", ".join(c["key"] for c in yes)
              + ("" if len(yes) == len(crit) else " (beats_fixed needs `--grid`)") + ".",
-             "", "## Configurations (mean [95 % CI] over the evaluated seeds)", "",
-             "| configuration | runs | evaluated | failed | success | travel time (s) | score "
-             "| shorter than baseline | seeds meeting " + " / ".join(c["key"] for c in yes)
-             + " |", "|---" * 9 + "|"]
-    for c in summary["configurations"]:
-        meet = " / ".join(str(c["meeting"][k["key"]]) for k in yes)
-        lines.append(f"| {c['setting']} | {c['runs']} | {c['evaluated']} | {c['failed']} | "
-                     f"{_ci(c['success'])} | {_ci(c['travel_time'])} | {_ci(c['score'])} | "
-                     f"{_ci(c['time_reduction'])} | {meet} |")
-    lines += ["", "## Runs", "", "| run | status | steps | train wall (s) | success | "
-              "travel time (s) | score | vs baseline | vs best fixed | criteria met |",
-              "|---" * 10 + "|"]
-    for r in summary["runs"]:
-        lines.append(_run_row(r))
+             "", "## Configurations (mean [95 % CI] over the evaluated seeds)", ""]
+    header = ["configuration", "runs", "evaluated", "failed", "success", "travel time (s)",
+              "score", "shorter than baseline",
+              "seeds meeting " + " / ".join(c["key"] for c in yes)]
+    rows = [[c["setting"], str(c["runs"]), str(c["evaluated"]), str(c["failed"]),
+             *(_mean_cell(k, c[k], c["evaluated"]) for k in SEED_STATS),
+             " / ".join(str(c["meeting"][k["key"]]) for k in yes)]
+            for c in summary["configurations"]]
+    lines += evaluate.pipe_table(header, rows, aligned=True)
+    lines += ["", CI_METHOD, "", "## Runs (vs: the paired score difference over maps, "
+              "95 % CI)", ""]
+    header = ["run", "status", "steps", "train wall (s)", "success", "travel time (s)",
+              "score", "vs baseline", "vs best fixed", "criteria met"]
+    lines += evaluate.pipe_table(header, [_run_row(r) for r in summary["runs"]], aligned=True)
     failed = [r for r in summary["runs"] if r["status"] == "failed"]
     if failed:
         lines += ["", "## Failed runs", ""]
@@ -133,18 +156,21 @@ def format_summary(summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _run_row(row: dict) -> str:
+def _paired_cell(d) -> str:
+    if d is None:
+        return "-"
+    return f"{d[0]:+.3f}" if np.isnan(d[1]) else f"{d[0]:+.3f} [{d[1]:+.3f}, {d[2]:+.3f}]"
+
+
+def _run_row(row: dict) -> list[str]:
     res, f = row["result"], row["figures"]
-    train_part = f"{res.get('steps', '')} | " + \
-        (f"{res['train_wall']:.0f}" if "train_wall" in res else "")
+    cells = [row["name"], row["status"], str(res.get("steps", "")),
+             f"{res['train_wall']:.0f}" if "train_wall" in res else ""]
     if f is None:
-        return f"| {row['name']} | {row['status']} | {train_part} |" + " |" * 6
-    ci = lambda d: f"{d[0]:+.3f} [{d[1]:+.3f}, {d[2]:+.3f}]"  # noqa: E731
+        return cells + [""] * 6
     met = ", ".join(k for k, v in row["criteria"].items() if v) or "none"
-    best = ci(f["vs_best_fixed"]) if f["vs_best_fixed"] else "-"
-    return (f"| {row['name']} | {row['status']} | {train_part} | {f['success']:.1%} | "
-            f"{f['travel_time']:.2f} | {f['score']:.3f} | {ci(f['vs_baseline'])} | {best} | "
-            f"{met} |")
+    return cells + [f"{f['success']:.1%}", f"{f['travel_time']:.2f}", f"{f['score']:.3f}",
+                    _paired_cell(f["vs_baseline"]), _paired_cell(f["vs_best_fixed"]), met]
 
 
 def write_summary(sweep_dir: str, sc: SweepConfig, runs: list, results: dict,
