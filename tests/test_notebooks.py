@@ -79,3 +79,19 @@ def test_executed_notebooks_carry_their_outputs(tmp_path):
     (path,) = notebooks.write_notebooks(str(tmp_path / "nb"), source=str(src), execute=True)
     cells = json.loads(pathlib.Path(path).read_text())["cells"]
     assert cells[-1]["outputs"][0]["text"] == ["3.0\n"]
+
+
+def test_execution_shows_progress_and_each_kernel_stderr_line_once(tmp_path, capfd):
+    """Every kernel writes the same warnings to its own stderr at start: they are shown once,
+    under a progress bar over the notebooks."""
+    pytest.importorskip("nbclient")
+    src = tmp_path / "src"
+    src.mkdir()
+    cell = "\n# %%\nimport os\nos.write(2, b'said by every kernel\\n')\n"
+    for name in ("01_a.py", "02_b.py"):
+        (src / name).write_text(TEXT + cell)
+    paths = notebooks.write_notebooks(str(tmp_path / "nb"), source=str(src), execute=True)
+    assert len(paths) == 2
+    err = capfd.readouterr().err
+    assert err.count("said by every kernel") == 1
+    assert "notebooks" in err and "2/2" in err

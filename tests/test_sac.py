@@ -254,6 +254,24 @@ def test_replay_int8_storage_is_exact_and_refuses_lossy_values():
     assert len(buf) == 1 and buf.head == 1  # a refused step leaves the buffer as it was
 
 
+def test_the_agent_stores_observations_in_its_own_dtype_unless_told():
+    """A float64 agent (gradient checks, tutorial 02) keeps float64 observations exactly; a
+    float32 one stores float32; an explicit ``obs_dtype`` wins."""
+    o = np.array([0.1, 1 / 3, np.pi])                    # not exact in float32
+    for dtype, obs_dtype, want in (("float64", None, np.float64), ("float32", None, np.float32),
+                                   ("float64", "float32", np.float32)):
+        cfg = sac.SACConfig(fc=(4,), dtype=dtype, obs_dtype=obs_dtype, buffer_size=8)
+        agent = sac.SACAgent((3,), [-1.0], [1.0], cfg)
+        assert agent.buffer.obs.dtype == want
+        if want == np.float64:
+            agent.buffer.add(o, [0.0], 0.0, 2 * o, False, False)
+            np.testing.assert_array_equal(agent.buffer.sample(1, np.float64)["obs"][:, 0],
+                                          [o, 2 * o])
+        else:
+            with pytest.raises(ValueError, match="not exact in float32"):
+                agent.buffer.add(o, [0.0], 0.0, 2 * o, False, False)
+
+
 @pytest.mark.parametrize("burn_in", [0, 3])
 def test_sequences_never_cross_episodes_without_reset_nor_the_write_position(burn_in):
     rng = np.random.default_rng(7)

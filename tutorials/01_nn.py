@@ -11,12 +11,15 @@
 # %% [markdown]
 # # 01 · Neural networks by hand: Linear, Conv2d, GRU and backpropagation
 #
-# The paper's agent (Table 3) is a convolutional encoder, fully connected layers, a GRU and
-# a fully connected head. This notebook builds each piece from `ugvlearn.nn` (the plain
+# The paper (*Real-Time Parameter Control for Trajectory Generation Using Reinforcement
+# Learning With Zero-Shot Sim-to-Real Transfer*, IEEE Access; `docs/paper.md` says what each
+# of its sections, equations and tables is) gives its agent's actor in Table 3: a
+# convolutional encoder, fully connected layers, a GRU and a fully connected head; section 4
+# below lists its layers. This notebook builds each piece from `ugvlearn.nn` (the plain
 # layers, written to be read), looks inside its forward and backward passes, checks every
 # gradient numerically, and finally assembles the Table 3 actor (`ugvlearn.nets`) and trains
 # it a few steps (`ugvlearn.optim.Adam`). The last section shows that `ugvlearn.fast.layers`,
-# what the trainer runs, gives the same numbers faster.
+# what the trainer runs, gives the same numbers.
 #
 # Every layer in `ugvlearn.nn` is a pair of functions:
 #
@@ -90,11 +93,13 @@ fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
 axes[0].imshow(img[0, 0], cmap="viridis")
 axes[0].add_patch(plt.Rectangle((0.5, 0.5), 3, 3, fill=False, ec="w", lw=2))
 axes[0].set_title("input; white: the patch of output pixel (1, 1)")
+axes[0].set_xlabel("column (pixel)")
+axes[0].set_ylabel("row (pixel)")
 axes[1].imshow(cols, cmap="viridis", aspect="auto")
 axes[1].axhline(5, color="w", lw=2)
-axes[1].set_title("im2col: one row per output pixel")
-axes[1].set_xlabel("patch entry (kh, kw)")
-axes[1].set_ylabel("output pixel (p, q)")
+axes[1].set_title("im2col: one row per output pixel; white: row 5")
+axes[1].set_xlabel("patch entry i·kw + j")
+axes[1].set_ylabel("output pixel p·Wo + q")
 plt.tight_layout()
 plt.show()
 assert np.array_equal(cols[5], img[0, 0, 1:4, 1:4].ravel())  # row 5 = output pixel (1, 1)
@@ -164,7 +169,7 @@ plt.figure(figsize=(6, 2.5))
 plt.bar(range(T), influence)
 plt.axvline(3.5, color="r", ls="--", label="episode reset")
 plt.xlabel("input step t")
-plt.ylabel("|d h_T / d x_t|")
+plt.ylabel("Σ_i |∂h_T[0] / ∂x_t[i]|")
 plt.legend()
 plt.title("BPTT: steps before the reset have no influence")
 plt.show()
@@ -201,8 +206,17 @@ assert max(errors.values()) < 1e-6
 # The module classes wrap the pairs: each has `params` and `grads` dicts (same keys,
 # torch-style names), `forward(x) -> (y, cache)` and `backward(dy, cache)`, which
 # **accumulates** into `grads` (call `zero_grad()` first). `nets.SequenceNet` chains an
-# encoder, fully connected layers, a GRU and a head over (T, B) sequences: the shape of
-# Table 3. The builders make it from the plain layers above:
+# encoder, fully connected layers, a GRU and a head over (T, B) sequences. Table 3 of the
+# paper, the actor on a `(2, 84, 84)` observation (two 8.4 m × 8.4 m channels of 0.1 m cells):
+#
+# * encoder: Conv(2→32, 8×8, stride 4), Conv(32→64, 4×4, stride 2), Conv(64→64, 3×3,
+#   stride 1), each + ReLU; the sizes follow Ho = ⌊(H − kh)/s⌋ + 1: 84 → 20 → 9 → 7, so the
+#   flattened features are 64·7·7 = 3136;
+# * fc: Linear 3136→512, Linear 512→256, each + ReLU;
+# * GRU: one layer, hidden size 512, (G1)–(G4) of section 3;
+# * head: Linear 512→256, Linear 256→128 (+ ReLU), Linear 128→2 + Tanh.
+#
+# `nets.paper_actor` builds it from the plain layers above:
 
 # %%
 actor = nets.paper_actor(rng=np.random.default_rng(0))
@@ -211,13 +225,31 @@ print(f"{actor.num_params():,} parameters")
 Tn, Bn = (2, 2) if SMALL else (8, 4)
 obs = (rng.random((Tn, Bn, 2, 84, 84)) < 0.1).astype(np.float32)
 out, h_last, cache = actor.forward(obs)
-print("actions", out.shape, "hidden", h_last.shape)
+print("outputs", out.shape, "hidden", h_last.shape)
 assert out.shape == (Tn, Bn, 2) and np.all(np.abs(out) <= 1)
 assert actor.params["pre.0.weight"].shape == (512, 3136)  # 64 * 7 * 7 features
 
 # %% [markdown]
+# Table 3's two tanh outputs are not yet SAC's actions. A SAC actor outputs the parameters of
+# a distribution: for each of the dim(A) = 2 action dimensions (v_max, a_max) a mean μ and a
+# raw log-std ρ, so 2·dim(A) = 4 outputs, with no tanh on them. The action is drawn from that
+# Gaussian and *then* squashed by tanh and rescaled to [1, 4.5] m/s × [6, 10] m/s² (tutorial
+# 02, section 1). `nets.paper_actor(out_dim=4, final_tanh=False)` is that actor (what
+# `ugvlearn.sac` builds for the paper's preset):
+
+# %%
+sac_actor = nets.paper_actor(4, rng=np.random.default_rng(0), final_tanh=False)
+out_sac, _, _ = sac_actor.forward(obs)
+mu, raw_log_std = out_sac[..., :2], out_sac[..., 2:]
+print("SAC actor outputs", out_sac.shape, "-> mean", mu.shape, "and raw log-std",
+      raw_log_std.shape, "; head:", sac_actor.head.layers[-1])
+assert out_sac.shape == (Tn, Bn, 4)
+assert sac_actor.num_params() == actor.num_params() + 2 * (128 + 1)  # 2 more output units
+
+# %% [markdown]
 # One training step: forward, a loss gradient, backward, Adam (`ugvlearn.optim`). Here the
-# "loss" pulls the first action of every step towards +0.5; a few Adam steps move it there.
+# "loss" pulls Table 3's first output at every step towards +0.5; a few Adam steps move it
+# there.
 
 # %%
 opt = optim.Adam(actor.params, actor.grads, lr=1e-3)
@@ -236,14 +268,21 @@ print(f"loss {first_loss:.4f} -> {loss:.4f}")
 assert loss < first_loss
 
 # %% [markdown]
-# ## 5. The same numbers, faster: `ugvlearn.fast.layers`
+# ## 5. The same numbers, computed for speed: `ugvlearn.fast.layers`
 #
 # The trainer runs the fast twin of its networks, built beside the plain ones:
 # `ugvlearn.fast.nets.from_plain` rebuilds a plain net from `ugvlearn.fast.layers`, sharing
 # the same parameter arrays, computed in an NHWC layout (one convolution's GEMM output is the
-# next one's input), with reused buffers, in-place ReLUs and one im2col shared by the SAC
-# agent's five networks. The outputs agree to float32 rounding; `SACConfig.plain_nn = True`
-# (`ugvlearn train --set sac.plain_nn=true`) trains with the plain layers instead.
+# next one's input), with reused buffers, in-place ReLUs, threads over the batch and one
+# im2col shared by the SAC agent's five networks. The outputs agree to float32 rounding;
+# `SACConfig.plain_nn = True` (`ugvlearn train --set sac.plain_nn=true`) trains with the plain
+# layers instead.
+#
+# How much faster depends on the batch and on the machine: the threads pay off on a training
+# batch when cores are free, and gain nothing on a tiny batch or a busy machine. So the timing
+# below uses a batch of 8 steps × 4 sequences in every mode, takes the best of three runs,
+# and is *this machine's, now*; `python benchmarks/bench_nn.py --plain` measures it with
+# care. The check is that both give the same numbers.
 
 # %%
 from ugvlearn.fast.nets import from_plain  # noqa: E402  (the speed-up, named as such)
@@ -251,15 +290,21 @@ from ugvlearn.fast.nets import from_plain  # noqa: E402  (the speed-up, named as
 plain = nets.paper_actor(rng=np.random.default_rng(1))
 fast = from_plain(nets.paper_actor(rng=np.random.default_rng(1)))
 print(type(fast).__name__, fast.encoder.layers[0])
+obs_t = (rng.random((8, 4, 2, 84, 84)) < 0.1).astype(np.float32)   # the same size in any mode
 times = {}
 for name, net in (("plain", plain), ("fast", fast)):
-    t0 = time.perf_counter()
-    out, _, cache = net.forward(obs)
-    net.zero_grad()
-    net.backward(np.ones_like(out), cache)
-    times[name] = time.perf_counter() - t0
-    print(f"{name}: forward + backward {1e3 * times[name]:.0f} ms")
-np.testing.assert_allclose(fast.forward(obs)[0], plain.forward(obs)[0], rtol=1e-4, atol=1e-5)
+    runs = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        out, _, cache = net.forward(obs_t)
+        net.zero_grad()
+        net.backward(np.ones_like(out), cache)
+        runs.append(time.perf_counter() - t0)
+    times[name] = min(runs)
+    print(f"{name}: forward + backward, best of 3: {1e3 * times[name]:.0f} ms")
+print(f"plain / fast = {times['plain'] / times['fast']:.2f} on this machine now")
+np.testing.assert_allclose(fast.forward(obs_t)[0], plain.forward(obs_t)[0], rtol=1e-4,
+                           atol=1e-5)
 np.testing.assert_allclose(fast.grads["encoder.0.weight"], plain.grads["encoder.0.weight"],
                            rtol=1e-3, atol=1e-5)
 
@@ -273,8 +318,18 @@ np.testing.assert_allclose(fast.grads["encoder.0.weight"], plain.grads["encoder.
 # * A GRU over a sequence is one GEMM for all input projections, then a loop over time;
 #   BPTT runs the loop backwards, and `starts` cuts both the memory and its gradient.
 # * Finite differences in float64 check every gradient to ~1e-8.
-# * `ugvlearn.fast` computes the same layers faster, beside the plain ones, on the same
+# * Table 3's actor ends in 2 tanh outputs; SAC's actor is the same network with 2·dim(A)
+#   outputs (mean and raw log-std) and no tanh: the squash comes after sampling (tutorial 02).
+# * `ugvlearn.fast` computes the same layers for speed, beside the plain ones, on the same
 #   parameter arrays.
+#
+# ## What you should now be able to do
+#
+# * state the shapes of a layer's input, parameters and output, and derive its backward pass
+#   with the chain rule (exercises 2 and 4);
+# * explain im2col and col2im as a linear map and its adjoint (exercise 1);
+# * check any backward pass with `numeric_gradient` and `relative_error` (exercise 2);
+# * say what an episode reset does to the GRU's memory and gradient (exercise 3).
 #
 # ## Exercises
 #

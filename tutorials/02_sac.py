@@ -11,9 +11,13 @@
 # %% [markdown]
 # # 02 · Soft Actor-Critic, one update at a time
 #
-# The paper's agent is a **Soft Actor-Critic** (SAC): an actor $\pi_\phi(u|o)$, two critics
+# The paper (*Real-Time Parameter Control for Trajectory Generation Using Reinforcement
+# Learning With Zero-Shot Sim-to-Real Transfer*, IEEE Access, §III-B; `docs/paper.md`) trains
+# its agent with **Soft Actor-Critic** (SAC; Haarnoja et al., "Soft Actor-Critic Algorithms and
+# Applications", arXiv:1812.05905): an actor $\pi_\phi(u|o)$, two critics
 # $Q_{\omega_1}, Q_{\omega_2}$, two slowly-following *target* critics $Q_{\bar\omega_i}$ and a
-# temperature $\alpha$. This notebook takes SAC apart in the order of the code:
+# temperature $\alpha$. Each of the paper's equations is stated below where it is used, so
+# the paper need not be open. This notebook takes SAC apart in the order of the code:
 #
 # 1. the policy's distribution, a tanh-squashed Gaussian (`ugvlearn.squashed_gaussian`), and
 #    its **backward pass**, checked against finite differences;
@@ -23,8 +27,10 @@
 #    (`ugvlearn.replay`);
 # 4. the acting loop (`ugvlearn.sac_loop`) learning a pendulum.
 #
-# Everything is imported from `ugvlearn`; nothing is re-defined here. Read `sac.py` top to
-# bottom beside it. The exercises at the end have their answers in
+# Everything is imported from `ugvlearn`; nothing is re-defined here, and nothing here runs
+# the speed-up code of `ugvlearn.fast`: what you step into in a debugger is the plain code
+# you read. Read `ugvlearn/sac.py` top to bottom beside it (`docs/sac-conventions.md` says
+# where it follows which library, and why). The exercises at the end have their answers in
 # `tutorials/solutions/02_sac.py`.
 
 # %%
@@ -86,28 +92,59 @@ print(f"log p = {logp[0]:.6f}  (by hand: {by_hand:.6f})")
 assert np.isclose(logp[0], by_hand, rtol=1e-12)
 
 # %% [markdown]
-# The correction term, stable and naive, and what the squash does to a wide Gaussian: the
-# density piles up near the bounds, and the $-\log(1-\tanh^2u)$ term accounts for exactly that.
+# **Why the stable formula.** Written as it reads, $\log(1-\tanh^2u)$ first computes
+# $\tanh u$, which rounds to exactly ±1 once $|u|$ is large, and then takes the log of 0:
+# $-\infty$, and the actor loss with it. Before that it loses digits, since
+# $1 - \tanh^2 u$ cancels. Such $u$ are not rare: $u = \mu + \sigma\varepsilon$ with
+# $\sigma$ up to $e^2 \approx 7.4$, and the agent trains in float32. Below, the naive and the
+# stable formula against the exact value (the stable one in float64), in float32 and float64.
+# Over $|u| \le 12$ in float64 the two differ by less than $10^{-6}$, invisible on a plot of
+# the values; the error plot (log scale: the worst error up to each $u$) shows where the naive
+# one fails: in float32 it is off by 0.06 at $u = 8$ and $-\infty$ from $u \approx 10$; in
+# float64 off by 0.04 at $u = 18$ and $-\infty$ from $u \approx 19$. The stable one stays at
+# its dtype's rounding error. Right: what the squash does to a wide Gaussian: the density piles
+# up near the bounds, and the $-\log(1-\tanh^2u)$ term accounts for exactly that.
 
 # %%
-uu = np.linspace(-12, 12, 500)
-with np.errstate(divide="ignore"):
-    naive = sg.squash_correction_naive(uu)
-fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
-ax[0].plot(uu, sg.squash_correction(uu), label="stable 2(log 2 - u - softplus(-2u))")
-ax[0].plot(uu, naive, "--", label="naive log(1 - tanh² u)")
-ax[0].set(xlabel="u", ylabel="log(1 - tanh² u)", title="squash correction")
-ax[0].legend()
+uu = np.linspace(0.0, 25.0, 2501)
+exact = sg.squash_correction(uu)                            # float64, stable: the reference
+fig, ax = plt.subplots(1, 3, figsize=(15, 3.8))
+ax[0].plot(uu, exact, "k-", lw=3, alpha=0.4, label="stable (both dtypes)")
+first_inf = {}
+for dt, style in ((np.float32, "r:"), (np.float64, "b--")):
+    with np.errstate(divide="ignore"):
+        naive = sg.squash_correction_naive(uu.astype(dt)).astype(np.float64)
+    first_inf[dt.__name__] = float(uu[np.isneginf(naive)][0])
+    worst = np.maximum.accumulate(np.abs(naive - exact))      # inf once naive is -inf
+    ax[0].plot(uu, naive, style, label=f"naive, {dt.__name__}")
+    ax[1].semilogy(uu, np.where(np.isfinite(worst), worst, np.nan), style,
+                   label=f"naive, {dt.__name__}: -inf from u = {first_inf[dt.__name__]:.1f}")
+    ax[1].axvline(first_inf[dt.__name__], color=style[0], lw=0.8)
+stable32 = sg.squash_correction(uu.astype(np.float32)).astype(np.float64)
+ax[1].semilogy(uu[1:], np.maximum.accumulate(np.abs(stable32 - exact))[1:], "g-", lw=3,
+               alpha=0.4, label="stable, float32 (float64: the reference)")
+ax[0].set(xlabel="u (the correction is even in u)", ylabel="log(1 - tanh² u)",
+          title="the correction's values", ylim=(-50, 2))
+ax[0].legend(fontsize=8)
+ax[1].set(xlabel="u", ylabel="worst |formula - exact| on [0, u]", ylim=(1e-17, 10),
+          title="the error (log scale); vertical lines: naive = -inf")
+ax[1].legend(fontsize=7)
 xs = np.linspace(-0.999, 0.999, 400)[:, None]
 for r in (-1.0, 0.3, 1.0):
     dens = np.exp(sg.squashed_gaussian_log_prob(xs, np.zeros((1, 1)), np.full((1, 1), r), [-1],
                                                 [1]))
-    ax[1].plot(xs[:, 0], dens, label=f"sigma = {math.exp(sg.bounded_log_std(r, -5, 2)[0]):.2f}")
-ax[1].set(xlabel="a = tanh(u)", ylabel="density", title="squashed Gaussian, mu = 0")
-ax[1].legend()
+    ax[2].plot(xs[:, 0], dens, label=f"sigma = {math.exp(sg.bounded_log_std(r, -5, 2)[0]):.2f}")
+ax[2].set(xlabel="a = tanh(u) (action in [-1, 1])", ylabel="density p(a)",
+          title="squashed Gaussian, mu = 0")
+ax[2].legend(fontsize=8)
 plt.tight_layout()
 plt.show()
-assert np.all(np.isfinite(sg.squash_correction(uu)))
+print("the naive formula is -inf from u =", first_inf)
+assert np.all(np.isfinite(sg.squash_correction(uu.astype(np.float32))))
+assert 8.0 < first_inf["float32"] < 11.0 and 18.0 < first_inf["float64"] < 20.0
+with np.errstate(divide="ignore"):
+    small_u = np.abs(sg.squash_correction_naive(uu[uu <= 12]) - exact[uu <= 12]).max()
+assert small_u < 1e-6                                        # the old plot's range: no difference
 
 # %% [markdown]
 # ## 2 · The squashed Gaussian's backward pass
@@ -186,6 +223,22 @@ eps = rng.normal(size=(2, 3, 1))  # the reparameterisation noise, one per step a
 alpha, gamma = agent.alpha, cfg.gamma
 
 # %% [markdown]
+# In training, batches come from the agent's own replay (`agent.buffer`, section 4), sampled
+# by `agent.sample_batch()`. It stores observations in the agent's dtype, so this float64
+# agent keeps them exactly; here each transition is stored as an episode of its own:
+
+# %%
+for b in range(3):
+    agent.buffer.add(batch["obs"][0, b], batch["action"][0, b], batch["reward"][0, b],
+                     batch["obs"][1, b], bool(batch["terminated"][0, b]), True)
+replayed = agent.sample_batch()
+print("replay holds", len(agent.buffer), "transitions in", agent.buffer.obs.dtype,
+      "; a sampled batch:", {k: v.shape for k, v in replayed.items()})
+assert agent.buffer.obs.dtype == np.float64
+stored = {tuple(o) for o in batch["obs"][0]}
+assert all(tuple(o) in stored for o in replayed["obs"][0])      # exactly the numbers stored
+
+# %% [markdown]
 # **The policy on $o$ and $o'$.** One actor pass over both steps (`sac.policy_on_window`)
 # gives $a_\pi$, the policy's action at $o$ (for Eq. 4 and 5), and $a'$ at $o'$ (for the
 # target in Eq. 3).
@@ -251,10 +304,14 @@ loss_pi_net, pi_cache = sac.compute_loss_pi(agent, batch, pi, alpha, q_cache.fea
 assert np.isclose(loss_pi_net, loss_pi, rtol=1e-12)
 
 # %% [markdown]
-# **Temperature loss (Eq. 5).** On $\log\alpha$ (skrl / SB3 convention):
+# **Temperature loss (Eq. 5).** The paper's Eq. 5 is $J(\alpha) = \mathbb E\big[-\alpha
+# \log\pi(u|o) - \alpha\bar{\mathcal H}\big]$, with a target entropy $\bar{\mathcal H}$ and
+# $\log\pi$ held constant. We minimise it on $\log\alpha$ (the skrl / SB3 convention: Adam
+# steps $\log\alpha$, so α stays positive):
 # $J(\alpha) = -\log\alpha\cdot\frac1B\sum_b(\log\pi(a_\pi|o) + \bar{\mathcal H})$, with
 # $\bar{\mathcal H} = -\dim A = -1$ here. Its gradient $-\text{mean}(\log\pi + \bar{\mathcal H})$
-# is positive (α falls) when the entropy $-\log\pi$ is above the target.
+# is positive (α falls) when the entropy $-\log\pi$ is above the target (exercise 3 compares
+# the two forms).
 
 # %%
 loss_a, dlog_alpha = sac.temperature_loss(math.log(alpha), logp_pi, agent.target_entropy)
@@ -267,9 +324,16 @@ assert np.isclose(dlog_alpha, -np.mean(logp_pi + agent.target_entropy))
 # `backward_pi` the actor's. `sac.compute_losses(agent, batch, eps)` runs all of the above in
 # one call and returns an `UpdateRecord` of every number it computed (the target `backup`
 # included); `agent.update(batch, eps)` computes the same record, keeps it as
-# `agent.last_update`, then applies Algorithm 1's steps 16–19: Adam on the critics, the
-# actor, $\log\alpha$, and the polyak step $\bar\omega \leftarrow \tau\,\omega +
-# (1-\tau)\,\bar\omega$. Given the same `eps`, the update is the one printed above.
+# `agent.last_update`, then applies the gradient step of the paper's Algorithm 1 (§IV-C):
+#
+# * line 16: update the critics by Eq. 3 (an Adam step on each $\omega_i$);
+# * line 17: update the actor by Eq. 4 (an Adam step on $\phi$);
+# * line 18: update the temperature by Eq. 5 (an Adam step on $\log\alpha$);
+# * line 19: move the target critics, $\bar\omega_i \leftarrow \tau\,\omega_i +
+#   (1-\tau)\,\bar\omega_i$ (polyak averaging, $\tau = 0.005$).
+#
+# All three losses are computed from the same parameters before any step. Given the same
+# `eps`, the update is the one printed above.
 
 # %%
 sac.backward_q(agent, q_cache)
@@ -290,6 +354,47 @@ moved = agent.critic1_targ.params["head.0.weight"] - targ_before
 print("target moved by tau * (online - target):",
       np.allclose(moved, cfg.tau * (online - targ_before)))
 assert np.allclose(moved, cfg.tau * (online - targ_before))
+
+# %% [markdown]
+# **Stepping through an update in pdb.** Every number above is a local variable of a plain
+# function in `ugvlearn/sac.py`, so a debugger shows it where it is computed. Give pdb the
+# breakpoint by *absolute* path: under an editable install (`pip install -e .`)
+# `b ugvlearn/sac.py:NN` is looked up relative to `sys.path` and fails. Find the line with
+# `inspect` (line numbers move when the file changes), then in a notebook cell or a script:
+#
+# ```
+# import pdb
+# pdb.runcall(sac.compute_losses, agent, batch, eps)   # stops at its first line
+# (Pdb) b /abs/path/to/ugvlearn/sac.py:NN               # the line printed below
+# (Pdb) c                                               # continue to the breakpoint
+# (Pdb) p backup                                        # Eq. 3's target, (T, B)
+# (Pdb) n                                               # next line; s steps into critic_loss
+# (Pdb) c                                               # run to the end
+# ```
+#
+# Here pdb reads those commands from a script instead of the keyboard, so the notebook runs
+# through; the check is that what pdb printed is the update's own target.
+
+# %%
+import ast  # noqa: E402
+import inspect  # noqa: E402
+import io  # noqa: E402
+import pdb  # noqa: E402
+
+lines, first = inspect.getsourcelines(sac.compute_loss_q)
+line = first + next(i for i, text in enumerate(lines) if "critic_loss(" in text)
+where = f"{inspect.getsourcefile(sac)}:{line}"           # absolute, whatever the install
+print("breakpoint", where, "\n  ", lines[line - first].strip())
+commands = [f"break {where}", "continue", "p backup.tolist()", "where", "continue"]
+transcript = io.StringIO()
+debugger = pdb.Pdb(stdin=io.StringIO("\n".join(commands) + "\n"), stdout=transcript,
+                   readrc=False)
+stepped = debugger.runcall(sac.compute_losses, agent, batch, eps)
+debugger.clear_all_breaks()
+print(transcript.getvalue())
+printed = next(ast.literal_eval(text[text.index("[["):])
+               for text in transcript.getvalue().splitlines() if "[[" in text)
+np.testing.assert_allclose(printed, stepped.backup, rtol=1e-12)   # pdb saw the real target
 
 # %% [markdown]
 # ## 4 · A recurrent batch with burn-in
@@ -366,31 +471,46 @@ assert relative_error(g, num) < 1e-6
 #
 # `ugvlearn.pendulum.Pendulum` has Gymnasium Pendulum-v1's dynamics and reward (a random
 # policy scores about −1200 per 200-step episode; the swing-up is around −150).
-# `sac_loop.learn_episode` is Algorithm 1's inner loop: act (uniformly at random for the first
-# `learning_starts` steps), step, store, update; `sac_loop.learn` runs it episode after episode
-# (`ugvlearn.train` runs the same function on the rover). Full size: 15,000 steps (about a
-# minute on one core); with `UGVLEARN_SMALL=1`, 2,500 steps, which shows only the start.
+# `sac_loop.learn_episode` is Algorithm 1's loop over the steps of an episode: the action
+# $u_t$ from the actor (line 9); the environment's step, which for the rover is plan, drive
+# and observe (lines 10–13); store $(o_t, u_t, r_t, o_{t+1})$ in the replay (line 14); the
+# gradient step of section 3 (lines 16–19). For the first `learning_starts = 1000` steps it
+# acts uniformly at random and does not update, so the first 5 episodes are a random policy's.
+# `sac_loop.learn` runs it episode after episode (`ugvlearn.train` runs the same function on
+# the rover). Full size: 15,000 steps (about half a minute); with `UGVLEARN_SMALL=1`, 6,000
+# steps (about 12 s), enough for the same story: the first episodes after `learning_starts`
+# are no better than random (about −1200) while the critics learn, then within some 15
+# episodes the returns climb to the swing-up's (above −200) and stay there, with an
+# occasional bad episode.
 
 # %%
-steps = 2_500 if SMALL else 15_000
+steps = 6_000 if SMALL else 15_000
+learning_starts = 1000
 env = Pendulum()
 pend = sac.SACAgent(env.observation_space.shape, env.action_space.low, env.action_space.high,
-                    sac_presets.pendulum_config(seed=0, learning_starts=1000))
+                    sac_presets.pendulum_config(seed=0, learning_starts=learning_starts))
 with one_thread:
     log = sac_loop.learn(pend, env, steps)
-plt.figure(figsize=(6, 3.5))
-plt.plot(log.episode_end_steps, log.episode_returns, "o-")
-plt.axhline(-200, color="gray", ls="--", label="-200")
+returns = np.array(log.episode_returns)
+random_return = returns[:learning_starts // 200].mean()      # episodes of uniform actions
+last = np.median(returns[-10:])
+plt.figure(figsize=(10, 3.5))
+plt.plot(log.episode_end_steps, returns, "o-", label="SAC, one episode = 200 steps")
+plt.axhline(random_return, color="r", ls=":",
+            label=f"random policy (episodes 1-5): {random_return:.0f}")
+plt.axhline(-200, color="gray", ls="--", label="swung up and held: above -200")
+plt.axvline(learning_starts, color="k", lw=0.8, label="learning_starts: updates begin")
 plt.xlabel("environment steps")
 plt.ylabel("episode return")
 plt.title("SAC on Pendulum")
-plt.legend()
+plt.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))       # beside the data
+plt.tight_layout()
 plt.show()
-print("episode returns:", np.round(log.episode_returns, 0))
-assert len(log.episode_returns) == steps // 200
-assert pend.updates == steps - 1000 + 1  # one update per step from learning_starts on
-if not SMALL:
-    assert np.mean(log.episode_returns[-10:]) > -400
+print("episode returns:", np.round(returns, 0))
+print(f"random policy {random_return:.0f}; median of the last 10 episodes {last:.0f}")
+assert len(returns) == steps // 200
+assert pend.updates == steps - learning_starts + 1  # one update per step from then on
+assert -1500 < random_return < -900 and last > -400       # measured: -1217, then -130
 
 # %% [markdown]
 # ## Summary
@@ -405,6 +525,15 @@ if not SMALL:
 # * The recurrent agent trains on windows of `burn_in + seq_len + 1` observations: the GRUs
 #   start from zero, warm up over masked burn-in steps and reset at episode starts; every loss
 #   is a mask-weighted mean.
+# * `pdb.runcall` with a breakpoint by absolute path stops inside any of these functions.
+#
+# ## What you should now be able to do
+#
+# * compute each term of Eq. 3–5 for a batch by hand and say which way each gradient moves
+#   its parameter (exercises 1 and 3);
+# * say why a truncated transition bootstraps and a terminated one does not (exercise 2);
+# * derive the squashed Gaussian's backward pass, term by term (exercise 4);
+# * read a recurrent batch's `starts` and `mask` and count what it trains on (exercise 5).
 #
 # ## Exercises
 #

@@ -11,7 +11,10 @@
 # %% [markdown]
 # # 03 · Uniform cubic B-splines: the planner's trajectories
 #
-# EGO-Planner, the paper's trajectory generator, represents every trajectory as a **uniform
+# EGO-Planner (Zhou et al., "EGO-Planner: An ESDF-free Gradient-based Local Planner for
+# Quadrotors", IEEE RA-L 2021), the trajectory generator of the paper (*Real-Time Parameter
+# Control for Trajectory Generation Using Reinforcement Learning With Zero-Shot Sim-to-Real
+# Transfer*, §III-C; `docs/paper.md`), represents every trajectory as a **uniform
 # cubic B-spline**: N control points $Q_0..Q_{N-1}$ (here in the plane, an `(N, 2)` array) and
 # one knot span $t_s$ (seconds). The planner moves the control points; the two numbers the
 # learned agent sets, $v_{max}$ and $a_{max}$, act on the spline's derivatives. This notebook
@@ -55,7 +58,9 @@ W = bspline.basis(s)                                   # (101, 4)
 fig, ax = plt.subplots(figsize=(5, 3))
 for k in range(4):
     ax.plot(s, W[:, k], label=f"weight of Q_(j+{k})")
-ax.set_xlabel("s"), ax.legend(fontsize=8), ax.set_title("cubic B-spline basis on one segment")
+ax.set_xlabel("s = t / t_s - j (position in the segment, no unit)")
+ax.set_ylabel("weight (no unit)")
+ax.legend(fontsize=8), ax.set_title("cubic B-spline basis on one segment")
 plt.show()
 assert np.allclose(W.sum(axis=1), 1.0) and W.min() >= -1e-12   # up to rounding
 
@@ -84,14 +89,20 @@ fig, axes = plt.subplots(1, 3, figsize=(13, 3.2))
 axes[0].plot(Q[:, 0], Q[:, 1], "o--", color="grey", label="control polygon")
 axes[0].plot(p[:, 0], p[:, 1], label="curve")
 axes[0].plot(*spline.knot_positions().T, "k.", label="knot points")
-axes[0].set_aspect("equal"), axes[0].legend(fontsize=8)
+axes[0].set_aspect("equal")
+axes[0].legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.6), ncol=3)
+axes[0].set(xlabel="x (m)", ylabel="y (m)", title="the curve and its control points")
 V, A = spline.velocity_control_points(), spline.acceleration_control_points()
 axes[1].plot(t, np.linalg.norm(v, axis=1), label="|v(t)|")
 axes[1].axhline(np.linalg.norm(V, axis=1).max(), ls=":", color="r", label="max |V_i|")
-axes[1].set_xlabel("t [s]"), axes[1].legend(fontsize=8)
+axes[1].set(xlabel="t (s)", ylabel="speed (m/s)", title="speed and its bound")
+axes[1].legend(fontsize=8)
 axes[2].plot(t, np.linalg.norm(a, axis=1), label="|a(t)|")
 axes[2].plot(knots, np.linalg.norm(A, axis=1), "r.", label="|A_i| at the knots")
-axes[2].set_xlabel("t [s]"), axes[2].legend(fontsize=8)
+axes[2].set(xlabel="t (s)", ylabel="acceleration (m/s²)",
+            title="acceleration: linear between the knots")
+axes[2].legend(fontsize=8)
+plt.tight_layout()
 plt.show()
 
 v_peak, a_peak = bspline.peak_speed_acceleration(spline)
@@ -147,6 +158,7 @@ ax.plot(*fit.control_points.T, "o--", color="grey", label="control points")
 ax.plot(*fit.position(tt).T, label="fitted spline")
 ax.plot(*points.T, "k.", label="points")
 ax.legend(fontsize=8), ax.set_aspect("equal")
+ax.set(xlabel="x (m)", ylabel="y (m)", title=f"{K} points of y = sin x fitted")
 plt.show()
 
 err_p = np.abs(fit.position(tk) - points).max()
@@ -203,8 +215,12 @@ for sp, name in [(fast, "before"), (slow, "after")]:
     tt = np.linspace(0, sp.duration, 500)
     axes[0].plot(tt, np.linalg.norm(sp.velocity(tt), axis=1), label=name)
     axes[1].plot(tt, np.linalg.norm(sp.acceleration(tt), axis=1), label=name)
-axes[0].axhline(v_max, color="r", ls=":"), axes[1].axhline(a_max, color="r", ls=":")
-axes[0].set_title("speed"), axes[1].set_title("acceleration"), axes[0].legend()
+axes[0].axhline(v_max, color="r", ls=":", label="v_max")
+axes[1].axhline(a_max, color="r", ls=":", label="a_max")
+axes[0].set(xlabel="t (s)", ylabel="speed (m/s)", title="speed, before and after")
+axes[1].set(xlabel="t (s)", ylabel="acceleration (m/s²)", title="acceleration, before and after")
+axes[0].legend(), axes[1].legend()
+plt.tight_layout()
 plt.show()
 v_s, a_s = bspline.sampled_peak_speed_acceleration(slow, 4000)
 print(f"after: peak speed {v_s:.2f} (limit {v_max}), peak accel {a_s:.2f} (limit {a_max})")
@@ -221,6 +237,14 @@ assert v_s <= 1.05 * v_max and a_s <= 1.05 * a_max
 #   `boundary_control_points` pins the start state exactly.
 # * Time reallocation stretches time by $r = \max(v_{peak}/v_{max}, \sqrt{a_{peak}/a_{max}})$
 #   and refits; our feasibility uses Euclidean norms, not EGO's per-axis box.
+#
+# ## What you should now be able to do
+#
+# * evaluate a uniform cubic B-spline by hand from its basis matrix, and say why it keeps
+#   every translation of its control points (exercise 1);
+# * say which part of a curve one control point moves (exercise 2);
+# * bound a spline's speed and acceleration by its derivative control points, and compute
+#   the time stretch that makes it feasible (exercise 3).
 #
 # ## Exercises
 #

@@ -11,12 +11,15 @@
 # %% [markdown]
 # # 04 · An EGO-style gradient planner in 2-D
 #
-# The paper drives its rover with **EGO-Planner** and lets the learned agent choose the
-# planner's $v_{max}$ and $a_{max}$ at every step. `ugvlearn.planner` is a small planar
-# version of it. One call of `replan(state, goal, grid, v_max, a_max)`:
+# The paper (*Real-Time Parameter Control for Trajectory Generation Using Reinforcement
+# Learning With Zero-Shot Sim-to-Real Transfer*, §III-C; `docs/paper.md`) drives its rover
+# with **EGO-Planner** (Zhou et al., "EGO-Planner: An ESDF-free Gradient-based Local Planner
+# for Quadrotors", IEEE RA-L 2021) and lets the learned agent choose the planner's $v_{max}$
+# and $a_{max}$ at every step. `ugvlearn.planner` is a small planar version of it. One call
+# of `replan(state, goal, grid, v_max, a_max)`:
 #
 # 1. **initial path** (`ugvlearn.planner_geometry`) — a straight line (or the rest of the
-#    previous plan) to a local target at most 7.5 m away, timed with
+#    previous plan) to a local target at most 7.5 m away, timed with the knot span
 #    $t_s = 0.4\,\text{m} / v_{max} \cdot 1.2$ and fitted as a B-spline (notebook 03); the
 #    first three control points are fixed by the rover's state;
 # 2. **{p, v} pairs** — for every run of the control polygon through an obstacle, an A* path
@@ -30,6 +33,14 @@
 # What the planner adds to EGO for speed or from tuning is in `ugvlearn.planner_extras` and
 # on by default; `PlannerConfig(extras=False)` is the plain EGO path, which sections 5 and 7
 # step through by hand. Set `UGVLEARN_SMALL=1` for small sizes.
+#
+# **The 1.2, `PlannerConfig.ts_factor`.** The initial path puts one control point every
+# `ctrl_pt_spacing` = 0.4 m and one knot span $t_s$ between them, so it cruises at
+# $0.4 / t_s = v_{max} / 1.2$: EGO's margin below the limit. The optimiser may then make the
+# curve faster (bending it around an obstacle puts more metres into the same knot spans) up
+# to $v_{max}$, where the feasibility cost stops it. So on open ground a plan, and the rover
+# that follows it (notebook 05), cruises at about $v_{max}/1.2$: 1.25 m/s for the paper's
+# baseline $v_{max} = 1.5$ m/s. Section 8 measures it.
 
 # %%
 import os
@@ -59,11 +70,14 @@ def problem(seed, distance=(6.0, 7.0)):
 
 
 def show_map(ax, grid, start, goal, pad=1.5):
+    """The inflated obstacles (grey) in a square around start and goal, in map metres."""
     ax.imshow(grid.occupied, origin="lower", extent=grid.extent, cmap="Greys", alpha=0.8)
     ax.plot(*start, "go", label="start")
     ax.plot(*goal, "r*", ms=10, label="goal")
-    lo, hi = np.minimum(start, goal) - pad, np.maximum(start, goal) + pad
-    ax.set_xlim(lo[0], hi[0]), ax.set_ylim(lo[1], hi[1]), ax.set_aspect("equal")
+    centre, half = (start + goal) / 2, np.abs(goal - start).max() / 2 + pad
+    ax.set_xlim(centre[0] - half, centre[0] + half), ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x, east (m)"), ax.set_ylabel("y, north (m)")
 
 
 def curve(Q, n=300):
@@ -95,7 +109,7 @@ assert result.status == "ok" and result.rebounds >= 1
 # %% [markdown]
 # ## 2. The initial path and its colliding runs
 #
-# `G.colliding_runs` samples the control polygon (and the curve) and returns runs
+# `planner_geometry.colliding_runs` samples the control polygon (and the curve) and returns runs
 # `(in_id, out_id)`: the last free control point before an obstacle and the first one after.
 # A* (8-connected, on the grid, inside a window around the two points) finds a way around.
 
@@ -125,8 +139,8 @@ assert runs, "the initial path of this problem collides"
 # obstacle *along v*: negative inside it. EGO-Planner needs no distance field: only these pairs.
 
 # %%
-pairs, _ = planner_geometry.make_pairs(Q0, grid, runs, (3, len(Q0) - 3),
-                                       planner.CollisionPairs.empty(), config)
+pairs, _ = planner_geometry.make_pairs(Q0, grid, runs, free=(3, len(Q0) - 3),
+                                       pairs=planner.CollisionPairs.empty(), config=config)
 d = np.einsum("md,md->m", Q0[pairs.index] - pairs.p, pairs.v)
 print("control points with pairs:", pairs.index, "\nd = (Q - p).v:", d.round(2))
 fig, ax = plt.subplots(figsize=(7, 7))
@@ -150,14 +164,15 @@ assert np.allclose(np.linalg.norm(pairs.v, axis=1), 1.0)
 # %%
 fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
 c = np.linspace(-0.3, 1.5, 300)
-one = planner.CollisionPairs(np.zeros(len(c), dtype=int), np.zeros((len(c), 2)),
-                       np.tile([1.0, 0.0], (len(c), 1)))
-costs = [planner.collision_cost(np.array([[config.dist0 - ci, 0.0]]),
-                          planner.CollisionPairs(np.array([0]), np.zeros((1, 2)),
-                                           np.array([[1.0, 0.0]])), config.dist0)[0]
-         for ci in c]
-axes[0].plot(c, costs), axes[0].axvline(config.dist0, ls=":", color="k")
-axes[0].set_xlabel("c = dist0 - d"), axes[0].set_title("collision cost of one pair")
+surface_at_0 = planner.CollisionPairs(index=np.array([0]), p=np.zeros((1, 2)),
+                                      v=np.array([[1.0, 0.0]]))     # one pair: p = 0, v = +x
+costs = [planner.collision_cost(np.array([[config.dist0 - ci, 0.0]]), surface_at_0,
+                                config.dist0)[0] for ci in c]
+axes[0].plot(c, costs, label="j(c)")
+axes[0].axvline(0.0, ls="--", color="g", label="c = 0: d = dist0 in front of the surface")
+axes[0].axvline(config.dist0, ls=":", color="k", label="c = dist0: on the surface (d = 0)")
+axes[0].set(xlabel="c = dist0 - d (m)", ylabel="j(c) (m³)", title="collision cost of one pair")
+axes[0].legend(fontsize=8)
 m = 0
 Xc, Yc = np.meshgrid(np.linspace(-1.5, 1.5, 120) + pairs.p[m, 0],
                    np.linspace(-1.5, 1.5, 120) + pairs.p[m, 1])
@@ -169,7 +184,8 @@ im = axes[1].contourf(Xc, Yc, field, levels=20, alpha=0.6, cmap="Reds")
 axes[1].quiver(*pairs.p[m], *pairs.v[m], color="b", scale=8)
 axes[1].set_xlim(Xc.min(), Xc.max()), axes[1].set_ylim(Yc.min(), Yc.max())
 axes[1].set_title(f"cost of moving Q_{pairs.index[m]} (pair {m})")
-plt.colorbar(im, ax=axes[1])
+plt.colorbar(im, ax=axes[1], label="j of the pair (m³)")
+plt.tight_layout()
 plt.show()
 
 # %% [markdown]
@@ -187,20 +203,27 @@ jerkf = np.linalg.norm(np.diff(Qf, n=3, axis=0), axis=1)
 fig, axes = plt.subplots(1, 3, figsize=(15, 4))
 axes[0].bar(np.arange(len(jerk0)) - 0.2, jerk0, 0.4, label=f"initial, J_s={np.sum(jerk0**2):.3f}")
 axes[0].bar(np.arange(len(jerkf)) + 0.2, jerkf, 0.4, label=f"final, J_s={np.sum(jerkf**2):.3f}")
-axes[0].set_title("|third difference| per segment"), axes[0].legend(fontsize=8)
+axes[0].set(title="|third difference| per segment", xlabel="segment i",
+            ylabel="|Q_i+3 - 3Q_i+2 + 3Q_i+1 - Q_i| (m)")
+axes[0].legend(fontsize=8)
 speed = np.linspace(0, 4, 200)
-axes[1].plot(speed, [planner.feasibility_cost(np.array([[0, 0], [s * ts, 0], [2 * s * ts, 0]]), ts,
-                                        2.5, 1e9)[0] for s in speed])
-axes[1].axvline(2.5, ls=":", color="k"), axes[1].set_xlabel("|V_i| (v_max = 2.5)")
-axes[1].set_title("feasibility cost of one velocity")
+axes[1].plot(speed, [planner.feasibility_cost(np.array([[0, 0], [s * ts, 0], [2 * s * ts, 0]]),
+                                              ts, v_max=2.5, a_max=1e9)[0] for s in speed])
+axes[1].axvline(2.5, ls=":", color="k", label="v_max = 2.5 m/s")
+axes[1].set(xlabel="|V_i| (m/s)", ylabel="J_d (m²/s⁴)", title="feasibility cost of one velocity")
+axes[1].legend(fontsize=8)
 R = curve(Qf, len(Qf) - 2)
 Xg, Yg = np.meshgrid(np.linspace(-1, 1, 101), np.linspace(-1, 1, 101))
 k = len(R) // 2
 u = planner_geometry.reference_tangents(R)[k]
 along, across = Xg * u[0] + Yg * u[1], Xg * u[1] - Yg * u[0]
-axes[2].contour(Xg, Yg, along ** 2 / 25 + across ** 2, levels=[0.01, 0.04, 0.09, 0.16])
+contours = axes[2].contour(Xg, Yg, along ** 2 / 25 + across ** 2,
+                           levels=[0.01, 0.04, 0.09, 0.16])
+axes[2].clabel(contours, fontsize=7)                     # J_f of one knot (m²)
 axes[2].quiver(0, 0, *u, color="r", scale=4), axes[2].set_aspect("equal")
-axes[2].set_title("fitness per knot: ellipses, 5x longer along the path")
+axes[2].set(title="fitness per knot: ellipses, 5x longer along the path",
+            xlabel="knot's offset east (m)", ylabel="knot's offset north (m)")
+plt.tight_layout()
 plt.show()
 
 # %% [markdown]
@@ -271,11 +294,20 @@ assert np.allclose(lbfgs.two_loop_direction(Y[-1], S, Y, gamma * np.eye(n)), S[-
 # Now the planner's own problem: the initial path of section 2 with its pairs, minimised over
 # the free control points by the plain `lbfgs` (what `planner.optimise` does with
 # `extras=False`; it also shifts x to the start, which does not change the minimiser).
+#
+# What one optimisation reads is a `planner.CostWeights`: the knot span `ts`, the limits
+# `v_max`, `a_max`, the clearance `dist0`, the weights $\lambda_s, \lambda_c, \lambda_d$
+# (and $\lambda_f$ with a `reference` for the refine) and the {p, v} `pairs`;
+# `planner.total_cost(Q, weights)` returns $f$ and $\partial f/\partial Q$ `(N, 2)`. The first
+# and last three control points are pinned by the boundary states (the target here is the
+# goal), so the free ones are `Q[3:N-3]`.
 
 # %%
-ts0 = config.ctrl_pt_spacing / 2.5 * config.ts_factor
-w0 = planner.CostWeights(ts0, 2.5, 6.0, config.dist0, config.lambda_smooth, config.lambda_collision,
-                   config.lambda_feasibility, pairs=pairs)
+ts0 = config.ctrl_pt_spacing / 2.5 * config.ts_factor          # the knot span at v_max 2.5
+w0 = planner.CostWeights(ts=ts0, v_max=2.5, a_max=6.0, dist0=config.dist0,
+                         lambda_smooth=config.lambda_smooth,
+                         lambda_collision=config.lambda_collision,
+                         lambda_feasibility=config.lambda_feasibility, pairs=pairs)
 lo, hi = 3, len(Q0) - 3
 trace = []
 
@@ -295,7 +327,9 @@ print(f"{res.iterations} iterations, {res.evaluations} evaluations: "
       f"f {trace[0]:.3f} -> {res.f:.4f}; J_c {planner.collision_cost(Q0, pairs, 0.5)[0]:.3f} -> "
       f"{planner.collision_cost(Q_opt, pairs, 0.5)[0]:.4f}")
 fig, axes = plt.subplots(1, 2, figsize=(12, 4))
-axes[0].semilogy(trace), axes[0].set_xlabel("cost evaluation"), axes[0].set_ylabel("f")
+axes[0].semilogy(trace)
+axes[0].set(xlabel="cost evaluation", ylabel="f = l_s J_s + l_c J_c + l_d J_d (log scale)",
+            title="L-BFGS on the planner's cost")
 show_map(axes[1], grid, start, goal)
 axes[1].plot(*curve(Q0).T, "--", color="grey", label="initial")
 axes[1].plot(*curve(Q_opt).T, "b-", label="after one L-BFGS run")
@@ -304,8 +338,9 @@ plt.show()
 assert res.converged and res.f < 0.5 * trace[0]
 # planner_extras' preconditioner and compact direction reach the same minimum, faster
 tight = dict(lbfgs_delta=0.0, max_iterations=5000)          # stop on the gradient test only
-Qx, rx = planner.optimise(Q0, (lo, hi), w0, 1e-6, planner.PlannerConfig(**tight))
-Qp, rp = planner.optimise(Q0, (lo, hi), w0, 1e-6, planner.PlannerConfig(extras=False, **tight))
+Qx, rx = planner.optimise(Q0, (lo, hi), w0, g_eps=1e-6, config=planner.PlannerConfig(**tight))
+Qp, rp = planner.optimise(Q0, (lo, hi), w0, g_eps=1e-6,
+                          config=planner.PlannerConfig(extras=False, **tight))
 print(f"to ||g|| <= 1e-6: {rx.iterations} iterations with the extras, {rp.iterations} without")
 assert abs(rx.f - rp.f) <= 1e-6 * abs(rp.f) and rx.iterations < rp.iterations
 
@@ -330,6 +365,7 @@ for ax, (label, Q) in zip(np.atleast_1d(axes), frames):
     ax.plot(*(0.5 * (pts[1:] + pts[:-1]))[hit].T, "r.", ms=3)
     n_runs = len(planner_geometry.colliding_runs(Q, grid, config.collision_step))
     ax.set_title(f"{label}: {n_runs} colliding runs", fontsize=9)
+plt.tight_layout()
 plt.show()
 assert not planner_geometry.trajectory_collides(result.trajectory, grid, 0.02)
 
@@ -348,35 +384,68 @@ assert not planner_geometry.trajectory_collides(result.trajectory, grid, 0.02)
 # targets at times $k\,r\,t_s$, `fit_bspline` keeps the start (and end) state, and a **refine**
 # minimises $\lambda_s J_s + \lambda_d J_d + \lambda_f J_f$ (+ $\lambda_c J_c$, ours) with the
 # fitness $J_f$ of section 4 pulling the knots back to the old path. `reallocation_stage`
-# repeats this (doubling $\lambda_d$) up to three times. We run the plain stages by hand on
-# a problem at $v_{max} = 4.5$, $a_{max} = 3$ where the rebound's curve is too fast.
+# repeats this (doubling $\lambda_d$) up to three times.
+#
+# We run the plain stages by hand on problems at $v_{max} = 4.5$, $a_{max} = 3$, until one
+# whose rebound curve is too fast. These are the steps `replan` takes for a goal within the
+# horizon, each one a function you can call:
+#
+# * `planner_geometry.local_target(start, goal, grid, horizon)` → `(target, is_goal)`: the
+#   goal itself when it is within `horizon` (7.5 m), else a point on the way;
+# * `planner_geometry.reference_path(p, target, previous, max_offset)` → `(L, 2)`: a straight
+#   line to the target (with no `previous` plan to continue);
+# * `planner_geometry.initial_spline(state, target, v_end, path, ts, v_ref, a_ref)`: the path
+#   timed to cruise at `v_ref` $= 0.4 / t_s = v_{max}/1.2$ and to speed up and brake at
+#   `a_ref` $= a_{max}/1.2$ (the same margin), fitted (notebook 03) and pinned to the start
+#   state and to the target at the end velocity `v_end` (zero at the goal);
+# * a `CostWeights` (section 5) without pairs, and `planner.rebound_stage(Q, free, weights,
+#   grid, config, g_eps, label)`: section 6's rounds, returning a `Stage` (`Q`, `clear`: no
+#   collision left, the `weights` it ended with, `counts`, `history`);
+# * `planner.free_peaks(Q, ts, free)` → $(v_{peak}, a_{peak})$ over the free part, and
+#   `planner.within_limits(Q, ts, v_max, a_max, tol, free)`: both within $(1 + tol)$ of the
+#   limits (tol 5 %);
+# * `planner.reallocation_stage(Q, free, weights, grid, state, target, v_end, config)`: the
+#   stretch, refit and refine rounds above, another `Stage` (its `weights.ts`: the new knot
+#   span; its history: "reallocation k: refine j", round k's j-th rebound round).
 
 # %%
 plain = planner.PlannerConfig(extras=False)
 v_hi, a_lo = 4.5, 3.0
+at_rest = np.zeros(2)                                        # v_end: stop at the goal
+ts_r = plain.ctrl_pt_spacing / v_hi * plain.ts_factor
+weights = planner.CostWeights(ts=ts_r, v_max=v_hi, a_max=a_lo, dist0=plain.dist0,
+                              lambda_smooth=plain.lambda_smooth,
+                              lambda_collision=plain.lambda_collision,
+                              lambda_feasibility=plain.lambda_feasibility,
+                              lambda_fitness=plain.lambda_fitness)
 for seed in range(200):
     g_r, s_r, goal_r = problem(seed)
     state_r = planner.PlanState(s_r)
-    ts_r = plain.ctrl_pt_spacing / v_hi * plain.ts_factor
-    target, is_goal = planner_geometry.local_target(s_r, goal_r, g_r, plain.horizon)
-    path = planner_geometry.reference_path(s_r, target, None, plain.previous_max_offset)
-    Q_i = planner_geometry.initial_spline(state_r, target, np.zeros(2), path, ts_r,
-                           plain.ctrl_pt_spacing / ts_r, a_lo / plain.ts_factor).control_points
-    free_r = (3, len(Q_i) - 3)
-    w_r = planner.CostWeights(ts_r, v_hi, a_lo, plain.dist0, plain.lambda_smooth,
-                        plain.lambda_collision, plain.lambda_feasibility, plain.lambda_fitness)
-    reb = planner.rebound_stage(Q_i, free_r, w_r, g_r, plain, plain.g_eps, "rebound")
-    if not (reb.clear and is_goal) or planner.within_limits(reb.Q, ts_r, v_hi, a_lo, 0.05, free_r):
+    target, is_goal = planner_geometry.local_target(s_r, goal_r, g_r, horizon=plain.horizon)
+    path = planner_geometry.reference_path(s_r, target, previous=None,
+                                           max_offset=plain.previous_max_offset)
+    Q_i = planner_geometry.initial_spline(state_r, target, v_end=at_rest, path=path, ts=ts_r,
+                                          v_ref=plain.ctrl_pt_spacing / ts_r,
+                                          a_ref=a_lo / plain.ts_factor).control_points
+    free_r = (3, len(Q_i) - 3)                               # first and last three: pinned
+    reb = planner.rebound_stage(Q_i, free_r, weights, g_r, config=plain, g_eps=plain.g_eps,
+                                label="rebound")
+    too_fast = not planner.within_limits(reb.Q, ts_r, v_hi, a_lo, tol=plain.feasibility_tol,
+                                         free=free_r)
+    if not (is_goal and reb.clear and too_fast):
         continue
-    real = planner.reallocation_stage(reb.Q, free_r, reb.weights, g_r, state_r, target, np.zeros(2),
-                                plain)
-    if planner.within_limits(real.Q, real.weights.ts, v_hi, a_lo, 0.05, free_r):
+    real = planner.reallocation_stage(reb.Q, free_r, reb.weights, g_r, state=state_r,
+                                      target=target, v_end=at_rest, config=plain)
+    if planner.within_limits(real.Q, real.weights.ts, v_hi, a_lo, tol=plain.feasibility_tol,
+                             free=free_r):
         break
-v_pk, a_pk = planner.free_peaks(reb.Q, ts_r, free_r)
+v_pk, a_pk = planner.free_peaks(reb.Q, ts_r, free=free_r)
 ratio = max(v_pk / v_hi, np.sqrt(a_pk / a_lo))
-print(f"seed {seed}: after the rebound v_peak {v_pk:.2f} m/s, a_peak {a_pk:.2f} m/s^2, "
-      f"ratio {ratio:.3f}; {real.counts.reallocations} reallocation(s): ts {ts_r:.4f} -> "
-      f"{real.weights.ts:.4f} s, rounds {[label for label, _ in real.history]}")
+labels = [label for label, _ in real.history]
+print(f"seed {seed}: after the rebound v_peak {v_pk:.2f} m/s (limit {v_hi}), a_peak "
+      f"{a_pk:.2f} m/s² (limit {a_lo}): ratio {ratio:.3f}")
+print(f"{real.counts.reallocations} reallocation(s): ts {ts_r:.4f} -> {real.weights.ts:.4f} s; "
+      f"rounds {labels}")
 before, after = UniformBSpline(reb.Q, ts_r), UniformBSpline(real.Q, real.weights.ts)
 fig, axes = plt.subplots(1, 3, figsize=(15, 4))
 for sp, name in [(before, "after the rebound"), (after, "after reallocation + refine")]:
@@ -384,40 +453,62 @@ for sp, name in [(before, "after the rebound"), (after, "after reallocation + re
     axes[0].plot(tt, np.linalg.norm(sp.velocity(tt), axis=1), label=name)
     axes[1].plot(tt, np.linalg.norm(sp.acceleration(tt), axis=1), label=name)
     axes[2].plot(*sp.position(tt).T, label=name)
-axes[0].axhline(v_hi, ls=":", color="r"), axes[1].axhline(a_lo, ls=":", color="r")
-axes[0].set_title("speed"), axes[1].set_title("acceleration"), axes[0].legend(fontsize=8)
+axes[0].axhline(v_hi, ls=":", color="r", label="v_max")
+axes[1].axhline(a_lo, ls=":", color="r", label="a_max")
+axes[0].set(xlabel="t (s)", ylabel="speed (m/s)", title="speed")
+axes[1].set(xlabel="t (s)", ylabel="acceleration (m/s²)", title="acceleration")
+axes[0].legend(fontsize=8), axes[1].legend(fontsize=8)
 show_map(axes[2], g_r, s_r, goal_r)
+axes[2].legend(fontsize=8)
+plt.tight_layout()
 plt.show()
 assert ratio > 1 and real.weights.ts >= ratio * ts_r * (1 - 1e-12)   # the first refine kept
 assert not planner_geometry.colliding_runs(real.Q, g_r, plain.collision_step)
 v_s, a_s = sampled_peak_speed_acceleration(after, 2000)
 assert v_s <= 1.05 * v_hi and a_s <= 1.05 * a_lo
+first_rounds = [label for label in labels if label.endswith("refine 0")]
+assert first_rounds == [f"reallocation {k + 1}: refine 0"
+                        for k in range(real.counts.reallocations)]   # one per round, numbered
 
 # %% [markdown]
 # ## 8. The agent's two knobs: $v_{max}$ and $a_{max}$
 #
-# $t_s$ is proportional to $1/v_{max}$, so a higher $v_{max}$ gives a shorter trajectory over
-# the same control points; $a_{max}$ limits how fast it may speed up and brake.
+# $t_s = 0.4 \cdot 1.2 / v_{max}$ is proportional to $1/v_{max}$, so a higher $v_{max}$ gives a
+# shorter trajectory over the same control points; $a_{max}$ limits how fast it may speed up
+# and brake. The plans cruise between $v_{max}/1.2$ (the initial path's speed, dashed) and
+# $v_{max}$ (dotted): above $v_{max}/1.2$ where the rebound lengthened the path around the
+# obstacles of section 1.
 
 # %%
 fig, axes = plt.subplots(1, 2, figsize=(12, 3.5))
-durations = {}
-for v_max in (1.0, 2.5, 4.5):
+durations, cruise = {}, {}
+for v_max, colour in ((1.0, "C0"), (2.5, "C1"), (4.5, "C2")):
     r = planner.replan(planner.PlanState(start), goal, grid, v_max, 6.0)
     tt = np.linspace(0, r.trajectory.duration, 300)
-    axes[0].plot(tt, np.linalg.norm(r.trajectory.velocity(tt), axis=1), label=f"v_max {v_max}")
+    speed = np.linalg.norm(r.trajectory.velocity(tt), axis=1)
+    axes[0].plot(tt, speed, color=colour, label=f"v_max {v_max} m/s")
+    axes[0].axhline(v_max / config.ts_factor, color=colour, ls="--", lw=0.8)
+    axes[0].axhline(v_max, color=colour, ls=":", lw=0.8)
     durations[v_max] = r.trajectory.duration
+    cruise[v_max] = float(np.median(speed[(tt > 0.25 * tt[-1]) & (tt < 0.75 * tt[-1])]))
 for a_max in (6.0, 10.0):
     r = planner.replan(planner.PlanState(start), goal, grid, 4.5, a_max)
     tt = np.linspace(0, r.trajectory.duration, 300)
-    axes[1].plot(tt, np.linalg.norm(r.trajectory.velocity(tt), axis=1), label=f"a_max {a_max}")
+    axes[1].plot(tt, np.linalg.norm(r.trajectory.velocity(tt), axis=1),
+                 label=f"a_max {a_max} m/s²")
     durations[("a", a_max)] = r.trajectory.duration
-axes[0].set_title("speed, a_max = 6"), axes[1].set_title("speed, v_max = 4.5")
-axes[0].legend(), axes[1].legend(), axes[0].set_xlabel("t [s]"), axes[1].set_xlabel("t [s]")
+axes[0].set(title="speed, a_max = 6 m/s² (dashed v_max/1.2, dotted v_max)", xlabel="t (s)",
+            ylabel="speed (m/s)")
+axes[1].set(title="speed, v_max = 4.5 m/s", xlabel="t (s)", ylabel="speed (m/s)")
+axes[0].legend(fontsize=8), axes[1].legend(fontsize=8)
 plt.show()
-print({k: round(v, 2) for k, v in durations.items()})
+print("durations (s):", {k: round(v, 2) for k, v in durations.items()})
+print("cruise (median speed over the middle half), m/s:", {k: round(v, 2) for k, v in
+                                                             cruise.items()})
 assert durations[1.0] > durations[2.5] > durations[4.5]
 assert durations[("a", 10.0)] <= durations[("a", 6.0)]
+for v_max, v in cruise.items():
+    assert 0.95 * v_max / config.ts_factor <= v <= 1.05 * v_max
 
 # %% [markdown]
 # ## 9. Success and time over many maps
@@ -469,10 +560,10 @@ print(f"{n_replans} replans in {time.perf_counter() - t0:.2f} s; "
       f"final distance {np.linalg.norm(state.p - goal):.3f} m")
 fig, ax = plt.subplots(figsize=(7, 7))
 show_map(ax, grid, start, goal)
-for pl in plans[::3]:
-    ax.plot(*pl.T, color="orange", lw=0.8)
+for i, pl in enumerate(plans[::3]):
+    ax.plot(*pl.T, color="orange", lw=0.8, label="every third plan" if i == 0 else None)
 ax.plot(*driven.T, "b-", lw=2, label="driven")
-ax.legend()
+ax.legend(fontsize=8)
 plt.show()
 assert np.linalg.norm(state.p - goal) < 0.05 and not grid.is_occupied(driven).any()
 
@@ -506,10 +597,20 @@ assert stuck.status == "failed" and inside.reason == "start_in_obstacle"
 #   computed by the two-loop recursion in $O(mn)$; a backtracking search picks the step.
 # * Time reallocation stretches time by $r = \max(v_{peak}/v_{max}, \sqrt{a_{peak}/a_{max}})$,
 #   refits the old knots and refines with the fitness term; $v_{max}$ sets the knot span
-#   ($t_s = 0.48/v_{max}$): the learned agent's two knobs change the trajectory.
+#   ($t_s = 0.4 \cdot 1.2/v_{max}$, `ts_factor` 1.2): plans cruise between $v_{max}/1.2$ and
+#   $v_{max}$, and the learned agent's two knobs change the trajectory.
 # * Ours, not EGO's: Euclidean limits, J_c kept in the refine; and, in `planner_extras`
 #   (`extras=True`, the default), a preconditioned L-BFGS, clip pairs, a clear local target,
 #   one retry from the A* path and the cheap lengthen.
+#
+# ## What you should now be able to do
+#
+# * say what each cost term does and what happens without one (exercise 1);
+# * predict a plan's timing from $v_{max}$, $a_{max}$ and the knot span: stopping distance,
+#   peak speed and acceleration under a time stretch (exercises 2 and 6);
+# * find the local target and say where a plan toward it ends (exercise 3);
+# * tell from the numbers which speed limit the planner enforces (exercise 4);
+# * run L-BFGS on the planner's cost and compare settings by their evaluations (exercise 5).
 #
 # ## Exercises
 #
@@ -521,7 +622,10 @@ assert stuck.status == "failed" and inside.reason == "start_in_obstacle"
 #    $v^2 / (2a_{max})$.
 # 3. Shorten the planning horizon to 3 m for a goal 6 m away on an empty map: where is the
 #    local target, and where does the plan end?
-# 4. Plan diagonally on an empty map: is the speed limit $v_{max}$ or $\sqrt2\,v_{max}$?
+# 4. Plan diagonally on an empty map: is the speed limit $v_{max}$ or $\sqrt2\,v_{max}$ (what a
+#    per-axis limit, EGO's, allows)? A default plan cruises at $v_{max}/1.2$, below both, so it
+#    cannot tell: plan with `PlannerConfig(ts_factor=0.6)`, whose initial path cruises at
+#    $v_{max}/0.6$, above both. Where does the plan's peak speed end, and its per-axis peak?
 # 5. Run section 5's `lbfgs` with `memory=1` instead of 16: does it reach the same cost, and
 #    in how many evaluations?
 # 6. Take a plan from section 8 and multiply its knot span by 1.5 without changing the

@@ -379,7 +379,8 @@ def reallocation_stage(Q: np.ndarray, free: tuple[int, int], w: CostWeights,
     J_s + J_d + J_f (to the old knots) + J_c (the pairs, then rebound); lambda_d doubles per
     round (the squared hinge balances J_s slightly above a limit). A refined curve that
     collides is dropped. With ``config.extras`` the same control points at ts * ratio are
-    tried first (planner_extras.lengthen). Q: (N, 2); the Stage's weights.ts is its knot span.
+    tried first (planner_extras.lengthen). Q: (N, 2); the Stage's weights.ts is its knot span;
+    its history labels name the round: "reallocation 2: refine 0" is round 2's first refine.
     """
     counts, history, fix_end = Counts(), [], free[1] < len(Q)
 
@@ -390,7 +391,7 @@ def reallocation_stage(Q: np.ndarray, free: tuple[int, int], w: CostWeights,
         return within_limits(Q, ts, w.v_max, w.a_max, config.feasibility_tol, free) and \
             not planner_geometry.colliding_runs(Q, grid, config.collision_step)
 
-    for _ in range(config.max_reallocations):
+    for k in range(config.max_reallocations):
         if within_limits(Q, w.ts, w.v_max, w.a_max, config.feasibility_tol, free):
             break
         counts += Counts(reallocations=1)
@@ -412,7 +413,7 @@ def reallocation_stage(Q: np.ndarray, free: tuple[int, int], w: CostWeights,
                                      tangents=planner_geometry.reference_tangents(reference))
         refit = fit_bspline(reference, refine.ts, state.v, state.a, v1, a1).control_points
         r = rebound_stage(pin(refit, refine.ts), free, refine, grid, config,
-                          config.refine_g_eps, "refine")
+                          config.refine_g_eps, f"reallocation {k + 1}: refine")
         counts, history = counts + r.counts, history + r.history
         if not r.clear:
             break

@@ -373,8 +373,9 @@ class SACConfig:
     """Steps before each sequence that only warm the GRUs up (recurrent)."""
     buffer_size: int = 100_000
     """Replay capacity in steps."""
-    obs_dtype: str = "float32"
-    """Storage dtype of observations in replay ('int8' is exact for the rover's {-1, 0, 1})."""
+    obs_dtype: str | None = None
+    """Storage dtype of observations in replay ('int8' is exact for the rover's {-1, 0, 1});
+    None: the network ``dtype`` (a float64 agent stores float64 observations exactly)."""
     learning_starts: int = 1000
     """Environment steps with uniform random actions before the first update."""
     updates_per_step: float = 1.0
@@ -441,7 +442,7 @@ class SACAgent:
                                     {"log_alpha": self.log_alpha_grad}, cfg.alpha_lr)
         buffer_cls = SequenceReplayBuffer if cfg.recurrent else ReplayBuffer
         self.buffer = buffer_cls(cfg.buffer_size, self.obs_shape, A,
-                                 obs_dtype=np.dtype(cfg.obs_dtype),
+                                 obs_dtype=np.dtype(cfg.obs_dtype or cfg.dtype),
                                  rng=np.random.default_rng(seeds[2]))
         self.updates = 0
         self.last_update: UpdateRecord | None = None  # the record of the latest update

@@ -38,7 +38,8 @@ def squash_correction(u: np.ndarray) -> np.ndarray:
 
 
 def squash_correction_naive(u: np.ndarray) -> np.ndarray:
-    """log(1 - tanh(u)^2) as written; loses precision (then -inf) for |u| beyond ~9 in float64."""
+    """log(1 - tanh(u)^2) as written; loses precision as |u| grows, then is -inf where tanh(u)
+    rounds to +-1: past |u| ~ 9 in float32, ~ 19 in float64 (tutorial 02 plots it)."""
     return np.log(1.0 - np.tanh(u) ** 2)
 
 

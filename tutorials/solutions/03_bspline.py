@@ -25,7 +25,9 @@ t = np.linspace(0, spline.duration, 400)
 p = spline.position(t)
 
 # %% [markdown]
-# **1.** Each point of the curve is $\sum_k w_k Q_{j+k}$ with weights summing to 1, so
+# ## 1. Affine invariance
+#
+# Each point of the curve is $\sum_k w_k Q_{j+k}$ with weights summing to 1, so
 # $\sum_k w_k (Q_{j+k} + d) = p(t) + d$.
 
 # %%
@@ -35,7 +37,9 @@ assert np.allclose(moved.position(t), p + d)
 print("translated by", d, "- max error", np.abs(moved.position(t) - p - d).max())
 
 # %% [markdown]
-# **2.** $Q_5$ enters segments $j = 2 .. 5$ (those that blend $Q_j .. Q_{j+3}$ with
+# ## 2. Local support
+#
+# $Q_5$ enters segments $j = 2 .. 5$ (those that blend $Q_j .. Q_{j+3}$ with
 # $j \le 5 \le j + 3$), times $[2 t_s, 6 t_s]$; the spline has only 5 segments, so here
 # $[1.0, 2.5]$ s.
 
@@ -48,7 +52,9 @@ print(f"moving Q_5 changes t in [{t_changed.min():.2f}, {t_changed.max():.2f}] s
 assert t_changed.min() >= (5 - 3) * spline.ts - 1e-9 and t_changed.max() <= 6 * spline.ts
 
 # %% [markdown]
-# **3.** `reallocate_time` keeps the number of segments and multiplies the knot span by r,
+# ## 3. Reallocation multiplies the duration by r
+#
+# `reallocate_time` keeps the number of segments and multiplies the knot span by r,
 # so the duration $(N - 3)\,t_s$ grows by exactly r.
 
 # %%

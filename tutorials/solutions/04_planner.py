@@ -38,7 +38,9 @@ for seed in range(100):                             # section 1's problem
         break
 
 # %% [markdown]
-# **1.** Without the collision term nothing pushes the curve out of the obstacles: the
+# ## 1. Without the collision term
+#
+# Without the collision term nothing pushes the curve out of the obstacles: the
 # rebound rounds add pairs, but with $\lambda_c = 0$ they weigh nothing (doubling 0 stays 0),
 # so the curve stays where smoothness and feasibility put it, through the obstacle, and the
 # planner returns an emergency stop with status "failed" (reason "collision").
@@ -50,7 +52,9 @@ print("without the collision term:", blind.status, blind.reason)
 assert blind.status == "failed" and blind.reason == "collision"
 
 # %% [markdown]
-# **2.** From 2 m/s at 4 m/s² the rover stops after $v^2 / (2a) = 0.5$ m.
+# ## 2. The emergency stop's distance
+#
+# From 2 m/s at 4 m/s² the rover stops after $v^2 / (2a) = 0.5$ m.
 
 # %%
 cc = (np.arange(200) + 0.5) * 0.1
@@ -64,7 +68,9 @@ print(f"stopping distance {travel:.3f} m")
 assert abs(travel - 2.0 ** 2 / (2 * 4.0)) < 0.05
 
 # %% [markdown]
-# **3.** The local target is 3 m along the line, (5, 2). Toward an intermediate target only
+# ## 3. A short horizon
+#
+# The local target is 3 m along the line, (5, 2). Toward an intermediate target only
 # the first three control points are fixed, so the plan ends near it, still moving toward
 # the goal, not at rest on it.
 
@@ -80,17 +86,35 @@ assert np.allclose(short.local_target, [5.0, 2.0])
 assert np.linalg.norm(end - short.local_target) < 0.75 and v_end[0] > 0.5
 
 # %% [markdown]
-# **4.** $v_{max}$: the feasibility cost and check use the Euclidean norm $|V_i|$, where EGO's
-# per-axis box would let a diagonal reach $\sqrt2\,v_{max}$.
+# ## 4. Which speed limit: v_max or sqrt(2) v_max?
+#
+# $v_{max}$. With `ts_factor=0.6` the initial path cruises at $2.0 / 0.6 = 3.33$ m/s, above
+# both candidates ($v_{max} = 2$, $\sqrt2\,v_{max} = 2.83$). The feasibility cost then pulls
+# the speed down, and it stops where its penalty stops: at $|V_i| = v_{max}$, the Euclidean
+# norm. The plan's peak speed ends at $v_{max}$, with $v_{max}/\sqrt2 = 1.41$ m/s per axis;
+# under EGO's per-axis box each axis could reach 2 m/s, a speed of 2.83 m/s.
 
 # %%
-diag = planner.replan(planner.PlanState([1.0, 1.0]), [15.0, 15.0], empty, 2.0, 6.0)
-v_peak = sampled_peak_speed_acceleration(diag.trajectory)[0]
-print(f"diagonal peak speed {v_peak:.2f} m/s for v_max = 2.0")
-assert v_peak <= 2.0 * 1.05
+v_max = 2.0
+eager = planner.PlannerConfig(ts_factor=0.6)
+diag = planner.replan(planner.PlanState([1.0, 1.0]), [15.0, 15.0], empty, v_max, 6.0,
+                      config=eager)
+tt = np.linspace(0.0, diag.trajectory.duration, 2001)
+vel = diag.trajectory.velocity(tt)
+v_peak = np.linalg.norm(vel, axis=1).max()
+axis_peak = np.abs(vel).max()
+print(f"initial path cruises at {v_max / eager.ts_factor:.2f} m/s; the plan's peak speed "
+      f"{v_peak:.3f} m/s, per axis {axis_peak:.3f} m/s (v_max = {v_max}, sqrt(2) v_max = "
+      f"{np.sqrt(2) * v_max:.2f})")
+assert diag.status == "ok"
+assert 0.95 * v_max <= v_peak <= 1.05 * v_max              # the limit is reached: v_max ...
+assert v_peak < 0.8 * np.sqrt(2) * v_max                   # ... and not sqrt(2) v_max
+assert abs(axis_peak - v_max / np.sqrt(2)) < 0.05 * v_max  # each axis below v_max
 
 # %% [markdown]
-# **5.** With one pair L-BFGS still converges (the cost is convex, and every step is a
+# ## 5. L-BFGS with one correction pair
+#
+# With one pair L-BFGS still converges (the cost is convex, and every step is a
 # descent step), to the same cost, but it needs more evaluations than with 16: its H knows
 # only the last step's curvature.
 
@@ -99,11 +123,12 @@ Q0 = result.history[0][1]
 cfg = planner.PlannerConfig()
 lo, hi = 3, len(Q0) - 3
 runs = planner_geometry.colliding_runs(Q0, grid, cfg.collision_step)
-pairs, _ = planner_geometry.make_pairs(Q0, grid, runs, (lo, hi), planner.CollisionPairs.empty(),
-                                       cfg)
+pairs, _ = planner_geometry.make_pairs(Q0, grid, runs, free=(lo, hi),
+                                       pairs=planner.CollisionPairs.empty(), config=cfg)
 ts0 = cfg.ctrl_pt_spacing / 2.5 * cfg.ts_factor
-w0 = planner.CostWeights(ts0, 2.5, 6.0, cfg.dist0, cfg.lambda_smooth, cfg.lambda_collision,
-                   cfg.lambda_feasibility, pairs=pairs)
+w0 = planner.CostWeights(ts=ts0, v_max=2.5, a_max=6.0, dist0=cfg.dist0,
+                         lambda_smooth=cfg.lambda_smooth, lambda_collision=cfg.lambda_collision,
+                         lambda_feasibility=cfg.lambda_feasibility, pairs=pairs)
 
 
 def f_free(x):
@@ -122,7 +147,9 @@ assert abs(runs_m[1].f - runs_m[16].f) <= 1e-5 * runs_m[16].f     # measured: 4e
 assert runs_m[1].evaluations > runs_m[16].evaluations
 
 # %% [markdown]
-# **6.** The same control points with knot span $1.5\,t_s$ trace the same path 1.5 times more
+# ## 6. Stretching the knot span
+#
+# The same control points with knot span $1.5\,t_s$ trace the same path 1.5 times more
 # slowly: speeds divide by 1.5, accelerations by $1.5^2 = 2.25$, the duration multiplies by
 # 1.5 — the reason EGO's ratio has a square root on the acceleration.
 

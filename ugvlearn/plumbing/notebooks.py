@@ -5,7 +5,8 @@ scripts): a line ``# %%`` starts a code cell, ``# %% [markdown]`` a markdown cel
 are comments. :func:`percent_to_notebook` turns one into an nbformat-4 notebook (a dict, written
 as JSON); :func:`write_notebooks` converts every tutorial and, into ``DIR/solutions``, the
 exercises' solutions, and can execute them (that needs ``nbclient`` and ``ipykernel``: the
-``test`` extra). Read :func:`percent_to_notebook` first.
+``test`` extra), with a progress bar; what the kernels print to their own stderr (the same
+warnings at every kernel start) is shown once. Read :func:`percent_to_notebook` first.
 """
 
 from __future__ import annotations
@@ -14,6 +15,10 @@ import json
 import os
 import pathlib
 import re
+import sys
+import tempfile
+
+from ugvlearn.plumbing.progress import progress_bar
 
 CELL = re.compile(r"^# %%(.*)$")
 """A cell marker: ``# %%``, optionally followed by `` [markdown]`` or a title."""
@@ -83,12 +88,13 @@ def tutorials_dir() -> pathlib.Path:
 
 
 def write_notebooks(out: str, source: str | None = None, execute: bool = False,
-                    small: bool = False, timeout: int = 600) -> list[str]:
+                    small: bool = False, timeout: int = 600, progress: bool = True) -> list[str]:
     """Convert ``source/NN_*.py`` (default: :func:`tutorials_dir`) to ``out/NN_*.ipynb`` and
     ``source/solutions/NN_*.py`` to ``out/solutions/NN_*.ipynb``; return the paths written.
 
     ``execute``: run each notebook (``nbclient``) in ``out`` so that it is handed out with its
-    figures; ``small`` sets ``UGVLEARN_SMALL=1`` for it (the sizes CI uses)."""
+    figures, under a progress bar (``progress``); each line the kernels write to their stderr
+    is shown once. ``small`` sets ``UGVLEARN_SMALL=1`` for them (the sizes CI uses)."""
     src = pathlib.Path(source) if source else tutorials_dir()
     files = sorted(src.glob("[0-9]*.py")) + sorted((src / "solutions").glob("[0-9]*.py"))
     if not files:
@@ -99,23 +105,35 @@ def write_notebooks(out: str, source: str | None = None, execute: bool = False,
         except ImportError:
             raise ValueError("executing notebooks needs nbclient and ipykernel: "
                              "pip install -e '.[test]'") from None
-    written = []
-    for path in files:
-        nb = percent_to_notebook(path.read_text())
-        sub = "solutions" if path.parent.name == "solutions" else ""
-        dest = pathlib.Path(out, sub, path.stem + ".ipynb")
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        if execute:
-            nb = _execute(nbclient, nb, dest.parent, small, timeout)
-        tmp = dest.with_suffix(".ipynb.tmp")
-        tmp.write_text(json.dumps(nb, indent=1, ensure_ascii=False) + "\n")
-        os.replace(tmp, dest)
-        written.append(str(dest))
+    written, shown = [], set()
+    bar = progress_bar(len(files), enabled=execute and progress, desc="notebooks", unit="nb")
+    try:
+        for path in files:
+            nb = percent_to_notebook(path.read_text())
+            sub = "solutions" if path.parent.name == "solutions" else ""
+            dest = pathlib.Path(out, sub, path.stem + ".ipynb")
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            if execute:
+                bar.set_postfix_str(str(pathlib.Path(sub, path.stem)))
+                nb, kernel_err = _execute(nbclient, nb, dest.parent, small, timeout)
+                for line in kernel_err.splitlines():
+                    if line.strip() and line not in shown:     # each kernel says the same
+                        shown.add(line)
+                        bar.write(line, file=sys.stderr)
+            tmp = dest.with_suffix(".ipynb.tmp")
+            tmp.write_text(json.dumps(nb, indent=1, ensure_ascii=False) + "\n")
+            os.replace(tmp, dest)
+            written.append(str(dest))
+            bar.update()
+    finally:
+        bar.close()
     return written
 
 
-def _execute(nbclient, nb: dict, cwd: pathlib.Path, small: bool, timeout: int) -> dict:
-    """Run ``nb`` in ``cwd`` with nbclient (which needs an ``nbformat`` node) and return it."""
+def _execute(nbclient, nb: dict, cwd: pathlib.Path, small: bool, timeout: int
+             ) -> tuple[dict, str]:
+    """Run ``nb`` in ``cwd`` with nbclient (which needs an ``nbformat`` node); return it and
+    what its kernel wrote to its own stderr (not the notebook's outputs: those are in it)."""
     import nbformat
 
     node = nbformat.reads(json.dumps(nb), as_version=4)
@@ -123,12 +141,16 @@ def _execute(nbclient, nb: dict, cwd: pathlib.Path, small: bool, timeout: int) -
     if small:
         os.environ["UGVLEARN_SMALL"] = "1"
     try:
-        nbclient.NotebookClient(node, timeout=timeout, kernel_name="python3",
-                                resources={"metadata": {"path": str(cwd)}}).execute()
+        with tempfile.TemporaryFile("w+") as kernel_err:
+            nbclient.NotebookClient(node, timeout=timeout, kernel_name="python3",
+                                    resources={"metadata": {"path": str(cwd)}}
+                                    ).execute(stderr=kernel_err)
+            kernel_err.seek(0)
+            err = kernel_err.read()
     finally:
         if small:
             if old is None:
                 os.environ.pop("UGVLEARN_SMALL")
             else:
                 os.environ["UGVLEARN_SMALL"] = old
-    return json.loads(nbformat.writes(node))
+    return json.loads(nbformat.writes(node)), err
