@@ -95,6 +95,7 @@ def load_benchmark(name: str):
         spec = importlib.util.spec_from_file_location(f"_bench_{name}",
                                                       os.path.join(folder, f"{name}.py"))
         module = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = module         # dataclasses look their module up there
         spec.loader.exec_module(module)
         return module
     finally:

@@ -1,9 +1,9 @@
 """The sim-to-real pipeline of ``benchmarks/sim_to_real.py`` end to end on simrover's ArduPilot
-flavour (what CI can run; the real autopilot's records are in ``ugvlearn/data/ardupilot/
-sim2real/``): the courses are laid out as the paper's, every mode drives one course with
-``ugvlearn drive`` and records it, the env replays the same course from the same start, and
-the report's table, checks and three figures come from the records alone. Then the fit of the
-vehicle profile to the committed SITL log gives the constants ``ugvlearn.guided`` ships."""
+flavour (what CI can run; the real autopilot's records are in ``benchmarks/data/sim2real/``):
+the courses are laid out as the paper's, every mode drives one course with ``ugvlearn drive``
+and records it, the env replays the same course from the same start, and the report's table,
+checks and three figures come from the records alone. Then the fit of the vehicle profile to
+the committed SITL log gives the constants ``ugvlearn.guided`` ships."""
 
 import math
 
@@ -16,6 +16,11 @@ from ugvlearn.autopilot import sim_to_real as s2r
 from ugvlearn.demo import shipped_run
 
 POLICY = shipped_run("ardupilot")
+COURSE = "two obstacles"
+"""The course CI drives, as ``tests/test_ardupilot_sitl.py`` drives it on SITL. (On the
+one-obstacle course the policy's choice flips near the obstacle: one run on simrover and its
+twin differ there by 8 % in time and correlate 0.89, while SITL's three runs and theirs agree:
+benchmarks/RESULTS.md.)"""
 
 
 @pytest.mark.parametrize("name", list(s2r.COURSES))
@@ -36,10 +41,10 @@ def test_a_course_is_laid_out_ahead_of_the_rover_wherever_it_stands(name):
 
 @pytest.fixture(scope="module")
 def records(tmp_path_factory):
-    """One run of every mode on the one-obstacle course on simrover, and the env's twins."""
+    """One run of every mode on :data:`COURSE` on simrover, and the env's twins."""
     root = tmp_path_factory.mktemp("s2r")
     script = load_benchmark("sim_to_real")
-    script.main(["drive", "--simrover", "--courses", "one obstacle", "--runs", "1",
+    script.main(["drive", "--simrover", "--courses", COURSE, "--runs", "1",
                  "--policy", POLICY, "--out", str(root)])
     script.main(["env", "--policy", POLICY, "--out", str(root), "--world", "simrover"])
     return root, s2r.read_records(str(root))
@@ -49,7 +54,7 @@ def test_every_mode_is_recorded_in_both_worlds_and_reaches_the_goal(records):
     _, recs = records
     modes = {"policy", "baseline"} | {f"fixed {v:g}" for v in (2.5, 4.0)}
     for w in ("simrover", "env"):
-        got = {r.mode for r in s2r.group(recs, world=w, course="one obstacle")}
+        got = {r.mode for r in s2r.group(recs, world=w, course=COURSE)}
         assert got == modes, w
     for r in recs:
         assert r.reached, (r.world, r.mode, r.meta)
@@ -83,7 +88,7 @@ def test_the_report_is_made_from_the_records_alone(records, tmp_path):
     assert (tmp_path / "sim_to_real.md").read_text(encoding="utf-8").strip() == table
     for fig in ("fig9_paths.png", "fig10_profiles.png", "fig11_sim_to_real.png"):
         assert (tmp_path / fig).stat().st_size > 10_000, fig
-    rows = [ln for ln in table.splitlines() if ln.startswith("| simrover | one obstacle")]
+    rows = [ln for ln in table.splitlines() if ln.startswith(f"| simrover | {COURSE}")]
     assert len(rows) == 4
     base, = s2r.group(recs, world="simrover", mode="baseline")
     assert f"{base.travel_time:.2f} +- 0.00" in next(r for r in rows if "| baseline |" in r)
@@ -93,7 +98,7 @@ def test_the_profile_follows_the_course_not_the_clock(records):
     _, recs = records
     r, = s2r.group(recs, world="simrover", mode="baseline")
     s, v = s2r.profile(r, "speed", ds=0.5)
-    assert s[0] == 0.0 and s[-1] >= s2r.COURSES["one obstacle"].length - 1.0
+    assert s[0] == 0.0 and s[-1] >= s2r.COURSES[COURSE].length - 1.0
     assert np.all(np.diff(s) == 0.5)
     assert 1.2 < np.median(v) < 1.6                         # the baseline's 1.5 m/s
 

@@ -322,8 +322,10 @@ def plot_paths(records: list[Record], path: str | None = None, vehicle: str = "s
         ax.set_title(c)
         ax.set_xlabel("along the course (m)")
         ax.set_ylabel("across (m)")
-    handles, labels = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="upper center", ncol=len(labels), fontsize=8)
+    handles, labels = max((ax.get_legend_handles_labels() for ax in axes[0]),
+                          key=lambda hl: len(hl[1]))
+    if labels:                              # one legend above the courses
+        fig.legend(handles, labels, loc="upper center", ncol=len(labels), fontsize=8)
     return _finish(fig, path, top=0.88)
 
 
