@@ -121,17 +121,19 @@ def test_sitl_and_simrover_agree(tmp_path, angle, mode, use_map):
 @pytest.mark.parametrize("name", ["two obstacles"])
 def test_sitl_sim_to_real_on_a_course_of_the_paper(tmp_path, name):
     """The paper's real-world test and its sim-to-real check (§V-C, §V-D) on one of its
-    courses, one run per mode, as ``benchmarks/sim_to_real.py`` drives all three courses three
-    times (needs SITL with ``ugvlearn/data/ardupilot/ugvlearn.parm`` among its defaults): the
-    ArduPilot policy reaches the goal clear of the obstacles, >= 20 % faster than the baseline
-    and >= 5 % faster than its slowest level, and its twin in the training env takes within
-    10 % of its time with a speed profile correlated >= 0.9."""
+    courses, three runs per mode, as ``benchmarks/sim_to_real.py`` drives all three courses
+    (needs SITL with ``ugvlearn/data/ardupilot/ugvlearn.parm`` among its defaults; about 6
+    min): the ArduPilot policy reaches the goal clear of the obstacles, >= 20 % faster than the
+    baseline and >= 5 % faster than its slowest level, and its twins in the training env take
+    within 10 % of its time with speed profiles correlated >= 0.9, on the mean over the runs
+    (one run alone may correlate less: its choice can flip near an obstacle in one world and
+    not in the other; 0.86-1.00 in the records of benchmarks/data/sim2real/)."""
     from ugvlearn.autopilot import sim_to_real as s2r
     from ugvlearn.env import ugvlearn_autopilot
 
     script = load_benchmark("sim_to_real")
     policy = shipped_run("ardupilot")
-    script.main(["drive", "--connect", SITL_URL, "--courses", name, "--runs", "1",
+    script.main(["drive", "--connect", SITL_URL, "--courses", name, "--runs", "3",
                  "--policy", policy, "--out", str(tmp_path)])
     recs = s2r.read_records(str(tmp_path))
     assert recs[0].meta["limits"]["ATC_ACCEL_MAX"] == ugvlearn_autopilot().ATC_ACCEL_MAX, \
