@@ -31,7 +31,8 @@ sys.path.insert(0, os.path.join(HERE, "..", "tests"))
 
 from rover_helpers import drive_cli, read_pose, tcp_simrover  # noqa: E402
 
-from ugvlearn import env, guided, world  # noqa: E402
+from ugvlearn import env, guided  # noqa: E402
+from ugvlearn.autopilot import mapfile  # noqa: E402
 from ugvlearn.autopilot import sim_to_real as s2r  # noqa: E402
 from ugvlearn.autopilot.drive.policy import load_policy, load_run_env  # noqa: E402
 from ugvlearn.autopilot.simrover.vehicle import SimRoverConfig  # noqa: E402
@@ -54,7 +55,7 @@ def drive_one(url: str | None, course: str, mode: str, fixed, policy: str, rec_d
     label = f"{course} / {mode} / {os.path.basename(rec_dir)}"
 
     def run(u: str, wm) -> int:
-        world.save_map(os.path.join(rec_dir, "course.npz"), wm)
+        mapfile.save_map(os.path.join(rec_dir, "course.npz"), wm)
         proc = drive_cli(["--connect", u, "--map", os.path.join(rec_dir, "course.npz"),
                           "--out", rec_dir, "--label", label, "--max-time", "90",
                           "--wait-ready", "120", *how], timeout=300)

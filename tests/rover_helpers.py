@@ -15,9 +15,10 @@ import time
 import numpy as np
 
 from ugvlearn.autopilot.drive import loop as drive
+from ugvlearn.autopilot.mapfile import save_map
 from ugvlearn.autopilot.simrover import maps as sim_maps
 from ugvlearn.autopilot.simrover import vehicle as simrover
-from ugvlearn.world import World, WorldMap, save_map
+from ugvlearn.world import World, WorldMap
 
 
 def free_port(kind=socket.SOCK_DGRAM) -> int:

@@ -31,6 +31,7 @@ from rover_helpers import (
 )
 
 from ugvlearn import guided, world
+from ugvlearn.autopilot import mapfile
 from ugvlearn.autopilot.drive import loop as drive
 from ugvlearn.autopilot.mavlink import client as mavlink
 from ugvlearn.autopilot.mavlink import protocol
@@ -115,7 +116,7 @@ def arrive(tmp_path, angle, fixed=None, policy=None, density=0.06, max_speed=4.5
     """Drive a course (goal at ``angle`` deg to the heading) with the CLI; returns
     (process, sim, track, speed log)."""
     wm = course(angle=angle, distance=distance, density=density, seed=seed)
-    world.save_map(tmp_path / "course.npz", wm)
+    mapfile.save_map(tmp_path / "course.npz", wm)
     with tcp_simrover(wm) as (sim, url):
         log = SpeedLog(sim)
         args = ["--connect", url, "--map", str(tmp_path / "course.npz"), "--out",
@@ -210,7 +211,7 @@ def braking_ok(rows, decel=1.0, reaction=0.5):
 def test_timeout_stops_like_a_stop(tmp_path):
     """Issue 18: after --max-time the rover reached 5.26 m/s and tripped the geofence."""
     wm = course(angle=0, distance=40.0, density=0.0)
-    world.save_map(tmp_path / "m.npz", wm)
+    mapfile.save_map(tmp_path / "m.npz", wm)
     with tcp_simrover(wm) as (sim, url):
         log = SpeedLog(sim)
         proc = drive_cli(["--connect", url, "--map", str(tmp_path / "m.npz"), "--fixed", "3,6",
@@ -224,7 +225,7 @@ def test_timeout_stops_like_a_stop(tmp_path):
 
 def test_ctrl_c_stops_within_the_braking_distance(tmp_path):
     wm = course(angle=0, distance=40.0, density=0.0)
-    world.save_map(tmp_path / "m.npz", wm)
+    mapfile.save_map(tmp_path / "m.npz", wm)
     with tcp_simrover(wm) as (sim, url):
         log = SpeedLog(sim)
         proc = subprocess.Popen([sys.executable, "-m", "ugvlearn", "drive", "--connect", url,
@@ -382,7 +383,7 @@ def test_frozen_autopilot_is_held_and_disarmed_when_it_wakes(tmp_path):
 def test_killed_autopilot_is_reported_and_retried_until_the_deadline(tmp_path):
     """Issue 18: a killed autopilot gave chained tracebacks and 13 s to exit."""
     port = free_port(socket.SOCK_STREAM)
-    world.save_map(tmp_path / "m.npz", course(angle=0, distance=40.0, density=0.0))
+    mapfile.save_map(tmp_path / "m.npz", course(angle=0, distance=40.0, density=0.0))
     sim = subprocess.Popen([sys.executable, "-m", "ugvlearn", "simrover", "--autopilot",
                             "ardupilot", "--listen", f"tcp:127.0.0.1:{port}", "--map",
                             str(tmp_path / "m.npz"), "--duration", "60"],
@@ -418,7 +419,7 @@ def test_a_rover_within_its_radius_of_a_known_obstacle_has_collided(tmp_path):
                              wm.start, wm.goal, wm.start_yaw, np.array(hit))
     blocked = world.WorldMap(OccupancyGrid(blocked.grid.occupied, 0.1, wm.grid.origin),
                              wm.start, wm.goal, wm.start_yaw, np.array(hit))
-    world.save_map(tmp_path / "hit.npz", blocked)
+    mapfile.save_map(tmp_path / "hit.npz", blocked)
     with tcp_simrover(wm) as (sim, url):
         proc = drive_cli(["--connect", url, "--map", str(tmp_path / "hit.npz"), "--fixed",
                           "1.5,6", "--out", str(tmp_path / "t")])
@@ -443,7 +444,7 @@ def test_no_plan_from_here_stops_instead_of_waiting_for_max_time(tmp_path):
     g = world.rasterise(local, world.MapConfig(width=wm.grid.size[0], height=wm.grid.size[1]))
     closed = world.WorldMap(OccupancyGrid(g.occupied, 0.1, wm.grid.origin), wm.start, goal,
                             wm.start_yaw, np.array(ring))
-    world.save_map(tmp_path / "closed.npz", closed)
+    mapfile.save_map(tmp_path / "closed.npz", closed)
     with tcp_simrover(wm) as (sim, url):
         t0 = time.monotonic()
         proc = drive_cli(["--connect", url, "--map", str(tmp_path / "closed.npz"), "--fixed",
@@ -469,7 +470,7 @@ def test_negative_goal_and_map_placement(tmp_path):
     moved = drive.shift_map(simrover.demo_map(), (-5.0, -6.0))
     assert np.allclose(moved.start, 0.0) and np.allclose(moved.goal, [10.0, 0.0])
     assert np.allclose(moved.grid.origin, [-5.0, -6.0]) and moved.grid.is_occupied([5.0, 0.4])
-    world.save_map(tmp_path / "demo.npz", simrover.demo_map())
+    mapfile.save_map(tmp_path / "demo.npz", simrover.demo_map())
     start = course(density=0.0)                    # an open map: the rover starts at (0, 0)
     with tcp_simrover(start) as (sim, url):
         proc = drive_cli(["--connect", url, "--map", str(tmp_path / "demo.npz"),

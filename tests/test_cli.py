@@ -110,16 +110,23 @@ def test_the_demos_precomputed_results_are_what_evaluate_computes():
         assert fresh[name] == metrics[name][:2], name
 
 
+def two_map_report() -> dict:
+    """``evaluate.compare``'s report of a policy and the baseline that both reach the goal on
+    two maps: what a stubbed ``evaluate.evaluate`` returns."""
+    from ugvlearn import evaluate
+
+    metrics = [{"outcome": "goal", "time": 9.0, "speed": 3.0, "score": 0.5, "mean_v_max": 3.0,
+                "mean_a_max": 6.0}] * 2
+    return evaluate.compare({"fixed 1.5,6": metrics, "policy": metrics}, evaluate.EvalConfig())
+
+
 def test_evaluate_runs_the_rules_by_default_and_reads_the_final_set(tmp_path, monkeypatch,
                                                                     capsys):
     """`ugvlearn evaluate RUN` hands the rules, the set and its size to the evaluation:
     rules unless --no-rules, all maps of --set-name (final: 500) unless --maps."""
     from ugvlearn import demo, evaluate
 
-    metrics = [{"outcome": "goal", "time": 9.0, "speed": 3.0, "score": 0.5, "mean_v_max": 3.0,
-                "mean_a_max": 6.0}] * 2
-    report = evaluate.compare({"fixed 1.5,6": metrics, "policy": metrics},
-                              evaluate.EvalConfig())
+    report = two_map_report()
     seen = []
     monkeypatch.setattr(evaluate, "evaluate", lambda policy, env, ecfg, out, **kw:
                         seen.append((ecfg.eval_set, ecfg.maps, kw["include_rules"])) or report)
@@ -379,10 +386,7 @@ def test_the_evaluation_cache_is_where_cachedir_says(tmp_path, monkeypatch):
     from ugvlearn import demo, evaluate, train
     from ugvlearn.plumbing import cachedir
 
-    metrics = [{"outcome": "goal", "time": 9.0, "speed": 3.0, "score": 0.5, "mean_v_max": 3.0,
-                "mean_a_max": 6.0}] * 2
-    report = evaluate.compare({"fixed 1.5,6": metrics, "policy": metrics},
-                              evaluate.EvalConfig())
+    report = two_map_report()
     seen = []
     monkeypatch.setattr(evaluate, "evaluate", lambda policy, env, ecfg, out, **kw:
                         seen.append(kw["cache_dir"]) or report)

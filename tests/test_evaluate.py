@@ -1,6 +1,6 @@
 """ugvlearn.evaluate as a user meets it (issue 31): intervals that stay where the mean can be,
 aligned terminal tables, a bar that counts the work left, bad input stopped before any work,
-a rule left out said, figures a reader need not guess at; and world.load_map's one line, the
+a rule left out said, figures a reader need not guess at; and mapfile.load_map's one line, the
 licence."""
 
 import os
@@ -15,6 +15,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 
 import ugvlearn
 from ugvlearn import cli, demo, evaluate, figures, world
+from ugvlearn.autopilot import mapfile
 from ugvlearn.env import EnvConfig
 
 REPO = pathlib.Path(ugvlearn.__file__).parent.parent
@@ -167,7 +168,7 @@ def test_a_file_that_is_not_a_map_is_one_line_that_never_suggests_allow_pickle(t
     broken.write_bytes(broken.read_bytes()[:200])
     for path in (text, broken, pathlib.Path(demo.shipped_run(), "policy.npz")):
         with pytest.raises(ValueError) as e:
-            world.load_map(str(path))
+            mapfile.load_map(str(path))
         message = str(e.value)
         assert message.startswith(f"'{path}' is not a ugvlearn map") and "\n" not in message
         assert "pickle" not in message

@@ -21,6 +21,7 @@ import pytest
 from rover_helpers import ignore_sigint
 
 from ugvlearn import world
+from ugvlearn.autopilot import mapfile
 from ugvlearn.autopilot.drive import loop as drive
 from ugvlearn.autopilot.mavlink import client as mavlink
 from ugvlearn.autopilot.mavlink import params as mavlink_params
@@ -252,7 +253,7 @@ def test_lidar_and_obstacle_distance_round_trip():
 
 def test_map_file_round_trip(tmp_path):
     wm = world.map_from_seed(3, 20, world.MapConfig(width=20, height=20, goal_distance=(8, 10)))
-    world.save_map(tmp_path / "m.npz", wm)
+    mapfile.save_map(tmp_path / "m.npz", wm)
     back = simrover.map_from_arg(str(tmp_path / "m.npz"))
     assert np.array_equal(back.grid.occupied, wm.grid.occupied)
     assert np.allclose(back.goal, wm.goal) and back.start_yaw == wm.start_yaw
@@ -298,7 +299,7 @@ def test_drive_ten_metres_around_an_obstacle(autopilot, map_source, tmp_path):
 def test_cli_functions_drive_a_subprocess_simrover(tmp_path):
     """``simrover.run`` in a subprocess (listening), ``drive.run`` here (udpout)."""
     port = free_port()
-    world.save_map(tmp_path / "demo.npz", simrover.demo_map())
+    mapfile.save_map(tmp_path / "demo.npz", simrover.demo_map())
     sim = subprocess.Popen([sys.executable, "-m", "ugvlearn", "simrover", "--listen",
                             f"127.0.0.1:{port}", "--autopilot", "ardupilot", "--map",
                             str(tmp_path / "demo.npz"), "--duration", "40"],

@@ -164,7 +164,7 @@ def _sac_config(plain_nn, **kw):
 
 
 def test_fast_and_plain_sac_networks_agree():
-    """The conv+GRU actor and critic of ``sac.build_networks`` (plain) and their fast twins
+    """The conv+GRU actor and critic of ``critic.build_actor_critics`` (plain) and their fast twins
     (``accelerate``), built from the same seed: same parameters, and outputs and gradients
     equal to rounding (float64); the fast ones share one im2col, the plain ones recompute it."""
     obs_shape, A, T, B = (3, 13, 13), 2, 4, 3

@@ -9,7 +9,7 @@ it known: the hardest case) and plans between free points 5-7 m apart.
 import numpy as np
 import pytest
 
-from ugvlearn import lbfgs, planner, planner_extras, planner_geometry
+from ugvlearn import bspline, lbfgs, planner, planner_extras, planner_geometry
 from ugvlearn.bspline import UniformBSpline, sampled_peak_speed_acceleration
 from ugvlearn.grid import OccupancyGrid
 from ugvlearn.world import RoverConfig, generate_map
@@ -236,20 +236,20 @@ def test_free_peaks_skip_only_the_boundary_derivatives():
     N, ts = 12, 0.5
     Q = np.zeros((N, 2))
     Q[:, 0] = np.arange(N) * 0.1
-    base = planner.free_peaks(Q, ts)
+    base = bspline.free_peaks(Q, ts)
     np.testing.assert_allclose(base, [0.2, 0.0], atol=1e-12)
     # V_0, A_0 (start) and V_{N-2}, A_{N-3} (end) involve only fixed points: Q_0 and Q_{N-1}
     # appear in nothing else, so moving them changes nothing; every other point counts.
     for i in range(N):
         bumped = Q.copy()
         bumped[i, 1] += 1.0
-        changed = not np.allclose(planner.free_peaks(bumped, ts), base)
+        changed = not np.allclose(bspline.free_peaks(bumped, ts), base)
         assert changed == (1 <= i <= N - 2)
     rng = np.random.default_rng(0)
     R = rng.normal(size=(N, 2))
     V = np.linalg.norm(np.diff(R, axis=0), axis=1) / ts
     A = np.linalg.norm(np.diff(R, n=2, axis=0), axis=1) / ts ** 2
-    np.testing.assert_allclose(planner.free_peaks(R, ts), [V[2:N - 3].max(), A[1:N - 3].max()])
+    np.testing.assert_allclose(bspline.free_peaks(R, ts), [V[2:N - 3].max(), A[1:N - 3].max()])
 
 
 def test_grid_segments_hit_matches_fine_sampling():

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ugvlearn import optim, replay, sac, sac_loop, sac_presets
+from ugvlearn import critic, optim, replay, sac, sac_loop, sac_presets
 from ugvlearn import squashed_gaussian as sg
 from ugvlearn.pendulum import Pendulum
 from ugvlearn.plumbing import atomic
@@ -190,12 +190,12 @@ def test_polyak_moves_the_target_a_fraction_tau():
     target = {"w": rng.normal(size=(3, 4)), "b": rng.normal(size=4)}
     before = {k: v.copy() for k, v in target.items()}
     w_ref = target["w"]
-    sac.polyak_update(target, online, 0.005)
+    optim.polyak_update(target, online, 0.005)
     assert target["w"] is w_ref  # in place
     for k in online:
         np.testing.assert_allclose(target[k] - before[k], 0.005 * (online[k] - before[k]),
                                    rtol=1e-10, atol=1e-14)
-    sac.polyak_update(target, online, 1.0)
+    optim.polyak_update(target, online, 1.0)
     for k in online:
         np.testing.assert_array_equal(target[k], online[k])
 
@@ -500,7 +500,7 @@ def test_presets():
                                                                           0.005, 512)
     assert p.alpha0 == 0.2 and p.target_entropy is None
     assert sac_presets.paper_config(target_entropy=0.2).target_entropy == 0.2
-    actor, c1, _ = sac.build_networks((2, 84, 84), 2, p, np.random.default_rng(0))
+    actor, c1, _ = critic.build_actor_critics((2, 84, 84), 2, p, np.random.default_rng(0))
     shapes = [v.shape for v in actor.params.values()]
     assert (32, 2, 8, 8) in shapes and (512, 3136) in shapes and (1536, 256) in shapes
     assert shapes[-2:] == [(4, 128), (4,)]  # mean and log-std of 2 actions, no final Tanh
@@ -508,7 +508,7 @@ def test_presets():
     small = sac_presets.small_conv_config()
     assert (small.actor_lr, small.critic_lr) == (p.actor_lr, p.critic_lr)  # Table 4's rates
     w = sac_presets.SMALL_CONV_WINDOW
-    a_lap, _, _ = sac.build_networks((3, w, w), 2, small, np.random.default_rng(0))
+    a_lap, _, _ = critic.build_actor_critics((3, w, w), 2, small, np.random.default_rng(0))
     assert a_lap.num_params() < actor.num_params() / 4
     for cfg in (p, small, sac_presets.pendulum_config(), sac_presets.pendulum_config(True)):
         assert sac.SACConfig.from_dict(json.loads(cfg.to_json())) == cfg

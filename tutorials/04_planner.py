@@ -49,7 +49,7 @@ import time
 import matplotlib.pyplot as plt
 import numpy as np
 
-from ugvlearn import lbfgs, planner, planner_extras, planner_geometry
+from ugvlearn import bspline, lbfgs, planner, planner_extras, planner_geometry
 from ugvlearn.bspline import UniformBSpline, curve_points, sampled_peak_speed_acceleration
 from ugvlearn.gradcheck import numeric_gradient, relative_error
 from ugvlearn.grid import OccupancyGrid
@@ -401,8 +401,8 @@ assert not planner_geometry.trajectory_collides(result.trajectory, grid, 0.02)
 # * a `CostWeights` (section 5) without pairs, and `planner.rebound_stage(Q, free, weights,
 #   grid, config, g_eps, label)`: section 6's rounds, returning a `Stage` (`Q`, `clear`: no
 #   collision left, the `weights` it ended with, `counts`, `history`);
-# * `planner.free_peaks(Q, ts, free)` → $(v_{peak}, a_{peak})$ over the free part, and
-#   `planner.within_limits(Q, ts, v_max, a_max, tol, free)`: both within $(1 + tol)$ of the
+# * `bspline.free_peaks(Q, ts, free)` → $(v_{peak}, a_{peak})$ over the free part, and
+#   `bspline.within_limits(Q, ts, v_max, a_max, tol, free)`: both within $(1 + tol)$ of the
 #   limits (tol 5 %);
 # * `planner.reallocation_stage(Q, free, weights, grid, state, target, v_end, config)`: the
 #   stretch, refit and refine rounds above, another `Stage` (its `weights.ts`: the new knot
@@ -430,16 +430,16 @@ for seed in range(200):
     free_r = (3, len(Q_i) - 3)                               # first and last three: pinned
     reb = planner.rebound_stage(Q_i, free_r, weights, g_r, config=plain, g_eps=plain.g_eps,
                                 label="rebound")
-    too_fast = not planner.within_limits(reb.Q, ts_r, v_hi, a_lo, tol=plain.feasibility_tol,
+    too_fast = not bspline.within_limits(reb.Q, ts_r, v_hi, a_lo, tol=plain.feasibility_tol,
                                          free=free_r)
     if not (is_goal and reb.clear and too_fast):
         continue
     real = planner.reallocation_stage(reb.Q, free_r, reb.weights, g_r, state=state_r,
                                       target=target, v_end=at_rest, config=plain)
-    if planner.within_limits(real.Q, real.weights.ts, v_hi, a_lo, tol=plain.feasibility_tol,
+    if bspline.within_limits(real.Q, real.weights.ts, v_hi, a_lo, tol=plain.feasibility_tol,
                              free=free_r):
         break
-v_pk, a_pk = planner.free_peaks(reb.Q, ts_r, free=free_r)
+v_pk, a_pk = bspline.free_peaks(reb.Q, ts_r, free=free_r)
 ratio = max(v_pk / v_hi, np.sqrt(a_pk / a_lo))
 labels = [label for label, _ in real.history]
 print(f"seed {seed}: after the rebound v_peak {v_pk:.2f} m/s (limit {v_hi}), a_peak "

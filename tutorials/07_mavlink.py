@@ -47,6 +47,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from ugvlearn import env, episodes, world
+from ugvlearn.autopilot import mapfile
 from ugvlearn.autopilot.drive import loop as drive
 from ugvlearn.autopilot.mavlink import client as mavlink
 from ugvlearn.autopilot.mavlink import protocol, setpoints
@@ -314,7 +315,7 @@ assert runs["position 1 m behind (the old stop)"].max() > 2.5     # it speeds up
 course = sim_maps.course_map(np.zeros(2), np.radians(95), np.radians(90), 10.0 if SMALL else 15.0,
                       seed=1)
 workdir = tempfile.mkdtemp(prefix="ugvlearn-tutorial07-")     # files of this notebook
-world.save_map(os.path.join(workdir, "course.npz"), course)   # what `drive --map` reads
+mapfile.save_map(os.path.join(workdir, "course.npz"), course)   # what `drive --map` reads
 port = free_port()
 with simrover.SimRover(f"tcpin:127.0.0.1:{port}", course,
                 simrover.SimRoverConfig(autopilot="ardupilot")) as sim:

@@ -26,7 +26,8 @@ is an equality: the acceleration is piecewise linear between the ``A_i``). This 
 feasibility check and the planner's feasibility cost act on these control points.
 
 Read :func:`basis` and :class:`UniformBSpline` first, then :func:`fit_bspline` (EGO's fit),
-then the feasibility check and :func:`reallocate_time`; :func:`polygon_points` and
+then the feasibility check (:func:`free_peaks` and :func:`within_limits` on the control
+points the planner may move) and :func:`reallocate_time`; :func:`polygon_points` and
 :func:`curve_points` sample a spline densely for the planner's collision checks.
 """
 
@@ -261,6 +262,25 @@ def is_feasible(spline: UniformBSpline, v_max: float, a_max: float, tol: float =
     """True when peak speed <= (1 + tol) v_max and peak acceleration <= (1 + tol) a_max."""
     v_peak, a_peak = peak_speed_acceleration(spline)
     return v_peak <= (1.0 + tol) * v_max and a_peak <= (1.0 + tol) * a_max
+
+
+def free_peaks(Q: np.ndarray, ts: float, free: tuple[int, int] | None = None
+               ) -> tuple[float, float]:
+    """(peak |V_i|, peak |A_i|) of Q (N, 2) over V_i, i in [lo-1, hi-1], and A_i, i in
+    [lo-2, hi-1], for free = [lo, hi) (default [3, N-3]): the others are fixed by the boundary
+    states (a rover already faster than a new v_max cannot be slower at t = 0)."""
+    lo, hi = free if free is not None else (3, len(Q) - 3)
+    V = np.diff(Q, axis=0)[max(lo - 1, 0):hi] / ts
+    A = np.diff(Q, n=2, axis=0)[max(lo - 2, 0):hi] / ts ** 2
+    v = float(np.sqrt(np.einsum("md,md->m", V, V).max())) if len(V) else 0.0
+    a = float(np.sqrt(np.einsum("md,md->m", A, A).max())) if len(A) else 0.0
+    return v, a
+
+
+def within_limits(Q, ts, v_max, a_max, tol, free=None) -> bool:
+    """free_peaks within (1 + tol) of v_max and a_max."""
+    v, a = free_peaks(Q, ts, free)
+    return v <= (1.0 + tol) * v_max and a <= (1.0 + tol) * a_max
 
 
 def reallocate_time(spline: UniformBSpline, ratio: float, v0=None, a0=None, v1=None,

@@ -4,8 +4,8 @@ Read :class:`Critic`: ``features`` runs the body (conv encoder, then fc + GRU fo
 critic) once over a window of observations, and ``q`` scores any action from those features,
 so that one body pass serves the replayed action, the policy's action and (target critic) the
 next action. ``backward_q`` and ``backward_features`` are their backward passes.
-``sac.build_networks`` assembles two of them (a body from ``nets``' builders, a head of
-``nn``'s layers).
+Then :func:`build_actor_critics`, which builds the actor and two of them for ``sac.SACAgent``
+(a body from ``nets``' builders, a head of ``nn``'s layers).
 """
 
 from __future__ import annotations
@@ -64,3 +64,43 @@ class Critic(nn.Module):
     def backward_features(self, dfeats, cache) -> None:
         if self.body.params:
             self.body.backward(np.ascontiguousarray(dfeats), cache)
+
+
+def build_actor_critics(obs_shape, action_dim: int, cfg, rng: np.random.Generator):
+    """(actor, critic 1, critic 2) of a ``sac.SACConfig`` ``cfg``: the actor a ``SequenceNet``
+    (-> 2A: mean and raw log-std), two :class:`Critic`s, from ``nn``'s plain layers
+    (``ugvlearn.fast.agent.accelerate`` swaps in their fast twins)."""
+    dtype = np.dtype(cfg.dtype)
+    A = action_dim
+
+    def trunk(out_dim, fc, hidden, head):
+        if cfg.conv:
+            return nets.conv_gru_net(tuple(obs_shape), out_dim, rng=rng, channels=cfg.channels,
+                                     kernels=cfg.kernels, strides=cfg.strides,
+                                     fc=fc, hidden=hidden, head=head, dtype=dtype)
+        if len(obs_shape) != 1:
+            raise ValueError(f"an MLP agent needs flat observations, received {obs_shape}; "
+                             "set conv=True for images")
+        return nets.mlp_net(obs_shape[0], out_dim, rng=rng, fc=fc, hidden=hidden, head=head,
+                            dtype=dtype)
+
+    actor = trunk(2 * A, cfg.fc, cfg.gru_hidden, cfg.head)
+    critics = []
+    for _ in range(2):
+        if cfg.gru_hidden:  # recurrent: body = encoder + fc + GRU, head on [h, a]
+            t = trunk(1, cfg.fc, cfg.gru_hidden, ())
+            body = nets.SequenceNet(t.encoder, t.pre, t.gru, nn.Sequential())
+            n_in, widths = cfg.gru_hidden, cfg.head
+        else:  # feed-forward: body = encoder only, every fc layer on [features, a]
+            t = trunk(1, (), 0, ())
+            body = nets.SequenceNet(t.encoder, nn.Sequential(), None, nn.Sequential())
+            n_in = t.head.layers[0].in_features
+            widths = tuple(cfg.fc) + tuple(cfg.head)
+        layers = []
+        n_in += A
+        for w in widths:
+            layers += [nn.Linear(n_in, w, rng=rng, dtype=dtype), nn.ReLU()]
+            n_in = w
+        layers.append(nn.Linear(n_in, 1, rng=rng, dtype=dtype))
+        critics.append(Critic(body, nn.Sequential(*layers)))
+    return actor, critics[0], critics[1]

@@ -58,6 +58,7 @@ from ugvlearn.episodes import (
 )
 from ugvlearn.fast.agent import load_agent
 from ugvlearn.plumbing.progress import progress_bar
+from ugvlearn.plumbing.tables import pipe_table
 from ugvlearn.rules import RulePolicy, comparators, rule_key
 from ugvlearn.sac import EpisodePolicy, SACAgent
 from ugvlearn.world import evaluation_seeds
@@ -386,22 +387,6 @@ def compare(results: dict, cfg: EvalConfig) -> dict:
     return report
 
 
-def pipe_table(header: list, rows: list, aligned: bool = False) -> list[str]:
-    """A Markdown pipe table as lines: ``| a | b |``, ``|---|---|``, then the rows.
-    ``aligned``: every column padded to its widest cell (columns of numbers to the right, the
-    others to the left), for a terminal; still Markdown."""
-    columns = list(zip(header, *rows))
-    widths = [max(len(c) for c in col) if aligned else 0 for col in columns]
-    numbers = [all(c[:1] in "0123456789+-" for c in col[1:]) for col in columns]
-
-    def line(cells) -> str:
-        return "| " + " | ".join(c.rjust(w) if num else c.ljust(w)
-                                 for c, w, num in zip(cells, widths, numbers)) + " |"
-
-    return [line(header), "|" + "|".join("-" * max(3, w + 2 * aligned) for w in widths) + "|",
-            *map(line, rows)]
-
-
 def format_ci(label: str, d: float, lo: float, hi: float) -> str:
     """One line of a paired difference: the mean and its 95 % CI, or why it has none."""
     if np.isnan(lo):
@@ -412,7 +397,7 @@ def format_ci(label: str, d: float, lo: float, hi: float) -> str:
 def format_table(report: dict, brief: bool = False, aligned: bool = False) -> str:
     """The comparison as a Markdown table, best score first, with the paired intervals
     (``brief``: only the policy, the baseline, the best fixed setting and the rules;
-    ``aligned``: columns padded for a terminal, :func:`pipe_table`)."""
+    ``aligned``: columns padded for a terminal, ``plumbing.tables.pipe_table``)."""
     s = report["summary"]
     header = ["method", "success", "collision", "timeout", "travel time (s)", "speed (m/s)",
               "score", "mean v_max", "mean a_max"]

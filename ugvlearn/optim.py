@@ -1,7 +1,8 @@
 """The optimiser: Adam, updating a network's ``params`` in place from its ``grads``.
 
-Read :meth:`Adam.step`: the two moment estimates, their bias corrections and the update.
-NumPy only; the ``params`` and ``grads`` dicts are those of any ``nn.Module`` (same keys).
+Read :meth:`Adam.step`: the two moment estimates, their bias corrections and the update; then
+:func:`polyak_update`, the target networks' slow average (Algorithm 1 step 19). NumPy only;
+the ``params`` and ``grads`` dicts are those of any ``nn.Module`` (same keys).
 """
 
 from __future__ import annotations
@@ -69,3 +70,12 @@ class Adam:
         self.t = int(state["t"])
         for k in self.m:
             self.m[k][...], self.v[k][...] = state[f"m.{k}"], state[f"v.{k}"]
+
+
+def polyak_update(target: dict, online: dict, tau: float) -> None:
+    """target <- tau * online + (1 - tau) * target, in place (Algorithm 1 step 19)."""
+    if set(target) != set(online):
+        raise ValueError("polyak_update: target and online params have different keys")
+    for k, t in target.items():
+        t *= 1.0 - tau
+        t += tau * online[k]

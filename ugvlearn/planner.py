@@ -26,7 +26,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ugvlearn import planner_extras, planner_geometry
-from ugvlearn.bspline import UniformBSpline, fit_bspline
+from ugvlearn.bspline import UniformBSpline, fit_bspline, free_peaks, within_limits
 from ugvlearn.grid import OccupancyGrid
 from ugvlearn.lbfgs import LbfgsResult, lbfgs, two_loop_direction
 from ugvlearn.planner_geometry import CollisionPairs
@@ -313,25 +313,6 @@ def optimise(Q: np.ndarray, free: tuple[int, int], w: CostWeights, g_eps: float,
 
 
 # ================================================================ the stages
-def free_peaks(Q: np.ndarray, ts: float, free: tuple[int, int] | None = None
-               ) -> tuple[float, float]:
-    """(peak |V_i|, peak |A_i|) of Q (N, 2) over V_i, i in [lo-1, hi-1], and A_i, i in
-    [lo-2, hi-1], for free = [lo, hi) (default [3, N-3]): the others are fixed by the boundary
-    states (a rover already faster than a new v_max cannot be slower at t = 0)."""
-    lo, hi = free if free is not None else (3, len(Q) - 3)
-    V = np.diff(Q, axis=0)[max(lo - 1, 0):hi] / ts
-    A = np.diff(Q, n=2, axis=0)[max(lo - 2, 0):hi] / ts ** 2
-    v = float(np.sqrt(np.einsum("md,md->m", V, V).max())) if len(V) else 0.0
-    a = float(np.sqrt(np.einsum("md,md->m", A, A).max())) if len(A) else 0.0
-    return v, a
-
-
-def within_limits(Q, ts, v_max, a_max, tol, free=None) -> bool:
-    """free_peaks within (1 + tol) of v_max and a_max."""
-    v, a = free_peaks(Q, ts, free)
-    return v <= (1.0 + tol) * v_max and a <= (1.0 + tol) * a_max
-
-
 class Stage(NamedTuple):
     """What a stage returns: Q (N, 2) and whether its curve is collision-free, the weights it
     ended with (pairs, lambdas, ts), its Counts and its (label, Q) history."""

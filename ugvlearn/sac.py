@@ -27,8 +27,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ugvlearn import nets, nn, optim
-from ugvlearn.critic import Critic
+from ugvlearn import optim
+from ugvlearn.critic import build_actor_critics
 from ugvlearn.plumbing import checkpoint as sac_checkpoint
 from ugvlearn.replay import ReplayBuffer, SequenceReplayBuffer
 from ugvlearn.squashed_gaussian import (
@@ -108,15 +108,6 @@ def temperature_loss(log_alpha: float, logp_pi, target_entropy: float, weight=No
     n = max(float(w.sum()), 1.0)
     gap = float(np.sum(w * (logp_pi + target_entropy))) / n  # = H - entropy estimate
     return -log_alpha * gap, -gap
-
-
-def polyak_update(target: dict, online: dict, tau: float) -> None:
-    """target <- tau * online + (1 - tau) * target, in place (Algorithm 1 step 19)."""
-    if set(target) != set(online):
-        raise ValueError("polyak_update: target and online params have different keys")
-    for k, t in target.items():
-        t *= 1.0 - tau
-        t += tau * online[k]
 
 
 # ============================================================================ losses on the nets
@@ -290,46 +281,6 @@ def compute_losses(agent: "SACAgent", batch: dict, eps: np.ndarray) -> UpdateRec
                         -float(np.sum(pi.logp[:T] * mask)) / n)
 
 
-# ============================================================================ networks
-def build_networks(obs_shape, action_dim: int, cfg: "SACConfig", rng: np.random.Generator):
-    """Actor ``SequenceNet`` (-> 2A: mean and raw log-std) and two ``Critic``s, per cfg, from
-    ``nn``'s plain layers (``ugvlearn.fast.agent.accelerate`` swaps in their fast twins)."""
-    dtype = np.dtype(cfg.dtype)
-    A = action_dim
-
-    def trunk(out_dim, fc, hidden, head):
-        if cfg.conv:
-            return nets.conv_gru_net(tuple(obs_shape), out_dim, rng=rng, channels=cfg.channels,
-                                     kernels=cfg.kernels, strides=cfg.strides,
-                                     fc=fc, hidden=hidden, head=head, dtype=dtype)
-        if len(obs_shape) != 1:
-            raise ValueError(f"an MLP agent needs flat observations, received {obs_shape}; "
-                             "set conv=True for images")
-        return nets.mlp_net(obs_shape[0], out_dim, rng=rng, fc=fc, hidden=hidden, head=head,
-                            dtype=dtype)
-
-    actor = trunk(2 * A, cfg.fc, cfg.gru_hidden, cfg.head)
-    critics = []
-    for _ in range(2):
-        if cfg.gru_hidden:  # recurrent: body = encoder + fc + GRU, head on [h, a]
-            t = trunk(1, cfg.fc, cfg.gru_hidden, ())
-            body = nets.SequenceNet(t.encoder, t.pre, t.gru, nn.Sequential())
-            n_in, widths = cfg.gru_hidden, cfg.head
-        else:  # feed-forward: body = encoder only, every fc layer on [features, a]
-            t = trunk(1, (), 0, ())
-            body = nets.SequenceNet(t.encoder, nn.Sequential(), None, nn.Sequential())
-            n_in = t.head.layers[0].in_features
-            widths = tuple(cfg.fc) + tuple(cfg.head)
-        layers = []
-        n_in += A
-        for w in widths:
-            layers += [nn.Linear(n_in, w, rng=rng, dtype=dtype), nn.ReLU()]
-            n_in = w
-        layers.append(nn.Linear(n_in, 1, rng=rng, dtype=dtype))
-        critics.append(Critic(body, nn.Sequential(*layers)))
-    return actor, critics[0], critics[1]
-
-
 # ============================================================================ config
 @dataclass
 class SACConfig:
@@ -426,9 +377,9 @@ class SACAgent:
         self.scale = (self.high - self.low) / 2
         seeds = np.random.SeedSequence(cfg.seed).spawn(3)
         self.rng = np.random.default_rng(seeds[0])  # exploration and reparameterisation noise
-        self.actor, self.critic1, self.critic2 = build_networks(
+        self.actor, self.critic1, self.critic2 = build_actor_critics(
             self.obs_shape, A, cfg, np.random.default_rng(seeds[1]))
-        _, self.critic1_targ, self.critic2_targ = build_networks(
+        _, self.critic1_targ, self.critic2_targ = build_actor_critics(
             self.obs_shape, A, cfg, np.random.default_rng(seeds[1]))
         self.critic1_targ.load_state_dict(self.critic1.state_dict())
         self.critic2_targ.load_state_dict(self.critic2.state_dict())
@@ -513,8 +464,8 @@ class SACAgent:
         self.actor_opt.step()
         if self.config.learn_alpha:
             self.alpha_opt.step()
-        polyak_update(self.critic1_targ.params, self.critic1.params, self.config.tau)
-        polyak_update(self.critic2_targ.params, self.critic2.params, self.config.tau)
+        optim.polyak_update(self.critic1_targ.params, self.critic1.params, self.config.tau)
+        optim.polyak_update(self.critic2_targ.params, self.critic2.params, self.config.tau)
         self.updates += 1
         return self.last_update.scalars(batch["mask"])
 

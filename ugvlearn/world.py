@@ -21,7 +21,6 @@ World frame: x east, y north, metres; headings in radians, counter-clockwise fro
 from __future__ import annotations
 
 import math
-import zipfile
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -158,19 +157,6 @@ def rasterise(obstacles: np.ndarray, config: MapConfig) -> OccupancyGrid:
     return OccupancyGrid(occ, res, (0.0, 0.0))
 
 
-def placed_map(obstacles: np.ndarray, origin, config: MapConfig, start, goal,
-               yaw: float) -> WorldMap:
-    """A map of ``config``'s size whose lower-left corner is at ``origin`` (2,) in world
-    metres, with ``obstacles`` (n, 6) given in world metres: a course laid out wherever a rover
-    stands (the grid keeps ``origin``; ``obstacles`` are kept as given)."""
-    local = np.array(obstacles, dtype=float).reshape(-1, 6)
-    local[:, 1:3] -= origin
-    g = rasterise(local, config)
-    grid = OccupancyGrid(g.occupied, g.resolution, (float(origin[0]), float(origin[1])))
-    return WorldMap(grid=grid, start=np.asarray(start, float), goal=np.asarray(goal, float),
-                    start_yaw=float(yaw), obstacles=obstacles)
-
-
 def generate_map(rng: np.random.Generator, n_obstacles: int,
                  config: MapConfig | None = None) -> WorldMap:
     """Draw one random map with ``n_obstacles`` obstacles (the paper's Eq. 7).
@@ -192,33 +178,6 @@ def generate_map(rng: np.random.Generator, n_obstacles: int,
     d = goal - start
     return WorldMap(grid=grid, start=start, goal=goal,
                     start_yaw=float(math.atan2(d[1], d[0])), obstacles=obstacles)
-
-
-def save_map(path, world_map: WorldMap) -> None:
-    """Write a :class:`world.WorldMap` to an ``.npz`` (occupied, resolution, origin, start,
-    goal, start_yaw, obstacles)."""
-    g = world_map.grid
-    np.savez_compressed(path, occupied=g.occupied, resolution=g.resolution,
-                        origin=np.asarray(g.origin), start=world_map.start, goal=world_map.goal,
-                        start_yaw=world_map.start_yaw, obstacles=world_map.obstacles)
-
-
-def load_map(path) -> WorldMap:
-    """Read a map written by :func:`save_map` (``allow_pickle=False``); a file that is not one
-    raises one ``ValueError`` line naming the path (never numpy's own words: for a foreign file
-    they suggest loading it unsafely, ``allow_pickle``)."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            grid = OccupancyGrid(z["occupied"].astype(bool), float(z["resolution"]),
-                                 tuple(z["origin"]))
-            return WorldMap(grid=grid, start=z["start"].astype(float),
-                            goal=z["goal"].astype(float), start_yaw=float(z["start_yaw"]),
-                            obstacles=z["obstacles"])
-    except FileNotFoundError:
-        raise ValueError(f"no map file {str(path)!r}") from None
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
-        raise ValueError(f"{str(path)!r} is not a ugvlearn map (maps are .npz files written by "
-                         f"`ugvlearn simrover --save-map`)") from None
 
 
 # --- 2. Curriculum and evaluation sets -----------------------------------------------------------

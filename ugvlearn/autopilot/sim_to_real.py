@@ -23,7 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ugvlearn import world
+from ugvlearn.autopilot import mapfile
 from ugvlearn.autopilot.drive.loop import TRACK_COLUMNS, read_track, write_csv
+from ugvlearn.autopilot.simrover.maps import placed_map
 from ugvlearn.env import ParamControlEnv, params_to_action
 from ugvlearn.plumbing.atomic import write_json_atomic
 
@@ -68,7 +70,7 @@ def course_map(name: str, start, yaw: float, margin: float = 8.0,
     origin = np.floor((np.minimum(start, goal) - margin) / resolution) * resolution
     size = np.maximum(start, goal) + margin - origin
     cfg = world.MapConfig(width=float(size[0]), height=float(size[1]), resolution=resolution)
-    return world.placed_map(obstacles, origin, cfg, start, goal, yaw)
+    return placed_map(obstacles, origin, cfg, start, goal, yaw)
 
 
 # ============================================================================ the env's record
@@ -93,7 +95,7 @@ def env_record(out_dir: str, env_config, world_map: world.WorldMap, policy=None,
     track = np.array(rows, dtype=float).reshape(-1, len(TRACK_COLUMNS))
     os.makedirs(out_dir, exist_ok=True)
     write_csv(os.path.join(out_dir, "track.csv"), track)
-    world.save_map(os.path.join(out_dir, "course.npz"), world_map)
+    mapfile.save_map(os.path.join(out_dir, "course.npz"), world_map)
     rec = {"format": "ugvlearn.drive/1", "world": "env", "vehicle": env_config.vehicle,
            "mode": "policy" if policy else "fixed", "fixed": list(fixed), "label": label,
            "outcome": outcome, "travel_time": float(info["time"]) if outcome == "goal"
@@ -155,7 +157,7 @@ def read_records(root: str) -> list[Record]:
             meta = json.load(f)
         out.append(Record(parts[0], parts[1], parts[2], int(parts[3][4:]), meta,
                           read_track(os.path.join(dirpath, "track.csv")),
-                          world.load_map(os.path.join(dirpath, "course.npz"))))
+                          mapfile.load_map(os.path.join(dirpath, "course.npz"))))
     return out
 
 
@@ -340,6 +342,16 @@ def _obstacle_marks(ax, course: str) -> None:
         ax.axvspan(a - dia / 2, a + dia / 2, color="0.85", zorder=0)
 
 
+def _label_profiles(top, bottom, title: str) -> None:
+    """Titles, axis labels and legends of a course's speed (top) and yaw-rate (bottom) axes."""
+    top.set_title(title)
+    top.set_ylabel("speed (m/s)")
+    bottom.set_ylabel("yaw rate (deg/s)")
+    bottom.set_xlabel("along the course (m)")
+    top.legend(fontsize=7)
+    bottom.legend(fontsize=7)
+
+
 def plot_profiles(records: list[Record], path: str | None = None, vehicle: str = "sitl"):
     """Fig. 10: speed (with the policy's planned v_max) and yaw rate along each course, mean
     +- std over the runs, the policy's against the baseline's, on the vehicle; grey: where an
@@ -359,12 +371,7 @@ def plot_profiles(records: list[Record], path: str | None = None, vehicle: str =
         top.plot(s, m, ":", color="tab:red", label="policy: planned v_max")
         _bands(bottom, pol, "yaw_rate", "tab:red", "policy", scale=180 / math.pi)
         _bands(bottom, base, "yaw_rate", "tab:orange", "baseline", scale=180 / math.pi)
-        top.set_title(c)
-        top.set_ylabel("speed (m/s)")
-        bottom.set_ylabel("yaw rate (deg/s)")
-        bottom.set_xlabel("along the course (m)")
-        top.legend(fontsize=7)
-        bottom.legend(fontsize=7)
+        _label_profiles(top, bottom, c)
     return _finish(fig, path)
 
 
@@ -384,12 +391,7 @@ def plot_sim_to_real(records: list[Record], path: str | None = None, vehicle: st
         _bands(top, twin, "speed", "tab:green", f"{sim} (trained in)")
         _bands(bottom, real, "yaw_rate", "tab:blue", f"{vehicle}", scale=180 / math.pi)
         _bands(bottom, twin, "yaw_rate", "tab:green", f"{sim}", scale=180 / math.pi)
-        top.set_title(f"{c}: the policy")
-        top.set_ylabel("speed (m/s)")
-        bottom.set_ylabel("yaw rate (deg/s)")
-        bottom.set_xlabel("along the course (m)")
-        top.legend(fontsize=7)
-        bottom.legend(fontsize=7)
+        _label_profiles(top, bottom, f"{c}: the policy")
     return _finish(fig, path)
 
 

@@ -6,6 +6,7 @@
 * ``overrides``: ``--set key=value`` on nested configs;
 * ``runlog``: a run's CSV logs;
 * ``progress``: a progress bar that can be switched off;
+* ``tables``: Markdown pipe tables, aligned for a terminal;
 * ``cachedir``: where evaluation results are cached (the user's cache directory);
 * ``gym_compat``: Gymnasium's ``Env`` and ``Box``, or stand-ins without it;
 * ``raycluster``: Ray, the optional engine of ``ugvlearn sweep``;

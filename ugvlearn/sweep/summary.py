@@ -18,6 +18,7 @@ import numpy as np
 
 from ugvlearn import evaluate
 from ugvlearn.plumbing.atomic import write_json_atomic, write_text_atomic
+from ugvlearn.plumbing.tables import pipe_table
 from ugvlearn.sweep.plan import SweepConfig
 
 
@@ -140,12 +141,12 @@ def format_summary(summary: dict) -> str:
              *(_mean_cell(k, c[k], c["evaluated"]) for k in SEED_STATS),
              " / ".join(str(c["meeting"][k["key"]]) for k in yes)]
             for c in summary["configurations"]]
-    lines += evaluate.pipe_table(header, rows, aligned=True)
+    lines += pipe_table(header, rows, aligned=True)
     lines += ["", CI_METHOD, "", "## Runs (vs: the paired score difference over maps, "
               "95 % CI)", ""]
     header = ["run", "status", "steps", "train wall (s)", "success", "travel time (s)",
               "score", "vs baseline", "vs best fixed", "criteria met"]
-    lines += evaluate.pipe_table(header, [_run_row(r) for r in summary["runs"]], aligned=True)
+    lines += pipe_table(header, [_run_row(r) for r in summary["runs"]], aligned=True)
     failed = [r for r in summary["runs"] if r["status"] == "failed"]
     if failed:
         lines += ["", "## Failed runs", ""]

@@ -43,7 +43,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ugvlearn import guided, world
+from ugvlearn import guided
+from ugvlearn.autopilot import mapfile
 from ugvlearn.autopilot.drive.known_maps import FileMap, ScanMap, shift_map
 from ugvlearn.autopilot.drive.policy import env_config_for, load_policy, load_run_env
 from ugvlearn.autopilot.drive.signals import stop_on_signals
@@ -530,7 +531,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """``ugvlearn drive``: one line per error, an exit status of :data:`EXIT_CODES`."""
     try:
-        wm = world.load_map(args.map) if args.map else None
+        wm = mapfile.load_map(args.map) if args.map else None
         policy = load_policy(args.policy) if args.policy else None
         run_env = load_run_env(args.policy) if args.policy else None
         key = load_signing_key(args.signing_key)

@@ -12,6 +12,7 @@ import math
 import numpy as np
 
 from ugvlearn import world
+from ugvlearn.autopilot import mapfile
 from ugvlearn.grid import OccupancyGrid
 
 
@@ -23,6 +24,19 @@ def demo_map() -> world.WorldMap:
     obstacles = np.array([[world.CYLINDER, 10.0, 6.4, 1.0, 0.0, 0.0]])
     return world.WorldMap(grid=world.rasterise(obstacles, cfg), start=np.array([5.0, 6.0]),
                       goal=np.array([15.0, 6.0]), start_yaw=0.0, obstacles=obstacles)
+
+
+def placed_map(obstacles: np.ndarray, origin, config: world.MapConfig, start, goal,
+               yaw: float) -> world.WorldMap:
+    """A map of ``config``'s size whose lower-left corner is at ``origin`` (2,) in world
+    metres, with ``obstacles`` (n, 6) given in world metres: a course laid out wherever a rover
+    stands (the grid keeps ``origin``; ``obstacles`` are kept as given)."""
+    local = np.array(obstacles, dtype=float).reshape(-1, 6)
+    local[:, 1:3] -= origin
+    g = world.rasterise(local, config)
+    grid = OccupancyGrid(g.occupied, g.resolution, (float(origin[0]), float(origin[1])))
+    return world.WorldMap(grid=grid, start=np.asarray(start, float), goal=np.asarray(goal, float),
+                          start_yaw=float(yaw), obstacles=obstacles)
 
 
 def course_map(start, yaw: float, angle: float, distance: float, density: float = 0.06,
@@ -47,18 +61,18 @@ def course_map(start, yaw: float, angle: float, distance: float, density: float 
     side = np.array([-math.sin(yaw + angle), math.cos(yaw + angle)])
     blocker = np.array([[world.CYLINDER, *(0.5 * (start + goal) + 0.3 * side), 1.0, 0.0, 0.0]])
     obstacles = np.vstack([obstacles[clear], blocker if density > 0 else blocker[:0]])
-    return world.placed_map(obstacles, origin, cfg, start, goal, yaw)
+    return placed_map(obstacles, origin, cfg, start, goal, yaw)
 
 
 def map_from_arg(spec: str | None, n_obstacles: int = 50) -> world.WorldMap:
     """``--map``: None or "demo" -> :func:`demo_map`; an integer -> the random map of that seed
-    with ``n_obstacles``; anything else -> a file read by :func:`world.load_map`."""
+    with ``n_obstacles``; anything else -> a file read by ``mapfile.load_map``."""
     if spec is None or spec == "demo":
         return demo_map()
     try:
         seed = int(spec)
     except ValueError:
-        return world.load_map(spec)
+        return mapfile.load_map(spec)
     return world.map_from_seed(seed, n_obstacles)
 
 

@@ -43,6 +43,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+from ugvlearn.autopilot.mapfile import save_map
 from ugvlearn.autopilot.mavlink import protocol
 from ugvlearn.autopilot.mavlink.link import load_signing_key
 from ugvlearn.autopilot.mavlink.params import encode_param, param_value
@@ -69,7 +70,6 @@ from ugvlearn.world import (
     World,
     WorldMap,
     bicycle_step,
-    save_map,
 )
 
 mavutil, mavlink = protocol.mavutil, protocol.mavlink
