@@ -51,7 +51,8 @@ from ugvlearn import rules, train, world
 from ugvlearn.env import ParamControlEnv, params_to_action
 from ugvlearn.episodes import fixed_setting_config, travel_score
 from ugvlearn.grid import OccupancyGrid
-from ugvlearn.rules import CANDIDATES, GRIP_MARGIN, peak_lateral_acceleration
+from ugvlearn.probe import peak_lateral_acceleration
+from ugvlearn.rules import CANDIDATES, GRIP_MARGIN
 
 
 def preset_env(preset: str = "laptop"):

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from ugvlearn import evaluate, rules, train, world
+from ugvlearn import evaluate, probe, rules, sac, train, world
 from ugvlearn.env import EnvConfig, ParamControlEnv, action_to_params, probe_limits
 from ugvlearn.episodes import fixed_setting_config
 
@@ -61,7 +61,7 @@ class StubEnv:
 
 
 def test_peak_lateral_acceleration_and_the_safety_test_on_a_circle():
-    assert rules.peak_lateral_acceleration(Circle(3.0, 4.0), 0.0, 2.0) == pytest.approx(2.25,
+    assert probe.peak_lateral_acceleration(Circle(3.0, 4.0), 0.0, 2.0) == pytest.approx(2.25,
                                                                                     rel=1e-6)
     env = StubEnv({4.5: ("ok", 6.0), 3.5: ("ok", 6.0)})
     assert not rules.plan_is_safe(env.plan_from_here(4.5, 6.0))       # 4.5^2 / 6 = 3.375 > 3.0
@@ -173,3 +173,71 @@ def test_the_report_pairs_the_policy_with_every_comparator():
     assert "| fixed 4,6 (best fixed) |" in brief and "| rule replan |" in brief
     assert math.isclose(report["summary"]["rule replan"]["score"],
                         float(np.mean(scores["rule replan"])))
+
+
+# --------------------------------------------------------------- parity: the agent's inputs
+VERDICT_ENV = dataclasses.replace(LAPTOP, info_timing=False, verdict_levels=(4.5,),
+                                  v_max_levels=(2.5, 4.5))
+"""The laptop env with the probe's verdict as a channel and probe-2.5's two speeds."""
+
+
+def rule_copying_agent(obs_shape):
+    """A SAC agent of the laptop preset's networks whose actor's weights are set by hand to
+    drive ``probe-2.5`` from the observation alone: the first convolution sums the last
+    channel (``o_verdict``, one band: the probe's verdict everywhere) into a "safe" and an
+    "unsafe" feature, the next two pass them on, the fc layer and the GRU (update gate shut)
+    carry their difference, and the mean of u_0 is +-10: tanh gives v_max 4.5 or 1.0, the
+    nearest level 4.5 or 2.5; u_1's mean is -10: a_max at the bottom, 6 m/s^2."""
+    cfg = dataclasses.replace(train.make_config("laptop").sac, dtype="float64")
+    agent = sac.SACAgent(obs_shape, -np.ones(2), np.ones(2), cfg)
+    p = agent.actor.params
+    for v in p.values():
+        v[...] = 0.0
+    p["encoder.0.weight"][0, -1], p["encoder.0.weight"][1, -1] = 1.0, -1.0   # safe, unsafe
+    for conv in ("encoder.2.weight", "encoder.4.weight"):
+        p[conv][0, 0], p[conv][1, 1] = 1.0, 1.0
+    cells = p["pre.0.weight"].shape[1] // p["encoder.4.weight"].shape[0]   # per channel
+    p["pre.0.weight"][0, 0], p["pre.0.weight"][1, cells] = 1.0, 1.0
+    H = agent.actor.hidden_size
+    p["gru.bias_ih"][H:2 * H] = -30.0                    # z = 0: h = n = tanh(safe - unsafe)
+    p["gru.weight_ih"][2 * H, 0], p["gru.weight_ih"][2 * H, 1] = 1.0, -1.0
+    p["head.0.weight"][0, 0], p["head.0.weight"][1, 0] = 1.0, -1.0   # relu(h), relu(-h)
+    p["head.2.weight"][0, 0], p["head.2.weight"][0, 1] = 10.0, -10.0
+    p["head.2.bias"][1] = -10.0
+    return agent
+
+
+def test_the_verdict_channel_is_the_rules_safety_test():
+    assert (LAPTOP.plan_grip, LAPTOP.plan_horizon) == (rules.GRIP_MARGIN, rules.SAFE_HORIZON)
+    env = corridor_state()
+    env.config = dataclasses.replace(VERDICT_ENV, verdict_levels=(4.5, 3.5))
+    obs = env.observe()
+    assert obs.shape == (4, 42, 42)
+    assert np.all(obs[-1, :21] == 1.0) and np.all(obs[-1, 21:] == 1.0)     # open map: both safe
+    post = corridor_state([world.CYLINDER, 6.0, 7.0, 1.0, 0.0, 0.0])  # 4.5 slides, 3.5 does not
+    post.config = env.config
+    obs = post.observe()
+    assert np.all(obs[-1, :21] == -1.0) and np.all(obs[-1, 21:] == 1.0)
+    with pytest.raises(ValueError, match="plan_horizon > 0"):
+        ParamControlEnv(EnvConfig(verdict_levels=(4.5,)))
+
+
+def test_a_policy_that_copies_probe_2_5_exists_on_the_agents_inputs():
+    """Parity (issue 32): with the verdict channel and the levels (2.5, 4.5), an actor of the
+    preset's family drives exactly as ``probe-2.5`` at every step, on maps where the rule
+    chooses both speeds."""
+    env = ParamControlEnv(VERDICT_ENV)
+    agent = rule_copying_agent(env.observation_space.shape)
+    chosen = []
+    for seed in (3, 4):
+        obs, _ = env.reset(seed=seed, options={"map_seed": seed})
+        policy, rule = sac.EpisodePolicy(agent), rules.RulePolicy(rules.PROBE_2_5, env)
+        for _ in range(60):
+            want = action_to_params(rule(), env.config)
+            got = action_to_params(policy(obs), env.config)
+            assert got == pytest.approx(want, abs=1e-6)
+            chosen.append(want[0])
+            obs, _, terminated, truncated, _ = env.step(rule())
+            if terminated or truncated:
+                break
+    assert {2.5, 4.5} <= set(chosen)                     # both speeds were copied

@@ -41,8 +41,20 @@ from importlib import resources
 import numpy as np
 
 from ugvlearn import guided, planner
+from ugvlearn.grid import draw_line
 from ugvlearn.planner import PlannerConfig
 from ugvlearn.plumbing.gym_compat import EnvBase, gymnasium, make_box
+from ugvlearn.probe import (  # noqa: F401  (the env's names for the probe's parts)
+    o_plan,
+    o_verdict,
+    peak_lateral_acceleration,
+    plan_is_safe,
+    plan_trace,
+    planned_limits,
+    probe_limits,
+    probe_plans,
+    probe_trace,
+)
 from ugvlearn.world import (
     EVAL_SEED_BASE,
     ControllerConfig,
@@ -102,6 +114,13 @@ class EnvConfig:
     plan_grip: float = 0.0
     """Lateral acceleration (m/s^2) above which ``o_plan`` marks the probe -1 instead of +1
     (0: never; the tyres give ``rover.mu * g`` = 3.4 m/s^2 by default)."""
+    verdict_levels: tuple = ()
+    """Speeds (m/s) whose plans from here are judged, each drawn as one band of a last channel
+    ``o_verdict`` (empty: no such channel; not in the paper): +1 where the plan at that v_max
+    (and the bottom of ``a_max_range``) is :func:`plan_is_safe` for ``plan_horizon`` seconds
+    under ``plan_grip``, -1 where not. The top of ``v_max_range`` is the probe, judged whole
+    where ``o_plan`` shows only the part inside the window; every other speed costs one
+    planner call per step. It gives the agent what the rules of ``ugvlearn.rules`` read."""
     reward_collision: float = -1.0
     """Reward of a collision (Eq. 6: -1). Eq. 6 prices a crash like 20 steps of driving; a
     larger penalty makes the agent value safety more (see ``train.laptop_preset``)."""
@@ -171,95 +190,16 @@ def params_to_action(v_max: float, a_max: float, config: EnvConfig) -> np.ndarra
     return np.clip(u, -1.0, 1.0).astype(np.float32)
 
 
-# ---------------------------------------------------------------------- the probe (o_plan)
-def probe_limits(config: EnvConfig) -> tuple[float, float]:
-    """The (v_max, a_max) of the probe that ``o_plan`` draws: full speed, the top of
-    ``v_max_range``, at the bottom of ``a_max_range`` (as the vehicle allows:
-    :func:`planned_limits`)."""
-    return planned_limits(config.v_max_range[1], config.a_max_range[0], config)
-
-
-def plan_trace(traj, config: EnvConfig, dt: float = 0.1):
-    """What ``o_plan`` draws of a trajectory: its positions (k, 2) from its start to
-    ``plan_horizon`` seconds (clipped to its duration) every ``dt`` seconds, and a value
-    (k-1,) per segment: +1, or -1 where ``config.plan_grip > 0`` and the lateral acceleration
-    ``|v x a| / |v|`` at either end of the segment exceeds it."""
-    t1 = min(config.plan_horizon, traj.duration)
-    t = np.append(np.arange(0.0, t1, dt), t1)
-    values = np.ones(len(t) - 1)
-    if config.plan_grip > 0:
-        v, a = traj.velocity(t), traj.acceleration(t)
-        lateral = np.abs(v[:, 0] * a[:, 1] - v[:, 1] * a[:, 0]) / \
-            np.maximum(np.linalg.norm(v, axis=1), 1e-6)
-        over = lateral > config.plan_grip
-        values[over[:-1] | over[1:]] = -1.0
-    return traj.position(t), values
-
-
-def probe_trace(result, config: EnvConfig):
-    """``o_plan`` of a probe (a planner ``PlanResult``): :func:`plan_trace` of its
-    trajectory, all -1 if its status is not "ok"."""
-    points, values = plan_trace(result.trajectory, config)
-    return points, values if result.status == "ok" else -np.ones_like(values)
-
-
-def o_plan(config: EnvConfig, probe):
-    """What the third channel draws, shared by :class:`ParamControlEnv` and the deploy loop
-    (``ugvlearn.autopilot.drive.loop``): None without ``plan_horizon``, else the
-    :func:`probe_trace` of ``probe()``, a callable that plans at :func:`probe_limits` from
-    here (called only then)."""
-    if config.plan_horizon <= 0:
-        return None
-    return probe_trace(probe(), config)
-
-
 # --------------------------------------------------------------------------- observation
-def clip_segment(q0: np.ndarray, q1: np.ndarray, size: float) -> tuple[float, float] | None:
-    """Liang-Barsky: the parameter interval [t0, t1] of ``q0 + t (q1 - q0)``, t in [0, 1],
-    that lies inside the box [0, size]^2; ``None`` if the segment misses the box."""
-    t0, t1 = 0.0, 1.0
-    d = q1 - q0
-    for k in range(2):
-        for p, q in ((-d[k], q0[k]), (d[k], size - q0[k])):
-            if p == 0.0:
-                if q < 0:
-                    return None
-                continue
-            t = q / p
-            if p < 0:
-                t0 = max(t0, t)
-            else:
-                t1 = min(t1, t)
-    return (t0, t1) if t0 <= t1 else None
-
-
-def draw_line(img: np.ndarray, q0: np.ndarray, q1: np.ndarray, value: float) -> None:
-    """Set ``img[iy, ix] = value`` on the cells under the segment q0 -> q1.
-
-    ``q0, q1``: (2,) [x, y] in *cell units* of ``img`` (S, S) (cell (ix, iy) covers
-    [ix, ix+1) x [iy, iy+1)). The segment is clipped to the image (Liang-Barsky) and sampled
-    every 1/4 cell; each sample marks the cell it falls in (a corner barely grazed by the
-    segment may be skipped).
-    """
-    s = img.shape[0]
-    span = clip_segment(q0, q1, float(s))
-    if span is None:
-        return
-    a, b = q0 + span[0] * (q1 - q0), q0 + span[1] * (q1 - q0)
-    n = int(math.ceil(4 * np.abs(b - a).max())) + 1
-    pts = np.floor(a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)).astype(np.int64)
-    pts = np.clip(pts, 0, s - 1)
-    img[pts[:, 1], pts[:, 0]] = value
-
-
 def observation_channels(config: EnvConfig) -> int:
-    """2 (the paper's ``o_map``, ``o_path``), or 3 with ``o_plan`` when ``plan_horizon > 0``."""
-    return 3 if config.plan_horizon > 0 else 2
+    """2 (the paper's ``o_map``, ``o_path``), one more with ``o_plan`` when ``plan_horizon >
+    0``, one more with ``o_verdict`` when ``verdict_levels`` are given."""
+    return 2 + (config.plan_horizon > 0) + bool(config.verdict_levels)
 
 
 def render_observation(known: np.ndarray, map_resolution: float, p: np.ndarray,
                        velocity: np.ndarray, goal: np.ndarray, config: EnvConfig,
-                       plan: tuple | None = None) -> np.ndarray:
+                       plan: tuple | None = None, verdict=None) -> np.ndarray:
     """The observation ``(C, S, S)`` float32, C = :func:`observation_channels` (see the module
     docstring).
 
@@ -268,6 +208,9 @@ def render_observation(known: np.ndarray, map_resolution: float, p: np.ndarray,
         p: (2,) rover position, m. velocity: (2,) m/s. goal: (2,) m.
         plan: ``(points (k, 2) m, values (k-1,))`` from :func:`probe_trace`, drawn in
             channel 2 when ``config.plan_horizon > 0`` (None: nothing drawn).
+        verdict: (K,) from :func:`o_verdict`, drawn in the last channel when
+            ``config.verdict_levels``: band k, rows ``[k S // K, (k+1) S // K)``, all
+            ``verdict[k]``.
     """
     s = config.obs_size
     f = int(round(config.obs_resolution / map_resolution))
@@ -295,6 +238,10 @@ def render_observation(known: np.ndarray, map_resolution: float, p: np.ndarray,
         cells = (np.asarray(points, float) - origin) / config.obs_resolution
         for a, b, value in zip(cells[:-1], cells[1:], values):
             draw_line(obs[2], a, b, float(value))
+    if config.verdict_levels and verdict is not None:
+        k = len(verdict)
+        for i, value in enumerate(verdict):
+            obs[-1, i * s // k:(i + 1) * s // k] = value
     return obs
 
 
@@ -320,15 +267,6 @@ def make_world(world_map, config: EnvConfig) -> World:
     rover = sitl_rover_config(guided.SitlRover(), c.rover.radius)
     tracker = guided.GuidedTracker(rover.dt, c.autopilot)
     return World(world_map, rover, config=c.world, tracker=tracker, inflation=inflation)
-
-
-def planned_limits(v_max: float, a_max: float, config: EnvConfig) -> tuple[float, float]:
-    """The (v_max, a_max) the planner gets for the chosen ones: as chosen on the "px4"
-    vehicle; on "ardupilot", capped by :func:`guided.ardupilot_caps` as the drive caps them."""
-    if config.vehicle != "ardupilot":
-        return v_max, a_max
-    v_cap, a_cap = guided.ardupilot_caps(config.autopilot, config.world.sensing_range)
-    return min(v_max, v_cap), min(a_max, a_cap)
 
 
 def trajectory_to_path(traj, dt: float) -> Path:
@@ -379,6 +317,9 @@ class ParamControlEnv(EnvBase):
         n_sub = c.control_period / c.rover.dt
         if c.control_period <= 0 or abs(n_sub - round(n_sub)) > 1e-6:
             raise ValueError("control_period must be a positive multiple of rover.dt")
+        if c.verdict_levels and c.plan_horizon <= 0:
+            raise ValueError("verdict_levels judge plan_horizon seconds of each plan; set "
+                             "plan_horizon > 0")
         s = self.config.obs_size
         self.observation_space = make_box(-1.0, 1.0, (observation_channels(c), s, s),
                                           np.float32)
@@ -470,11 +411,13 @@ class ParamControlEnv(EnvBase):
 
     def observe(self) -> np.ndarray:
         """The observation of the current state, (C, S, S) float32, as ``reset`` and ``step``
-        return it (with ``o_plan``: one planner call, the probe)."""
-        s = self.world.state
-        plan = o_plan(self.config, self.probe)
+        return it (with ``o_plan``: one planner call, the probe; with ``o_verdict``, one more
+        per level below the top of ``v_max_range``)."""
+        s, c = self.world.state, self.config
+        probe, plan_at = probe_plans(c, self.plan_from_here)
         return render_observation(self.world.known.occupied, self.world.map.grid.resolution,
-                                  s.p, s.velocity, self.world.map.goal, self.config, plan)
+                                  s.p, s.velocity, self.world.map.goal, c, o_plan(c, probe),
+                                  o_verdict(c, plan_at))
 
     def _info(self) -> dict:
         s, w = self.world.state, self.world

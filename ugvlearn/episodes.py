@@ -26,7 +26,7 @@ def travel_score(world_map, time: float, v_limit: float) -> float:
 
 FIXED_SETTING_IGNORES = ("obs_size", "obs_resolution", "heading_horizon", "plan_horizon",
                          "plan_grip", "reward_collision", "reward_progress", "info_timing",
-                         "v_max_levels")
+                         "v_max_levels", "verdict_levels")
 """The :class:`EnvConfig` fields a fixed (v_max, a_max) or a rule (``ugvlearn.rules``) does
 not depend on: it reads no observation and no reward (a rule calls the probe itself), and
 chooses its own v_max, never snapped to ``v_max_levels`` (the baseline's 1.5 m/s would become
@@ -36,8 +36,9 @@ chooses its own v_max, never snapped to ``v_max_levels`` (the baseline's 1.5 m/s
 
 def fixed_setting_config(config: EnvConfig) -> EnvConfig:
     """The env a fixed setting (or a rule) drives in: ``config`` with every field of
-    :data:`FIXED_SETTING_IGNORES` at its default: no ``o_plan`` (so no probe call per step:
-    it never changes the drive, ``tests/test_env.py``), no v_max levels, no timing."""
+    :data:`FIXED_SETTING_IGNORES` at its default: no ``o_plan`` or ``o_verdict`` (so no probe
+    call per step: it never changes the drive, ``tests/test_env.py``), no v_max levels, no
+    timing."""
     default = EnvConfig()
     return replace(config, **{k: getattr(default, k) for k in FIXED_SETTING_IGNORES})
 

@@ -12,11 +12,13 @@ Convention (used everywhere in ugvlearn):
 The world frame is x east, y north, metres (ENU in the plane); ``ugvlearn.autopilot.mavlink.client``
 converts to and from NED in one place.
 
-Read :class:`OccupancyGrid` first: ``to_cell``, ``is_occupied``, then ``inflate``.
+Read :class:`OccupancyGrid` first: ``to_cell``, ``is_occupied``, then ``inflate``. At the end,
+:func:`draw_line` draws a segment on an image (the env draws its observation with it).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -141,3 +143,42 @@ class OccupancyGrid:
 
     def copy(self) -> OccupancyGrid:
         return OccupancyGrid(self.occupied.copy(), self.resolution, self.origin)
+
+
+# ------------------------------------------------------------------ drawing on an image
+def clip_segment(q0: np.ndarray, q1: np.ndarray, size: float) -> tuple[float, float] | None:
+    """Liang-Barsky: the parameter interval [t0, t1] of ``q0 + t (q1 - q0)``, t in [0, 1],
+    that lies inside the box [0, size]^2; ``None`` if the segment misses the box."""
+    t0, t1 = 0.0, 1.0
+    d = q1 - q0
+    for k in range(2):
+        for p, q in ((-d[k], q0[k]), (d[k], size - q0[k])):
+            if p == 0.0:
+                if q < 0:
+                    return None
+                continue
+            t = q / p
+            if p < 0:
+                t0 = max(t0, t)
+            else:
+                t1 = min(t1, t)
+    return (t0, t1) if t0 <= t1 else None
+
+
+def draw_line(img: np.ndarray, q0: np.ndarray, q1: np.ndarray, value: float) -> None:
+    """Set ``img[iy, ix] = value`` on the cells under the segment q0 -> q1.
+
+    ``q0, q1``: (2,) [x, y] in *cell units* of ``img`` (S, S) (cell (ix, iy) covers
+    [ix, ix+1) x [iy, iy+1)). The segment is clipped to the image (Liang-Barsky) and sampled
+    every 1/4 cell; each sample marks the cell it falls in (a corner barely grazed by the
+    segment may be skipped).
+    """
+    s = img.shape[0]
+    span = clip_segment(q0, q1, float(s))
+    if span is None:
+        return
+    a, b = q0 + span[0] * (q1 - q0), q0 + span[1] * (q1 - q0)
+    n = int(math.ceil(4 * np.abs(b - a).max())) + 1
+    pts = np.floor(a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)).astype(np.int64)
+    pts = np.clip(pts, 0, s - 1)
+    img[pts[:, 1], pts[:, 0]] = value

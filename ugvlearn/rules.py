@@ -39,6 +39,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from ugvlearn import probe
 from ugvlearn.env import EnvConfig, params_to_action, probe_limits
 
 GRIP_MARGIN = 3.0
@@ -49,21 +50,11 @@ CANDIDATES = (4.5, 3.5, 2.5, 1.5)
 """The speeds (m/s) ``replan`` tries, fastest first."""
 
 
-def peak_lateral_acceleration(traj, t0: float, horizon: float) -> float:
-    """max |v x a| / |v| (m/s^2) of a trajectory over [t0, t0 + horizon] s (clipped to its
-    duration), sampled at 40 times; ``traj`` has ``.velocity(t)`` and ``.acceleration(t)``
-    ((k,) -> (k, 2)) and ``.duration``."""
-    t = np.linspace(t0, min(t0 + horizon, traj.duration), 40)
-    v, a = traj.velocity(t), traj.acceleration(t)
-    return float(np.max(np.abs(v[:, 0] * a[:, 1] - v[:, 1] * a[:, 0])
-                        / (np.linalg.norm(v, axis=1) + 1e-6)))
-
-
 def plan_is_safe(plan) -> bool:
     """A planner result is "ok" and under ``GRIP_MARGIN`` of lateral acceleration for its
-    first ``SAFE_HORIZON`` seconds."""
-    return plan.status == "ok" and \
-        peak_lateral_acceleration(plan.trajectory, 0.0, SAFE_HORIZON) <= GRIP_MARGIN
+    first ``SAFE_HORIZON`` seconds (:func:`ugvlearn.probe.plan_is_safe`: what the agent's
+    ``o_verdict`` channel shows when the env's ``plan_grip`` and ``plan_horizon`` are these)."""
+    return probe.plan_is_safe(plan, GRIP_MARGIN, SAFE_HORIZON)
 
 
 @dataclass(frozen=True)

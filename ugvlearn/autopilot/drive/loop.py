@@ -1,7 +1,7 @@
 """The deploy loop behind ``ugvlearn drive``: the trained policy (or fixed limits) on a rover.
 
 Read :func:`drive` first. Every ``control_period`` (the env's step, 0.3 s), with the env's own
-step functions (:func:`env.o_plan`, :func:`env.render_observation`,
+step functions (:func:`probe.o_plan`, :func:`probe.o_verdict`, :func:`env.render_observation`,
 :func:`env.action_to_params`, :func:`env.plan_from`):
 
 1. telemetry -> :class:`~ugvlearn.autopilot.mavlink.client.VehicleState` (world frame);
@@ -52,16 +52,10 @@ from ugvlearn.autopilot.mavlink import client as mavlink
 from ugvlearn.autopilot.mavlink import protocol, setpoints
 from ugvlearn.autopilot.mavlink.link import load_signing_key
 from ugvlearn.autopilot.mavlink.stop import StopReport
-from ugvlearn.env import (
-    EnvConfig,
-    action_to_params,
-    o_plan,
-    plan_from,
-    probe_limits,
-    render_observation,
-)
+from ugvlearn.env import EnvConfig, action_to_params, plan_from, render_observation
 from ugvlearn.planner import PlannerConfig
 from ugvlearn.plumbing.atomic import write_json_atomic
+from ugvlearn.probe import o_plan, o_verdict, probe_plans
 
 EXIT_CODES = {0: "goal reached, rover stopped inside the goal radius",
               1: "goal not reached in --max-time (rover stopped)",
@@ -418,13 +412,13 @@ def _step(client, known, st: protocol.VehicleState, goal, policy, fixed, plan, t
         v_max, a_max = float(fixed[0]), float(fixed[1])
     else:
         origin = np.asarray(known.grid.origin, dtype=float)
-        trace = o_plan(cfg, lambda: plan_from(
-            st.position, st.velocity, goal, grid, *probe_limits(cfg), previous, t_plan,
-            config.planner))
+        probe, plan_at = probe_plans(cfg, lambda v, a: plan_from(
+            st.position, st.velocity, goal, grid, v, a, previous, t_plan, config.planner))
+        trace = o_plan(cfg, probe)
         if trace is not None:
             trace = (trace[0] - origin, trace[1])
         obs = render_observation(known.occupied, known.grid.resolution, st.position - origin,
-                                 st.velocity, goal - origin, cfg, trace)
+                                 st.velocity, goal - origin, cfg, trace, o_verdict(cfg, plan_at))
         v_max, a_max = action_to_params(policy(obs), cfg)
     v, a = plan_limits(v_max, a_max, client, known.sensing_range, config)
     result = plan_from(st.position, st.velocity, goal, grid, v, a, previous, t_plan,
