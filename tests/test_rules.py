@@ -241,3 +241,28 @@ def test_a_policy_that_copies_probe_2_5_exists_on_the_agents_inputs():
             if terminated or truncated:
                 break
     assert {2.5, 4.5} <= set(chosen)                     # both speeds were copied
+
+
+def test_replan_is_a_function_of_the_verdict_bands():
+    """Parity with the strongest rule: with the verdicts at replan's first three candidates
+    (two planner calls per step beyond the probe), "the fastest level whose band is +1, else
+    1.5" is replan's choice at every step; with the four levels the agent can choose it."""
+    levels = rules.CANDIDATES[:-1]
+    env = ParamControlEnv(dataclasses.replace(VERDICT_ENV, verdict_levels=levels,
+                                              v_max_levels=rules.CANDIDATES))
+    bands = np.arange(len(levels)) * 42 // len(levels)          # each band's first row
+    chosen = []
+    for seed in (3, 4):
+        obs, _ = env.reset(seed=seed, options={"map_seed": seed})
+        for _ in range(40):
+            safe = [v for v, row in zip(levels, bands) if obs[-1, row, 0] > 0]
+            decoded = safe[0] if safe else rules.CANDIDATES[-1]
+            want = rules.REPLAN(env)
+            assert decoded == want
+            chosen.append(want)
+            action = rules.RulePolicy(rules.REPLAN, env)()
+            assert action_to_params(action, env.config)[0] == pytest.approx(want, abs=1e-6)
+            obs, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                break
+    assert len(set(chosen)) >= 2

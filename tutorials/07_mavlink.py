@@ -29,7 +29,7 @@
 #   by the very `world.World` the agent was trained in;
 # * `ugvlearn.autopilot.drive.loop` — the deploy loop: telemetry → known map → observation → policy
 #   → (v_max, a_max) → planner → setpoints, every 0.3 s, with the env's own step functions
-#   (`env.o_plan`, `env.render_observation`, `env.plan_from`).
+#   (`probe.o_plan`, `probe.o_verdict`, `env.render_observation`, `env.plan_from`).
 #
 # The client knows nothing of the simulator, so the same loop drives a real autopilot: it is checked
 # against ArduPilot Rover SITL (section 9), the simulator's ArduPilot flavour reproduces what that

@@ -25,6 +25,11 @@ world-aligned (north up):
   or -1 where its lateral acceleration exceeds ``plan_grip``, and -1 all along if the planner
   cannot make it "ok". It asks at every step "is full speed safe here?"; the rover still
   follows the agent's plan.
+* last channel, ``o_verdict`` (only if ``EnvConfig.verdict_levels``; not in the paper): one
+  band of rows per level v, all +1 where the plan from here at v is safe for its first
+  ``plan_horizon`` seconds (``ugvlearn.probe.plan_is_safe``: "ok", under ``plan_grip``), all
+  -1 where not: the rules' test (``ugvlearn.rules``), judged on the whole plan where
+  ``o_plan`` shows only the part inside the window.
 
 Reward (Eq. 6): +1 goal reached, ``reward_collision`` (-1) collision, -1 step limit exceeded
 (``truncated``), -0.1 otherwise, plus ``EnvConfig.reward_progress`` per metre made good toward
