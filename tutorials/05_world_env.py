@@ -29,7 +29,7 @@
 #
 # This notebook walks through:
 #
-# 1. a random obstacle map and the curriculum of Eq. 7;
+# 1. a random obstacle map and the curriculum of Eq. 7, and the other map families;
 # 2. the rover: a kinematic bicycle with a grip limit, PX4's L1 guidance and a speed PI —
 #    and a picture of why going fast cuts (or overshoots) corners;
 # 3. the observation channels `o_map`, `o_path` and the laptop preset's `o_plan`;
@@ -48,7 +48,7 @@ import os
 import matplotlib.pyplot as plt
 import numpy as np
 
-from ugvlearn import control, world
+from ugvlearn import control, families, world
 from ugvlearn.env import EnvConfig, ParamControlEnv, action_to_params, params_to_action
 from ugvlearn.episodes import FixedParamPolicy, rollout
 from ugvlearn.planner import PlannerConfig
@@ -121,6 +121,58 @@ held_out = world.evaluation_seeds("test", 5)
 print("training seeds:", train_seeds)
 print("test seeds:    ", held_out.tolist())
 assert max(train_seeds) < world.EVAL_SEED_BASE <= held_out.min()
+
+# %% [markdown]
+# ### Map families
+#
+# The paper trains and tests on one kind of map, the scatter above. `ugvlearn.families` draws
+# others, each a generator `(rng, config) -> WorldMap` on the same 50 m × 50 m grid:
+#
+# | family | what it is | role |
+# |---|---|---|
+# | `scatter` | `world.generate_map` with 250 obstacles; its sets are `world.EVAL_SETS` | training |
+# | `clutter` | cylinders of 0.1–0.2 m, 1 per m², on a 12 m band along a 10–20 m course | training |
+# | `gaps` | 3–5 walls across the course, each with a 1.0–2.0 m gap, a light scatter | training |
+# | `slalom` | 4–6 walls from alternate sides, 1–3 m past the course, a light scatter | held out |
+#
+# A gap of 1.0 m leaves the rover (radius 0.25 m, plus 0.1 m of margin) 0.15 m on either side:
+# it must slow to thread it. `slalom` is never drawn in training (`families.HELD_OUT_FAMILIES`):
+# its one set, `slalom-final`, measures how a policy does on a kind of map it has never seen.
+# Every map but scatter's is redrawn until a rover grown by 0.35 m has a way from the start to
+# the goal (`families.path_exists`, a flood fill on `grid.inflate(0.35)`).
+
+# %%
+
+fig, axes = plt.subplots(1, len(families.FAMILIES), figsize=(16, 4.3))
+family_maps = {}
+for ax, name in zip(axes, families.FAMILIES):
+    m = family_maps[name] = families.family_map(name, seed=4)
+    ax.imshow(m.grid.occupied, origin="lower", extent=m.grid.extent, cmap="Greys")
+    ax.plot(*m.start, "go")
+    ax.plot(*m.goal, "r*", ms=12)
+    role = "held out" if name in families.HELD_OUT_FAMILIES else "training"
+    ax.set(title=f"{name} ({role}): {m.n_obstacles} obstacles", xlabel="x, east (m)",
+           ylabel="y, north (m)")
+plt.tight_layout()
+plt.show()
+for name, (family, index, size) in families.FAMILY_SETS.items():
+    print(f"{name:>14}: family {family}, set index {index}, {size} maps")
+
+# %% [markdown]
+# **Check:** on each family's map the start and the goal are 1.5 m clear of every obstacle and
+# there is a way through; the held-out family is not among the training ones, and no set
+# shares a seed with another.
+
+# %%
+for name, m in family_maps.items():
+    clear = m.grid.distance_to_obstacle()
+    for p in (m.start, m.goal):
+        ix, iy = m.grid.to_cell(p)
+        assert clear[iy, ix] >= 1.5 - m.grid.resolution, name
+    assert families.path_exists(m.grid, m.start, m.goal, inflation=0.35), name
+assert not set(families.HELD_OUT_FAMILIES) & set(families.TRAINING_FAMILIES)
+all_seeds = [families.family_seeds(name) for name in families.family_sets()]
+assert len(set(np.concatenate(all_seeds).tolist())) == sum(len(x) for x in all_seeds)
 
 # %% [markdown]
 # ## 2 · The rover and its controllers
@@ -436,6 +488,8 @@ assert runs["ardupilot"].trace[t_ap, COL["t"]] > runs["px4"].trace[t_px4, COL["t
 #
 # * `world.generate_map(rng, n)` draws a 50 m × 50 m map with `n` uniformly placed obstacles;
 #   `world.curriculum_n_obstacles(i)` is Eq. 7; evaluation seeds never meet training seeds.
+# * `families.family_map(name, seed)` draws the other kinds of map (`clutter`, `gaps`, and
+#   `slalom`, which training never sees), each with held-out sets (`families.family_sets()`).
 # * The rover (`world.bicycle_step`) is a kinematic bicycle with steering-rate, motor and
 #   friction-circle limits, tracked by PX4-style L1 guidance and a speed PI at 50 Hz
 #   (`control`). Its look-ahead grows with $v$, its grip-limited radius and its braking
