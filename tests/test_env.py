@@ -388,3 +388,15 @@ def test_control_period_must_be_whole_steps():
         ParamControlEnv(EnvConfig(control_period=0.25), replan=straight_planner)  # 12.5 steps
 
 
+
+
+def test_reset_draws_the_map_of_the_family_it_is_told():
+    from ugvlearn import families
+    env = ParamControlEnv(EnvConfig())
+    env.reset(seed=0, options={"map_seed": 5, "family": "gaps"})
+    gaps = families.family_map("gaps", 5)
+    assert np.array_equal(env.world.map.grid.occupied, gaps.grid.occupied)
+    env.reset(seed=0, options={"map_seed": 5, "n_obstacles": 40})          # scatter, as before
+    assert env.world.map.n_obstacles == 40
+    with pytest.raises(KeyError, match="unknown map family 'mazes'"):
+        env.reset(seed=0, options={"map_seed": 5, "family": "mazes"})

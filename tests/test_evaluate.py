@@ -3,6 +3,7 @@ aligned terminal tables, a bar that counts the work left, bad input stopped befo
 a rule left out said, figures a reader need not guess at; and mapfile.load_map's one line, the
 licence."""
 
+import dataclasses
 import os
 import pathlib
 import shutil
@@ -243,3 +244,16 @@ def test_the_profiles_label_every_panel_with_its_unit(tmp_path):
     assert fig.axes[-1].get_xlabel() == "time (s)"
     words = " ".join(t.get_text() for t in fig.findobj(lambda a: hasattr(a, "get_text")))
     assert "Gaussian-smoothed (σ = 0.2 s)" in words
+
+
+def test_a_family_set_is_driven_on_its_familys_maps_and_listed_by_the_cli():
+    from ugvlearn import families
+    env = dataclasses.replace(EnvConfig(), max_steps=3)
+    cfg = evaluate.EvalConfig(maps=2, eval_set="gaps-val", workers=1)
+    out = evaluate.run_method(env, ("fixed", 1.5, 6.0), families.family_seeds("gaps-val", 2), cfg)
+    for seed, m in zip(families.family_seeds("gaps-val", 2), out):
+        wm = families.family_map("gaps", int(seed))
+        assert m["distance"] == pytest.approx(float(np.linalg.norm(wm.goal - wm.start)))
+    parser = cli.build_parser()
+    assert parser.parse_args(["evaluate", "RUN", "--set-name", "slalom-final"]).set_name == \
+        "slalom-final"

@@ -421,3 +421,22 @@ def test_the_training_bar_ends_at_its_total(tmp_path, monkeypatch):
     last = int(rows(run / "episodes.csv")[-1]["step"])
     assert last > 60                              # the case of the issue: an overshoot
     assert len(bars) == 1 and bars[0].n == bars[0].total == last and bars[0].past == 0
+
+
+def test_training_draws_each_episodes_map_family_and_logs_it(tmp_path):
+    from ugvlearn import families
+    run = tmp_path / "fam"
+    cfg = small_config(total_steps=40, map_families=["scatter", "gaps"], eval_maps=0)
+    cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, max_steps=5))
+    train.train(str(run), cfg, progress=False)
+    logged = rows(run / "episodes.csv")
+    want = [families.training_family(0, i, ("scatter", "gaps")) for i in range(len(logged))]
+    assert [r["family"] for r in logged] == want and set(want) == {"scatter", "gaps"}
+    for r in logged:                              # the map of that family and seed, no other
+        n = families.family_map(r["family"], int(r["map_seed"])).n_obstacles \
+            if r["family"] != "scatter" else train.world.curriculum_n_obstacles(
+                int(r["episode"]), cfg.curriculum)
+        assert int(r["n_obstacles"]) == n
+    with pytest.raises(ValueError, match="slalom held out"):
+        train.train(str(tmp_path / "held"), small_config(map_families=["slalom"]),
+                    progress=False)

@@ -3,8 +3,9 @@
     ugvlearn demo                      the shipped policy vs the baseline, the best fixed
                                        setting and the rules on 20 held-out maps
     ugvlearn train [--preset laptop] [--set key=value ...] [--out DIR] [--resume DIR]
-    ugvlearn evaluate RUN [--set-name test|val|final|bench] [--maps N] [--workers 2] [--grid]
-                      [--no-rules] [--backend process|ray] [--out DIR]
+    ugvlearn evaluate RUN [--set-name test|val|final|bench|FAMILY-val|FAMILY-final]
+                      [--maps N] [--workers 2] [--grid] [--no-rules] [--backend process|ray]
+                      [--out DIR]
     ugvlearn sweep [--preset laptop] --seeds 0-3 [--set key=v1,v2 ...] [--address ADDR]
                    [--cpus-per-run 1] [--grid] [--out DIR] [--resume DIR]
     ugvlearn simrover [--autopilot px4|ardupilot] [--map SEED|FILE] [--listen HOST:PORT]
@@ -204,7 +205,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from ugvlearn import evaluate, train, world
+    from ugvlearn import evaluate, families, train
     from ugvlearn.plumbing import raycluster
 
     if args.backend == "ray":
@@ -218,7 +219,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if not os.path.exists(policy):
         raise ValueError(f"'{args.run}' has no policy.npz yet (is the run finished? "
                          f"`ugvlearn train --resume {args.run}` completes it)")
-    maps = world.EVAL_SETS[args.set_name][1] if args.maps is None else args.maps
+    maps = families.family_sets()[args.set_name][2] if args.maps is None else args.maps
     ecfg = evaluate.EvalConfig(maps=maps, workers=args.workers, eval_set=args.set_name,
                                backend=args.backend)
     out = args.out or os.path.join(args.run, "eval")
@@ -343,15 +344,16 @@ def _add_train(sub) -> None:
 
 
 def _add_evaluate(sub) -> None:
-    from ugvlearn import world
+    from ugvlearn import families
 
     p = sub.add_parser("evaluate", help="compare a trained policy with fixed parameters and "
                                         "the hand-written rules")
     _with_exit_statuses(p, "evaluate")
     p.add_argument("run", help="a run directory written by `ugvlearn train`")
-    p.add_argument("--set-name", default="test", choices=sorted(world.EVAL_SETS),
+    p.add_argument("--set-name", default="test", choices=sorted(families.family_sets()),
                    help="held-out map set (default: test, a development set; final: the "
-                        "maps the claims are measured on, never used for selection)")
+                        "maps the claims are measured on, never used for selection; "
+                        "FAMILY-val, FAMILY-final: the other map families')")
     p.add_argument("--maps", type=int,
                    help="its first N maps (default: all of them; test 200, final 500)")
     p.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")

@@ -45,7 +45,7 @@ from importlib import resources
 
 import numpy as np
 
-from ugvlearn import guided, planner
+from ugvlearn import families, guided, planner
 from ugvlearn.grid import draw_line
 from ugvlearn.planner import PlannerConfig
 from ugvlearn.plumbing.gym_compat import EnvBase, gymnasium, make_box
@@ -336,7 +336,10 @@ class ParamControlEnv(EnvBase):
 
     # ------------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        """Start an episode on a new map. Returns ``(obs, info)``."""
+        """Start an episode on a new map. Returns ``(obs, info)``. ``options``: ``world_map``
+        (a :class:`world.WorldMap`), or ``map_seed`` (default: drawn), ``n_obstacles``
+        (default: ``config.n_obstacles``) and ``family`` (a ``families.FAMILIES`` name; default
+        "scatter", the paper's map of ``n_obstacles``; the others ignore ``n_obstacles``)."""
         if gymnasium is not None:
             super().reset(seed=seed)                   # seeds self.np_random (Gymnasium)
         elif seed is not None:                         # pragma: no cover
@@ -351,7 +354,9 @@ class ParamControlEnv(EnvBase):
             self.map_seed = int(options.get("map_seed",
                                             self.np_random.integers(0, EVAL_SEED_BASE)))
             n = int(options.get("n_obstacles", self.config.n_obstacles))
-            wm = map_from_seed(self.map_seed, n, self.config.map)
+            family = options.get("family", "scatter")
+            wm = map_from_seed(self.map_seed, n, self.config.map) if family == "scatter" \
+                else families.family_map(family, self.map_seed)
         self.world = make_world(wm, self.config)
         self.plan, self.steps = None, 0
         self.v_max = self.a_max = self.v_plan = self.a_plan = float("nan")

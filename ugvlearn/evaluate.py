@@ -56,12 +56,12 @@ from ugvlearn.episodes import (
     rollout,
     travel_score,
 )
+from ugvlearn.families import family_seeds, family_sets
 from ugvlearn.fast.agent import load_agent
 from ugvlearn.plumbing.progress import progress_bar
 from ugvlearn.plumbing.tables import pipe_table
 from ugvlearn.rules import RulePolicy, comparators, rule_key
 from ugvlearn.sac import EpisodePolicy, SACAgent
-from ugvlearn.world import evaluation_seeds
 
 
 @dataclass
@@ -71,7 +71,8 @@ class EvalConfig:
     maps: int = 200
     """Number of held-out maps."""
     eval_set: str = "test"
-    """Name of the held-out map set (``world.EVAL_SETS``)."""
+    """Name of the held-out map set (``families.family_sets()``: ``world.EVAL_SETS``, the
+    paper's scatter, and the other families' own)."""
     n_obstacles: int = 250
     """Obstacles per map (the densest curriculum level)."""
     grid_v: tuple = (1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5)
@@ -125,7 +126,7 @@ def episode_metrics(result, world_map, v_limit: float) -> dict:
 
 
 def _job(args) -> dict:
-    method, seed, n_obstacles, v_limit = args
+    method, seed, n_obstacles, family, v_limit = args
     env = _WORKER["env"]
     if method[0] == "fixed":
         policy = FixedParamPolicy(method[1], method[2], env.config)
@@ -133,7 +134,7 @@ def _job(args) -> dict:
         policy = RulePolicy(method[1], env)
     else:
         policy = EpisodePolicy(_WORKER["agent"])
-    options = {"map_seed": int(seed), "n_obstacles": n_obstacles}
+    options = {"map_seed": int(seed), "n_obstacles": n_obstacles, "family": family}
     result = rollout(env, policy, seed=int(seed) % 2**31, options=options)
     return episode_metrics(result, env.world.map, v_limit)
 
@@ -142,7 +143,8 @@ def run_method(env_config: EnvConfig, method: tuple, seeds, cfg: EvalConfig,
                policy_path: str | None = None, progress=None) -> list[dict]:
     """Metrics of ``method`` (("fixed", v, a), ("rule", rule) or ("policy",)) on every map
     seed, in order."""
-    jobs = [(method, int(s), cfg.n_obstacles, cfg.v_limit) for s in seeds]
+    family = family_sets()[cfg.eval_set][0]
+    jobs = [(method, int(s), cfg.n_obstacles, family, cfg.v_limit) for s in seeds]
     if cfg.backend not in ("process", "ray"):
         raise ValueError(f"unknown evaluation backend {cfg.backend!r}; known: process, ray")
     if policy_path is not None and (cfg.workers > 1 or cfg.backend == "ray"):
@@ -456,7 +458,7 @@ def evaluate(policy_path: str | None, env_config: EnvConfig, cfg: EvalConfig, ou
     if policy_path is not None:
         SACAgent.load(policy_path)    # an unreadable policy: its one line now, before any work
     env_config = evaluation_env(env_config, cfg)
-    seeds = evaluation_seeds(cfg.eval_set, cfg.maps)
+    seeds = family_seeds(cfg.eval_set, cfg.maps)
     grid_cfg = cfg if include_grid else dataclasses.replace(cfg, grid_v=(), grid_a=())
     methods = fixed_methods(grid_cfg)
     if include_rules:

@@ -290,11 +290,16 @@ def family_map(family: str, seed: int, config=None) -> world.WorldMap:
     return generate(np.random.default_rng(int(seed)), config or default())
 
 
-def training_family(run_seed: int, episode: int) -> str:
+def training_family(run_seed: int, episode: int, names=TRAINING_FAMILIES) -> str:
     """The family of training episode ``episode`` in a run seeded ``run_seed``: uniform over
-    ``TRAINING_FAMILIES``, hashed from (run_seed, episode) by a :class:`numpy.random.SeedSequence`
-    with its own tag, so that it does not depend on the episode's map seed
-    (``world.training_seed(run_seed, episode)``, which draws the map within the family)."""
+    ``names`` ("scatter" if empty; ``ValueError`` for a held-out or unknown one), hashed from
+    (run_seed, episode) by a :class:`numpy.random.SeedSequence` with its own tag, so that it
+    does not depend on the episode's map seed (``world.training_seed(run_seed, episode)``,
+    which draws the map within the family)."""
+    if not names:
+        return "scatter"
+    if not set(names) <= set(TRAINING_FAMILIES):
+        raise ValueError(f"training draws from {TRAINING_FAMILIES} only; got {tuple(names)} "
+                         f"({', '.join(HELD_OUT_FAMILIES)} held out)")
     ss = np.random.SeedSequence([int(run_seed), int(episode), 0xFA17])
-    k = int(ss.generate_state(1, dtype=np.uint32)[0]) % len(TRAINING_FAMILIES)
-    return TRAINING_FAMILIES[k]
+    return names[int(ss.generate_state(1, dtype=np.uint32)[0]) % len(names)]

@@ -4,7 +4,8 @@ One run, in the order of Algorithm 1::
 
     for episode i = 0, 1, ...:                       (until total_steps env steps)
         n_i = min(ceil(n0 + k i), n_max)              Eq. 7: a new random map, n_i obstacles
-        o_0 = env.reset(map_seed = training_seed(seed, i), n_obstacles = n_i); h = 0
+        o_0 = env.reset(map_seed = training_seed(seed, i), n_obstacles = n_i,
+                        family = training_family(seed, i)); h = 0
         for t = 0, 1, ...:                            (sac_loop.learn_episode)
             u_t, h = actor(o_t, h)  (uniform random for the first learning_starts steps)
             o_t+1, r_t, done = env.step(u_t)           Eq. 6 reward
@@ -39,8 +40,8 @@ again from the first snapshot).
 
 Read :func:`train` (the outer loop) and :func:`_run_episode` (one episode: Eq. 7, then
 ``sac_loop.learn_episode``), then :func:`save_checkpoint` / :func:`load_checkpoint`; the presets
-(:func:`laptop_preset` first) say what each run is. The CSV logs are ``runlog``'s, model
-selection is ``selection``'s, atomic writes are ``atomic``'s.
+(:func:`laptop_preset` first) say what each run is. Logs, selection, atomic writes: ``runlog``,
+``selection``, ``atomic``.
 """
 
 from __future__ import annotations
@@ -56,7 +57,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ugvlearn import sac, sac_loop, sac_presets, world
+from ugvlearn import families, sac, sac_loop, sac_presets, world
 from ugvlearn.env import EnvConfig, ParamControlEnv
 from ugvlearn.fast.agent import accelerate
 from ugvlearn.plumbing import configs
@@ -93,7 +94,9 @@ class TrainConfig:
     select_workers: int = 2
     """Processes for the model selection's episodes."""
     curriculum: world.CurriculumConfig = field(default_factory=world.CurriculumConfig)
-    """Eq. 7: n0, k, n_max."""
+    """Eq. 7: n0, k, n_max (of the scatter maps)."""
+    map_families: tuple = ()
+    """Families of the maps, one drawn per episode (``families.training_family``; () : scatter)."""
     sac: sac.SACConfig = field(default_factory=sac_presets.small_conv_config)
     """The agent (networks, SAC hyper-parameters, replay)."""
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -224,7 +227,7 @@ def config_from_dict(d: dict) -> TrainConfig:
 
 # ============================================================================ logs
 
-EPISODE_FIELDS = ["episode", "step", "n_obstacles", "map_seed", "reward", "steps",
+EPISODE_FIELDS = ["episode", "step", "family", "n_obstacles", "map_seed", "reward", "steps",
                   "travel_time", "outcome", "mean_v_max", "mean_a_max", "wall_time"]
 UPDATE_FIELDS = ["update", "step", "loss_q", "loss_pi", "loss_alpha", "alpha", "entropy", "q1"]
 
@@ -457,7 +460,9 @@ def _run_episode(env, agent: sac.SACAgent, cfg: TrainConfig, state: RunState,
     returns its row for episodes.csv."""
     n_i = world.curriculum_n_obstacles(state.episode, cfg.curriculum)  # Eq. 7
     map_seed = world.training_seed(cfg.seed, state.episode)
-    obs, info = env.reset(seed=map_seed, options={"map_seed": map_seed, "n_obstacles": n_i})
+    family = families.training_family(cfg.seed, state.episode, cfg.map_families)
+    obs, info = env.reset(seed=map_seed, options={"map_seed": map_seed, "n_obstacles": n_i,
+                                                  "family": family})
     params = []
 
     def on_step(info):
@@ -472,9 +477,9 @@ def _run_episode(env, agent: sac.SACAgent, cfg: TrainConfig, state: RunState,
     outcome = "goal" if info.get("reached") else "collision" if info.get("collided") \
         else "timeout"
     p = np.array(params)
-    return {"episode": state.episode, "step": state.step, "n_obstacles": n_i,
-            "map_seed": map_seed, "reward": ret, "steps": env.steps,
-            "travel_time": float(info["time"]), "outcome": outcome,
+    return {"episode": state.episode, "step": state.step, "family": family,
+            "n_obstacles": env.world.map.n_obstacles, "map_seed": map_seed, "reward": ret,
+            "steps": env.steps, "travel_time": float(info["time"]), "outcome": outcome,
             "mean_v_max": float(p[:, 0].mean()), "mean_a_max": float(p[:, 1].mean())}
 
 
