@@ -367,6 +367,28 @@ assert np.array_equal(env3.world.state.p, env2.world.state.p)
 assert np.any(obs3[2] != 0)
 
 # %% [markdown]
+# The window shows the probe's first 4.2 m, but at 4.5 m/s its 2 s are 9 m long. The verdict
+# channel (`verdict_levels`, not in the paper) gives the agent the whole answer, one band of
+# rows per speed: all +1 where the plan at that speed is "ok" and under 3 m/s² of lateral
+# acceleration for its 2 s (`probe.plan_is_safe`, the test of the hand-written rules in
+# `ugvlearn.rules`), all −1 where not. The top speed's band is the probe itself (no extra
+# planner call); each other speed costs one call per step.
+
+# %%
+from ugvlearn.probe import plan_is_safe
+
+judging = EnvConfig(plan_horizon=2.0, plan_grip=3.0, verdict_levels=(4.5, 2.5))
+env4 = ParamControlEnv(judging)
+obs4, _ = env4.reset(seed=1, options={"n_obstacles": N_OBSTACLES})
+for _ in range(10):
+    obs4, *_ = env4.step(params_to_action(3.0, 6.0, judging))
+safe = [plan_is_safe(env4.plan_from_here(v, 6.0), 3.0, 2.0) for v in (4.5, 2.5)]
+print("obs", obs4.shape, "- verdict bands (4.5, 2.5 m/s):", obs4[-1, 0, 0], obs4[-1, -1, 0],
+      "- safe:", safe)
+assert obs4.shape == (4, 84, 84)
+assert [obs4[-1, 0, 0] > 0, obs4[-1, -1, 0] > 0] == safe
+
+# %% [markdown]
 # ## 4 · The reward and a baseline episode
 #
 # **Math.** Each env step replans with the action's limits, drives `control_period = 0.3 s`
