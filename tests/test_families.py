@@ -89,9 +89,10 @@ def test_clutter_is_small_cylinders_on_a_band_along_a_short_course():
     cfg = families.ClutterConfig()
     for m in set_maps("clutter-val"):
         kind, xy, diameter = m.obstacles[:, 0], m.obstacles[:, 1:3], m.obstacles[:, 3]
-        assert np.all(kind == world.CYLINDER) and m.n_obstacles > 150
-        assert np.all((diameter >= cfg.diameter[0]) & (diameter <= cfg.diameter[1]))
         length = np.linalg.norm(m.goal - m.start)
+        band = 2 * cfg.band_half_width * (length + 2 * cfg.band_overhang)    # m^2
+        assert np.all(kind == world.CYLINDER) and m.n_obstacles > 0.6 * cfg.density * band
+        assert np.all((diameter >= cfg.diameter[0]) & (diameter <= cfg.diameter[1]))
         assert cfg.map.goal_distance[0] <= length <= cfg.map.goal_distance[1]
         u = (m.goal - m.start) / length
         along, across = (xy - m.start) @ u, (xy - m.start) @ np.array([-u[1], u[0]])

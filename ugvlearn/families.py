@@ -46,8 +46,10 @@ class ScatterConfig:
 class ClutterConfig:
     """Dense small cylinders in a band along a short course."""
 
-    density: float = 1.0
-    """Cylinders per square metre of the band (scatter has 0.1 obstacles per square metre)."""
+    density: float = 0.5
+    """Cylinders per square metre of the band (scatter has 0.1 obstacles per square metre; at
+    1.0 the planner finds no way in time on most maps: on 12 ``clutter-val`` maps the ArduPilot
+    vehicle's baseline reached 5 goals at 1.0 and 11 at 0.5, ``benchmarks/RESULTS.md``)."""
     diameter: tuple[float, float] = (0.1, 0.2)
     """Range of cylinder diameters in metres (uniform)."""
     band_half_width: float = 6.0
