@@ -131,7 +131,7 @@ assert max(train_seeds) < world.EVAL_SEED_BASE <= held_out.min()
 # | family | what it is | role |
 # |---|---|---|
 # | `scatter` | `world.generate_map` with 250 obstacles; its sets are `world.EVAL_SETS` | training |
-# | `clutter` | cylinders of 0.1–0.2 m, 0.5 per m², on a 12 m band along a 10–20 m course | training |
+# | `clutter` | cylinders of 0.1–0.2 m, 0.5 per m², on a 12 m band by a 10–20 m course | training |
 # | `gaps` | 3–5 walls across the course, each with a 1.0–2.0 m gap, a light scatter | training |
 # | `slalom` | 4–6 walls from alternate sides, 1–3 m past the course, a light scatter | held out |
 #

@@ -37,6 +37,14 @@ def probe_limits(config) -> tuple[float, float]:
     return planned_limits(config.v_max_range[1], config.a_max_range[0], config)
 
 
+def lateral_acceleration(traj, t: np.ndarray) -> np.ndarray:
+    """|v x a| / |v| (m/s^2) of a trajectory at the times ``t`` (k,) s: (k,); ``traj`` has
+    ``.velocity(t)`` and ``.acceleration(t)`` ((k,) -> (k, 2))."""
+    v, a = traj.velocity(t), traj.acceleration(t)
+    return np.abs(v[:, 0] * a[:, 1] - v[:, 1] * a[:, 0]) / \
+        np.maximum(np.linalg.norm(v, axis=1), 1e-6)
+
+
 def plan_trace(traj, config, dt: float = 0.1):
     """What ``o_plan`` draws of a trajectory: its positions (k, 2) from its start to
     ``plan_horizon`` seconds (clipped to its duration) every ``dt`` seconds, and a value
@@ -46,10 +54,7 @@ def plan_trace(traj, config, dt: float = 0.1):
     t = np.append(np.arange(0.0, t1, dt), t1)
     values = np.ones(len(t) - 1)
     if config.plan_grip > 0:
-        v, a = traj.velocity(t), traj.acceleration(t)
-        lateral = np.abs(v[:, 0] * a[:, 1] - v[:, 1] * a[:, 0]) / \
-            np.maximum(np.linalg.norm(v, axis=1), 1e-6)
-        over = lateral > config.plan_grip
+        over = lateral_acceleration(traj, t) > config.plan_grip
         values[over[:-1] | over[1:]] = -1.0
     return traj.position(t), values
 
@@ -72,13 +77,10 @@ def o_plan(config, probe):
 
 
 def peak_lateral_acceleration(traj, t0: float, horizon: float) -> float:
-    """max |v x a| / |v| (m/s^2) of a trajectory over [t0, t0 + horizon] s (clipped to its
-    duration), sampled at 40 times; ``traj`` has ``.velocity(t)`` and ``.acceleration(t)``
-    ((k,) -> (k, 2)) and ``.duration``."""
+    """The largest :func:`lateral_acceleration` (m/s^2) of a trajectory over [t0, t0 +
+    horizon] s (clipped to its ``.duration``), sampled at 40 times."""
     t = np.linspace(t0, min(t0 + horizon, traj.duration), 40)
-    v, a = traj.velocity(t), traj.acceleration(t)
-    return float(np.max(np.abs(v[:, 0] * a[:, 1] - v[:, 1] * a[:, 0])
-                        / (np.linalg.norm(v, axis=1) + 1e-6)))
+    return float(np.max(lateral_acceleration(traj, t)))
 
 
 def plan_is_safe(result, grip: float, horizon: float) -> bool:
