@@ -15,8 +15,6 @@ from ugvlearn.env import (
     ParamControlEnv,
     action_to_params,
     params_to_action,
-    plan_trace,
-    probe_trace,
     render_observation,
 )
 from ugvlearn.episodes import (
@@ -29,6 +27,7 @@ from ugvlearn.episodes import (
 from ugvlearn.grid import OccupancyGrid
 from ugvlearn.planner import PlanResult
 from ugvlearn.plumbing import gym_compat
+from ugvlearn.probe import plan_trace, probe_trace
 
 
 def straight_planner(state, goal, grid, v_max, a_max, previous=None, config=None):

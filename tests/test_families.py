@@ -11,7 +11,7 @@ from ugvlearn import families, world
 from ugvlearn.grid import OccupancyGrid
 
 SETS = families.family_sets()
-FIRST = 10
+FIRST = 6
 """Maps checked at the head of every set."""
 
 

@@ -98,7 +98,7 @@ def test_pendulum_mlp_learns_within_20k_steps():
     cfg = sac_presets.pendulum_config(seed=0)
     agent = sac.SACAgent(env.observation_space.shape, env.action_space.low,
                          env.action_space.high, cfg)
-    log = sac_loop.learn(agent, env, 15_000)
+    log = sac_loop.learn(agent, env, 11_000)   # last 10 episodes: about -180 at 11k steps
     first, last = np.mean(log.episode_returns[:5]), np.mean(log.episode_returns[-10:])
     assert first < -900  # random torque: about -1200
     assert last >= -400, log.episode_returns

@@ -475,7 +475,7 @@ assert v_.max() <= 1.5 * 1.15 and np.all(result.planner_times > 0)
 # planner got; `info["v_max"]`, `info["a_max"]` those chosen.
 
 # %%
-from ugvlearn.env import planned_limits  # noqa: E402
+from ugvlearn.probe import planned_limits  # noqa: E402
 
 fast = FixedParamPolicy(4.0, 6.0)
 runs = {}

@@ -49,17 +49,7 @@ from ugvlearn import families, guided, planner
 from ugvlearn.grid import draw_line
 from ugvlearn.planner import PlannerConfig
 from ugvlearn.plumbing.gym_compat import EnvBase, gymnasium, make_box
-from ugvlearn.probe import (  # noqa: F401  (the env's names for the probe's parts)
-    o_plan,
-    o_verdict,
-    peak_lateral_acceleration,
-    plan_is_safe,
-    plan_trace,
-    planned_limits,
-    probe_limits,
-    probe_plans,
-    probe_trace,
-)
+from ugvlearn.probe import o_plan, o_verdict, planned_limits, probe_limits, probe_plans
 from ugvlearn.world import (
     EVAL_SEED_BASE,
     ControllerConfig,
@@ -122,7 +112,7 @@ class EnvConfig:
     verdict_levels: tuple = ()
     """Speeds (m/s) whose plans from here are judged, each drawn as one band of a last channel
     ``o_verdict`` (empty: no such channel; not in the paper): +1 where the plan at that v_max
-    (and the bottom of ``a_max_range``) is :func:`plan_is_safe` for ``plan_horizon`` seconds
+    (and the bottom of ``a_max_range``) is :func:`probe.plan_is_safe` for ``plan_horizon`` seconds
     under ``plan_grip``, -1 where not. The top of ``v_max_range`` is the probe, judged whole
     where ``o_plan`` shows only the part inside the window; every other speed costs one
     planner call per step. It gives the agent what the rules of ``ugvlearn.rules`` read."""
@@ -211,7 +201,7 @@ def render_observation(known: np.ndarray, map_resolution: float, p: np.ndarray,
     Args:
         known: (ny, nx) bool known map (origin (0, 0), ``map_resolution`` metres per cell).
         p: (2,) rover position, m. velocity: (2,) m/s. goal: (2,) m.
-        plan: ``(points (k, 2) m, values (k-1,))`` from :func:`probe_trace`, drawn in
+        plan: ``(points (k, 2) m, values (k-1,))`` from :func:`probe.probe_trace`, drawn in
             channel 2 when ``config.plan_horizon > 0`` (None: nothing drawn).
         verdict: (K,) from :func:`o_verdict`, drawn in the last channel when
             ``config.verdict_levels``: band k, rows ``[k S // K, (k+1) S // K)``, all

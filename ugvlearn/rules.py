@@ -40,7 +40,8 @@ from typing import ClassVar
 import numpy as np
 
 from ugvlearn import probe
-from ugvlearn.env import EnvConfig, params_to_action, probe_limits
+from ugvlearn.env import EnvConfig, params_to_action
+from ugvlearn.probe import probe_limits
 
 GRIP_MARGIN = 3.0
 """Lateral acceleration (m/s^2) a safe plan stays under: a little under mu g = 3.4."""
