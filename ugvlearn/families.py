@@ -276,10 +276,7 @@ def family_seeds(name: str, n: int | None = None) -> np.ndarray:
     if name not in sets:
         raise KeyError(f"unknown map set {name!r}; known: {sorted(sets)}")
     _, index, size = sets[name]
-    n = size if n is None else int(n)
-    if not 0 <= n <= size:
-        raise ValueError(f"set {name!r} has {size} maps; asked for {n}")
-    return world.EVAL_SEED_BASE * (1 + index) + np.arange(n, dtype=np.int64)
+    return world.set_seeds(name, index, size, n)
 
 
 def family_map(family: str, seed: int, config=None) -> world.WorldMap:

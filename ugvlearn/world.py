@@ -244,6 +244,13 @@ def evaluation_seeds(name: str, n: int | None = None) -> np.ndarray:
     if name not in EVAL_SETS:
         raise KeyError(f"unknown evaluation set {name!r}; known: {sorted(EVAL_SETS)}")
     index, size, _ = EVAL_SETS[name]
+    return set_seeds(name, index, size, n)
+
+
+def set_seeds(name: str, index: int, size: int, n: int | None = None) -> np.ndarray:
+    """The first ``n`` (default: all ``size``) seeds of the held-out set ``name`` with set
+    index ``index``: ``EVAL_SEED_BASE * (1 + index) + j`` (int64); ``ValueError`` for ``n``
+    out of range."""
     n = size if n is None else int(n)
     if not 0 <= n <= size:
         raise ValueError(f"set {name!r} has {size} maps; asked for {n}")
