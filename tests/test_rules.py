@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from ugvlearn import evaluate, probe, rules, sac, train, world
-from ugvlearn.env import EnvConfig, ParamControlEnv, action_to_params, prior_action
+from ugvlearn.env import EnvConfig, ParamControlEnv, action_to_params
 from ugvlearn.episodes import fixed_setting_config
 from ugvlearn.probe import probe_limits
 
@@ -267,26 +267,3 @@ def test_replan_is_a_function_of_the_verdict_bands():
             if terminated or truncated:
                 break
     assert len(set(chosen)) >= 2
-
-
-def test_rule_prior_makes_the_zero_action_probe_levels():
-    """With ``rule_prior``, u_0 = 0 is the rule at every step (both speeds occur), and a
-    correction beyond 0.5 overrules it: +0.6 always gives the fast level, -0.6 the slow."""
-    env = ParamControlEnv(dataclasses.replace(VERDICT_ENV, rule_prior=True))
-    chosen = []
-    obs, _ = env.reset(seed=3, options={"map_seed": 3})
-    for _ in range(60):
-        want = rules.PROBE_2_5(env)
-        for u0, v in ((0.0, want), (0.6, 4.5), (-0.6, 2.5)):
-            u = prior_action(np.array([u0, -1.0]), env.verdict, env.config)
-            assert action_to_params(u, env.config) == pytest.approx((v, 6.0))
-        chosen.append(want)
-        obs, _, terminated, truncated, info = env.step(np.array([0.0, -1.0]))
-        assert info["v_max"] == want
-        if terminated or truncated:
-            break
-    assert {2.5, 4.5} <= set(chosen)
-    u = np.array([0.3, -0.2])
-    assert prior_action(u, None, VERDICT_ENV) is u                      # off: unchanged
-    with pytest.raises(ValueError, match="two v_max_levels"):
-        ParamControlEnv(dataclasses.replace(VERDICT_ENV, rule_prior=True, verdict_levels=(3.5,)))

@@ -3,8 +3,7 @@
 Read first :meth:`ParamControlEnv.step`, then :func:`render_observation`. One step:
 
 1. map the agent's tanh output ``u in [-1, 1]^2`` linearly to ``(v_max, a_max)`` (and v_max to
-   the nearest of ``EnvConfig.v_max_levels``, if given): :func:`action_to_params` (with
-   ``EnvConfig.rule_prior``, u_0 first read as a correction of a rule: :func:`prior_action`);
+   the nearest of ``EnvConfig.v_max_levels``, if given): :func:`action_to_params`;
 2. replan from the rover's current state with those limits on the rover's *known* map
    inflated by its radius (:func:`plan_from`, which calls ``ugvlearn.planner.replan``);
 3. drive the rover along the new trajectory for a fixed ``control_period`` (``world.World``:
@@ -75,11 +74,6 @@ class EnvConfig:
     """If given, the speeds (m/s) v_max is snapped to, the nearest after the linear map of
     ``v_max_range`` (empty: the paper's continuous v_max; the laptop preset's (2.5, 4.0): a
     careful and a fast speed). Fixed settings are never snapped (:func:`fixed_setting_config`)."""
-    rule_prior: bool = False
-    """If true, u_0 is a correction of the rule ``probe-levels`` (``ugvlearn.rules``; not in the
-    paper): at u_0 = 0 the agent drives the fast one of two ``v_max_levels`` where the verdict
-    band of that speed is +1 and the slow one elsewhere, and it takes |u_0| > 0.5 to choose
-    otherwise (:func:`prior_action`; needs the fast level among ``verdict_levels``)."""
     control_period: float = 0.3
     """Seconds the rover drives between two actions, a multiple of ``rover.dt`` (a baseline
     episode at 1.5 m/s over 30-35 m then takes about 80-110 steps)."""
@@ -182,21 +176,6 @@ def action_to_params(action, config: EnvConfig) -> tuple[float, float]:
     if config.v_max_levels:
         v_max = min(config.v_max_levels, key=lambda level: abs(level - v_max))
     return float(v_max), float(a0 + 0.5 * (u[1] + 1) * (a1 - a0))
-
-
-def prior_action(action, verdict, config: EnvConfig) -> np.ndarray:
-    """The action ``(2,)`` that :func:`action_to_params` maps, given the agent's: unchanged
-    without ``config.rule_prior``; with it, ``u_0`` moved to ``u_mid + 0.5`` where the verdict
-    ``(K,)`` (:func:`probe.o_verdict`) of the fast level is +1, to ``u_mid - 0.5`` where not, plus
-    the agent's ``u_0`` (``u_mid``: the u whose v_max lies halfway between the two levels)."""
-    if not config.rule_prior:
-        return action
-    (v0, v1), (slow, fast) = config.v_max_range, sorted(config.v_max_levels)
-    u_mid = (slow + fast - 2 * v0) / (v1 - v0) - 1
-    safe = verdict[config.verdict_levels.index(fast)] > 0
-    u = np.array(action, dtype=float)
-    u[0] += u_mid + (0.5 if safe else -0.5)
-    return u
 
 
 def params_to_action(v_max: float, a_max: float, config: EnvConfig) -> np.ndarray:
@@ -336,11 +315,6 @@ class ParamControlEnv(EnvBase):
         if c.verdict_levels and c.plan_horizon <= 0:
             raise ValueError("verdict_levels judge plan_horizon seconds of each plan; set "
                              "plan_horizon > 0")
-        if c.rule_prior and (len(c.v_max_levels) != 2
-                             or max(c.v_max_levels) not in c.verdict_levels):
-            raise ValueError("rule_prior corrects a choice between two v_max_levels, the fast "
-                             "one judged in verdict_levels; got v_max_levels "
-                             f"{c.v_max_levels}, verdict_levels {c.verdict_levels}")
         s = self.config.obs_size
         self.observation_space = make_box(-1.0, 1.0, (observation_channels(c), s, s),
                                           np.float32)
@@ -348,7 +322,7 @@ class ParamControlEnv(EnvBase):
         if gymnasium is None:                           # gymnasium.Env provides np_random
             self.np_random = np.random.default_rng()  # pragma: no cover
         self.world: World | None = None
-        self.plan = self.verdict = None              # verdict: o_verdict of the last observation
+        self.plan = None
 
     # ------------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -387,7 +361,6 @@ class ParamControlEnv(EnvBase):
         """
         if self.world is None:
             raise RuntimeError("call reset() before step()")
-        action = prior_action(action, self.verdict, self.config)
         self.v_max, self.a_max = action_to_params(action, self.config)
         d_before = self._distance_to_goal()
         # always followed: on "failed" the planner returns an emergency stop (braking at
@@ -442,10 +415,9 @@ class ParamControlEnv(EnvBase):
         per level below the top of ``v_max_range``)."""
         s, c = self.world.state, self.config
         probe, plan_at = probe_plans(c, self.plan_from_here)
-        self.verdict = o_verdict(c, plan_at)
         return render_observation(self.world.known.occupied, self.world.map.grid.resolution,
                                   s.p, s.velocity, self.world.map.goal, c, o_plan(c, probe),
-                                  self.verdict)
+                                  o_verdict(c, plan_at))
 
     def _info(self) -> dict:
         s, w = self.world.state, self.world

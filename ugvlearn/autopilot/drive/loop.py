@@ -2,7 +2,7 @@
 
 Read :func:`drive` first. Every ``control_period`` (the env's step, 0.3 s), with the env's own
 step functions (:func:`probe.o_plan`, :func:`probe.o_verdict`, :func:`env.render_observation`,
-:func:`env.prior_action`, :func:`env.action_to_params`, :func:`env.plan_from`):
+:func:`env.action_to_params`, :func:`env.plan_from`):
 
 1. telemetry -> :class:`~ugvlearn.autopilot.mavlink.client.VehicleState` (world frame);
 2. known map: a given map file revealed within ``sensing_range`` (like ``world.KnownMap``),
@@ -52,7 +52,7 @@ from ugvlearn.autopilot.mavlink import client as mavlink
 from ugvlearn.autopilot.mavlink import protocol, setpoints
 from ugvlearn.autopilot.mavlink.link import load_signing_key
 from ugvlearn.autopilot.mavlink.stop import StopReport
-from ugvlearn.env import EnvConfig, action_to_params, plan_from, prior_action, render_observation
+from ugvlearn.env import EnvConfig, action_to_params, plan_from, render_observation
 from ugvlearn.planner import PlannerConfig
 from ugvlearn.plumbing.atomic import write_json_atomic
 from ugvlearn.probe import o_plan, o_verdict, probe_plans
@@ -417,10 +417,9 @@ def _step(client, known, st: protocol.VehicleState, goal, policy, fixed, plan, t
         trace = o_plan(cfg, probe)
         if trace is not None:
             trace = (trace[0] - origin, trace[1])
-        verdict = o_verdict(cfg, plan_at)
         obs = render_observation(known.occupied, known.grid.resolution, st.position - origin,
-                                 st.velocity, goal - origin, cfg, trace, verdict)
-        v_max, a_max = action_to_params(prior_action(policy(obs), verdict, cfg), cfg)
+                                 st.velocity, goal - origin, cfg, trace, o_verdict(cfg, plan_at))
+        v_max, a_max = action_to_params(policy(obs), cfg)
     v, a = plan_limits(v_max, a_max, client, known.sensing_range, config)
     result = plan_from(st.position, st.velocity, goal, grid, v, a, previous, t_plan,
                        config.planner)
