@@ -170,6 +170,41 @@ def test_snapshots_and_model_selection_on_validation_maps(uninterrupted, tmp_pat
         selection.select_policy(str(run), cfg, progress=False)
 
 
+
+def test_selection_on_several_families_reads_each_familys_val_set(uninterrupted, tmp_path,
+                                                                   monkeypatch):
+    """A run trained on scatter and gaps is selected on its 2 maps shared between ``val`` and
+    ``gaps-val``: one map of each per snapshot, ``score <set>`` its score there, ``score``
+    their mean (the families weigh alike)."""
+    import shutil
+
+    from ugvlearn import evaluate, families
+
+    full, _ = uninterrupted
+    run = tmp_path / "families"
+    shutil.copytree(full, run)
+    for p in sorted((run / "policies").glob("policy-*.npz"))[:-2]:     # keep the last two
+        p.unlink()
+        p.with_name(p.name + ".json").unlink()
+    cfg = dataclasses.replace(train.load_run_config(str(run)), map_families=("scatter", "gaps"),
+                              select_maps=2, select_workers=1)
+    read, run_method = [], evaluate.run_method
+
+    def reading(env_cfg, method, seeds, ecfg, *args):
+        read.append((ecfg.eval_set, list(seeds)))
+        return run_method(env_cfg, method, seeds, ecfg, *args)
+
+    monkeypatch.setattr(evaluate, "run_method", reading)
+    table = selection.select_policy(str(run), cfg, progress=False)
+    assert selection.selection_sets(cfg.map_families) == ["val", "gaps-val"]
+    assert read == [("val", list(families.family_seeds("val", 1))),
+                    ("gaps-val", list(families.family_seeds("gaps-val", 1)))] * 2
+    for r in table:
+        assert r["score"] == pytest.approx((r["score val"] + r["score gaps-val"]) / 2)
+    assert list(rows(run / "selection.csv", drop=())[0]) == ["step", "success", "travel_time",
+                                                            "score", "selected", "score val",
+                                                            "score gaps-val"]
+
 def test_bad_paths_and_overrides(tmp_path, uninterrupted):
     with pytest.raises(ValueError, match="does not exist"):
         train.train(str(tmp_path / "nope"), resume=True, progress=False)

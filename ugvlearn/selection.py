@@ -2,22 +2,32 @@
 
 Read :func:`select_policy`. ``ugvlearn.train`` keeps the actor of every checkpoint in
 ``RUN/policies/``; with ``select_maps > 0`` the run ends here, scoring each snapshot on
-held-out *validation* maps (``SELECTION_SET``) with ``ugvlearn.evaluate`` and copying the best.
+held-out *validation* maps (``SELECTION_SET``, and each training family's ``-val`` set for a
+run on several families: :func:`selection_sets`) with ``ugvlearn.evaluate`` and copying the best.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 
-from ugvlearn import evaluate, world
+from ugvlearn import evaluate, families, world
 from ugvlearn.plumbing.atomic import copy_file_atomic
 from ugvlearn.plumbing.progress import progress_bar
 from ugvlearn.plumbing.runlog import CsvLog
 
 SELECTION_SET = "val"
-"""The held-out set model selection scores snapshots on; never ``world.FINAL_SET``, whose
-maps only measure the claims (:func:`select_policy` refuses it)."""
+"""The held-out set model selection scores snapshots on for the ``scatter`` family (the
+paper's maps); never ``world.FINAL_SET``, whose maps only measure the claims
+(:func:`select_policy` refuses it, and every other family's ``-final`` set)."""
+
+
+def selection_sets(map_families=()) -> list[str]:
+    """The validation sets of a run trained on ``map_families`` (``TrainConfig.map_families``;
+    empty: the paper's maps): :data:`SELECTION_SET` for ``scatter``, ``<family>-val`` for each
+    other family (``families.FAMILY_SETS``), in the run's order."""
+    return [SELECTION_SET if f == "scatter" else f"{f}-val" for f in map_families or ("scatter",)]
 
 
 def select_policy(run_dir: str, cfg, progress: bool = True) -> list[dict]:
@@ -26,17 +36,22 @@ def select_policy(run_dir: str, cfg, progress: bool = True) -> list[dict]:
     RL policies change a lot from one checkpoint to the next, so the last one is not
     necessarily the best. Every snapshot ``RUN/policies/policy-<step>.npz`` runs
     deterministically on the first ``cfg.select_maps`` maps of the ``SELECTION_SET``
-    (``val``, densest level); the one with the highest mean score (success-weighted travel
-    time, as ``evaluate``) is copied to ``RUN/policy.npz`` and the table goes to
+    (``val``, densest level) or, for a run on several map families, on the first
+    ``ceil(select_maps / K)`` maps of each of the K :func:`selection_sets`, so that every
+    family weighs alike; the one with the highest mean score (success-weighted travel time,
+    as ``evaluate``) is copied to ``RUN/policy.npz`` and the table goes to
     ``RUN/selection.csv``, each atomically, the table first. Returns its rows: step, success,
-    travel_time, score, selected. Interrupted, it leaves ``policy.npz`` as it was (a
-    training run has none yet); run again, it scores every snapshot again (its episodes are
-    deterministic: the same table, the same choice). A selection set that is
-    ``world.FINAL_SET`` raises ``ValueError`` before any episode.
+    travel_time, score (over all its maps), selected, and with K > 1 ``score <set>`` per set.
+    Interrupted, it leaves ``policy.npz`` as it was (a training run has none yet); run again,
+    it scores every snapshot again (its episodes are deterministic: the same table, the same
+    choice). A selection set that is ``world.FINAL_SET`` (or any ``-final`` set) raises
+    ``ValueError`` before any episode.
     """
-    if SELECTION_SET == world.FINAL_SET:
-        raise ValueError(f"model selection may not read the {world.FINAL_SET!r} maps: they "
-                         f"measure the claims (use 'val')")
+    sets = selection_sets(cfg.map_families)
+    for name in sets:
+        if name == world.FINAL_SET or name.endswith("-final"):
+            raise ValueError(f"model selection may not read the {name!r} maps: they "
+                             f"measure the claims (use 'val')")
     folder = os.path.join(run_dir, "policies")
     snaps = sorted(f for f in os.listdir(folder)
                    if f.startswith("policy-") and f.endswith(".npz"))
@@ -44,19 +59,24 @@ def select_policy(run_dir: str, cfg, progress: bool = True) -> list[dict]:
         raise ValueError(f"'{folder}' holds no policy snapshots to select from")
     env_cfg = dataclasses.replace(cfg.env, info_timing=False,
                                   n_obstacles=cfg.curriculum.n_max)
-    ecfg = evaluate.EvalConfig(maps=cfg.select_maps, eval_set=SELECTION_SET,
-                               workers=cfg.select_workers)
-    seeds = world.evaluation_seeds(SELECTION_SET, cfg.select_maps)
-    bar = progress_bar(len(snaps) * len(seeds), progress, unit="episode", desc="select")
+    n = math.ceil(cfg.select_maps / len(sets))                # maps per set
+    bar = progress_bar(len(snaps) * n * len(sets), progress, unit="episode", desc="select")
     rows = []
     try:
         for name in snaps:
-            m = evaluate.run_method(env_cfg, ("policy",), seeds, ecfg,
-                                    os.path.join(folder, name), bar)
-            r = evaluate.summarize(m)
+            per_set = {}
+            for eval_set in sets:
+                ecfg = evaluate.EvalConfig(maps=n, eval_set=eval_set, workers=cfg.select_workers)
+                per_set[eval_set] = evaluate.run_method(
+                    env_cfg, ("policy",), families.family_seeds(eval_set, n), ecfg,
+                    os.path.join(folder, name), bar)
+            r = evaluate.summarize([m for ms in per_set.values() for m in ms])
             rows.append({"step": int(name[len("policy-"):-len(".npz")]),
                          "success": r["success"], "travel_time": r["travel_time"],
                          "score": r["score"], "selected": 0})
+            if len(sets) > 1:
+                rows[-1].update({f"score {k}": evaluate.summarize(ms)["score"]
+                                 for k, ms in per_set.items()})
     finally:
         bar.close()
     best = max(range(len(rows)), key=lambda i: (rows[i]["score"], rows[i]["step"]))

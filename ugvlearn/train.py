@@ -89,8 +89,8 @@ class TrainConfig:
     """Held-out maps for the evaluation that ``ugvlearn train`` runs at the end (0: none)."""
     select_maps: int = 0
     """Model selection: at the end, score every policy snapshot (``RUN/policies/``) on this
-    many maps of the ``val`` set and make the best one ``policy.npz`` (0: the last actor).
-    The ``test`` and ``final`` maps of the evaluation are never used for it."""
+    many ``val`` maps (shared among ``selection.selection_sets``) and make the best one
+    ``policy.npz`` (0: the last actor). ``test``, ``final`` and ``*-final`` never choose."""
     select_workers: int = 2
     """Processes for the model selection's episodes."""
     curriculum: world.CurriculumConfig = field(default_factory=world.CurriculumConfig)
