@@ -3,6 +3,7 @@
     python benchmarks/bench_adaptive.py [--maps 50] [--set test] [--workers 2]
     python benchmarks/bench_adaptive.py --preset ardupilot --set val --maps 60 --fixed 3 4 4.5 \
         --rules rollout-known --candidates 4.0 2.5     # the ArduPilot vehicle, at its levels
+    python benchmarks/bench_adaptive.py --preset ardupilot ... --override env.autopilot.ATC_ACCEL_MAX=5
 
 Before asking a learned policy to beat every fixed setting (issue 6), this measures what
 hand-written rules get on the same held-out maps and env as ``ugvlearn evaluate`` (laptop
@@ -55,10 +56,11 @@ from ugvlearn.probe import peak_lateral_acceleration
 from ugvlearn.rules import CANDIDATES, GRIP_MARGIN
 
 
-def preset_env(preset: str = "laptop"):
-    """The preset's world. The rules read no observation (they call env.probe() themselves)
-    and choose v_max themselves, so they drive in the env of a fixed setting (no levels)."""
-    return dataclasses.replace(fixed_setting_config(train.make_config(preset).env),
+def preset_env(preset: str = "laptop", overrides=()):
+    """The preset's world (with ``key=value`` overrides, as ``ugvlearn train --set``). The rules
+    read no observation (they call env.probe() themselves) and choose v_max themselves, so
+    they drive in the env of a fixed setting (no levels)."""
+    return dataclasses.replace(fixed_setting_config(train.make_config(preset, overrides).env),
                                n_obstacles=250)
 
 
@@ -186,8 +188,10 @@ def main(argv=None):
     ap.add_argument("--preset", default="laptop", help="whose env (train.PRESETS)")
     ap.add_argument("--candidates", type=float, nargs="+", default=list(CANDIDATES),
                     help="the speeds the rollout rules try, fastest first")
+    ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
+                    help="a field of the preset's config, e.g. env.autopilot.ATC_ACCEL_MAX=5")
     args = ap.parse_args(argv)
-    config = preset_env(args.preset)
+    config = preset_env(args.preset, args.override)
     candidates = tuple(sorted(args.candidates, reverse=True))
     seeds = world.evaluation_seeds(args.set, args.maps)
     print(f"{args.maps} maps of set {args.set!r}, 250 obstacles, a_max 6, sensing all around, "
