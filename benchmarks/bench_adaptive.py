@@ -3,7 +3,8 @@
     python benchmarks/bench_adaptive.py [--maps 50] [--set test] [--workers 2]
     python benchmarks/bench_adaptive.py --preset ardupilot --set val --maps 60 --fixed 3 4 4.5 \
         --rules rollout-known --candidates 4.0 2.5     # the ArduPilot vehicle, at its levels
-    python benchmarks/bench_adaptive.py --preset ardupilot ... --override env.autopilot.ATC_ACCEL_MAX=5
+    python benchmarks/bench_adaptive.py --preset ardupilot ... \
+        --override env.autopilot.ATC_ACCEL_MAX=5       # a field of the preset, as train --set
 
 Before asking a learned policy to beat every fixed setting (issue 6), this measures what
 hand-written rules get on the same held-out maps and env as ``ugvlearn evaluate`` (laptop
