@@ -30,6 +30,24 @@ def selection_sets(map_families=()) -> list[str]:
     return [SELECTION_SET if f == "scatter" else f"{f}-val" for f in map_families or ("scatter",)]
 
 
+def score_snapshot(path: str, env_cfg, sets, n: int, workers: int, bar=None) -> dict:
+    """The policy at ``path`` on the first ``n`` maps of each set in ``sets``: success,
+    travel_time and score over all its maps, selected (0), and ``score <set>`` per set when
+    there are several."""
+    per_set = {}
+    for eval_set in sets:
+        ecfg = evaluate.EvalConfig(maps=n, eval_set=eval_set, workers=workers)
+        per_set[eval_set] = evaluate.run_method(env_cfg, ("policy",),
+                                                families.family_seeds(eval_set, n), ecfg,
+                                                path, bar)
+    r = evaluate.summarize([m for ms in per_set.values() for m in ms])
+    row = {"success": r["success"], "travel_time": r["travel_time"], "score": r["score"],
+           "selected": 0}
+    if len(sets) > 1:
+        row.update({f"score {k}": evaluate.summarize(ms)["score"] for k, ms in per_set.items()})
+    return row
+
+
 def select_policy(run_dir: str, cfg, progress: bool = True) -> list[dict]:
     """Model selection on held-out *validation* maps; ``cfg`` is the run's ``TrainConfig``.
 
@@ -64,19 +82,9 @@ def select_policy(run_dir: str, cfg, progress: bool = True) -> list[dict]:
     rows = []
     try:
         for name in snaps:
-            per_set = {}
-            for eval_set in sets:
-                ecfg = evaluate.EvalConfig(maps=n, eval_set=eval_set, workers=cfg.select_workers)
-                per_set[eval_set] = evaluate.run_method(
-                    env_cfg, ("policy",), families.family_seeds(eval_set, n), ecfg,
-                    os.path.join(folder, name), bar)
-            r = evaluate.summarize([m for ms in per_set.values() for m in ms])
             rows.append({"step": int(name[len("policy-"):-len(".npz")]),
-                         "success": r["success"], "travel_time": r["travel_time"],
-                         "score": r["score"], "selected": 0})
-            if len(sets) > 1:
-                rows[-1].update({f"score {k}": evaluate.summarize(ms)["score"]
-                                 for k, ms in per_set.items()})
+                         **score_snapshot(os.path.join(folder, name), env_cfg, sets, n,
+                                          cfg.select_workers, bar)})
     finally:
         bar.close()
     best = max(range(len(rows)), key=lambda i: (rows[i]["score"], rows[i]["step"]))
