@@ -170,7 +170,6 @@ def test_snapshots_and_model_selection_on_validation_maps(uninterrupted, tmp_pat
         selection.select_policy(str(run), cfg, progress=False)
 
 
-
 def test_selection_on_several_families_reads_each_familys_val_set(uninterrupted, tmp_path,
                                                                    monkeypatch):
     """A run trained on scatter and gaps is selected on its 2 maps shared between ``val`` and
@@ -204,6 +203,7 @@ def test_selection_on_several_families_reads_each_familys_val_set(uninterrupted,
     assert list(rows(run / "selection.csv", drop=())[0]) == ["step", "success", "travel_time",
                                                             "score", "selected", "score val",
                                                             "score gaps-val"]
+
 
 def test_bad_paths_and_overrides(tmp_path, uninterrupted):
     with pytest.raises(ValueError, match="does not exist"):
