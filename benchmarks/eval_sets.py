@@ -3,6 +3,7 @@ tables of the ArduPilot vehicle compare them:
 
     python benchmarks/eval_sets.py --set val --maps 100 RUN [RUN ...]
     python benchmarks/eval_sets.py --set gaps-val --maps 50            # the comparators alone
+    python benchmarks/eval_sets.py --set gaps-val --maps 30 --override env.keep_on_failure=1
 
 Each run is evaluated by ``ugvlearn.evaluate.evaluate`` with the fixed settings at a_max 6
 (a_max is capped at 2.25 m/s^2 on this vehicle, so every a_max of ``ugvlearn evaluate``'s grid
@@ -32,6 +33,8 @@ def main(argv=None) -> None:
     ap.add_argument("--maps", type=int, default=100, help="its first N maps")
     ap.add_argument("--levels", default="2.5,4.5",
                     help="without a run: the agent's v_max levels for probe-levels")
+    ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
+                    help="without a run: a field of the preset's config (as train --set)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default="runs/eval-sets")
     args = ap.parse_args(argv)
@@ -41,7 +44,8 @@ def main(argv=None) -> None:
             for run in args.runs]
     if not jobs:
         levels = f"env.v_max_levels=[{args.levels}]"
-        jobs = [("comparators", train.make_config("ardupilot", [levels]).env, None)]
+        jobs = [("comparators", train.make_config("ardupilot", [levels, *args.override]).env,
+                 None)]
     for name, env, policy in jobs:
         out = os.path.join(args.out, args.set, os.path.basename(os.path.normpath(name)))
         report = evaluate.evaluate(policy, env, cfg, out, cache_dir=cachedir.cache_dir(),
