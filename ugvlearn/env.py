@@ -5,7 +5,8 @@ Read first :meth:`ParamControlEnv.step`, then :func:`render_observation`. One st
 1. map the agent's tanh output ``u in [-1, 1]^2`` linearly to ``(v_max, a_max)`` (and v_max to
    the nearest of ``EnvConfig.v_max_levels``, if given): :func:`action_to_params`;
 2. replan from the rover's current state with those limits on the rover's *known* map
-   inflated by its radius (:func:`plan_from`, which calls ``ugvlearn.planner.replan``);
+   inflated by its radius (:func:`plan_from`, which calls ``ugvlearn.planner.replan``; with
+   ``EnvConfig.keep_on_failure``, a failed replan keeps the previous plan: :func:`keep_previous`);
 3. drive the rover along the new trajectory for a fixed ``control_period`` (``world.World``:
    bicycle + L1 + speed PI at 50 Hz, re-sensing, collisions against the *true* map);
 4. return the observation ``o_t = (o_map, o_path)``, the reward of Eq. 6 and the flags.
