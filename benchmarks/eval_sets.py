@@ -3,7 +3,7 @@ tables of the ArduPilot vehicle compare them:
 
     python benchmarks/eval_sets.py --set val --maps 100 RUN [RUN ...]
     python benchmarks/eval_sets.py --set gaps-val --maps 50            # the comparators alone
-    python benchmarks/eval_sets.py --set gaps-val --maps 30 --override env.keep_on_failure=1
+    python benchmarks/eval_sets.py --set gaps-val --maps 30 --override env.autopilot.ATC_ACCEL_MAX=5
 
 Each run is evaluated by ``ugvlearn.evaluate.evaluate`` with the fixed settings at a_max 6
 (a_max is capped at 2.25 m/s^2 on this vehicle, so every a_max of ``ugvlearn evaluate``'s grid

@@ -14,9 +14,7 @@ from ugvlearn.env import (
     EnvConfig,
     ParamControlEnv,
     action_to_params,
-    keep_previous,
     params_to_action,
-    plan_from,
     render_observation,
 )
 from ugvlearn.episodes import (
@@ -27,8 +25,7 @@ from ugvlearn.episodes import (
     travel_score,
 )
 from ugvlearn.grid import OccupancyGrid
-from ugvlearn.planner import PlanResult, PlanState
-from ugvlearn.planner_geometry import rest_of
+from ugvlearn.planner import PlanResult
 from ugvlearn.plumbing import gym_compat
 from ugvlearn.probe import plan_trace, probe_trace
 
@@ -402,52 +399,3 @@ def test_reset_draws_the_map_of_the_family_it_is_told():
     assert env.world.map.n_obstacles == 40
     with pytest.raises(KeyError, match="unknown map family 'mazes'"):
         env.reset(seed=0, options={"map_seed": 5, "family": "mazes"})
-
-
-# ------------------------------------------------------- a failed replan, as EGO-Planner answers it
-def test_rest_of_a_trajectory_starts_where_it_was():
-    previous = straight_planner(PlanState(p=np.array([2.0, 5.0]), v=np.zeros(2), a=np.zeros(2)),
-                                np.array([12.0, 5.0]), None, 3.0, 6.0).trajectory
-    rest = rest_of(previous, 1.03)
-    t = np.linspace(0.0, rest.duration, 25)
-    assert rest.duration == pytest.approx(previous.duration - 1.03, abs=0.1)
-    np.testing.assert_allclose([rest.position(x) for x in t],
-                               [previous.position(1.03 + x) for x in t], atol=2e-3)
-    np.testing.assert_allclose(rest.velocity(0.0), previous.velocity(1.03), atol=1e-6)
-    with pytest.raises(ValueError, match="s left after t0"):
-        rest_of(previous, previous.duration - 0.01)
-
-
-def test_a_failed_replan_keeps_the_previous_plan_while_it_is_free():
-    """With ``keep_for``, a "failed" replan is answered with the rest of the previous plan, if
-    that was a plan (not an emergency stop) and is free for keep_for seconds ahead; else the
-    failure (an emergency stop) stands, and without keep_for it always does."""
-    def failing(state, goal, grid, v_max, a_max, previous=None, config=None):
-        return dataclasses.replace(straight_planner(state, goal, grid, 0.1, a_max),
-                                   status="failed", reason="collision")
-
-    p, goal = np.array([2.0, 5.0]), np.array([12.0, 5.0])
-    free = OccupancyGrid(np.zeros((100, 200), bool))
-    previous = plan_from(p, np.zeros(2), goal, free, 3.0, 6.0, replan=straight_planner)
-    at = previous.trajectory.position(0.5).reshape(2)
-    kept = plan_from(at, np.array([3.0, 0.0]), goal, free, 3.0, 6.0, previous, 0.5,
-                     replan=failing, keep_for=1.0)
-    assert (kept.status, kept.reason) == ("ok", "kept_previous")
-    np.testing.assert_allclose(kept.trajectory.position(0.0), at, atol=2e-3)
-    blocked = OccupancyGrid(np.zeros((100, 200), bool))
-    blocked.occupied[45:55, 60:62] = True            # x = 6.0-6.2 m: 1.0-1.2 s ahead at 3 m/s
-    for grid, keep_for in ((free, 0.0), (blocked, 1.0), (free, previous.trajectory.duration)):
-        result = plan_from(at, np.array([3.0, 0.0]), goal, grid, 3.0, 6.0, previous, 0.5,
-                           replan=failing, keep_for=keep_for)
-        assert result.status == "failed"
-    over = dataclasses.replace(previous, status="infeasible", reason="limits_exceeded")
-    assert keep_previous(kept, over, 0.5, 1.0, free) is not None     # a plan over the limits
-    for stop in (dataclasses.replace(previous, status="failed", reason="collision"),
-                 dataclasses.replace(previous, status="infeasible", reason="start_in_obstacle")):
-        assert keep_previous(kept, stop, 0.5, 1.0, free) is None     # an emergency stop
-    env = ParamControlEnv(EnvConfig(keep_on_failure=1.0), replan=straight_planner)
-    env.reset(seed=0, options={"world_map": corridor_map()})
-    env.step(params_to_action(3.0, 6.0, env.config))
-    env._replan = failing
-    _, _, _, _, info = env.step(params_to_action(3.0, 6.0, env.config))
-    assert info["planner_reason"] == "kept_previous" and info["speed"] > 1.0

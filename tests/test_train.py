@@ -309,7 +309,6 @@ def test_fixed_cache_key_ignores_what_a_fixed_policy_ignores():
     slippery = EnvConfig(rover=dataclasses.replace(world.RoverConfig(), mu=0.3))
     assert evaluate.cache_key(slippery, seeds, cfg, m) != key
     assert evaluate.cache_key(EnvConfig(max_steps=100), seeds, cfg, m) != key
-    assert evaluate.cache_key(EnvConfig(keep_on_failure=1.0), seeds, cfg, m) != key
     assert evaluate.cache_key(EnvConfig(), seeds[:2], cfg, m) != key
 
 

@@ -5,8 +5,7 @@ Read first :meth:`ParamControlEnv.step`, then :func:`render_observation`. One st
 1. map the agent's tanh output ``u in [-1, 1]^2`` linearly to ``(v_max, a_max)`` (and v_max to
    the nearest of ``EnvConfig.v_max_levels``, if given): :func:`action_to_params`;
 2. replan from the rover's current state with those limits on the rover's *known* map
-   inflated by its radius (:func:`plan_from`, which calls ``ugvlearn.planner.replan``; with
-   ``EnvConfig.keep_on_failure``, a failed replan keeps the previous plan: :func:`keep_previous`);
+   inflated by its radius (:func:`plan_from`, which calls ``ugvlearn.planner.replan``);
 3. drive the rover along the new trajectory for a fixed ``control_period`` (``world.World``:
    bicycle + L1 + speed PI at 50 Hz, re-sensing, collisions against the *true* map);
 4. return the observation ``o_t = (o_map, o_path)``, the reward of Eq. 6 and the flags.
@@ -41,7 +40,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from importlib import resources
 
 import numpy as np
@@ -49,7 +48,6 @@ import numpy as np
 from ugvlearn import families, guided, planner
 from ugvlearn.grid import draw_line
 from ugvlearn.planner import PlannerConfig
-from ugvlearn.planner_geometry import rest_of
 from ugvlearn.plumbing.gym_compat import EnvBase, gymnasium, make_box
 from ugvlearn.probe import o_plan, o_verdict, planned_limits, probe_limits, probe_plans
 from ugvlearn.world import (
@@ -104,10 +102,6 @@ class EnvConfig:
     ``info`` is deterministic as ``gymnasium.utils.env_checker`` demands)."""
     planner: PlannerConfig | None = None
     """``planner.PlannerConfig`` passed to every replan (None: the planner's defaults)."""
-    keep_on_failure: float = 0.0
-    """Seconds: where the replan of a step fails, keep following the previous plan if it is
-    free on the known map for this long ahead, as EGO-Planner does (:func:`plan_from`; 0: an
-    emergency stop on every failure, the planner's own answer; not yet in a preset)."""
     plan_horizon: float = 0.0
     """Seconds of the full-speed probe drawn as a third observation channel ``o_plan`` (0: the
     paper's two channels; >0: one extra planner call per step; see the module docstring and
@@ -278,15 +272,14 @@ def trajectory_to_path(traj, dt: float) -> Path:
 
 
 def plan_from(p: np.ndarray, v: np.ndarray, goal: np.ndarray, grid, v_max: float, a_max: float,
-              previous=None, t_previous: float = 0.0, planner_config=None, replan=None,
-              keep_for: float = 0.0):
+              previous=None, t_previous: float = 0.0, planner_config=None, replan=None):
     """One replan of the POMDP's step (Algorithm 1 line 9), shared by :class:`ParamControlEnv` and
     the deploy loop (``ugvlearn.autopilot.drive.loop``): from the rover's measured position ``p``
     (2,) and velocity ``v`` (2,), with the *planned* acceleration of ``previous`` at its time
     ``t_previous`` (clipped to ``a_max``; zero without one), as EGO-Planner continues its previous
     command -- the measured acceleration lags the plan, and planning from it makes every new plan
     start too slowly. ``grid``: the known map inflated by the rover's radius. Returns the planner's
-    ``PlanResult``, or with ``keep_for > 0``, where it "failed", :func:`keep_previous`'s."""
+    ``PlanResult``."""
     a = np.zeros(2)
     if previous is not None:
         a = np.asarray(previous.trajectory.acceleration(t_previous), dtype=float).reshape(2)
@@ -294,30 +287,8 @@ def plan_from(p: np.ndarray, v: np.ndarray, goal: np.ndarray, grid, v_max: float
         if norm > a_max:
             a = a * (a_max / norm)
     state = planner.PlanState(p=np.array(p, dtype=float), v=np.asarray(v, dtype=float), a=a)
-    result = (replan or planner.replan)(state, goal, grid, v_max, a_max, previous=previous,
-                                        config=planner_config)
-    if keep_for > 0 and result.status == "failed":
-        return keep_previous(result, previous, t_previous, keep_for, grid) or result
-    return result
-
-
-def keep_previous(failed, previous, t: float, keep_for: float, grid):
-    """EGO-Planner's answer to a failed replan (it brakes only when its current trajectory
-    hits within about 1 s): the rest of ``previous`` from its time ``t`` on
-    (``planner_geometry.rest_of``), as an "ok" PlanResult with the reason "kept_previous" and
-    the failed call's counts, if ``previous`` was a plan (not an emergency stop: "ok", or
-    collision-free over the limits) and its next ``keep_for`` seconds are free on ``grid``;
-    else None."""
-    planned = previous is not None and (previous.status == "ok"
-                                        or previous.reason == "limits_exceeded")
-    if not planned or previous.trajectory.duration - t < keep_for:
-        return None
-    ahead = np.array([np.reshape(previous.trajectory.position(ti), 2)
-                      for ti in np.arange(t, t + keep_for + 1e-9, 0.05)])
-    if grid.is_occupied(ahead).any():
-        return None
-    return replace(failed, trajectory=rest_of(previous.trajectory, t), status="ok",
-                   reason="kept_previous", pairs=None, history=[])
+    return (replan or planner.replan)(state, goal, grid, v_max, a_max, previous=previous,
+                                config=planner_config)
 
 
 class ParamControlEnv(EnvBase):
@@ -395,7 +366,7 @@ class ParamControlEnv(EnvBase):
         # always followed: on "failed" the planner returns an emergency stop (braking at
         # a_max), on "infeasible" its best trajectory or a stop
         self.v_plan, self.a_plan = planned_limits(self.v_max, self.a_max, self.config)
-        self.plan = self.plan_from_here(self.v_plan, self.a_plan, self.config.keep_on_failure)
+        self.plan = self.plan_from_here(self.v_plan, self.a_plan)
         traj = self.plan.trajectory       # the PX4-style tracker follows it sampled, GUIDED whole
         path = trajectory_to_path(traj, self.config.path_sample_dt) \
             if self.config.vehicle == "px4" else traj
@@ -421,10 +392,9 @@ class ParamControlEnv(EnvBase):
         return float(np.linalg.norm(self.world.map.goal - self.world.state.p))
 
     # ------------------------------------------------------------------------ helpers
-    def plan_from_here(self, v_max: float, a_max: float, keep_for: float = 0.0):
+    def plan_from_here(self, v_max: float, a_max: float):
         """The planner's result for limits ``(v_max, a_max)`` from the rover's current state,
-        on the known map inflated by the rover's radius (nothing follows it by itself; the
-        step's own plan passes ``keep_for``, :func:`plan_from`'s, and no probe does).
+        on the known map inflated by the rover's radius (nothing follows it by itself).
 
         The start state is the rover's measured position and velocity and the *planned*
         acceleration of the previous trajectory at the current time (zero at the first step),
@@ -432,7 +402,7 @@ class ParamControlEnv(EnvBase):
         s = self.world.state
         return plan_from(s.p, s.velocity, self.world.map.goal, self.world.known.inflated_grid,
                          v_max, a_max, self.plan, self.world.tracker.clock,
-                         self.config.planner, self._replan, keep_for)
+                         self.config.planner, self._replan)
 
     def probe(self):
         """The probe that ``o_plan`` draws: the planner result at :func:`probe_limits` from

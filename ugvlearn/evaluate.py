@@ -281,8 +281,6 @@ def cache_key(env_config: EnvConfig, seeds, cfg: EvalConfig, method) -> str:
         del world["vehicle"], world["autopilot"]
         if env_config.clearance_margin == 0.0:
             del world["clearance_margin"]
-    if env_config.keep_on_failure == 0.0:  # the world before the option came keeps its keys
-        del world["keep_on_failure"]
     what = ["rule", *rule_key(method[1])] if method[0] == "rule" else list(method)
     blob = json.dumps([world, [int(s) for s in seeds],
                        cfg.n_obstacles, cfg.v_limit, what], sort_keys=True,

@@ -132,8 +132,7 @@ class PlanResult:
     status: str
     """one of STATUSES."""
     reason: str
-    """ok, at_goal, {start,goal}_in_obstacle, limits_exceeded, collision, numerical_error: ..
-    (and kept_previous: ``env.plan_from``'s EGO-style fallback, the previous plan kept)."""
+    """ok, at_goal, {start,goal}_in_obstacle, limits_exceeded, collision, numerical_error: .."""
     iterations: int = 0
     evaluations: int = 0
     rebounds: int = 0

@@ -200,19 +200,6 @@ def astar_reference(start: np.ndarray, target: np.ndarray, grid: OccupancyGrid, 
     return planner_extras.shortcut_path(path, grid, config.collision_step)
 
 
-def rest_of(spline: UniformBSpline, t0: float, ts: float = 0.1) -> UniformBSpline:
-    """The part of ``spline`` from time ``t0`` on, as a new spline whose t = 0 is ``t0``: a
-    least-squares fit (:func:`fit_bspline`) through its samples every ``ts`` seconds, with its
-    velocity and acceleration at both ends. Needs at least ``ts`` s left after ``t0``."""
-    t = t0 + ts * np.arange(int((spline.duration - t0) / ts) + 1)
-    if len(t) < 2:
-        raise ValueError(f"rest_of: {spline.duration - t0:.3f} s left after t0, under ts={ts}")
-    points = np.array([np.reshape(spline.position(ti), 2) for ti in t])
-    derivatives = [np.reshape(f(ti), 2) for ti in (t[0], t[-1])
-                   for f in (spline.velocity, spline.acceleration)]
-    return fit_bspline(points, ts, *derivatives)
-
-
 # ================================================================ collisions and pairs (EGO III-B)
 def trajectory_collides(spline: UniformBSpline, grid: OccupancyGrid, step: float) -> bool:
     """True when the curve, as pieces <= ``step`` (< one cell, :func:`curve_points`), touches

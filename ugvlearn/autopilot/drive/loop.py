@@ -422,7 +422,7 @@ def _step(client, known, st: protocol.VehicleState, goal, policy, fixed, plan, t
         v_max, a_max = action_to_params(policy(obs), cfg)
     v, a = plan_limits(v_max, a_max, client, known.sensing_range, config)
     result = plan_from(st.position, st.velocity, goal, grid, v, a, previous, t_plan,
-                       config.planner, keep_for=cfg.keep_on_failure)
+                       config.planner)
     return _Plan(result, (v_max, a_max), (v, a))
 
 
