@@ -20,7 +20,7 @@ from ugvlearn.plumbing.runlog import CsvLog
 SELECTION_SET = "val"
 """The held-out set model selection scores snapshots on for the ``scatter`` family (the
 paper's maps); never ``world.FINAL_SET``, whose maps only measure the claims
-(:func:`select_policy` refuses it, and every other family's ``-final`` set)."""
+(:func:`select_policy` refuses it)."""
 
 
 def selection_sets(map_families=()) -> list[str]:
@@ -62,14 +62,13 @@ def select_policy(run_dir: str, cfg, progress: bool = True) -> list[dict]:
     travel_time, score (over all its maps), selected, and with K > 1 ``score <set>`` per set.
     Interrupted, it leaves ``policy.npz`` as it was (a training run has none yet); run again,
     it scores every snapshot again (its episodes are deterministic: the same table, the same
-    choice). A selection set that is ``world.FINAL_SET`` (or any ``-final`` set) raises
-    ``ValueError`` before any episode.
+    choice). A ``SELECTION_SET`` that is ``world.FINAL_SET`` raises ``ValueError`` before any
+    episode (the other families' sets are their ``-val`` ones, never a ``-final``).
     """
+    if SELECTION_SET == world.FINAL_SET:
+        raise ValueError(f"model selection may not read the {world.FINAL_SET!r} maps: they "
+                         f"measure the claims (use 'val')")
     sets = selection_sets(cfg.map_families)
-    for name in sets:
-        if name == world.FINAL_SET or name.endswith("-final"):
-            raise ValueError(f"model selection may not read the {name!r} maps: they "
-                             f"measure the claims (use 'val')")
     folder = os.path.join(run_dir, "policies")
     snaps = sorted(f for f in os.listdir(folder)
                    if f.startswith("policy-") and f.endswith(".npz"))
