@@ -167,6 +167,26 @@ def test_plan_channel_draws_the_plan_ahead():
     assert render_observation(known, 0.1, p, np.zeros(2), p, EnvConfig()).shape[0] == 2
 
 
+def test_observation_does_not_depend_on_where_the_map_lies():
+    """A map whose grid starts elsewhere (the sim-to-real courses' maps start at
+    (-11.4, -8.0)) is seen as the same map moved: the observation is relative to the rover."""
+    cfg = dataclasses.replace(train.make_config("ardupilot").env, verdict_levels=(2.5,))
+    wm = world.map_from_seed(5, 250)
+    shift = np.array([-11.4, -8.0])
+    obstacles = wm.obstacles.copy()
+    obstacles[:, 1:3] += shift
+    moved = dataclasses.replace(
+        wm, grid=OccupancyGrid(wm.grid.occupied, wm.grid.resolution, tuple(shift)),
+        start=wm.start + shift, goal=wm.goal + shift, obstacles=obstacles)
+    envs = [ParamControlEnv(cfg) for _ in range(2)]
+    obs = [e.reset(seed=0, options={"world_map": m})[0] for e, m in zip(envs, (wm, moved))]
+    assert obs[0][0].mean() < 0.5                       # the rover is on the map, not off it
+    np.testing.assert_array_equal(obs[0], obs[1])
+    for action in ([1.0, 0.0], [-1.0, 0.5]):
+        obs = [e.step(np.array(action))[0] for e in envs]
+        np.testing.assert_array_equal(obs[0], obs[1])
+
+
 def test_probe_shows_full_speed_without_changing_the_drive():
     """o_plan is the planner's answer at (v_hi, a_lo) from the current state; the rover still
     follows the agent's plan, so a fixed policy drives exactly as without the channel."""

@@ -194,12 +194,14 @@ def observation_channels(config: EnvConfig) -> int:
 
 def render_observation(known: np.ndarray, map_resolution: float, p: np.ndarray,
                        velocity: np.ndarray, goal: np.ndarray, config: EnvConfig,
-                       plan: tuple | None = None, verdict=None) -> np.ndarray:
+                       plan: tuple | None = None, verdict=None,
+                       map_origin=(0.0, 0.0)) -> np.ndarray:
     """The observation ``(C, S, S)`` float32, C = :func:`observation_channels` (see the module
     docstring).
 
     Args:
-        known: (ny, nx) bool known map (origin (0, 0), ``map_resolution`` metres per cell).
+        known: (ny, nx) bool known map, ``map_resolution`` metres per cell, its cell (0, 0)'s
+            corner at ``map_origin`` (2,) m (the training maps': (0, 0)).
         p: (2,) rover position, m. velocity: (2,) m/s. goal: (2,) m.
         plan: ``(points (k, 2) m, values (k-1,))`` from :func:`probe.probe_trace`, drawn in
             channel 2 when ``config.plan_horizon > 0`` (None: nothing drawn).
@@ -208,6 +210,10 @@ def render_observation(known: np.ndarray, map_resolution: float, p: np.ndarray,
             ``verdict[k]``.
     """
     s = config.obs_size
+    map_origin = np.asarray(map_origin, dtype=float)        # from here on, the map's frame
+    p, goal = p - map_origin, goal - map_origin
+    if plan is not None:
+        plan = (np.asarray(plan[0], float) - map_origin, plan[1])
     f = int(round(config.obs_resolution / map_resolution))
     if f < 1 or not math.isclose(f * map_resolution, config.obs_resolution):
         raise ValueError("obs_resolution must be an integer multiple of the map resolution")
@@ -415,9 +421,10 @@ class ParamControlEnv(EnvBase):
         per level below the top of ``v_max_range``)."""
         s, c = self.world.state, self.config
         probe, plan_at = probe_plans(c, self.plan_from_here)
-        return render_observation(self.world.known.occupied, self.world.map.grid.resolution,
-                                  s.p, s.velocity, self.world.map.goal, c, o_plan(c, probe),
-                                  o_verdict(c, plan_at))
+        grid = self.world.map.grid
+        return render_observation(self.world.known.occupied, grid.resolution, s.p, s.velocity,
+                                  self.world.map.goal, c, o_plan(c, probe),
+                                  o_verdict(c, plan_at), grid.origin)
 
     def _info(self) -> dict:
         s, w = self.world.state, self.world

@@ -411,14 +411,11 @@ def _step(client, known, st: protocol.VehicleState, goal, policy, fixed, plan, t
     if policy is None:
         v_max, a_max = float(fixed[0]), float(fixed[1])
     else:
-        origin = np.asarray(known.grid.origin, dtype=float)
         probe, plan_at = probe_plans(cfg, lambda v, a: plan_from(
             st.position, st.velocity, goal, grid, v, a, previous, t_plan, config.planner))
-        trace = o_plan(cfg, probe)
-        if trace is not None:
-            trace = (trace[0] - origin, trace[1])
-        obs = render_observation(known.occupied, known.grid.resolution, st.position - origin,
-                                 st.velocity, goal - origin, cfg, trace, o_verdict(cfg, plan_at))
+        obs = render_observation(known.occupied, known.grid.resolution, st.position,
+                                 st.velocity, goal, cfg, o_plan(cfg, probe),
+                                 o_verdict(cfg, plan_at), known.grid.origin)
         v_max, a_max = action_to_params(policy(obs), cfg)
     v, a = plan_limits(v_max, a_max, client, known.sensing_range, config)
     result = plan_from(st.position, st.velocity, goal, grid, v, a, previous, t_plan,
