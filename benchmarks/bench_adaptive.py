@@ -5,6 +5,8 @@
         --rules rollout-known --candidates 4.0 2.5     # the ArduPilot vehicle, at its levels
     python benchmarks/bench_adaptive.py --preset ardupilot ... \
         --override env.autopilot.ATC_ACCEL_MAX=5       # a field of the preset, as train --set
+    python benchmarks/bench_adaptive.py --preset ardupilot --set gaps-val --maps 30 ...
+                                                       # another family's set (ugvlearn.families)
 
 Before asking a learned policy to beat every fixed setting (issue 6), this measures what
 hand-written rules get on the same held-out maps and env as ``ugvlearn evaluate`` (laptop
@@ -49,7 +51,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-from ugvlearn import rules, train, world
+from ugvlearn import families, rules, train
 from ugvlearn.env import ParamControlEnv, params_to_action
 from ugvlearn.episodes import fixed_setting_config, travel_score
 from ugvlearn.grid import OccupancyGrid
@@ -158,10 +160,11 @@ RULES = {"nearest": rule_nearest, "plan": rule_plan, "replan": rules.REPLAN,
 
 
 def episode(job) -> tuple[bool, float, float, float]:
-    """(reached, travel time, score, mean v_max) of one rule on one map."""
-    seed, rule, config, candidates = job
+    """(reached, travel time, score, mean v_max) of one rule on one map of ``family``."""
+    seed, family, rule, config, candidates = job
     env = ParamControlEnv(config)
-    env.reset(seed=int(seed) % 2**31, options={"map_seed": int(seed), "n_obstacles": 250})
+    env.reset(seed=int(seed) % 2**31,
+              options={"map_seed": int(seed), "n_obstacles": 250, "family": family})
     done, vs = False, []
     while not done:
         if isinstance(rule, float):
@@ -181,7 +184,8 @@ def episode(job) -> tuple[bool, float, float, float]:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--maps", type=int, default=50)
-    ap.add_argument("--set", default="test", help="held-out map set (world.EVAL_SETS)")
+    ap.add_argument("--set", default="test",
+                    help="held-out map set of any family (families.family_sets)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--fixed", type=float, nargs="*", default=[1.5, 2.0, 2.5, 3.0, 3.5, 4.0,
                                                                4.5])
@@ -194,15 +198,16 @@ def main(argv=None):
     args = ap.parse_args(argv)
     config = preset_env(args.preset, args.override)
     candidates = tuple(sorted(args.candidates, reverse=True))
-    seeds = world.evaluation_seeds(args.set, args.maps)
-    print(f"{args.maps} maps of set {args.set!r}, 250 obstacles, a_max 6, sensing all around, "
+    seeds = families.family_seeds(args.set, args.maps)       # KeyError for an unknown set
+    family = families.family_sets()[args.set][0]
+    print(f"{args.maps} maps of set {args.set!r} (family {family}), a_max 6, sensing all around, "
           f"the {args.preset} preset's env (vehicle {config.vehicle}); rollouts try "
           f"{', '.join(f'{v:g}' for v in candidates)} m/s")
     print("| rule | success | travel time of successes (s) | score | mean v_max |")
     print("|---|---|---|---|---|")
     with ProcessPoolExecutor(args.workers) as pool:
         for rule in [float(v) for v in args.fixed] + list(args.rules):
-            out = list(pool.map(episode, [(s, rule, config, candidates) for s in seeds],
+            out = list(pool.map(episode, [(s, family, rule, config, candidates) for s in seeds],
                                 chunksize=2))
             ok = np.array([o[0] for o in out])
             t = np.array([o[1] for o in out])
