@@ -73,6 +73,18 @@ def test_model_speed_loop_overshoots_a_ramp_as_sitl_does():
     assert 0.8 <= t_half <= 1.6                              # 1 m/s^2 ramp plus the lag
 
 
+def test_model_speed_integrator_does_not_wind_up_while_the_motor_is_at_its_limit():
+    """SITL with ugvlearn.parm (ATC_ACCEL_MAX 8): a 4.5 m/s target from standstill peaks at
+    4.55 m/s (``benchmarks/data/sitl_manoeuvres.csv``, "hard stop from 4.5 m/s"). While the
+    throttle is slewed or clipped ArduPilot's PID holds its integrator (AC_PID's limit flag);
+    an integrator that kept growing overshot to 5.5 m/s."""
+    params = guided.params_from(guided.read_parm(os.path.join(
+        os.path.dirname(guided.__file__), "data", "ardupilot", "ugvlearn.parm")))
+    r = run_model(guided.GuidedTarget("heading", yaw=0.0, speed=4.5), 300, params=params)
+    assert 4.45 <= r[:, 2].max() <= 4.7
+    assert abs(r[-1, 2] - 4.5) < 0.05
+
+
 def test_model_stop_brakes_at_the_accel_limit_and_hold_coasts():
     stop = run_model(guided.GuidedTarget("stop"), 250, v0=2.0)
     t_stop = np.argmax(stop[:, 2] < 0.2) * DT

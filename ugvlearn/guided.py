@@ -44,7 +44,9 @@ The controllers, at the vehicle's 50 Hz:
   ``SitlRover.rate_tau`` (fitted);
 * speed: the desired speed is slewed at ``ATC_ACCEL_MAX`` (``ATC_DECEL_MAX`` when slowing;
   0 means "as ATC_ACCEL_MAX"); throttle = feed-forward ``desired * CRUISE_THROTTLE /
-  CRUISE_SPEED`` + PI on the error, slewed at ``MOT_SLEWRATE``.
+  CRUISE_SPEED`` + PI on the error, slewed at ``MOT_SLEWRATE`` and clipped to +-1; while the
+  last throttle was slewed or clipped the integrator only shrinks (AC_PID's ``limit``: without
+  it a 4.5 m/s step at 8 m/s^2 overshoots to 5.5 m/s, where SITL reaches 4.55).
 
 The vehicle is SITL's rover (``SIM_Rover``): ``accel = max_accel (throttle max_speed - v) /
 max_speed`` (a 2 s lag) and a turning circle of 1.8 m at full steering. With rover.parm's
@@ -169,6 +171,7 @@ class GuidedController:
         self.rate = 0.0                         # the turn rate the rover follows (rate_tau)
         self.integrator = 0.0
         self.throttle = 0.0
+        self.limited = False                   # the motor clipped or slewed the last throttle
         self.leg: tuple | None = None          # (destination, start point, past the start)
 
     def command(self, target: GuidedTarget, p: np.ndarray, yaw: float, speed: float,
@@ -237,16 +240,18 @@ class GuidedController:
             self.integrator = 0.0                        # stopped: the stop controller idles
             return self._motor(0.0, speed, dt)
         err = self.desired_speed - speed
-        self.integrator = min(max(self.integrator + c.ATC_SPEED_I * err * dt,
-                                  -c.ATC_SPEED_IMAX), c.ATC_SPEED_IMAX)
+        if not self.limited or self.integrator * err < 0:   # no wind-up at the motor's limit
+            self.integrator = min(max(self.integrator + c.ATC_SPEED_I * err * dt,
+                                      -c.ATC_SPEED_IMAX), c.ATC_SPEED_IMAX)
         ff = self.desired_speed * (c.CRUISE_THROTTLE / 100.0) / c.CRUISE_SPEED
         return self._motor(ff + c.ATC_SPEED_P * err + self.integrator, speed, dt)
 
     def _motor(self, throttle: float, speed: float, dt: float) -> float:
         """Slew and clip the throttle; SITL's motor gives the acceleration."""
         slew = self.params.MOT_SLEWRATE / 100.0 * dt
+        wanted = throttle
         throttle = min(max(throttle, self.throttle - slew, -1.0), self.throttle + slew, 1.0)
-        self.throttle = throttle
+        self.throttle, self.limited = throttle, throttle != wanted
         v = self.vehicle
         return v.max_accel * (throttle * v.max_speed - speed) / v.max_speed
 
