@@ -7,6 +7,7 @@ The GUIDED model itself (``ugvlearn.guided``) is checked first against the
 facts measured on SITL (``benchmarks/RESULTS.md``).
 """
 
+import dataclasses
 import json
 import math
 import os
@@ -74,12 +75,13 @@ def test_model_speed_loop_overshoots_a_ramp_as_sitl_does():
 
 
 def test_model_speed_integrator_does_not_wind_up_while_the_motor_is_at_its_limit():
-    """SITL with ugvlearn.parm (ATC_ACCEL_MAX 8): a 4.5 m/s target from standstill peaks at
-    4.55 m/s (``benchmarks/data/sitl_manoeuvres.csv``, "hard stop from 4.5 m/s"). While the
-    throttle is slewed or clipped ArduPilot's PID holds its integrator (AC_PID's limit flag);
-    an integrator that kept growing overshot to 5.5 m/s."""
-    params = guided.params_from(guided.read_parm(os.path.join(
-        os.path.dirname(guided.__file__), "data", "ardupilot", "ugvlearn.parm")))
+    """SITL with ugvlearn.parm but ATC_ACCEL_MAX 8, ATC_DECEL_MAX 10: a 4.5 m/s target from
+    standstill peaks at 4.55 m/s (``benchmarks/RESULTS.md``, 2026-12-24). While the throttle
+    is slewed or clipped ArduPilot's PID holds its integrator (AC_PID's limit flag); an
+    integrator that kept growing overshot to 5.5 m/s."""
+    params = dataclasses.replace(guided.params_from(guided.read_parm(os.path.join(
+        os.path.dirname(guided.__file__), "data", "ardupilot", "ugvlearn.parm"))),
+        ATC_ACCEL_MAX=8.0, ATC_DECEL_MAX=10.0)
     r = run_model(guided.GuidedTarget("heading", yaw=0.0, speed=4.5), 300, params=params)
     assert 4.45 <= r[:, 2].max() <= 4.7
     assert abs(r[-1, 2] - 4.5) < 0.05
