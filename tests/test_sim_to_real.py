@@ -13,9 +13,12 @@ from rover_helpers import load_benchmark
 
 from ugvlearn import guided, world
 from ugvlearn.autopilot import sim_to_real as s2r
+from ugvlearn.autopilot.drive.policy import load_run_env
 from ugvlearn.demo import shipped_run
 
 POLICY = shipped_run("ardupilot")
+LEVELS = load_run_env(POLICY).v_max_levels
+"""The shipped policy's speeds; a fixed setting at each is driven beside it."""
 COURSE = "two obstacles"
 """The course CI drives, as ``tests/test_ardupilot_sitl.py`` drives it on SITL. (On the
 one-obstacle course the policy's choice flips near the obstacle: one run on simrover and its
@@ -52,7 +55,7 @@ def records(tmp_path_factory):
 
 def test_every_mode_is_recorded_in_both_worlds_and_reaches_the_goal(records):
     _, recs = records
-    modes = {"policy", "baseline"} | {f"fixed {v:g}" for v in (2.5, 4.0)}
+    modes = {"policy", "baseline"} | {f"fixed {v:g}" for v in LEVELS}
     for w in ("simrover", "env"):
         got = {r.mode for r in s2r.group(recs, world=w, course=COURSE)}
         assert got == modes, w
@@ -68,7 +71,7 @@ def test_the_twins_agree_in_time_and_speed_profile(records):
     assert row["all reached"] and row["clear"]
     assert abs(row["env vs vehicle"]) <= 0.10, row
     assert row["speed correlation"] >= 0.9, row
-    for mode in ("baseline", "fixed 2.5"):                  # a fixed setting's twin too
+    for mode in ("baseline", f"fixed {min(LEVELS):g}"):     # a fixed setting's twin too
         a, = s2r.group(recs, world="simrover", mode=mode)
         b, = s2r.group(recs, world="env", mode=mode)
         assert abs(b.travel_time / a.travel_time - 1) <= 0.10, mode
@@ -77,7 +80,7 @@ def test_the_twins_agree_in_time_and_speed_profile(records):
 def test_the_policy_beats_the_baseline_and_its_slowest_level(records):
     _, recs = records
     [row] = s2r.criteria(recs, vehicle="simrover")
-    assert row["slowest level"] == "fixed 2.5"
+    assert row["slowest level"] == f"fixed {min(LEVELS):g}"
     assert row["vs baseline"] >= 0.20, row
     assert row["vs slowest level"] >= 0.05, row
 
