@@ -247,13 +247,13 @@ class GuidedController:
         return self._motor(ff + c.ATC_SPEED_P * err + self.integrator, speed, dt)
 
     def _motor(self, throttle: float, speed: float, dt: float) -> float:
-        """Slew and clip the throttle; SITL's motor gives the acceleration."""
+        """Slew and clip the asked ``throttle`` (``limited``: whether that changed it); SITL's
+        motor gives the acceleration."""
         slew = self.params.MOT_SLEWRATE / 100.0 * dt
-        wanted = throttle
-        throttle = min(max(throttle, self.throttle - slew, -1.0), self.throttle + slew, 1.0)
-        self.throttle, self.limited = throttle, throttle != wanted
+        out = min(max(throttle, self.throttle - slew, -1.0), self.throttle + slew, 1.0)
+        self.throttle, self.limited = out, out != throttle
         v = self.vehicle
-        return v.max_accel * (throttle * v.max_speed - speed) / v.max_speed
+        return v.max_accel * (out * v.max_speed - speed) / v.max_speed
 
 
 # ============================================================================ parameter files
