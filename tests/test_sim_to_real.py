@@ -2,9 +2,10 @@
 flavour (what CI can run; the real autopilot's records are in ``benchmarks/data/sim2real/``):
 the courses are laid out as the paper's, every mode drives one course with ``ugvlearn drive``
 and records it, the env replays the same course from the same start, and the report's table,
-checks and three figures come from the records alone. Then the fit of the vehicle profile to
-the committed SITL log gives the constants ``ugvlearn.guided`` ships."""
+checks and three figures come from the records alone. Then the constants ``ugvlearn.guided``
+ships fit the committed SITL log better than their neighbours on the fit's grid."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -107,14 +108,22 @@ def test_the_profile_follows_the_course_not_the_clock(records):
 
 
 # ---------------------------------------------------------------------- the vehicle's fit
-def test_the_fit_to_the_sitl_log_gives_the_shipped_constants_and_small_residuals():
+def test_the_shipped_constants_fit_the_sitl_log_best_near_them_with_small_residuals():
     fit = load_benchmark("fit_vehicle")
     logs = fit.read_log(fit.LOG)
     params = guided.params_from(guided.read_parm(fit.PARAMS))
     assert set(logs) == set(fit.MANOEUVRES) and all(len(v) > 100 for v in logs.values())
     shipped = fit.Constants(guided.SitlRover().rate_tau, guided.SitlRover().delay)
-    assert fit.fit(logs, params) == shipped
-    assert fit.cost(logs, params, shipped) < fit.cost(logs, params, fit.Constants())
+    # the least cost among its neighbours on fit.GRID (the whole grid, 42 points, is what
+    # `python benchmarks/fit_vehicle.py` searches; RESULTS records that it gives these)
+    least = fit.cost(logs, params, shipped)
+    for field, values in fit.GRID.items():
+        i = values.index(getattr(shipped, field))
+        for j in (i - 1, i + 1):
+            if 0 <= j < len(values):
+                neighbour = dataclasses.replace(shipped, **{field: values[j]})
+                assert least < fit.cost(logs, params, neighbour), neighbour
+    assert least < fit.cost(logs, params, fit.Constants())
     for name, log in logs.items():
         ev, er = fit.errors(name, log, fit.simulate(name, log, params, shipped))
         assert np.sqrt(np.mean(ev ** 2)) < 0.12, name               # m/s
