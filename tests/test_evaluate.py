@@ -17,7 +17,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 import ugvlearn
 from ugvlearn import cli, demo, evaluate, figures, world
 from ugvlearn.autopilot import mapfile
-from ugvlearn.env import EnvConfig
+from ugvlearn.env import EnvConfig, action_to_params, params_to_action
+from ugvlearn.episodes import fixed_setting_config
 
 REPO = pathlib.Path(ugvlearn.__file__).parent.parent
 
@@ -100,6 +101,20 @@ def no_episodes(monkeypatch):
     monkeypatch.setattr(evaluate, "run_method", run_method)
     monkeypatch.setattr(figures, "write_all", lambda *a, **k: [])
     return ran
+
+
+def test_a_fixed_setting_keeps_its_speed_when_the_agent_has_a_narrower_range():
+    """An agent trained on v_max in [3.0, 4.5] is compared with the baseline at 1.5 m/s, not
+    with 1.5 clipped to 3.0; the comparators' results are cached under the paper's ranges."""
+    narrow = EnvConfig(v_max_range=(3.0, 4.5))
+    assert action_to_params(params_to_action(1.5, 6.0, narrow), narrow) == (3.0, 6.0)
+    fixed = fixed_setting_config(narrow)
+    assert action_to_params(params_to_action(1.5, 6.0, fixed), fixed) == pytest.approx((1.5, 6.0))
+    cfg = evaluate.EvalConfig(maps=2)
+    seeds = world.evaluation_seeds(cfg.eval_set, cfg.maps)
+    baseline = ("fixed", 1.5, 6.0)
+    assert evaluate.cache_key(narrow, seeds, cfg, baseline) == \
+        evaluate.cache_key(EnvConfig(), seeds, cfg, baseline)
 
 
 def test_the_bar_counts_the_episodes_to_drive_not_the_cached_ones(tmp_path, monkeypatch,

@@ -34,13 +34,20 @@ chooses its own v_max, never snapped to ``v_max_levels`` (the baseline's 1.5 m/s
 ``evaluate.cache_key`` leaves them out (policies with other observations share results)."""
 
 
+ACTION_RANGES = ("v_max_range", "a_max_range")
+"""The fields that decode an action: a fixed setting (or a rule) is decoded with their
+defaults, so that an agent trained on a narrower range (say v_max in [3.0, 4.5]) is compared
+with the baseline's 1.5 m/s, not with 1.5 clipped to 3.0."""
+
+
 def fixed_setting_config(config: EnvConfig) -> EnvConfig:
     """The env a fixed setting (or a rule) drives in: ``config`` with every field of
-    :data:`FIXED_SETTING_IGNORES` at its default: no ``o_plan`` or ``o_verdict`` (so no probe
-    call per step: it never changes the drive, ``tests/test_env.py``), no v_max levels, no
-    timing."""
+    :data:`FIXED_SETTING_IGNORES` and :data:`ACTION_RANGES` at its default: no ``o_plan`` or
+    ``o_verdict`` (so no probe call per step: it never changes the drive,
+    ``tests/test_env.py``), no v_max levels, no timing, the paper's action ranges."""
     default = EnvConfig()
-    return replace(config, **{k: getattr(default, k) for k in FIXED_SETTING_IGNORES})
+    return replace(config, **{k: getattr(default, k)
+                              for k in FIXED_SETTING_IGNORES + ACTION_RANGES})
 
 
 @dataclass(frozen=True)

@@ -274,7 +274,7 @@ def cache_key(env_config: EnvConfig, seeds, cfg: EvalConfig, method) -> str:
     """The name (16 hex digits) under which ``method``'s metrics on ``seeds`` are cached: a
     hash of the env fields it depends on, the seeds, the obstacle count, ``v_limit`` and the
     method (("fixed", v, a) as it is; ("rule", rule) as ``["rule", *rules.rule_key(rule)]``)."""
-    world = {k: v for k, v in dataclasses.asdict(env_config).items()
+    world = {k: v for k, v in dataclasses.asdict(fixed_setting_config(env_config)).items()
              if k not in FIXED_SETTING_IGNORES}
     world["world"] = {**world["world"], **_KEY_WORLD_SENSOR}
     if env_config.vehicle == "px4":      # its keys stay as they were before "ardupilot" came
