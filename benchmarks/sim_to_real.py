@@ -5,6 +5,7 @@
     python benchmarks/sim_to_real.py drive --simrover --policy RUN --out DIR   # no autopilot
     python benchmarks/sim_to_real.py env --policy RUN --out DIR
     python benchmarks/sim_to_real.py report DIR          # the table and the three figures
+    python benchmarks/sim_to_real.py spread --policy RUN # the env against itself, no vehicle
 
 ``drive`` drives each of the three courses (``ugvlearn.autopilot.sim_to_real.COURSES``)
 ``--runs`` times in each mode -- the policy, the baseline (1.5, 6) and a fixed setting at each
@@ -17,18 +18,27 @@ drive reads are checked against the file's). ``--simrover`` drives ``ugvlearn si
 every recorded course in the training env from the same start: the policy's twin runs.
 ``report`` prints the table, writes it to ``DIR/sim_to_real.md`` and draws
 ``DIR/fig9_paths.png``, ``fig10_profiles.png`` and ``fig11_sim_to_real.png``.
+
+``spread`` asks, before any vehicle is driven, how far the env agrees with itself: it drives
+each course ``--starts`` times from starts a few centimetres and a degree apart (``--jitter``,
+``--yaw-jitter``) and prints the mean and least speed correlation between those runs. Where a
+policy's choice flips on such a difference, its twins on the vehicle cannot agree better.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import itertools
 import math
 import os
 import sys
+import tempfile
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "..", "tests"))
 
+import numpy as np  # noqa: E402
 from rover_helpers import drive_cli, read_pose, tcp_simrover  # noqa: E402
 
 from ugvlearn import env, guided  # noqa: E402
@@ -36,6 +46,7 @@ from ugvlearn.autopilot import mapfile  # noqa: E402
 from ugvlearn.autopilot import sim_to_real as s2r  # noqa: E402
 from ugvlearn.autopilot.drive.policy import load_policy, load_run_env  # noqa: E402
 from ugvlearn.autopilot.simrover.vehicle import SimRoverConfig  # noqa: E402
+from ugvlearn.episodes import fixed_setting_config  # noqa: E402
 
 
 def modes_of(policy: str) -> dict:
@@ -107,6 +118,31 @@ def cmd_report(args) -> None:
     print(s2r.report(args.dir, args.plots, args.world))
 
 
+def cmd_spread(args) -> None:
+    cfg = load_run_env(args.policy)
+    mode = "policy" if args.fixed is None else f"fixed {args.fixed:g}"
+    if args.fixed is not None:
+        cfg = fixed_setting_config(cfg)
+    rng = np.random.default_rng(args.seed)
+    print(f"{mode} of {args.policy}: {args.starts} starts per course, "
+          f"{args.jitter:g} m and {args.yaw_jitter:g} deg apart (std)")
+    with tempfile.TemporaryDirectory(prefix="spread-") as root:
+        for course in s2r.COURSES:
+            for k in range(args.starts):
+                wm = s2r.course_map(course, np.zeros(2), 0.0)
+                wm = dataclasses.replace(wm, start=wm.start + rng.normal(0, args.jitter, 2),
+                                         start_yaw=rng.normal(0, math.radians(args.yaw_jitter)))
+                policy = None if args.fixed is not None else load_policy(args.policy)
+                s2r.env_record(s2r.record_dir(root, "env", course, mode, k), cfg, wm, policy,
+                               (args.fixed or 1.5, 6.0))
+            recs = s2r.group(s2r.read_records(root), course=course)
+            cs = [s2r.correlation(a, b) for a, b in itertools.combinations(recs, 2)]
+            times = [r.travel_time for r in recs if r.reached]
+            print(f"  {course:14s} speed correlation between runs {np.mean(cs):.3f} (least "
+                  f"{min(cs):.3f}); reached {len(times)}/{len(recs)}, travel time "
+                  f"{np.mean(times):.2f} +- {np.std(times):.2f} s")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -135,6 +171,16 @@ def main(argv=None):
     r.add_argument("--plots", default=None, help="where the table and figures go (default DIR)")
     r.add_argument("--world", default="sitl", help="the vehicle's world name (default sitl)")
     r.set_defaults(func=cmd_report)
+    sp = sub.add_parser("spread", help="the env against itself: each course from nearby starts")
+    sp.add_argument("--policy", default=os.path.join(HERE, "..", "ugvlearn", "data",
+                                                     "ardupilot", "run"))
+    sp.add_argument("--fixed", type=float, default=None, metavar="V",
+                    help="a fixed v_max (a_max 6) in the policy's env instead of the policy")
+    sp.add_argument("--starts", type=int, default=4)
+    sp.add_argument("--jitter", type=float, default=0.05, help="m, std of the start (0.05)")
+    sp.add_argument("--yaw-jitter", type=float, default=1.0, help="deg, std (1.0)")
+    sp.add_argument("--seed", type=int, default=0)
+    sp.set_defaults(func=cmd_spread)
     args = ap.parse_args(argv)
     if args.cmd == "drive" and not (args.connect or args.simrover):
         ap.error("drive needs --connect URL or --simrover")

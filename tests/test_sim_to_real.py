@@ -128,3 +128,14 @@ def test_the_shipped_constants_fit_the_sitl_log_best_near_them_with_small_residu
         ev, er = fit.errors(name, log, fit.simulate(name, log, params, shipped))
         assert np.sqrt(np.mean(ev ** 2)) < 0.12, name               # m/s
         assert math.degrees(np.sqrt(np.mean(er ** 2))) < 1.5, name  # deg/s
+
+
+# ---------------------------------------------------------------------- the env against itself
+def test_spread_drives_each_course_from_nearby_starts_and_says_how_alike_the_runs_are(capsys):
+    bench = load_benchmark("sim_to_real")
+    bench.main(["spread", "--policy", POLICY, "--fixed", "3", "--starts", "2"])
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if "between runs" in ln]
+    assert [ln.split()[0] for ln in lines] == [c.split()[0] for c in s2r.COURSES]
+    for ln in lines:
+        corr = float(ln.split("between runs ")[1].split()[0])
+        assert 0.9 < corr <= 1.0 and "reached 2/2" in ln, ln   # a fixed 3 m/s: alike
