@@ -9,13 +9,14 @@
 
 ``drive`` drives each of the three courses (``ugvlearn.autopilot.sim_to_real.COURSES``)
 ``--runs`` times in each mode -- the policy, the baseline (1.5, 6) and a fixed setting at each
-of the policy's v_max levels -- with ``ugvlearn drive`` as a user runs it (``--map`` the
-course, laid out ahead of wherever the rover stands, ``--out`` the record), modes interleaved
-run by run. The autopilot is started beforehand as its own documentation says; for ArduPilot
-Rover SITL with ``ugvlearn/data/ardupilot/ugvlearn.parm`` among its defaults (the limits the
-drive reads are checked against the file's). ``--simrover`` drives ``ugvlearn simrover
---autopilot ardupilot`` instead, with the same parameters (what CI runs). ``env`` drives
-every recorded course in the training env from the same start: the policy's twin runs.
+of the policy's v_max levels (or each end of its v_max range) -- with ``ugvlearn drive`` as a
+user runs it (``--map`` the course, laid out ahead of wherever the rover stands, ``--out`` the
+record), modes interleaved run by run. The autopilot is started beforehand as its own
+documentation says; for ArduPilot Rover SITL with ``ugvlearn/data/ardupilot/ugvlearn.parm``
+among its defaults (the limits the drive reads are checked against the file's).
+``--simrover`` drives ``ugvlearn simrover --autopilot ardupilot`` instead, with the same
+parameters (what CI runs). ``env`` drives every recorded course in the training env from the
+same start: the policy's twin runs.
 ``report`` prints the table, writes it to ``DIR/sim_to_real.md`` and draws
 ``DIR/fig9_paths.png``, ``fig10_profiles.png`` and ``fig11_sim_to_real.png``.
 
@@ -51,9 +52,10 @@ from ugvlearn.episodes import fixed_setting_config  # noqa: E402
 
 def modes_of(policy: str) -> dict:
     """mode name -> None (the policy) or a fixed (v_max, a_max): the policy, the baseline and
-    a fixed setting at each of the policy's levels."""
+    a fixed setting at each of the policy's levels (a policy without levels: at each end of
+    its v_max range)."""
     cfg = load_run_env(policy)
-    levels = cfg.v_max_levels if cfg and cfg.v_max_levels else ()
+    levels = (cfg.v_max_levels or cfg.v_max_range) if cfg else ()
     return {**s2r.MODES, **s2r.level_modes(levels)}
 
 
