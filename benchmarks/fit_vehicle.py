@@ -9,11 +9,15 @@ controllers, SITL's rover) has the autopilot's own parameters (``ugvlearn/data/a
 ugvlearn.parm``) and a few constants that are no ArduPilot parameter: how fast the turn rate
 follows its target, and how late the autopilot acts on a target. Those are fitted here, to a
 log of manoeuvres driven on ArduPilot Rover SITL with that parameter file: speed steps up and
-down, a stop from speed, S-bends at two speeds. Each manoeuvre is a trajectory followed as
+down, a stop from speed, S-bends at two speeds, and speed steps and a stop at the plans' limits
+(6 and 7.5 m/s^2). Each manoeuvre is a trajectory followed as
 ``ugvlearn drive`` follows a plan (the same client, heading form). The fit replays every
 manoeuvre in the model from the logged start state, closed loop (the model's own targets),
 and minimises the squared error of speed and yaw rate over a grid of the constants; it prints
-the RMS and largest errors per manoeuvre before and after the fit. ``--record`` drives the
+the RMS and largest errors per manoeuvre before and after the fit, and with the constants
+``guided.SitlRover`` ships where they differ from the fit's (on the committed log the grid's
+costs differ by less than 0.1 %: the log does not tell the constants apart, and the shipped
+ones, fitted before the ramps were raised, stay). ``--record`` drives the
 manoeuvres on a running autopilot (start it as its own documentation says, with the
 parameter file among its defaults) and writes the log.
 """
@@ -125,9 +129,12 @@ MANOEUVRES = {
     "stop from 4 m/s": straight([(30.0, 4.0)], accel=3.0),
     "bends at 2 m/s": bends(2.0, 4.0),
     "bends at 3.5 m/s": bends(3.5, 9.0, lead=10.0),
+    "hard speed steps": straight([(14.0, 4.5), (24.0, 1.5), (40.0, 4.5), (52.0, 4.5)], accel=6.0),
+    "hard stop from 4.5 m/s": straight([(25.0, 4.5)], accel=7.5),
 }
 """name -> (points, speeds) in the rover's frame (x ahead), every one a plan the planner
-could make on the profile (speeds at most 4 m/s, accelerations at most 2.25 m/s^2)."""
+could make on the profile: speeds at most 4.5 m/s, speed changes at up to 6 m/s^2 and stops at
+up to 7.5 m/s^2 (75 % of ATC_ACCEL_MAX and ATC_DECEL_MAX, as ``guided.ardupilot_caps``)."""
 
 
 def placed(points: np.ndarray, p0: np.ndarray, yaw: float) -> np.ndarray:
@@ -244,7 +251,8 @@ def fit(logs: dict, params) -> Constants:
 
 
 def report(logs: dict, params, k: Constants, label: str) -> None:
-    print(f"\n{label}: rate_tau {k.rate_tau:.2f} s, delay {k.delay:.2f} s")
+    print(f"\n{label}: rate_tau {k.rate_tau:.2f} s, delay {k.delay:.2f} s, "
+          f"cost {cost(logs, params, k):.4f}")
     print("| manoeuvre | speed RMS m/s | speed max | yaw rate RMS deg/s | yaw rate max |")
     print("|---|---|---|---|---|")
     for name, log in logs.items():
@@ -269,6 +277,9 @@ def main(argv=None):
     report(logs, params, Constants(), "unfitted (the rate loop ideal, no delay)")
     k = fit(logs, params)
     report(logs, params, k, "fitted")
+    shipped = Constants(guided.SitlRover().rate_tau, guided.SitlRover().delay)
+    if shipped != k:
+        report(logs, params, shipped, "shipped (guided.SitlRover)")
 
 
 if __name__ == "__main__":

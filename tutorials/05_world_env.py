@@ -494,14 +494,15 @@ ax.set_title("the same map and choice on the two vehicles")
 plt.show()
 
 # %% [markdown]
-# **Check:** on the ArduPilot vehicle a_max is capped at 75 % of `ATC_ACCEL_MAX` (3 m/s²),
-# v_max not (WP_SPEED 5 m/s; a stop from 4.58 m/s fits in the sensing range at 75 % of
-# `ATC_DECEL_MAX` 4 m/s²), and its speed ramps up more slowly than the PX4 rover's.
+# **Check:** on the ArduPilot vehicle a_max is capped at 75 % of `ATC_ACCEL_MAX` (8 m/s²:
+# 6 m/s², the bottom of the policy's a_max range), v_max only by WP_SPEED (5 m/s; a stop from
+# 7.2 m/s would fit in the sensing range at 75 % of `ATC_DECEL_MAX` 10 m/s²), and its speed
+# ramps up more slowly than the PX4 rover's (SITL's motor lags 2 s).
 
 # %%
 cfg_a = EnvConfig(vehicle="ardupilot")
-assert planned_limits(4.0, 6.0, cfg_a) == (4.0, 2.25)
-assert planned_limits(4.0, 6.0, EnvConfig()) == (4.0, 6.0)
+assert planned_limits(4.0, 9.0, cfg_a) == (4.0, 6.0)
+assert planned_limits(4.0, 9.0, EnvConfig()) == (4.0, 9.0)
 t_px4, t_ap = (np.argmax(runs[v].trace[:, COL["v"]] > 3.0) for v in ("px4", "ardupilot"))
 assert runs["ardupilot"].trace[t_ap, COL["t"]] > runs["px4"].trace[t_px4, COL["t"]]
 
