@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 import pytest
-from rover_helpers import ignore_sigint
+from rover_helpers import course, ignore_sigint
 
 from ugvlearn import world
 from ugvlearn.autopilot import mapfile
@@ -294,6 +294,33 @@ def test_drive_ten_metres_around_an_obstacle(autopilot, map_source, tmp_path):
         assert not any("ACC_IGNORE" in e for _, e in sim.events)
         header = (tmp_path / "t" / "track.csv").read_text().splitlines()[0]
         assert header == ",".join(drive.TRACK_COLUMNS)
+
+
+def test_a_rover_that_overshot_the_goal_comes_back_at_the_return_speed(tmp_path):
+    """On SITL at 8 / 10 m/s^2 a rover that overshot the goal came back at the policy's 4.4
+    m/s and overshot again, four times in 16 s. Here a fixed 4.5 m/s from standstill 1.2 m
+    before the goal, with a goal radius of 0.2 m, overshoots (the plan peaks near 2.7 m/s and
+    the rover lags it); every plan made after the rover first entered the radius is at
+    ``DriveConfig.return_speed`` (1.5 m/s), and it comes back and stops inside."""
+    from ugvlearn.env import ugvlearn_autopilot
+
+    wm = course(distance=1.2, density=0.0)
+    cfg = simrover.SimRoverConfig(autopilot="ardupilot", ardupilot=ugvlearn_autopilot())
+    with sim_and_client("ardupilot", wm, sim_config=cfg) as (sim, client):
+        client.connect()
+        rep = drive.drive(client, wm.goal, fixed=(4.5, 6.0),
+                          known=drive.FileMap(wm.grid, 5.0, 0.25),
+                          config=drive.DriveConfig(max_time=40.0, goal_radius=0.2),
+                          print_fn=None)
+        assert rep.outcome == "goal" and rep.final_error <= 0.2
+        assert np.hypot(*(sim.world.state.p - wm.goal)) <= 0.25
+    d = np.hypot(*(rep.track[:, 1:3] - wm.goal).T)
+    first = np.argmax(d <= 0.2)
+    assert d[first:].max() > 0.2                                    # it did overshoot
+    chosen = rep.track[:, drive.TRACK_COLUMNS.index("v_max")]
+    assert np.nanmax(chosen[:first]) == 4.5
+    later = chosen[first:][np.isfinite(chosen[first:])]
+    assert 1.5 in later and set(later) <= {4.5, 1.5} and later[-1] == 1.5
 
 
 def test_cli_functions_drive_a_subprocess_simrover(tmp_path):

@@ -108,6 +108,12 @@ class DriveConfig:
     """Seconds between two progress lines (0: silent)."""
     no_plan_timeout: float = 5.0
     """Stop ("no plan from here") after this many seconds without an "ok" plan."""
+    return_speed: float = 1.5
+    """Once the rover has been inside the goal radius, every plan is made at this v_max (and
+    a_max 6), whatever the policy or ``--fixed`` asks: a rover that overshot the goal comes
+    back slowly and stops inside. (The env ends an episode on entering the radius, so the
+    policy never learned to stop; on SITL at 8 / 10 m/s^2 a rover that came back at the
+    policy's 4.4 m/s overshot again, four times in 16 s.)"""
 
     @property
     def period(self) -> float:
@@ -319,7 +325,8 @@ def _drive_to_goal(client: mavlink.RoverClient, run: _Run, say) -> None:
         if _ended(run, t, say):
             return
         if st.time >= next_step and not braking:
-            run.plan = _step(client, run.known, st, run.goal, run.policy, run.fixed, run.plan,
+            policy, fixed = _chooser(run)
+            run.plan = _step(client, run.known, st, run.goal, policy, fixed, run.plan,
                              st.time - plan_t0, config)
             plan_t0 = st.time
             run.statuses[run.plan.status] = run.statuses.get(run.plan.status, 0) + 1
@@ -330,6 +337,14 @@ def _drive_to_goal(client: mavlink.RoverClient, run: _Run, say) -> None:
         if config.progress_period and st.time >= next_print:
             next_print += config.progress_period
             say(_progress(run, st, t, d))
+
+
+def _chooser(run: _Run) -> tuple:
+    """(policy, fixed) for the next plan: the drive's own, or, once the rover has been inside
+    the goal radius, the fixed ``(config.return_speed, 6.0)``."""
+    if math.isnan(run.travel):
+        return run.policy, run.fixed
+    return None, (run.config.return_speed, 6.0)
 
 
 def _record(client: mavlink.RoverClient, run: _Run, st, t: float) -> float:
