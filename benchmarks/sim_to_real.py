@@ -55,7 +55,7 @@ def modes_of(policy: str) -> dict:
     a fixed setting at each of the policy's levels (a policy without levels: at each end of
     its v_max range)."""
     cfg = load_run_env(policy)
-    levels = (cfg.v_max_levels or cfg.v_max_range) if cfg else ()
+    levels = cfg.v_max_choices if cfg else ()
     return {**s2r.MODES, **s2r.level_modes(levels)}
 
 
@@ -122,27 +122,28 @@ def cmd_report(args) -> None:
 
 def cmd_spread(args) -> None:
     cfg = load_run_env(args.policy)
-    mode = "policy" if args.fixed is None else f"fixed {args.fixed:g}"
-    if args.fixed is not None:
-        cfg = fixed_setting_config(cfg)
+    fixed = None if args.fixed is None else (args.fixed, 6.0)
+    mode = "policy" if fixed is None else f"fixed {args.fixed:g}"
+    cfg = cfg if fixed is None else fixed_setting_config(cfg)
     rng = np.random.default_rng(args.seed)
     print(f"{mode} of {args.policy}: {args.starts} starts per course, "
           f"{args.jitter:g} m and {args.yaw_jitter:g} deg apart (std)")
     with tempfile.TemporaryDirectory(prefix="spread-") as root:
-        for course in s2r.COURSES:
-            for k in range(args.starts):
-                wm = s2r.course_map(course, np.zeros(2), 0.0)
-                wm = dataclasses.replace(wm, start=wm.start + rng.normal(0, args.jitter, 2),
-                                         start_yaw=rng.normal(0, math.radians(args.yaw_jitter)))
-                policy = None if args.fixed is not None else load_policy(args.policy)
-                s2r.env_record(s2r.record_dir(root, "env", course, mode, k), cfg, wm, policy,
-                               (args.fixed or 1.5, 6.0))
-            recs = s2r.group(s2r.read_records(root), course=course)
-            cs = [s2r.correlation(a, b) for a, b in itertools.combinations(recs, 2)]
-            times = [r.travel_time for r in recs if r.reached]
-            print(f"  {course:14s} speed correlation between runs {np.mean(cs):.3f} (least "
-                  f"{min(cs):.3f}); reached {len(times)}/{len(recs)}, travel time "
-                  f"{np.mean(times):.2f} +- {np.std(times):.2f} s")
+        for course, k in itertools.product(s2r.COURSES, range(args.starts)):
+            wm = s2r.course_map(course, np.zeros(2), 0.0)
+            wm = dataclasses.replace(wm, start=wm.start + rng.normal(0, args.jitter, 2),
+                                     start_yaw=rng.normal(0, math.radians(args.yaw_jitter)))
+            policy = load_policy(args.policy) if fixed is None else None   # fresh per episode
+            s2r.env_record(s2r.record_dir(root, "env", course, mode, k), cfg, wm, policy,
+                           fixed or (1.5, 6.0))
+        records = s2r.read_records(root)
+    for course in s2r.COURSES:
+        recs = s2r.group(records, course=course)
+        cs = [s2r.correlation(a, b) for a, b in itertools.combinations(recs, 2)]
+        times = [r.travel_time for r in recs if r.reached]
+        print(f"  {course:14s} speed correlation between runs {np.mean(cs):.3f} (least "
+              f"{min(cs):.3f}); reached {len(times)}/{len(recs)}, travel time "
+              f"{np.mean(times):.2f} +- {np.std(times):.2f} s")
 
 
 def main(argv=None):

@@ -3,7 +3,7 @@ flavour (what CI can run; the real autopilot's records are in ``benchmarks/data/
 the courses are laid out as the paper's, every mode drives one course with ``ugvlearn drive``
 and records it, the env replays the same course from the same start, and the report's table,
 checks and three figures come from the records alone. Then the constants ``ugvlearn.guided``
-ships fit the committed SITL log better than their neighbours on the fit's grid."""
+ships fit the committed SITL log within 0.1 % as well as their neighbours on the fit's grid."""
 
 import dataclasses
 import math
@@ -18,7 +18,7 @@ from ugvlearn.autopilot.drive.policy import load_run_env
 from ugvlearn.demo import shipped_run
 
 POLICY = shipped_run("ardupilot")
-LEVELS = load_run_env(POLICY).v_max_levels or load_run_env(POLICY).v_max_range
+LEVELS = load_run_env(POLICY).v_max_choices
 """The shipped policy's speeds (its levels, or the ends of its v_max range); a fixed setting at
 each is driven beside it."""
 COURSE = "two obstacles"

@@ -142,6 +142,12 @@ class EnvConfig:
     ``0.1 / (v_max_range[1] * control_period)`` (0.074) pays back the step cost at full speed
     straight at the goal."""
 
+    @property
+    def v_max_choices(self) -> tuple:
+        """The speeds (m/s) the agent chooses among: its ``v_max_levels``, or without levels
+        the two ends of ``v_max_range``."""
+        return tuple(self.v_max_levels) or tuple(self.v_max_range)
+
 
 VEHICLES = ("px4", "ardupilot")
 """The values of ``EnvConfig.vehicle``."""

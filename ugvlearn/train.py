@@ -158,18 +158,11 @@ def laptop_preset() -> TrainConfig:
 def ardupilot_preset() -> TrainConfig:
     """The laptop preset on the vehicle ``ugvlearn drive`` drives: ArduPilot Rover's GUIDED
     mode on SITL's rover with ``ugvlearn/data/ardupilot/ugvlearn.parm`` (``env.vehicle =
-    "ardupilot"``, ``ugvlearn.guided``), its map inflated by the deploy loop's 0.1 m margin
-    beyond the rover's radius, its plans capped as the deploy loop caps them (at most 5 m/s,
-    WP_SPEED, and 6 m/s^2 with that file: a_max is not the policy's to choose on this
-    vehicle). v_max is the paper's continuous choice, on [3.0, 4.5] m/s (``env.v_max_range``,
-    no levels): on this vehicle two levels (3.0 / 4.5) made a policy that switched between them
-    every metre or two, on a state difference of a few centimetres, so that its speed profiles
-    in the env and on SITL correlated only 0.69-0.86; the continuous choice changes little for
-    such a difference (``benchmarks/sim_to_real.py spread``) and its profiles on SITL correlate
-    0.93-0.98 with the env's (``benchmarks/RESULTS.md``). The range spans the two speeds a
-    rule that knows the whole map gains most with on this vehicle (4.5 and 3.0 m/s, on
-    ``val``). The rest is :func:`laptop_preset`'s: what it departs from the paper in, and why,
-    holds here too."""
+    "ardupilot"``), the deploy loop's 0.1 m map margin and plan caps (5 m/s, 6 m/s^2: a_max is
+    not the policy's to choose here). v_max is continuous on [3.0, 4.5] m/s, no levels: two
+    levels (3.0 / 4.5) flipped every metre or two on a few centimetres of state, and their
+    speed profiles on SITL correlated 0.69-0.86 with the env's, the continuous choice's
+    0.93-0.98 (``benchmarks/RESULTS.md``). The rest, and why, is :func:`laptop_preset`'s."""
     cfg = laptop_preset()
     env = dataclasses.replace(cfg.env, vehicle="ardupilot", clearance_margin=0.1,
                               v_max_levels=(), v_max_range=(3.0, 4.5))

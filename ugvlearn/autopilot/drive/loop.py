@@ -173,7 +173,7 @@ def choices_line(policy_env, fixed, client, sensing_range, config) -> str | None
         who, vs, a_lo, a_hi = "fixed", [float(fixed[0])], float(fixed[1]), float(fixed[1])
     else:
         who = "the policy"
-        vs = list(policy_env.v_max_levels) or list(policy_env.v_max_range)
+        vs = list(policy_env.v_max_choices)
         a_lo, a_hi = policy_env.a_max_range
     parts = []
     if max(vs) > v_cap:
