@@ -335,6 +335,17 @@ def test_the_figures_baseline_is_never_snapped_either():
     assert np.allclose(res["baseline 1.5,6"].actions, (1.5, 6.0))
 
 
+def test_the_figures_draw_the_maps_of_the_sets_family():
+    """A family set's figures show its family's maps, not scatter maps of the same seeds."""
+    from ugvlearn import evaluate, families, figures
+    from ugvlearn.env import EnvConfig
+
+    seed, = families.family_seeds("clutter-val", 1)
+    cfg = evaluate.EvalConfig(eval_set="clutter-val")
+    (_, drawn, _), = figures.drive_maps(EnvConfig(max_steps=2), [seed], cfg)
+    assert np.array_equal(drawn.grid.occupied, families.family_map("clutter", seed).grid.occupied)
+
+
 def test_training_acts_through_the_one_acting_loop(monkeypatch, tmp_path):
     """train.train's episodes are sac_loop.learn_episode's (the loop sac_loop.learn runs too)."""
     from ugvlearn import sac_loop

@@ -18,6 +18,7 @@ from scipy.ndimage import gaussian_filter1d  # noqa: E402
 
 from ugvlearn.env import ParamControlEnv  # noqa: E402
 from ugvlearn.episodes import FixedParamPolicy, fixed_setting_config, rollout
+from ugvlearn.families import family_sets  # noqa: E402
 from ugvlearn.fast.agent import load_agent  # noqa: E402
 from ugvlearn.plumbing.runlog import read_csv  # noqa: E402
 from ugvlearn.sac import EpisodePolicy  # noqa: E402
@@ -72,9 +73,9 @@ def plot_training_curve(episodes: dict, path: str):
     return fig
 
 
-def _episode(env, policy, seed, n_obstacles):
+def _episode(env, policy, seed, n_obstacles, family):
     r = rollout(env, policy, seed=int(seed) % 2**31,
-                      options={"map_seed": int(seed), "n_obstacles": n_obstacles})
+                options={"map_seed": int(seed), "n_obstacles": n_obstacles, "family": family})
     return r, env.world.map
 
 
@@ -94,21 +95,21 @@ def _shade(ax, t, mask) -> None:
 
 
 def drive_maps(env_config, seeds, cfg, policy_path=None) -> list:
-    """Drive the baseline (and the policy) on ``seeds``: ``[(seed, world_map, {label:
-    EpisodeResult})]``. The baseline drives as in the table, in the env of
-    :func:`~ugvlearn.episodes.fixed_setting_config` (its v_max is never snapped to the policy's
-    levels)."""
+    """Drive the baseline (and the policy) on ``seeds``, maps of ``cfg.eval_set``'s family:
+    ``[(seed, world_map, {label: EpisodeResult})]``. The baseline drives as in the table, in
+    the env of :func:`~ugvlearn.episodes.fixed_setting_config` (its v_max is never snapped to
+    the policy's levels)."""
     fixed_env = ParamControlEnv(fixed_setting_config(env_config))
     baseline = FixedParamPolicy(*cfg.baseline, fixed_env.config)
     env, agent = ParamControlEnv(env_config), None
     if policy_path is not None:
         agent = load_agent(policy_path)
-    runs = []
+    family, runs = family_sets()[cfg.eval_set][0], []
     for s in seeds:
-        r, wm = _episode(fixed_env, baseline, s, cfg.n_obstacles)
+        r, wm = _episode(fixed_env, baseline, s, cfg.n_obstacles, family)
         res = {f"baseline {cfg.baseline[0]:g},{cfg.baseline[1]:g}": r}
         if agent is not None:
-            res["policy"] = _episode(env, EpisodePolicy(agent), s, cfg.n_obstacles)[0]
+            res["policy"] = _episode(env, EpisodePolicy(agent), s, cfg.n_obstacles, family)[0]
         runs.append((s, wm, res))
     return runs
 
