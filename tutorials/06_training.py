@@ -199,6 +199,16 @@ for name in ("trajectories.png", "profiles.png"):
 # `train.laptop_preset`'s docstring says why and what each did), and trains 18k steps instead of
 # about 30k, to stay under 30 minutes.
 #
+# *Beyond one kind of map* (open): every training map above is the paper's uniform scatter.
+# `ugvlearn/families.py` draws three more kinds, dense small clutter, walls with one narrow gap
+# each, and a slalom that training never sees, each with its own held-out sets. There no
+# method wins everywhere. On 30 `gaps-val` maps (the ArduPilot vehicle) fixed 4.5 m/s scores
+# 0.438 and the rule `replan` 0.352. On `clutter-val` fixed 3.5 m/s scores 0.505 and `replan`
+# 0.533. Four seeds trained on scatter, clutter and gaps, with the probe's verdict as an
+# input, tie the best fixed setting on some families and trail it on others, and lose
+# 0.04-0.08 on scatter against a seed trained on scatter alone (`benchmarks/RESULTS.md`, "A
+# policy worth learning"). A policy that generalises beyond the rule is still to be found.
+#
 # Its observation has a third channel, the *probe* (`env.plan_horizon`): the plan the planner
 # would make at full speed from the current state, drawn −1 where it needs more lateral grip
 # than 3 m/s² (the tyres give 3.4) or when the planner cannot make one. Its v_max is one of
