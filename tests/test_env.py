@@ -419,3 +419,19 @@ def test_reset_draws_the_map_of_the_family_it_is_told():
     assert env.world.map.n_obstacles == 40
     with pytest.raises(KeyError, match="unknown map family 'mazes'"):
         env.reset(seed=0, options={"map_seed": 5, "family": "mazes"})
+
+
+def test_a_stalled_rover_ends_its_episode_as_a_timeout_after_stall_steps():
+    """On a ``clutter-val`` map where the ArduPilot vehicle's rover never leaves its start at
+    3.5 m/s (``benchmarks/RESULTS.md``), ``stall_steps=3`` ends the episode at step 3 as a
+    timeout; off (0), it runs to ``max_steps``. A rover that drives is never stopped by it."""
+    cfg = fixed_setting_config(train.make_config("ardupilot").env)
+    seed = 51539607559
+    for stall, steps in ((3, 3), (0, 6)):
+        env = ParamControlEnv(dataclasses.replace(cfg, stall_steps=stall, max_steps=6))
+        r = rollout(env, FixedParamPolicy(3.5, 6.0, env.config), seed=seed % 2**31,
+                    options={"map_seed": seed, "family": "clutter"})
+        assert (r.outcome, r.steps) == ("timeout", steps)
+    runs = [rollout(ParamControlEnv(EnvConfig(stall_steps=stall)), FixedParamPolicy(), seed=0,
+                    options={"map_seed": 3, "n_obstacles": 40}) for stall in (0, 1)]
+    assert runs[0].outcome == "goal" and runs[1].steps == runs[0].steps

@@ -79,6 +79,10 @@ class EnvConfig:
     episode at 1.5 m/s over 30-35 m then takes about 80-110 steps)."""
     max_steps: int = 300
     """Episode step limit; exceeding it is the -1 ``truncated`` outcome of Eq. 6."""
+    stall_steps: int = 0
+    """End the episode the same way (truncated, -1) once the rover has stood still, under
+    :data:`STALL_SPEED` all through, for this many steps in a row (0: never; not in the paper).
+    A stopped rover whose planner finds no way on replans every step until ``max_steps``."""
     obs_size: int = 84
     """S, observation side in cells (paper: 84, from the actor's 3136 = 64*7*7 flatten)."""
     obs_resolution: float = 0.1
@@ -163,6 +167,8 @@ def ugvlearn_autopilot() -> guided.ArduRoverParams:
 
 
 REWARD_GOAL, REWARD_COLLISION, REWARD_TIMEOUT, REWARD_STEP = 1.0, -1.0, -1.0, -0.1
+STALL_SPEED = 0.05
+"""m/s under which the rover counts as standing still (``EnvConfig.stall_steps``)."""
 """The paper's Eq. 6 (the collision reward is ``EnvConfig.reward_collision``, default
 ``REWARD_COLLISION``)."""
 
@@ -360,7 +366,7 @@ class ParamControlEnv(EnvBase):
             wm = map_from_seed(self.map_seed, n, self.config.map) if family == "scatter" \
                 else families.family_map(family, self.map_seed)
         self.world = make_world(wm, self.config)
-        self.plan, self.steps = None, 0
+        self.plan, self.steps, self.still_steps = None, 0, 0
         self.v_max = self.a_max = self.v_plan = self.a_plan = float("nan")
         return self.observe(), self._info()
 
@@ -386,7 +392,10 @@ class ParamControlEnv(EnvBase):
         self.steps += 1
         self.last_drive = drive
         terminated = drive.collided or drive.reached
-        truncated = (not terminated) and self.steps >= self.config.max_steps
+        still = bool(np.all(np.abs(drive.trace[:, 4]) < STALL_SPEED))
+        self.still_steps = self.still_steps + 1 if still else 0
+        stalled = 0 < self.config.stall_steps <= self.still_steps
+        truncated = (not terminated) and (self.steps >= self.config.max_steps or stalled)
         if drive.reached:
             reward = REWARD_GOAL
         elif drive.collided:

@@ -277,6 +277,8 @@ def cache_key(env_config: EnvConfig, seeds, cfg: EvalConfig, method) -> str:
     world = {k: v for k, v in dataclasses.asdict(fixed_setting_config(env_config)).items()
              if k not in FIXED_SETTING_IGNORES}
     world["world"] = {**world["world"], **_KEY_WORLD_SENSOR}
+    if not env_config.stall_steps:       # came later: keys without it stay as they were
+        del world["stall_steps"]
     if env_config.vehicle == "px4":      # its keys stay as they were before "ardupilot" came
         del world["vehicle"], world["autopilot"]
         if env_config.clearance_margin == 0.0:
