@@ -167,10 +167,10 @@ def ugvlearn_autopilot() -> guided.ArduRoverParams:
 
 
 REWARD_GOAL, REWARD_COLLISION, REWARD_TIMEOUT, REWARD_STEP = 1.0, -1.0, -1.0, -0.1
-STALL_SPEED = 0.05
-"""m/s under which the rover counts as standing still (``EnvConfig.stall_steps``)."""
 """The paper's Eq. 6 (the collision reward is ``EnvConfig.reward_collision``, default
 ``REWARD_COLLISION``)."""
+STALL_SPEED = 0.05
+"""m/s under which the rover counts as standing still (``EnvConfig.stall_steps``)."""
 
 
 def action_to_params(action, config: EnvConfig) -> tuple[float, float]:
