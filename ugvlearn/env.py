@@ -392,9 +392,11 @@ class ParamControlEnv(EnvBase):
         self.steps += 1
         self.last_drive = drive
         terminated = drive.collided or drive.reached
-        still = bool(np.all(np.abs(drive.trace[:, 4]) < STALL_SPEED))
-        self.still_steps = self.still_steps + 1 if still else 0
-        stalled = 0 < self.config.stall_steps <= self.still_steps
+        stalled = False
+        if self.config.stall_steps:                  # off by default: nothing to count
+            still = np.all(np.abs(drive.trace[:, 4]) < STALL_SPEED)
+            self.still_steps = self.still_steps + 1 if still else 0
+            stalled = self.still_steps >= self.config.stall_steps
         truncated = (not terminated) and (self.steps >= self.config.max_steps or stalled)
         if drive.reached:
             reward = REWARD_GOAL

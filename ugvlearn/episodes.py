@@ -103,3 +103,13 @@ def rollout(env: ParamControlEnv, policy, seed: int | None = None,
     outcome = "goal" if info["reached"] else "collision" if info["collided"] else "timeout"
     return EpisodeResult(outcome, env.steps, env.world.time, ret, np.vstack(traces),
                          np.array(acts), np.array(times))
+
+
+def rollout_on_map(env: ParamControlEnv, policy, map_seed: int, n_obstacles: int,
+                   family: str = "scatter") -> EpisodeResult:
+    """:func:`rollout` on the map ``map_seed`` of ``family`` (a held-out set's map:
+    ``families.family_seeds``), as ``ugvlearn.evaluate`` drives it and its figures redraw it:
+    the env's own seed is the map seed mod 2**31."""
+    return rollout(env, policy, seed=int(map_seed) % 2**31,
+                   options={"map_seed": int(map_seed), "n_obstacles": n_obstacles,
+                            "family": family})

@@ -53,7 +53,7 @@ from ugvlearn.episodes import (
     FIXED_SETTING_IGNORES,
     FixedParamPolicy,
     fixed_setting_config,
-    rollout,
+    rollout_on_map,
     travel_score,
 )
 from ugvlearn.families import family_seeds, family_sets
@@ -134,8 +134,7 @@ def _job(args) -> dict:
         policy = RulePolicy(method[1], env)
     else:
         policy = EpisodePolicy(_WORKER["agent"])
-    options = {"map_seed": int(seed), "n_obstacles": n_obstacles, "family": family}
-    result = rollout(env, policy, seed=int(seed) % 2**31, options=options)
+    result = rollout_on_map(env, policy, seed, n_obstacles, family)
     return episode_metrics(result, env.world.map, v_limit)
 
 

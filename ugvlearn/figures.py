@@ -17,7 +17,7 @@ import numpy as np  # noqa: E402
 from scipy.ndimage import gaussian_filter1d  # noqa: E402
 
 from ugvlearn.env import ParamControlEnv  # noqa: E402
-from ugvlearn.episodes import FixedParamPolicy, fixed_setting_config, rollout
+from ugvlearn.episodes import FixedParamPolicy, fixed_setting_config, rollout_on_map
 from ugvlearn.families import family_sets  # noqa: E402
 from ugvlearn.fast.agent import load_agent  # noqa: E402
 from ugvlearn.plumbing.runlog import read_csv  # noqa: E402
@@ -74,9 +74,7 @@ def plot_training_curve(episodes: dict, path: str):
 
 
 def _episode(env, policy, seed, n_obstacles, family):
-    r = rollout(env, policy, seed=int(seed) % 2**31,
-                options={"map_seed": int(seed), "n_obstacles": n_obstacles, "family": family})
-    return r, env.world.map
+    return rollout_on_map(env, policy, seed, n_obstacles, family), env.world.map
 
 
 def _near_mask(world_map, xy) -> np.ndarray:
