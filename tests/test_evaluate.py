@@ -117,6 +117,13 @@ def test_a_fixed_setting_keeps_its_speed_when_the_agent_has_a_narrower_range():
         evaluate.cache_key(EnvConfig(), seeds, cfg, baseline)
 
 
+def test_evaluation_drives_every_episode_to_its_end_whatever_the_runs_stall_rule():
+    cfg = evaluate.EvalConfig(maps=3)
+    assert evaluate.evaluation_env(EnvConfig(stall_steps=10), cfg).stall_steps == 0
+    assert evaluate.evaluation_env(EnvConfig(stall_steps=10), cfg) == \
+        evaluate.evaluation_env(EnvConfig(), cfg)
+
+
 def test_the_bar_counts_the_episodes_to_drive_not_the_cached_ones(tmp_path, monkeypatch,
                                                                     no_episodes):
     """Issue 31: the demo's bar jumped to 541/560 in 2 s (cached results counted as work),

@@ -82,7 +82,8 @@ class EnvConfig:
     stall_steps: int = 0
     """End the episode the same way (truncated, -1) once the rover has stood still, under
     :data:`STALL_SPEED` all through, for this many steps in a row (0: never; not in the paper).
-    A stopped rover whose planner finds no way on replans every step until ``max_steps``."""
+    A stopped rover whose planner finds no way on replans every step until ``max_steps``; a
+    training-time saving, so evaluation turns it off (``evaluate.evaluation_env``)."""
     obs_size: int = 84
     """S, observation side in cells (paper: 84, from the actor's 3136 = 64*7*7 flatten)."""
     obs_resolution: float = 0.1

@@ -432,8 +432,11 @@ def format_table(report: dict, brief: bool = False, aligned: bool = False) -> st
 
 def evaluation_env(env_config: EnvConfig, cfg: EvalConfig) -> EnvConfig:
     """The env every method of an evaluation drives in: ``env_config`` at ``cfg``'s obstacle
-    count, without the planner's wall-clock times (so that episodes are deterministic)."""
-    return dataclasses.replace(env_config, info_timing=False, n_obstacles=cfg.n_obstacles)
+    count, without the planner's wall-clock times (so that episodes are deterministic) and
+    without the stall rule (``EnvConfig.stall_steps``: it saves training time, but a rover
+    can start again: ``replan`` stood still for 3 s on a ``gaps-val`` map and then arrived)."""
+    return dataclasses.replace(env_config, info_timing=False, stall_steps=0,
+                               n_obstacles=cfg.n_obstacles)
 
 
 def evaluate(policy_path: str | None, env_config: EnvConfig, cfg: EvalConfig, out_dir: str,
