@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from ugvlearn import families, selection, world
+from ugvlearn import families, world
 from ugvlearn.grid import OccupancyGrid
 
 SETS = families.family_sets()
@@ -185,10 +185,3 @@ def test_training_family_is_deterministic_uniform_and_never_held_out():
     counts = {f: picks.count(f) for f in families.TRAINING_FAMILIES}
     assert sum(counts.values()) == 3000
     assert all(abs(k - 1000) < 100 for k in counts.values()), counts   # ~4 standard deviations
-
-
-def test_a_family_named_twice_is_drawn_twice_as_often_and_selected_on_once():
-    picks = [families.training_family(0, e, ("scatter", "gaps", "scatter")) for e in range(3000)]
-    assert abs(picks.count("scatter") - 2000) < 105, picks.count("scatter")   # ~4 s.d.
-    assert picks.count("scatter") + picks.count("gaps") == 3000
-    assert selection.selection_sets(("scatter", "gaps", "scatter")) == ["val", "gaps-val"]

@@ -291,8 +291,7 @@ def family_map(family: str, seed: int, config=None) -> world.WorldMap:
 
 def training_family(run_seed: int, episode: int, names=TRAINING_FAMILIES) -> str:
     """The family of training episode ``episode`` in a run seeded ``run_seed``: uniform over
-    ``names``, so a name listed twice is drawn twice as often ("scatter" if empty;
-    ``ValueError`` for a held-out or unknown one), hashed from
+    ``names`` ("scatter" if empty; ``ValueError`` for a held-out or unknown one), hashed from
     (run_seed, episode) by a :class:`numpy.random.SeedSequence` with its own tag, so that it
     does not depend on the episode's map seed (``world.training_seed(run_seed, episode)``,
     which draws the map within the family)."""

@@ -26,10 +26,8 @@ paper's maps); never ``world.FINAL_SET``, whose maps only measure the claims
 def selection_sets(map_families=()) -> list[str]:
     """The validation sets of a run trained on ``map_families`` (``TrainConfig.map_families``;
     empty: the paper's maps): :data:`SELECTION_SET` for ``scatter``, ``<family>-val`` for each
-    other family (``families.FAMILY_SETS``), in the run's order, each once (a family named
-    twice is drawn twice as often in training, not read twice here)."""
-    sets = [SELECTION_SET if f == "scatter" else f"{f}-val" for f in map_families or ("scatter",)]
-    return list(dict.fromkeys(sets))
+    other family (``families.FAMILY_SETS``), in the run's order."""
+    return [SELECTION_SET if f == "scatter" else f"{f}-val" for f in map_families or ("scatter",)]
 
 
 def score_snapshot(path: str, env_cfg, sets, n: int, workers: int, bar=None) -> dict:
