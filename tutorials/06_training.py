@@ -205,9 +205,9 @@ for name in ("trajectories.png", "profiles.png"):
 # method wins everywhere. On 30 `gaps-val` maps (the ArduPilot vehicle) fixed 4.5 m/s scores
 # 0.438 and the rule `replan` 0.352. On `clutter-val` fixed 3.5 m/s scores 0.505 and `replan`
 # 0.533. Four seeds trained on scatter, clutter and gaps, with the probe's verdict as an
-# input, tie the best fixed setting on some families and trail it on others, and lose
-# 0.04-0.08 on scatter against a seed trained on scatter alone (`benchmarks/RESULTS.md`, "A
-# policy worth learning"). A policy that generalises beyond the rule is still to be found.
+# input, tie the best fixed setting on some families and trail it on others, and lose about
+# 0.03 on scatter against seeds trained on scatter alone (`benchmarks/RESULTS.md`, "A policy
+# worth learning"). A policy that generalises beyond the rule is still to be found.
 #
 # Its observation has a third channel, the *probe* (`env.plan_horizon`): the plan the planner
 # would make at full speed from the current state, drawn −1 where it needs more lateral grip
