@@ -52,6 +52,7 @@ from ugvlearn.plumbing.gym_compat import EnvBase, gymnasium, make_box
 from ugvlearn.probe import o_plan, o_verdict, planned_limits, probe_limits, probe_plans
 from ugvlearn.world import (
     EVAL_SEED_BASE,
+    TRACE_COLUMNS,
     ControllerConfig,
     MapConfig,
     Path,
@@ -395,7 +396,7 @@ class ParamControlEnv(EnvBase):
         terminated = drive.collided or drive.reached
         stalled = False
         if self.config.stall_steps:                  # off by default: nothing to count
-            still = np.all(np.abs(drive.trace[:, 4]) < STALL_SPEED)
+            still = np.all(np.abs(drive.trace[:, TRACE_COLUMNS.index("v")]) < STALL_SPEED)
             self.still_steps = self.still_steps + 1 if still else 0
             stalled = self.still_steps >= self.config.stall_steps
         truncated = (not terminated) and (self.steps >= self.config.max_steps or stalled)
