@@ -207,9 +207,10 @@ for name in ("trajectories.png", "profiles.png"):
 # 0.533. Four seeds trained on scatter, clutter and gaps, with the probe's verdict as an
 # input, tie the best fixed setting on some families and trail it on others, and lose about
 # 0.03 on scatter against seeds trained on scatter alone (`benchmarks/RESULTS.md`, "A policy
-# worth learning"). Two seeds whose speed may go down to 2.5 m/s beat the best fixed setting
-# on scatter and clutter, but not on gaps. A policy that generalises beyond the rule is still
-# to be found.
+# worth learning"). Let the speed go down to 2.5 m/s, and three seeds of four beat the best
+# fixed setting on scatter, two on clutter and one on gaps. Give the agent every test and speed
+# of the rule `replan`, and it crashes less, but it is no faster. A policy that generalises
+# beyond the rule is still to be found.
 #
 # Its observation has a third channel, the *probe* (`env.plan_horizon`): the plan the planner
 # would make at full speed from the current state, drawn −1 where it needs more lateral grip
