@@ -435,32 +435,3 @@ def test_a_stalled_rover_ends_its_episode_as_a_timeout_after_stall_steps():
     runs = [rollout(ParamControlEnv(EnvConfig(stall_steps=stall)), FixedParamPolicy(), seed=0,
                     options={"map_seed": 3, "n_obstacles": 40}) for stall in (0, 1)]
     assert runs[0].outcome == "goal" and runs[1].steps == runs[0].steps
-
-
-def test_an_action_repeated_k_times_is_k_steps_at_the_same_limits_observed_once():
-    """``action_repeat = 3``: one step is three periods of the same action (the same state,
-    trace, step count and summed reward as three single steps) and one observation; an
-    episode ends inside a repeat."""
-    base = EnvConfig(plan_horizon=2.0, plan_grip=3.0, reward_progress=0.074)
-    one = ParamControlEnv(base, replan=straight_planner)
-    three = ParamControlEnv(dataclasses.replace(base, action_repeat=3), replan=straight_planner)
-    for env in (one, three):
-        env.reset(seed=1, options={"world_map": corridor_map()})
-    u = params_to_action(2.0, 6.0, base)
-    rewards, traces = [], []
-    for _ in range(3):
-        obs1, r, *_ = one.step(u)
-        rewards.append(r)
-        traces.append(one.last_drive.trace)
-    obs3, r3, terminated, truncated, info = three.step(u)
-    assert three.steps == one.steps == 3 and info["step"] == 3
-    assert r3 == pytest.approx(sum(rewards), abs=1e-12)
-    assert np.array_equal(three.world.state.p, one.world.state.p)
-    assert np.array_equal(three.last_drive.trace, np.vstack(traces))
-    assert np.array_equal(obs3, obs1)
-    while not (terminated or truncated):
-        _, _, terminated, truncated, info = three.step(u)
-    assert info["reached"] and three.steps % 3 != 0       # the goal came mid-repeat
-    for bad in (0, 1.5):
-        with pytest.raises(ValueError, match="action_repeat"):
-            ParamControlEnv(dataclasses.replace(base, action_repeat=bad))

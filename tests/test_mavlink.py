@@ -732,29 +732,3 @@ def test_file_map_senses_like_the_world_config():
     rel = (np.column_stack([ix, iy]) + 0.5) * res - pose.position
     assert np.all(np.hypot(rel[:, 0], rel[:, 1]) <= 4.0 + res)
     assert (rel[:, 0] < 0).any() and (rel[:, 0] > 0).any()          # behind and ahead
-
-
-def test_the_drive_holds_an_action_for_the_envs_action_repeat():
-    """With ``EnvConfig.action_repeat = 3`` the deploy loop asks the policy once every three
-    replans and replans at its last choice in between, as the env does; each choice (here
-    2.0 and 3.0 m/s in turn) shows in the track's v_max for three replans."""
-    from ugvlearn.env import EnvConfig, params_to_action
-
-    env_cfg = EnvConfig(action_repeat=3)
-    calls = []
-
-    def policy(obs):
-        calls.append(obs.shape)
-        return params_to_action(2.0 if len(calls) % 2 else 3.0, 6.0, env_cfg)
-
-    with sim_and_client("px4") as (sim, client):
-        client.connect()
-        rep = drive.drive(client, simrover.demo_map().goal, policy=policy,
-                          known=drive.FileMap(simrover.demo_map().grid, 5.0, 0.25),
-                          config=drive.DriveConfig(env=env_cfg, max_time=40.0), print_fn=None)
-    assert rep.outcome == "goal" and rep.steps >= 9
-    assert len(calls) == math.ceil(rep.steps / 3)
-    v = rep.track[:, drive.TRACK_COLUMNS.index("v_max")]
-    v = v[np.isfinite(v)]
-    changes = np.flatnonzero(np.diff(v)) + 1            # telemetry rows where v_max changed
-    assert set(np.round(v, 6)) == {2.0, 3.0} and len(changes) == len(calls) - 1

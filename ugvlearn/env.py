@@ -39,7 +39,6 @@ the goal (0 by default). Gymnasium is optional (``ugvlearn.plumbing.gym_compat``
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 from dataclasses import dataclass, field
@@ -81,15 +80,7 @@ class EnvConfig:
     """Seconds the rover drives between two actions, a multiple of ``rover.dt`` (a baseline
     episode at 1.5 m/s over 30-35 m then takes about 80-110 steps)."""
     max_steps: int = 300
-    """Episode step limit, in control periods; exceeding it is the -1 ``truncated`` outcome of
-    Eq. 6."""
-    action_repeat: int = 1
-    """Control periods one action lasts (1: the paper's, an action per replan; not in the
-    paper): the env replans every ``control_period`` at the same limits and observes once at
-    the end, the rewards summed. On the "ardupilot" vehicle an action shows in the speed only
-    over about a second (its motor lags 2 s): from 2.5 m/s, one period at v_max 4.5 instead of
-    1.5 carries the rover 0.05 m further, three periods 1.2 m. ``max_steps`` and
-    ``stall_steps`` count periods; rules and fixed settings choose every period."""
+    """Episode step limit; exceeding it is the -1 ``truncated`` outcome of Eq. 6."""
     stall_steps: int = 0
     """End the episode the same way (truncated, -1) once the rover has stood still, under
     :data:`STALL_SPEED` all through, for this many steps in a row (0: never; not in the paper).
@@ -367,8 +358,6 @@ class ParamControlEnv(EnvBase):
         if c.verdict_levels and c.plan_horizon <= 0:
             raise ValueError("verdict_levels judge plan_horizon seconds of each plan; set "
                              "plan_horizon > 0")
-        if not (isinstance(c.action_repeat, int) and c.action_repeat >= 1):
-            raise ValueError(f"action_repeat must be an integer >= 1; got {c.action_repeat!r}")
         if c.rule_prior and not c.verdict_levels:
             raise ValueError("rule_prior reads the rule off the verdicts; set verdict_levels")
         s = self.config.obs_size
@@ -410,28 +399,15 @@ class ParamControlEnv(EnvBase):
         return self.observe(), self._info()
 
     def step(self, action):
-        """Apply ``action`` (2,) in [-1, 1]: replan, drive ``control_period``, observe (with
-        ``action_repeat`` k > 1: replan and drive k times with the same limits, then observe).
+        """Apply ``action`` (2,) in [-1, 1]: replan, drive ``control_period``, observe.
 
         Returns ``(obs, reward, terminated, truncated, info)``: ``obs`` as
         ``observation_space``, (C, S, S) float32; the reward of Eq. 6 (plus ``reward_progress``
-        times the metres made good toward the goal, if set), summed over the k periods.
+        times the metres made good toward the goal, if set).
         """
         if self.world is None:
             raise RuntimeError("call reset() before step()")
         self.v_max, self.a_max = action_to_params(action, self.config, self.verdict)
-        reward, traces = 0.0, []
-        for _ in range(self.config.action_repeat):
-            r, terminated, truncated, info = self._replan_and_drive()
-            reward, traces = reward + r, traces + [self.last_drive.trace]
-            if terminated or truncated:
-                break
-        self.last_drive = dataclasses.replace(self.last_drive, trace=np.vstack(traces))
-        return self.observe(), reward, terminated, truncated, info
-
-    def _replan_and_drive(self):
-        """One control period at the limits chosen: replan from here, drive, count, reward.
-        Returns (reward, terminated, truncated, info)."""
         d_before = self._distance_to_goal()
         # always followed: on "failed" the planner returns an emergency stop (braking at
         # a_max), on "infeasible" its best trajectory or a stop
@@ -461,7 +437,7 @@ class ParamControlEnv(EnvBase):
         info = self._info()
         reward += self.config.reward_progress * (d_before - info["distance_to_goal"])
         info.update(collided=drive.collided, reached=drive.reached, slid_steps=drive.slid)
-        return reward, terminated, truncated, info
+        return self.observe(), reward, terminated, truncated, info
 
     def _distance_to_goal(self) -> float:
         return float(np.linalg.norm(self.world.map.goal - self.world.state.p))

@@ -26,14 +26,12 @@ def travel_score(world_map, time: float, v_limit: float) -> float:
 
 FIXED_SETTING_IGNORES = ("obs_size", "obs_resolution", "heading_horizon", "plan_horizon",
                          "plan_grip", "reward_collision", "reward_progress", "info_timing",
-                         "v_max_levels", "verdict_levels", "rule_prior",
-                         "action_repeat")
+                         "v_max_levels", "verdict_levels", "rule_prior")
 """The :class:`EnvConfig` fields a fixed (v_max, a_max) or a rule (``ugvlearn.rules``) does
-not depend on: it reads no observation and no reward (a rule calls the probe itself), chooses
-at every control period, and chooses its own v_max, never snapped to ``v_max_levels`` (the
-baseline's 1.5 m/s would become 2.5). The one place that says so: :func:`fixed_setting_config`
-resets them, and ``evaluate.cache_key`` leaves them out (policies with other observations share
-results)."""
+not depend on: it reads no observation and no reward (a rule calls the probe itself), and
+chooses its own v_max, never snapped to ``v_max_levels`` (the baseline's 1.5 m/s would become
+2.5). The one place that says so: :func:`fixed_setting_config` resets them, and
+``evaluate.cache_key`` leaves them out (policies with other observations share results)."""
 
 
 ACTION_RANGES = ("v_max_range", "a_max_range")

@@ -326,9 +326,8 @@ def _drive_to_goal(client: mavlink.RoverClient, run: _Run, say) -> None:
             return
         if st.time >= next_step and not braking:
             policy, fixed = _chooser(run)
-            hold = run.steps % config.env.action_repeat != 0   # the env's action_repeat
             run.plan = _step(client, run.known, st, run.goal, policy, fixed, run.plan,
-                             st.time - plan_t0, config, hold)
+                             st.time - plan_t0, config)
             plan_t0 = st.time
             run.statuses[run.plan.status] = run.statuses.get(run.plan.status, 0) + 1
             run.last_ok = t if run.plan.status == "ok" else run.last_ok
@@ -420,15 +419,12 @@ class _Plan:
 
 
 def _step(client, known, st: protocol.VehicleState, goal, policy, fixed, plan, t_plan: float,
-          config: DriveConfig, hold: bool = False) -> _Plan:
-    """One control step, the env's: observe -> act -> replan (module docstring); ``hold``:
-    replan at the limits of ``plan``, the policy's last choice (``EnvConfig.action_repeat``)."""
+          config: DriveConfig) -> _Plan:
+    """One control step, the env's: observe -> act -> replan (module docstring)."""
     grid, cfg = known.inflated_grid(), config.env
     previous = None if plan is None else plan.result
     if policy is None:
         v_max, a_max = float(fixed[0]), float(fixed[1])
-    elif hold and plan is not None:
-        v_max, a_max = plan.limits
     else:
         probe, plan_at = probe_plans(cfg, lambda v, a: plan_from(
             st.position, st.velocity, goal, grid, v, a, previous, t_plan, config.planner))
