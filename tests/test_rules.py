@@ -267,34 +267,3 @@ def test_replan_is_a_function_of_the_verdict_bands():
             if terminated or truncated:
                 break
     assert len(set(chosen)) >= 2
-
-
-PRIOR_ENV = dataclasses.replace(VERDICT_ENV, verdict_levels=rules.CANDIDATES[:-1],
-                                v_max_levels=(), v_max_range=(1.5, 4.5), rule_prior=True)
-"""The rule as a prior: v_max relative to replan read off three verdicts, on [1.5, 4.5]."""
-
-
-def test_with_the_rule_as_a_prior_action_zero_drives_replan():
-    """``rule_prior``: u_0 = 0 is replan's choice at every step (the verdicts acted on are
-    the observation's), and u_0 = -1 / +1 reach the two ends of the range whatever the
-    verdicts say."""
-    env = ParamControlEnv(PRIOR_ENV)
-    chosen = []
-    for seed in (3, 4):
-        env.reset(seed=seed, options={"map_seed": seed})
-        for _ in range(40):
-            want = rules.REPLAN(env)
-            _, _, terminated, truncated, info = env.step(np.zeros(2))
-            assert info["v_max"] == pytest.approx(want, abs=1e-9)
-            chosen.append(want)
-            if terminated or truncated:
-                break
-    assert len(set(chosen)) >= 2                         # the rule was not one speed throughout
-    for verdict in ([1, 1, 1], [-1, 1, 1], [-1, -1, 1], [-1, -1, -1]):
-        assert action_to_params([-1, 0], PRIOR_ENV, verdict)[0] == 1.5
-        assert action_to_params([1, 0], PRIOR_ENV, verdict)[0] == 4.5
-    assert action_to_params([0.25, 0], PRIOR_ENV, [-1, -1, 1])[0] == pytest.approx(3.25)
-    with pytest.raises(ValueError, match="pass the observation's verdict"):
-        action_to_params([0, 0], PRIOR_ENV)
-    with pytest.raises(ValueError, match="set verdict_levels"):
-        ParamControlEnv(dataclasses.replace(PRIOR_ENV, verdict_levels=()))

@@ -3,8 +3,7 @@
 Read first :meth:`ParamControlEnv.step`, then :func:`render_observation`. One step:
 
 1. map the agent's tanh output ``u in [-1, 1]^2`` linearly to ``(v_max, a_max)`` (and v_max to
-   the nearest of ``EnvConfig.v_max_levels``, if given; or, with ``EnvConfig.rule_prior``,
-   v_max moved from the rule the verdicts give): :func:`action_to_params`;
+   the nearest of ``EnvConfig.v_max_levels``, if given): :func:`action_to_params`;
 2. replan from the rover's current state with those limits on the rover's *known* map
    inflated by its radius (:func:`plan_from`, which calls ``ugvlearn.planner.replan``);
 3. drive the rover along the new trajectory for a fixed ``control_period`` (``world.World``:
@@ -123,12 +122,6 @@ class EnvConfig:
     under ``plan_grip``, -1 where not. The top of ``v_max_range`` is the probe, judged whole
     where ``o_plan`` shows only the part inside the window; every other speed costs one
     planner call per step. It gives the agent what the rules of ``ugvlearn.rules`` read."""
-    rule_prior: bool = False
-    """The rule as a prior (not in the paper; needs ``verdict_levels``): u_0 = 0 is the v_max
-    of :func:`rule_v_max`, the rule ``replan`` read off the verdicts, and u_0 moves v_max from
-    it by up to the width of ``v_max_range``: ``v_max = clip(v_rule + u_0 (hi - lo), lo, hi)``.
-    Every v_max stays reachable from every verdict; an untrained actor (u_0 near 0) drives
-    the rule, and what RL learns is where to leave it."""
     reward_collision: float = -1.0
     """Reward of a collision (Eq. 6: -1). Eq. 6 prices a crash like 20 steps of driving; a
     larger penalty makes the agent value safety more (see ``train.laptop_preset``)."""
@@ -182,19 +175,9 @@ STALL_SPEED = 0.05
 """m/s under which the rover counts as standing still (``EnvConfig.stall_steps``)."""
 
 
-def rule_v_max(config: EnvConfig, verdict) -> float:
-    """The rule ``replan`` (``ugvlearn.rules``) read off the verdicts, (K,) from
-    :func:`~ugvlearn.probe.o_verdict`: the fastest of ``config.verdict_levels`` judged safe
-    (+1), else the bottom of ``v_max_range``."""
-    safe = [v for v, ok in zip(config.verdict_levels, verdict) if ok > 0]
-    return float(max(safe, default=config.v_max_range[0]))
-
-
-def action_to_params(action, config: EnvConfig, verdict=None) -> tuple[float, float]:
+def action_to_params(action, config: EnvConfig) -> tuple[float, float]:
     """Map ``u in [-1, 1]^2`` (clipped) to ``(v_max m/s, a_max m/s^2)``: ``param = lo + (u + 1)
     / 2 * (hi - lo)``, then v_max snapped to the nearest of ``config.v_max_levels`` if any.
-    With ``config.rule_prior``, v_max is ``clip(rule_v_max(config, verdict) + u_0 (hi - lo),
-    lo, hi)`` instead, from ``verdict`` (K,), the verdicts of the observation acted on.
     A NaN, infinite or non-(2,) action raises ``ValueError``."""
     u = np.asarray(action, dtype=float)
     if u.shape != (2,):
@@ -203,13 +186,7 @@ def action_to_params(action, config: EnvConfig, verdict=None) -> tuple[float, fl
         raise ValueError(f"action must be finite; got {u}")
     u = np.clip(u, -1.0, 1.0)
     (v0, v1), (a0, a1) = config.v_max_range, config.a_max_range
-    if config.rule_prior:
-        if verdict is None:
-            raise ValueError("rule_prior: v_max is relative to the verdicts; pass the "
-                             "observation's verdict")
-        v_max = float(np.clip(rule_v_max(config, verdict) + u[0] * (v1 - v0), v0, v1))
-    else:
-        v_max = v0 + 0.5 * (u[0] + 1) * (v1 - v0)
+    v_max = v0 + 0.5 * (u[0] + 1) * (v1 - v0)
     if config.v_max_levels:
         v_max = min(config.v_max_levels, key=lambda level: abs(level - v_max))
     return float(v_max), float(a0 + 0.5 * (u[1] + 1) * (a1 - a0))
@@ -358,8 +335,6 @@ class ParamControlEnv(EnvBase):
         if c.verdict_levels and c.plan_horizon <= 0:
             raise ValueError("verdict_levels judge plan_horizon seconds of each plan; set "
                              "plan_horizon > 0")
-        if c.rule_prior and not c.verdict_levels:
-            raise ValueError("rule_prior reads the rule off the verdicts; set verdict_levels")
         s = self.config.obs_size
         self.observation_space = make_box(-1.0, 1.0, (observation_channels(c), s, s),
                                           np.float32)
@@ -367,7 +342,6 @@ class ParamControlEnv(EnvBase):
         if gymnasium is None:                           # gymnasium.Env provides np_random
             self.np_random = np.random.default_rng()  # pragma: no cover
         self.world: World | None = None
-        self.verdict = None                         # o_verdict of the last observation
         self.plan = None
 
     # ------------------------------------------------------------------------ gym API
@@ -407,7 +381,7 @@ class ParamControlEnv(EnvBase):
         """
         if self.world is None:
             raise RuntimeError("call reset() before step()")
-        self.v_max, self.a_max = action_to_params(action, self.config, self.verdict)
+        self.v_max, self.a_max = action_to_params(action, self.config)
         d_before = self._distance_to_goal()
         # always followed: on "failed" the planner returns an emergency stop (braking at
         # a_max), on "infeasible" its best trajectory or a stop
@@ -467,10 +441,9 @@ class ParamControlEnv(EnvBase):
         s, c = self.world.state, self.config
         probe, plan_at = probe_plans(c, self.plan_from_here)
         grid = self.world.map.grid
-        self.verdict = o_verdict(c, plan_at)        # what the next action is relative to
         return render_observation(self.world.known.occupied, grid.resolution, s.p, s.velocity,
-                                  self.world.map.goal, c, o_plan(c, probe), self.verdict,
-                                  grid.origin)
+                                  self.world.map.goal, c, o_plan(c, probe),
+                                  o_verdict(c, plan_at), grid.origin)
 
     def _info(self) -> dict:
         s, w = self.world.state, self.world

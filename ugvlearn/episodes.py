@@ -26,7 +26,7 @@ def travel_score(world_map, time: float, v_limit: float) -> float:
 
 FIXED_SETTING_IGNORES = ("obs_size", "obs_resolution", "heading_horizon", "plan_horizon",
                          "plan_grip", "reward_collision", "reward_progress", "info_timing",
-                         "v_max_levels", "verdict_levels", "rule_prior")
+                         "v_max_levels", "verdict_levels")
 """The :class:`EnvConfig` fields a fixed (v_max, a_max) or a rule (``ugvlearn.rules``) does
 not depend on: it reads no observation and no reward (a rule calls the probe itself), and
 chooses its own v_max, never snapped to ``v_max_levels`` (the baseline's 1.5 m/s would become

@@ -428,11 +428,10 @@ def _step(client, known, st: protocol.VehicleState, goal, policy, fixed, plan, t
     else:
         probe, plan_at = probe_plans(cfg, lambda v, a: plan_from(
             st.position, st.velocity, goal, grid, v, a, previous, t_plan, config.planner))
-        verdict = o_verdict(cfg, plan_at)
         obs = render_observation(known.occupied, known.grid.resolution, st.position,
-                                 st.velocity, goal, cfg, o_plan(cfg, probe), verdict,
-                                 known.grid.origin)
-        v_max, a_max = action_to_params(policy(obs), cfg, verdict)
+                                 st.velocity, goal, cfg, o_plan(cfg, probe),
+                                 o_verdict(cfg, plan_at), known.grid.origin)
+        v_max, a_max = action_to_params(policy(obs), cfg)
     v, a = plan_limits(v_max, a_max, client, known.sensing_range, config)
     result = plan_from(st.position, st.velocity, goal, grid, v, a, previous, t_plan,
                        config.planner)
