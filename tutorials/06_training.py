@@ -209,8 +209,10 @@ for name in ("trajectories.png", "profiles.png"):
 # 0.03 on scatter against seeds trained on scatter alone (`benchmarks/RESULTS.md`, "A policy
 # worth learning"). Let the speed go down to 2.5 m/s, and three seeds of four beat the best
 # fixed setting on scatter, two on clutter and one on gaps. Give the agent every test and speed
-# of the rule `replan`, and it crashes less, but it is no faster. A policy that generalises
-# beyond the rule is still to be found.
+# of the rule `replan`, and it crashes less, but it is no faster. Start it from `replan` (the
+# rule as a prior it corrects), and it learns one offset everywhere. Hold each choice for 0.9 s,
+# so that the critic can see a choice's effect through the vehicle's 2 s motor lag, and it reacts
+# too late. A policy that generalises beyond the rule is still to be found.
 #
 # Its observation has a third channel, the *probe* (`env.plan_horizon`): the plan the planner
 # would make at full speed from the current state, drawn −1 where it needs more lateral grip
