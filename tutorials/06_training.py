@@ -212,7 +212,8 @@ for name in ("trajectories.png", "profiles.png"):
 # of the rule `replan`, and it crashes less, but it is no faster. Start it from `replan` (the
 # rule as a prior it corrects), and it learns one offset everywhere. Hold each choice for 0.9 s,
 # so that the critic can see a choice's effect through the vehicle's 2 s motor lag, and it reacts
-# too late. A policy that generalises beyond the rule is still to be found.
+# too late. A floor that slows it at once wherever every verdict fails changes one map in a
+# hundred. A policy that generalises beyond the rule is still to be found.
 #
 # Its observation has a third channel, the *probe* (`env.plan_horizon`): the plan the planner
 # would make at full speed from the current state, drawn −1 where it needs more lateral grip
