@@ -1,5 +1,6 @@
-"""Unit tests of ugvlearn.sac and its parts (squashed_gaussian, replay, critic, plumbing.checkpoint,
-sac_presets, sac_loop, atomic) and of ugvlearn.pendulum: math, gradients, replay, checkpoints."""
+"""Unit tests of ugvlearn.sac and its parts (squashed_gaussian, replay, critic, rule_prior,
+plumbing.checkpoint, sac_presets, sac_loop, atomic) and of ugvlearn.pendulum: math, gradients,
+replay, checkpoints."""
 
 import dataclasses
 import json
@@ -10,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ugvlearn import critic, optim, replay, sac, sac_loop, sac_presets
+from ugvlearn import critic, optim, replay, rule_prior, sac, sac_loop, sac_presets
 from ugvlearn import squashed_gaussian as sg
 from ugvlearn.pendulum import Pendulum
 from ugvlearn.plumbing import atomic
@@ -363,8 +364,10 @@ def _tiny_config(kind, **kw):
         base.update(fc=(5, 4))
     elif kind == "gru":
         base.update(fc=(5,), gru_hidden=4, head=(3,))
-    elif kind == "conv":
+    elif kind.startswith("conv"):
         base.update(conv=True, channels=(4, 4, 6), fc=(4,), gru_hidden=3, head=(3,))
+    if kind == "conv-prior":                  # two bands, three rows (ugvlearn.rule_prior)
+        base.update(prior_table=((0.5, 0.2), (-0.3, 0.9), (0.0, -0.5)), prior_weight=0.7)
     base.update(kw)
     return sac.SACConfig(**base)
 
@@ -384,13 +387,14 @@ def _tiny_batch(kind, rng, W, B, obs_shape):
             "mask": mask}
 
 
-@pytest.mark.parametrize("kind", ["mlp", "gru", "conv"])
+@pytest.mark.parametrize("kind", ["mlp", "gru", "conv", "conv-prior"])
 def test_every_loss_gradient_matches_finite_differences(kind):
     """Critic loss w.r.t. both critics, actor loss w.r.t. the actor (through the critics'
     action input, the squash, the log-prob and, for recurrent agents, a GRU sequence with a
-    reset), temperature loss w.r.t. log alpha: float64, relative error <= 1e-6."""
+    reset; with a rule's prior on the mean), temperature loss w.r.t. log alpha: float64,
+    relative error <= 1e-6."""
     rng = np.random.default_rng(9)
-    obs_shape = (2, 36, 36) if kind == "conv" else (3,)
+    obs_shape = (2, 36, 36) if kind.startswith("conv") else (3,)
     agent = sac.SACAgent(obs_shape, [-1.0, 0.0], [1.0, 2.0], _tiny_config(kind))
     W = 6 if kind != "mlp" else 2
     batch = _tiny_batch(kind, rng, W, 3, obs_shape)
@@ -410,7 +414,7 @@ def test_every_loss_gradient_matches_finite_differences(kind):
                       ("critic2", agent.critic2)):
         for k, p in net.params.items():
             flat = p.reshape(-1)
-            pick = sub.choice(flat.size, size=min(flat.size, 15 if kind == "conv" else 40),
+            pick = sub.choice(flat.size, size=min(flat.size, 15 if "conv" in kind else 40),
                               replace=False)
             num = np.zeros(len(pick))
             for j, i in enumerate(pick):
@@ -432,6 +436,47 @@ def test_every_loss_gradient_matches_finite_differences(kind):
         vals.append(sac.compute_losses(agent, batch, eps).loss_alpha)
     agent.log_alpha[0] = old
     assert la_grad[0] == pytest.approx((vals[0] - vals[1]) / 2e-6, rel=1e-6)
+
+
+def test_the_prior_offsets_the_mean_by_the_first_band_that_reads_plus_one():
+    """``rule_prior``: each observation's first +1 band (K where none) picks a table row; the
+    actor's mean moves by its atanh, so an actor with zero output acts the table."""
+    table = ((0.5, 0.2), (-0.3, 0.9), (0.0, -0.5))
+    agent = sac.SACAgent((2, 36, 36), [-1.0, 0.0], [1.0, 2.0],
+                         _tiny_config("conv", prior_table=table))
+    for v in agent.actor.params.values():
+        v[...] = 0.0
+    obs = -np.ones((4, 2, 36, 36))
+    obs[0, -1, :18] = 1.0                              # band 0 safe
+    obs[1, -1, 18:] = 1.0                              # band 1 only
+    obs[2, -1] = 1.0                                   # both: the first wins
+    assert rule_prior.first_safe_band(obs, 2).tolist() == [0, 1, 0, 2]
+    action, _ = agent.act(obs, agent.initial_hidden(4), deterministic=True)
+    want = np.array(table)[[0, 1, 0, 2]]
+    assert np.allclose(agent.normalize(action), want, atol=1e-12)
+    with pytest.raises(ValueError, match=r"\(K \+ 1, 2\)"):
+        sac.SACAgent((2, 36, 36), [-1, 0], [1, 2], _tiny_config("conv", prior_table=((0.5,),)))
+    with pytest.raises(ValueError, match="in \\[-1, 1\\]"):
+        sac.SACAgent((2, 36, 36), [-1, 0], [1, 2],
+                     _tiny_config("conv", prior_table=((1.5, 0), (0, 0))))
+    with pytest.raises(ValueError, match="bands of the last channel"):
+        sac.SACAgent((3,), [-1, 0], [1, 2], _tiny_config("mlp", prior_table=table))
+
+
+def test_only_the_critics_step_before_actor_starts():
+    rng = np.random.default_rng(12)
+    agent = sac.SACAgent((3,), [-1.0, 0.0], [1.0, 2.0], _tiny_config("gru", actor_starts=2))
+    batch = _tiny_batch("gru", rng, 6, 3, (3,))
+    actor0, critic0 = agent.actor.state_dict(), agent.critic1.state_dict()
+    log_alpha0 = agent.log_alpha[0]
+    for _ in range(2):
+        agent.update(batch)
+    assert all(np.array_equal(v, agent.actor.state_dict()[k]) for k, v in actor0.items())
+    assert agent.log_alpha[0] == log_alpha0
+    assert not all(np.array_equal(v, agent.critic1.state_dict()[k]) for k, v in critic0.items())
+    agent.update(batch)
+    assert not all(np.array_equal(v, agent.actor.state_dict()[k]) for k, v in actor0.items())
+    assert agent.log_alpha[0] != log_alpha0
 
 
 def test_actor_gradient_flows_through_the_critics_action_input():

@@ -41,7 +41,7 @@ import os
 import matplotlib.pyplot as plt
 import numpy as np
 
-from ugvlearn import replay, sac, sac_loop, sac_presets
+from ugvlearn import replay, rule_prior, sac, sac_loop, sac_presets
 from ugvlearn import squashed_gaussian as sg
 from ugvlearn.gradcheck import numeric_gradient, relative_error
 from ugvlearn.pendulum import Pendulum
@@ -513,6 +513,47 @@ assert pend.updates == steps - learning_starts + 1  # one update per step from t
 assert -1500 < random_return < -900 and last > -400       # measured: -1217, then -130
 
 # %% [markdown]
+# ## 6 · A rule as the policy's prior
+#
+# A hand-written rule can give SAC a place to start and a pull back toward it
+# (`ugvlearn.rule_prior`). The rule here reads the last channel of an image observation: K
+# bands of ±1, band k all +1 where the rule's k-th test passes (on the rover, the verdict
+# channel of tutorial 05: is the plan at the k-th speed safe?). Its choice is then one of
+# K + 1 actions, a table $T$: row k where band k is the first to read +1, row K where none
+# does. The agent offsets its Gaussian mean by the table's atanh, before the squash:
+#
+# $$\mu(o) = \mathrm{actor}(o)_\mu + \operatorname{atanh} T_{k(o)}$$
+#
+# so an actor whose output is zero acts the table. The offset is a constant of $o$: the
+# backward pass is as before. A start alone is soon forgotten, so Eq. 4 gains a penalty on the
+# residual, $\lambda\,\mathrm{mean}_w |\mathrm{actor}(o)_\mu|^2$ (`SACConfig.prior_weight`):
+# RL leaves the rule only where the critic's gain outweighs it. `SACConfig.actor_starts`
+# holds the actor still for the first updates, while the critics learn.
+#
+# **Check.** Three observations, their bands (+1, −1), (−1, +1) and (−1, −1), and an actor
+# whose weights are all zero: it acts rows 0, 1 and 2. Then the penalty's gradient, $2\lambda
+# r / n$ over the $n$ trained steps.
+
+# %%
+table = ((0.9, -0.5), (0.0, -0.5), (-0.9, -0.5))
+prior_agent = sac.SACAgent((2, 12, 12), [-1.0, -1.0], [1.0, 1.0], sac.SACConfig(
+    conv=True, channels=(2,), kernels=(3,), strides=(1,), fc=(4,), prior_table=table,
+    prior_weight=0.01, dtype="float64"))
+for v in prior_agent.actor.params.values():
+    v[...] = 0.0
+bands = -np.ones((3, 2, 12, 12))
+bands[0, -1, :6] = 1.0                       # band 0 passes
+bands[1, -1, 6:] = 1.0                       # band 1 only
+action, _ = prior_agent.act(bands, deterministic=True)
+print("first band that reads +1:", rule_prior.first_safe_band(bands, 2))
+print("actions:\n", action)
+assert np.allclose(action, table)
+residual, mask = np.full((2, 3, 2), 0.5), np.ones((2, 3))
+loss, d_residual = rule_prior.penalty(residual, 0.01, mask)
+print(f"penalty {loss:.4f}, its gradient {d_residual[0, 0]}")
+assert math.isclose(loss, 0.01 * 0.25 * 2) and np.allclose(d_residual, 2 * 0.01 * 0.5 / 6)
+
+# %% [markdown]
 # ## Summary
 #
 # * The policy is a tanh-squashed Gaussian rescaled to the action box; its log-density uses
@@ -525,6 +566,8 @@ assert -1500 < random_return < -900 and last > -400       # measured: -1217, the
 # * The recurrent agent trains on windows of `burn_in + seq_len + 1` observations: the GRUs
 #   start from zero, warm up over masked burn-in steps and reset at episode starts; every loss
 #   is a mask-weighted mean.
+# * A rule can be the policy's prior: its table offsets the mean before the squash, and a
+#   penalty on the residual keeps the actor near it (`rule_prior`).
 # * `pdb.runcall` with a breakpoint by absolute path stops inside any of these functions.
 #
 # ## What you should now be able to do

@@ -24,7 +24,8 @@ state, its *known* map and the plan it follows, nothing the agent could not know
 difference remains: a rule tests the probe's first 2 s whole, while the agent's 8.4 m window
 shows the 4.2 m ahead (at 4.5 m/s the 2 s probe is 9 m long). :class:`RulePolicy` makes a rule
 a ``policy(obs) -> action`` that ``episodes.rollout`` and ``ugvlearn evaluate`` run like the
-trained policy.
+trained policy.  :func:`replan_prior` writes ``replan`` as the table of a prior an agent
+starts from and is pulled back to (``SACConfig.prior_table``, ``ugvlearn.rule_prior``).
 
 They come from ``benchmarks/bench_adaptive.py`` (its 2026-12-12 results in
 ``benchmarks/RESULTS.md``), which keeps the rules that are not comparators: the nearest obstacle,
@@ -117,6 +118,21 @@ def comparators(config: EnvConfig) -> tuple:
     (only when ``config`` has ``v_max_levels``: the agent's own speeds) and replan."""
     levels = (levels_rule(config),) if len(config.v_max_levels) >= 2 else ()
     return (PROBE_2_5, *levels, REPLAN)
+
+
+def replan_prior(config: EnvConfig) -> tuple:
+    """``replan`` as the table of a prior (``SACConfig.prior_table``, ``ugvlearn.rule_prior``):
+    row k its action where the plan at the k-th of ``config.verdict_levels`` is the first
+    safe one, the last row where none is (the slowest candidate); a_max the probe's. The
+    levels must be replan's first candidates, fastest first (then its choice is a function of
+    the verdicts: tests/test_rules.py)."""
+    levels = tuple(float(v) for v in config.verdict_levels)
+    if not levels or levels != CANDIDATES[:len(levels)]:
+        raise ValueError(f"replan as a prior needs verdict_levels among replan's first "
+                         f"candidates {CANDIDATES}; got {config.verdict_levels}")
+    a_max = probe_limits(config)[1]
+    return tuple(tuple(round(float(u), 6) for u in params_to_action(v, a_max, config))
+                 for v in (*levels, CANDIDATES[-1]))
 
 
 def rule_key(rule) -> list:

@@ -27,9 +27,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ugvlearn import optim
+from ugvlearn import optim, rule_prior
 from ugvlearn.critic import build_actor_critics
 from ugvlearn.plumbing import checkpoint as sac_checkpoint
+from ugvlearn.plumbing.arrays import loss_weights, same_shape
 from ugvlearn.replay import ReplayBuffer, SequenceReplayBuffer
 from ugvlearn.squashed_gaussian import (
     SquashCache,
@@ -39,22 +40,6 @@ from ugvlearn.squashed_gaussian import (
 
 
 # ============================================================================ losses
-def _weights(x: np.ndarray, weight) -> np.ndarray:
-    if weight is None:
-        return np.ones_like(x)
-    weight = np.asarray(weight, dtype=x.dtype)
-    if weight.shape != x.shape:
-        raise ValueError(f"weight shape {weight.shape} != value shape {x.shape}")
-    return weight
-
-
-def _same_shape(**arrays) -> None:
-    """Refuse (B, 1) vs (B,) style broadcasting, which silently gives a B x B loss."""
-    shapes = {k: np.shape(v) for k, v in arrays.items()}
-    if len(set(shapes.values())) != 1:
-        raise ValueError(f"shapes must be equal, received {shapes}")
-
-
 def critic_backup(reward, terminated, q1_targ, q2_targ, logp_a2, alpha, gamma):
     """The soft Bellman target of Eq. 3, held constant in the critic loss.
 
@@ -63,7 +48,7 @@ def critic_backup(reward, terminated, q1_targ, q2_targ, logp_a2, alpha, gamma):
     Only ``terminated`` stops bootstrapping; a time-limit truncation bootstraps.
     All arrays share one shape, e.g. (T, B); returns that shape.
     """
-    _same_shape(reward=reward, terminated=terminated, q1_targ=q1_targ, q2_targ=q2_targ,
+    same_shape(reward=reward, terminated=terminated, q1_targ=q1_targ, q2_targ=q2_targ,
                 logp_a2=logp_a2)
     q_pi_targ = np.minimum(q1_targ, q2_targ)
     not_done = 1.0 - np.asarray(terminated, dtype=q_pi_targ.dtype)
@@ -76,8 +61,8 @@ def critic_loss(q1, q2, backup, weight=None):
     ``weight`` (same shape, e.g. the mask of trained steps) weights the mean.
     Returns (loss, dJ/dq1, dJ/dq2).
     """
-    _same_shape(q1=q1, q2=q2, backup=backup)
-    w = _weights(q1, weight)
+    same_shape(q1=q1, q2=q2, backup=backup)
+    w = loss_weights(q1, weight)
     n = max(float(w.sum()), 1.0)
     e1, e2 = q1 - backup, q2 - backup
     loss = 0.5 * float(np.sum(w * e1 * e1) + np.sum(w * e2 * e2)) / n
@@ -90,8 +75,8 @@ def actor_loss(logp_pi, q1_pi, q2_pi, alpha, weight=None):
     Returns (loss, dJ/dlogp_pi, dJ/dq1_pi, dJ/dq2_pi); the min sends its gradient to the
     smaller critic (to Q1 on a tie).
     """
-    _same_shape(logp_pi=logp_pi, q1_pi=q1_pi, q2_pi=q2_pi)
-    w = _weights(logp_pi, weight)
+    same_shape(logp_pi=logp_pi, q1_pi=q1_pi, q2_pi=q2_pi)
+    w = loss_weights(logp_pi, weight)
     n = max(float(w.sum()), 1.0)
     q_pi = np.minimum(q1_pi, q2_pi)
     loss = float(np.sum(w * (alpha * logp_pi - q_pi))) / n
@@ -104,7 +89,7 @@ def temperature_loss(log_alpha: float, logp_pi, target_entropy: float, weight=No
     SB3; Adam steps log alpha, so alpha stays positive). Returns (loss, dJ/dlog alpha): alpha
     falls when the entropy -logp_pi is above the target H. (Eq. 5 as printed, -alpha mean(...),
     has the gradient alpha times this one: the same sign, the same fixed point.)"""
-    w = _weights(logp_pi, weight)
+    w = loss_weights(logp_pi, weight)
     n = max(float(w.sum()), 1.0)
     gap = float(np.sum(w * (logp_pi + target_entropy))) / n  # = H - entropy estimate
     return -log_alpha * gap, -gap
@@ -116,6 +101,7 @@ class PolicySample(NamedTuple):
 
     action: np.ndarray  # (W, B, A) reparameterised sample, env units
     logp: np.ndarray  # (W, B) its log-density
+    residual: np.ndarray  # (W, B, A) the actor's mean output: mu less a prior's offset
     actor_cache: object  # the actor's forward cache
     squash_cache: SquashCache
 
@@ -124,9 +110,9 @@ def policy_on_window(agent: "SACAgent", batch: dict, eps: np.ndarray, patches=No
     """Run the actor over ``batch["obs"]`` (W, B, ...) and sample with ``eps`` (W, B, A)."""
     A = agent.action_dim
     out, _, c_actor = agent.actor.forward(batch["obs"], None, batch["starts"], patches=patches)
-    action, logp, c_sq = squashed_gaussian_forward(out[..., :A], out[..., A:], eps, agent.low,
-                                                   agent.high)
-    return PolicySample(action, logp, c_actor, c_sq)
+    mu = out[..., :A] + rule_prior.mean_offset(batch["obs"], agent.prior_table)
+    action, logp, c_sq = squashed_gaussian_forward(mu, out[..., A:], eps, agent.low, agent.high)
+    return PolicySample(action, logp, out[..., :A], c_actor, c_sq)
 
 
 class QCache(NamedTuple):
@@ -185,13 +171,15 @@ class PiCache(NamedTuple):
     q_pi: list  # per critic: Q_i(o, a_pi) (T, B)
     dq_pi: list  # per critic: dJ_pi / dQ_i(o, a_pi) (T, B)
     dlogp_pi: np.ndarray  # (T, B) dJ_pi / dlogp_pi
+    d_residual: np.ndarray  # (T, B, A) dJ_pi / d mu of a prior's penalty (rule_prior)
     head_caches: list  # per critic: the head's cache at the policy's action
 
 
 def compute_loss_pi(agent: "SACAgent", batch: dict, pi: PolicySample, alpha: float,
                     feats: list):
     """Eq. 4 (negated): the critics, on their features ``feats`` of o_<=t (from
-    ``compute_loss_q``), score the policy's action a_pi. Returns (loss_pi, PiCache)."""
+    ``compute_loss_q``), score the policy's action a_pi; plus a prior's penalty on the
+    residual (``rule_prior.penalty``, 0 without one). Returns (loss_pi, PiCache)."""
     T = batch["obs"].shape[0] - 1
     q_pi, heads = [], []
     for net, f in zip((agent.critic1, agent.critic2), feats):
@@ -200,12 +188,15 @@ def compute_loss_pi(agent: "SACAgent", batch: dict, pi: PolicySample, alpha: flo
         heads.append(c_qpi)
     loss_pi, dlogp_pi, dq1_pi, dq2_pi = actor_loss(pi.logp[:T], q_pi[0], q_pi[1], alpha,
                                                    batch["mask"])
-    return loss_pi, PiCache(q_pi, [dq1_pi, dq2_pi], dlogp_pi, heads)
+    loss_prior, d_residual = rule_prior.penalty(pi.residual[:T], agent.config.prior_weight,
+                                                batch["mask"])
+    return loss_pi + loss_prior, PiCache(q_pi, [dq1_pi, dq2_pi], dlogp_pi, d_residual, heads)
 
 
 def backward_pi(agent: "SACAgent", pi: PolicySample, cache: PiCache) -> None:
     """The actor's backward pass of J_pi: through the critics' action input (their weights get
-    no gradient), the squash and the log-prob, into ``actor.grads``."""
+    no gradient), the squash and the log-prob (and a prior's penalty on the mean), into
+    ``actor.grads``."""
     T = len(cache.dlogp_pi)
     d_action = np.zeros_like(pi.action)
     for net, c_qpi, dqpi in zip((agent.critic1, agent.critic2), cache.head_caches,
@@ -215,6 +206,7 @@ def backward_pi(agent: "SACAgent", pi: PolicySample, cache: PiCache) -> None:
     d_logp = np.zeros_like(pi.logp)
     d_logp[:T] = cache.dlogp_pi
     d_mu, d_raw = squashed_gaussian_backward(d_action, d_logp, pi.squash_cache)
+    d_mu[:T] += cache.d_residual
     agent.actor.zero_grad()
     agent.actor.backward(np.concatenate([d_mu, d_raw], axis=-1), pi.actor_cache)
 
@@ -335,6 +327,16 @@ class SACConfig:
     """Seed of every random number (nets, exploration, replay sampling)."""
     dtype: str = "float32"
     """Network dtype ('float64' for gradient checks)."""
+    prior_table: tuple = ()
+    """A rule as the policy's prior (``ugvlearn.rule_prior``; empty: none): (K + 1, A) actions,
+    row k the rule's where the k-th band of the last channel is the first to read +1, row K
+    where none does; the actor's mean is offset by their atanh."""
+    prior_weight: float = 0.0
+    """lambda of the prior's penalty on the residual, added to Eq. 4 (``rule_prior.penalty``;
+    0: the prior only sets where the policy starts)."""
+    actor_starts: int = 0
+    """Updates in which only the critics step before the actor and alpha join (a critic
+    warm-up: an untrained critic would move a prior's policy at random)."""
     plain_nn: bool = False
     """Keep ``nn``'s plain layers where the trainer and the evaluation would run the fast
     twins (``ugvlearn.fast.agent``; this module always builds the plain ones)."""
@@ -375,6 +377,7 @@ class SACAgent:
             raise ValueError("the action box needs finite bounds with high > low")
         self.action_dim = A = self.low.size
         self.scale = (self.high - self.low) / 2
+        self.prior_table = rule_prior.check_table(cfg.prior_table, self.obs_shape, A, self.dtype)
         seeds = np.random.SeedSequence(cfg.seed).spawn(3)
         self.rng = np.random.default_rng(seeds[0])  # exploration and reparameterisation noise
         self.actor, self.critic1, self.critic2 = build_actor_critics(
@@ -405,9 +408,7 @@ class SACAgent:
     def initial_hidden(self, batch: int | None = None):
         """Zero actor hidden state ((H,) or (B, H)), or None for a feed-forward agent."""
         h = self.actor.initial_state(1 if batch is None else batch)
-        if h is None:
-            return None
-        return h[0] if batch is None else h
+        return h if h is None or batch is not None else h[0]
 
     def act(self, obs, hidden=None, deterministic: bool = False):
         """Choose an action. obs: obs_shape or (B, *obs_shape); hidden: the state returned by
@@ -421,7 +422,8 @@ class SACAgent:
         h0 = None if hidden is None else np.asarray(hidden, dtype=self.dtype).reshape(
             x.shape[0], -1)
         out, h, _ = self.actor.forward(x[None].astype(self.dtype), h0)
-        mu, raw = out[0, :, :self.action_dim], out[0, :, self.action_dim:]
+        mu = out[0, :, :self.action_dim] + rule_prior.mean_offset(x, self.prior_table)
+        raw = out[0, :, self.action_dim:]
         eps = np.zeros_like(mu) if deterministic else \
             self.rng.standard_normal(mu.shape).astype(self.dtype)
         action, _, _ = squashed_gaussian_forward(mu, raw, eps, self.low, self.high)
@@ -461,9 +463,10 @@ class SACAgent:
         self.last_update = compute_losses(self, batch, eps)
         self.critic1_opt.step()
         self.critic2_opt.step()
-        self.actor_opt.step()
-        if self.config.learn_alpha:
-            self.alpha_opt.step()
+        if self.updates >= self.config.actor_starts:
+            self.actor_opt.step()
+            if self.config.learn_alpha:
+                self.alpha_opt.step()
         optim.polyak_update(self.critic1_targ.params, self.critic1.params, self.config.tau)
         optim.polyak_update(self.critic2_targ.params, self.critic2.params, self.config.tau)
         self.updates += 1

@@ -1,6 +1,7 @@
 """The plumbing: what the modules on the reading path use but a student need not read.
 
 * ``atomic``: the one atomic file write, and ``.npz`` files of arrays;
+* ``arrays``: the shape checks of a loss's arrays (``ugvlearn.sac``);
 * ``checkpoint``: the SAC agent's checkpoint file format;
 * ``configs``: nested config dataclasses from a run's ``config.json``;
 * ``overrides``: ``--set key=value`` on nested configs;

@@ -1,0 +1,77 @@
+"""A hand-written rule as the policy's prior: where the actor outputs zero, the agent drives
+the rule, and RL learns what to add (issue 32's "the rule as a prior").
+
+The rule reads the verdict channel ``o_verdict`` (``ugvlearn.env``), the last channel of the
+observation: K bands, band k the rows ``[k S // K, (k + 1) S // K)``, all +1 where the plan at
+the k-th verdict level is safe, all -1 where not. ``replan`` (``ugvlearn.rules``) is "the
+fastest level whose band reads +1, else the slowest candidate", so it is a table of K + 1
+actions, one per outcome (``rules.replan_prior``). The actor's Gaussian mean is offset by it,
+before the squash:
+
+    k(o)  = the first band of o that reads +1 (K where none does)
+    mu(o) = actor(o)_mu + atanh(table[k(o)])                       (T, B, A)
+
+so that an actor whose mean output is zero drives the table's action, deterministically. The
+offset is a constant of o: the actor's backward pass and Eq. 4's density are unchanged. It is
+residual policy learning (Silver et al. 2018, arXiv:1812.06298) with the residual added before
+the tanh rather than after it, so the action stays inside the box.
+
+A prior that only sets the start is soon forgotten: the critic tells fast from slow on a clear
+way by a few hundredths, and an actor following its noise drifts from the rule everywhere at
+once. :func:`penalty` keeps a pull toward the rule in Eq. 4, as behaviour cloning's term keeps
+TD3+BC's actor near its data (Fujimoto and Gu 2021, arXiv:2106.06860), here on the residual:
+
+    J_pi <- J_pi + lambda mean_w |actor(o)_mu|^2                   (SACConfig.prior_weight)
+
+so RL leaves the rule only where the critic's gain outweighs lambda times the squared step.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+LIMIT = 0.97
+"""Largest |entry| of a table: atanh(0.97) = 2.09 is finite, and tanh of it is the action 1.5 %
+of the box from its end."""
+
+
+def check_table(table, obs_shape, action_dim: int, dtype=np.float64) -> np.ndarray:
+    """The table as a (K + 1, A) array of ``dtype``, or (0, A) for no prior. A table that is not
+    (K + 1, A), holds NaN or leaves [-1, 1], or an observation without bands to read (not
+    (C, S, S) with S >= K), raises ``ValueError``."""
+    t = np.asarray(table, dtype=float)
+    if t.size == 0:
+        return np.zeros((0, action_dim), dtype)
+    if t.ndim != 2 or t.shape[1] != action_dim or len(t) < 2:
+        raise ValueError(f"prior_table must be (K + 1, {action_dim}) with K >= 1; received "
+                         f"shape {t.shape}")
+    if not np.all(np.isfinite(t)) or np.any(np.abs(t) > 1.0):
+        raise ValueError(f"prior_table entries must be finite actions in [-1, 1]; received {t}")
+    if len(obs_shape) != 3 or obs_shape[1] < len(t) - 1:
+        raise ValueError(f"a prior reads {len(t) - 1} bands of the last channel of (C, S, S) "
+                         f"observations; received observations of shape {tuple(obs_shape)}")
+    return t.astype(dtype)
+
+
+def first_safe_band(obs, K: int) -> np.ndarray:
+    """k(o) of every observation: obs (..., C, S, S) -> (...) int in [0, K]."""
+    S = obs.shape[-2]
+    bands = obs[..., -1, np.arange(K) * S // K, 0] > 0          # (..., K): each band's first row
+    return np.where(bands.any(axis=-1), bands.argmax(axis=-1), K)
+
+
+def mean_offset(obs, table: np.ndarray):
+    """atanh(table[k(o)]): obs (..., C, S, S) -> (..., A) in the table's dtype; 0.0 without
+    a prior (an empty table)."""
+    if len(table) == 0:
+        return 0.0
+    u = np.clip(table[first_safe_band(obs, len(table) - 1)], -LIMIT, LIMIT)
+    return np.arctanh(u)
+
+
+def penalty(residual, weight: float, mask):
+    """lambda mean_w |r|^2 over the trained steps, and its gradient: residual r (T, B, A),
+    mask (T, B). Returns (loss, dloss/dr (T, B, A))."""
+    n = max(float(mask.sum()), 1.0)
+    w = weight * np.asarray(mask, dtype=residual.dtype)[..., None] / n
+    return float(np.sum(w * residual * residual)), 2.0 * w * residual
