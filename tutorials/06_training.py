@@ -213,7 +213,9 @@ for name in ("trajectories.png", "profiles.png"):
 # rule as a prior it corrects), and it learns one offset everywhere. Hold each choice for 0.9 s,
 # so that the critic can see a choice's effect through the vehicle's 2 s motor lag, and it reacts
 # too late. A floor that slows it at once wherever every verdict fails changes one map in a
-# hundred. A policy that generalises beyond the rule is still to be found.
+# hundred. Start it from `replan` inside the agent and pull it back there (`ugvlearn.rule_prior`,
+# tutorial 02), and three seeds of four meet the goal on `val`, but what RL learns is `replan`
+# with two of its speeds raised. A policy that generalises beyond the rule is still to be found.
 #
 # Its observation has a third channel, the *probe* (`env.plan_horizon`): the plan the planner
 # would make at full speed from the current state, drawn −1 where it needs more lateral grip
