@@ -49,7 +49,7 @@ def critic_backup(reward, terminated, q1_targ, q2_targ, logp_a2, alpha, gamma):
     All arrays share one shape, e.g. (T, B); returns that shape.
     """
     same_shape(reward=reward, terminated=terminated, q1_targ=q1_targ, q2_targ=q2_targ,
-                logp_a2=logp_a2)
+               logp_a2=logp_a2)
     q_pi_targ = np.minimum(q1_targ, q2_targ)
     not_done = 1.0 - np.asarray(terminated, dtype=q_pi_targ.dtype)
     return reward + gamma * not_done * (q_pi_targ - alpha * logp_a2)
