@@ -25,7 +25,8 @@
 #    printed with its numbers beside the `ugvlearn.sac` function that computes it;
 # 3. a **recurrent batch with burn-in**, as the rover's GRU agent trains on it
 #    (`ugvlearn.replay`);
-# 4. the acting loop (`ugvlearn.sac_loop`) learning a pendulum.
+# 4. the acting loop (`ugvlearn.sac_loop`) learning a pendulum;
+# 5. a hand-written rule as the policy's prior (`ugvlearn.rule_prior`).
 #
 # Everything is imported from `ugvlearn`; nothing is re-defined here, and nothing here runs
 # the speed-up code of `ugvlearn.fast`: what you step into in a debugger is the plain code
