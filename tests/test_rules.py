@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from ugvlearn import evaluate, probe, rules, sac, train, world
+from ugvlearn import evaluate, probe, rule_prior, rules, sac, train, world
 from ugvlearn.env import EnvConfig, ParamControlEnv, action_to_params
 from ugvlearn.episodes import fixed_setting_config
 from ugvlearn.probe import probe_limits
@@ -247,17 +247,16 @@ def test_a_policy_that_copies_probe_2_5_exists_on_the_agents_inputs():
 def test_replan_is_a_function_of_the_verdict_bands():
     """Parity with the strongest rule: with the verdicts at replan's first three candidates
     (two planner calls per step beyond the probe), "the fastest level whose band is +1, else
-    1.5" is replan's choice at every step; with the four levels the agent can choose it."""
+    1.5" (``rule_prior.first_safe_band``) is replan's choice at every step; with the four
+    levels the agent can choose it."""
     levels = rules.CANDIDATES[:-1]
     env = ParamControlEnv(dataclasses.replace(VERDICT_ENV, verdict_levels=levels,
                                               v_max_levels=rules.CANDIDATES))
-    bands = np.arange(len(levels)) * 42 // len(levels)          # each band's first row
     chosen = []
     for seed in (3,):
         obs, _ = env.reset(seed=seed, options={"map_seed": seed})
         for _ in range(40):
-            safe = [v for v, row in zip(levels, bands) if obs[-1, row, 0] > 0]
-            decoded = safe[0] if safe else rules.CANDIDATES[-1]
+            decoded = rules.CANDIDATES[rule_prior.first_safe_band(obs, len(levels))]
             want = rules.REPLAN(env)
             assert decoded == want
             chosen.append(want)

@@ -24,7 +24,7 @@ state, its *known* map and the plan it follows, nothing the agent could not know
 difference remains: a rule tests the probe's first 2 s whole, while the agent's 8.4 m window
 shows the 4.2 m ahead (at 4.5 m/s the 2 s probe is 9 m long). :class:`RulePolicy` makes a rule
 a ``policy(obs) -> action`` that ``episodes.rollout`` and ``ugvlearn evaluate`` run like the
-trained policy.  :func:`replan_prior` writes ``replan`` as the table of a prior an agent
+trained policy. :func:`replan_prior` writes ``replan`` as the table of a prior an agent
 starts from and is pulled back to (``SACConfig.prior_table``, ``ugvlearn.rule_prior``).
 
 They come from ``benchmarks/bench_adaptive.py`` (its 2026-12-12 results in
