@@ -268,17 +268,21 @@ def test_replan_is_a_function_of_the_verdict_bands():
     assert len(set(chosen)) >= 2
 
 
-def test_an_actor_with_zero_output_drives_replan_through_its_prior(tmp_path):
-    """``rules.replan_prior`` as the agent's ``prior_table`` (``ugvlearn.rule_prior``): where
-    the actor outputs zero, the agent -- saved and loaded -- chooses replan's speed at every
-    step (to the 1.5 % that keeps atanh finite) and its a_max; the table needs replan's
-    candidates as verdict levels."""
+@pytest.mark.parametrize("rule, table, levels_used", [
+    (rules.REPLAN, [[1, -1], [1 / 3, -1], [-1 / 3, -1], [-1, -1]], 3),
+    (rules.PROBE_2_5, [[1, -1], [-1 / 3, -1], [-1 / 3, -1], [-1 / 3, -1]], 2)])
+def test_an_actor_with_zero_output_drives_the_rule_through_its_prior(tmp_path, rule, table,
+                                                                      levels_used):
+    """``rules.prior_table`` as the agent's ``prior_table`` (``ugvlearn.rule_prior``): where
+    the actor outputs zero, the agent -- saved and loaded -- chooses the rule's speed at every
+    step (to the 1.5 % that keeps atanh finite) and its a_max; a table needs verdict levels
+    the rule can be read from."""
     env_cfg = dataclasses.replace(VERDICT_ENV, verdict_levels=rules.CANDIDATES[:-1],
                                   v_max_levels=(), v_max_range=(1.5, 4.5))
-    table = rules.replan_prior(env_cfg)
-    assert np.allclose(table, [[1, -1], [1 / 3, -1], [-1 / 3, -1], [-1, -1]], atol=1e-6)
+    assert np.allclose(rules.prior_table(rule, env_cfg), table, atol=1e-6)
     env = ParamControlEnv(env_cfg)
-    cfg = dataclasses.replace(train.make_config("laptop").sac, prior_table=table)
+    cfg = dataclasses.replace(train.make_config("laptop").sac,
+                              prior_table=rules.prior_table(rule, env_cfg))
     agent = sac.SACAgent(env.observation_space.shape, -np.ones(2), np.ones(2), cfg)
     for v in agent.actor.params.values():
         v[...] = 0.0
@@ -287,13 +291,13 @@ def test_an_actor_with_zero_output_drives_replan_through_its_prior(tmp_path):
     obs, _ = env.reset(seed=3, options={"map_seed": 3})
     policy, chosen = sac.EpisodePolicy(agent), []
     for _ in range(40):
-        want = rules.REPLAN(env)
+        want = rule(env)
         got = action_to_params(policy(obs), env.config)
         assert got[0] == pytest.approx(want, abs=0.05) and got[1] == pytest.approx(6.0, abs=0.1)
         chosen.append(want)
-        obs, _, terminated, truncated, _ = env.step(rules.RulePolicy(rules.REPLAN, env)())
+        obs, _, terminated, truncated, _ = env.step(rules.RulePolicy(rule, env)())
         if terminated or truncated:
             break
-    assert len(set(chosen)) >= 3
-    with pytest.raises(ValueError, match="replan's first candidates"):
-        rules.replan_prior(dataclasses.replace(env_cfg, verdict_levels=(4.0, 2.5)))
+    assert len(set(chosen)) >= levels_used
+    with pytest.raises(ValueError, match="as a prior needs"):
+        rules.prior_table(rule, dataclasses.replace(env_cfg, verdict_levels=(4.0, 2.5)))

@@ -5,8 +5,8 @@ The rule reads the verdict channel ``o_verdict`` (``ugvlearn.env``), the last ch
 observation: K bands, band k the rows ``[k S // K, (k + 1) S // K)``, all +1 where the plan at
 the k-th verdict level is safe, all -1 where not. ``replan`` (``ugvlearn.rules``) is "the
 fastest level whose band reads +1, else the slowest candidate", so it is a table of K + 1
-actions, one per outcome (``rules.replan_prior``). The actor's Gaussian mean is offset by it,
-before the squash:
+actions, one per outcome (``rules.prior_table``; ``probe-2.5`` is one too). The actor's
+Gaussian mean is offset by it, before the squash:
 
     k(o)  = the first band of o that reads +1 (K where none does)
     mu(o) = actor(o)_mu + atanh(table[k(o)])                       (T, B, A)

@@ -24,8 +24,8 @@ state, its *known* map and the plan it follows, nothing the agent could not know
 difference remains: a rule tests the probe's first 2 s whole, while the agent's 8.4 m window
 shows the 4.2 m ahead (at 4.5 m/s the 2 s probe is 9 m long). :class:`RulePolicy` makes a rule
 a ``policy(obs) -> action`` that ``episodes.rollout`` and ``ugvlearn evaluate`` run like the
-trained policy. :func:`replan_prior` writes ``replan`` as the table of a prior an agent
-starts from and is pulled back to (``SACConfig.prior_table``, ``ugvlearn.rule_prior``).
+trained policy. :func:`prior_table` writes a rule as the table of a prior an agent starts
+from and is pulled back to (``SACConfig.prior_table``, ``ugvlearn.rule_prior``).
 
 They come from ``benchmarks/bench_adaptive.py`` (its 2026-12-12 results in
 ``benchmarks/RESULTS.md``), which keeps the rules that are not comparators: the nearest obstacle,
@@ -76,6 +76,15 @@ class ProbeRule:
         """v_max (m/s) from the env's current state: one planner call."""
         return self.fast if plan_is_safe(env.probe()) else self.slow
 
+    def verdict_speeds(self, levels: tuple, v_probe: float) -> tuple:
+        """(K + 1,) v_max (m/s) for each verdict outcome (:func:`prior_table`): ``fast``
+        where the first band is safe, ``slow`` elsewhere. The first level must be the probe's
+        speed ``v_probe`` (then band 0 is the probe's verdict)."""
+        if not levels or levels[0] != v_probe:
+            raise ValueError(f"{self.name} as a prior needs the probe's speed {v_probe} as "
+                             f"the first verdict level; got {levels}")
+        return (self.fast,) + (self.slow,) * len(levels)
+
 
 @dataclass(frozen=True)
 class ReplanRule:
@@ -96,6 +105,15 @@ class ReplanRule:
             if plan_is_safe(env.plan_from_here(v, a_max)):
                 return v
         return self.candidates[-1]
+
+    def verdict_speeds(self, levels: tuple, v_probe: float) -> tuple:
+        """(K + 1,) v_max (m/s) for each verdict outcome (:func:`prior_table`): the k-th
+        level where its band is the first safe one, the slowest candidate where none is. The
+        levels must be the first candidates, fastest first."""
+        if not levels or levels != self.candidates[:len(levels)]:
+            raise ValueError(f"{self.name} as a prior needs verdict_levels among its first "
+                             f"candidates {self.candidates}; got {levels}")
+        return (*levels, self.candidates[-1])
 
 
 PROBE_2_5 = ProbeRule("probe-2.5", fast=4.5, slow=2.5)
@@ -120,19 +138,15 @@ def comparators(config: EnvConfig) -> tuple:
     return (PROBE_2_5, *levels, REPLAN)
 
 
-def replan_prior(config: EnvConfig) -> tuple:
-    """``replan`` as the table of a prior (``SACConfig.prior_table``, ``ugvlearn.rule_prior``):
+def prior_table(rule, config: EnvConfig) -> tuple:
+    """``rule`` as the table of a prior (``SACConfig.prior_table``, ``ugvlearn.rule_prior``):
     row k its action where the plan at the k-th of ``config.verdict_levels`` is the first
-    safe one, the last row where none is (the slowest candidate); a_max the probe's. The
-    levels must be replan's first candidates, fastest first (then its choice is a function of
-    the verdicts: tests/test_rules.py)."""
-    levels = tuple(float(v) for v in config.verdict_levels)
-    if not levels or levels != CANDIDATES[:len(levels)]:
-        raise ValueError(f"replan as a prior needs verdict_levels among replan's first "
-                         f"candidates {CANDIDATES}; got {config.verdict_levels}")
-    a_max = probe_limits(config)[1]
+    safe one, the last row where none is; a_max the probe's. The rule's choice must be a
+    function of the verdicts (``verdict_speeds``: tests/test_rules.py drives both rules so)."""
+    v_probe, a_max = probe_limits(config)
+    speeds = rule.verdict_speeds(tuple(float(v) for v in config.verdict_levels), v_probe)
     return tuple(tuple(round(float(u), 6) for u in params_to_action(v, a_max, config))
-                 for v in (*levels, CANDIDATES[-1]))
+                 for v in speeds)
 
 
 def rule_key(rule) -> list:
