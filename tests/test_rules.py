@@ -279,10 +279,10 @@ def test_an_actor_with_zero_output_drives_the_rule_through_its_prior(tmp_path, r
     the rule can be read from."""
     env_cfg = dataclasses.replace(VERDICT_ENV, verdict_levels=rules.CANDIDATES[:-1],
                                   v_max_levels=(), v_max_range=(1.5, 4.5))
-    assert np.allclose(rules.prior_table(rule, env_cfg), table, atol=1e-6)
+    written = rules.prior_table(rule, env_cfg)
+    assert np.allclose(written, table, atol=1e-6)
     env = ParamControlEnv(env_cfg)
-    cfg = dataclasses.replace(train.make_config("laptop").sac,
-                              prior_table=rules.prior_table(rule, env_cfg))
+    cfg = dataclasses.replace(train.make_config("laptop").sac, prior_table=written)
     agent = sac.SACAgent(env.observation_space.shape, -np.ones(2), np.ones(2), cfg)
     for v in agent.actor.params.values():
         v[...] = 0.0
