@@ -366,9 +366,8 @@ def _tiny_config(kind, **kw):
         base.update(fc=(5,), gru_hidden=4, head=(3,))
     elif kind.startswith("conv"):
         base.update(conv=True, channels=(4, 4, 6), fc=(4,), gru_hidden=3, head=(3,))
-    if kind == "conv-prior":          # two bands, three rows, a pull each (ugvlearn.rule_prior)
-        base.update(prior_table=((0.5, 0.2), (-0.3, 0.9), (0.0, -0.5)),
-                    prior_weight=(0.7, 0.2, 1.3))
+    if kind == "conv-prior":                  # two bands, three rows (ugvlearn.rule_prior)
+        base.update(prior_table=((0.5, 0.2), (-0.3, 0.9), (0.0, -0.5)), prior_weight=0.7)
     base.update(kw)
     return sac.SACConfig(**base)
 
@@ -462,27 +461,6 @@ def test_the_prior_offsets_the_mean_by_the_first_band_that_reads_plus_one():
                      _tiny_config("conv", prior_table=((1.5, 0), (0, 0))))
     with pytest.raises(ValueError, match="bands of the last channel"):
         sac.SACAgent((3,), [-1, 0], [1, 2], _tiny_config("mlp", prior_table=table))
-
-
-def test_the_prior_pulls_each_outcome_by_its_own_lambda():
-    """``rule_prior.penalty`` with one lambda per row: an observation's residual is pulled by
-    its outcome's lambda alone (0 leaves it free); a bad lambda is refused by name."""
-    table = np.zeros((3, 2))
-    obs = -np.ones((1, 3, 2, 36, 36))                  # (T, B, C, S, S)
-    obs[0, 0, -1, :18] = 1.0                           # outcome 0
-    obs[0, 1, -1, 18:] = 1.0                           # outcome 1; the third reads none: 2
-    r = np.ones((1, 3, 2))
-    loss, d = rule_prior.penalty(r, obs, rule_prior.check_weight((0.0, 0.5, 2.0), table),
-                                 np.ones((1, 3)))
-    assert loss == pytest.approx((0.5 * 2 + 2.0 * 2) / 3)
-    assert np.allclose(d[0], np.array([[0, 0], [1 / 3, 1 / 3], [4 / 3, 4 / 3]]))
-    same = rule_prior.check_weight(0.5, table)
-    assert same.tolist() == [0.5, 0.5, 0.5]
-    for bad, match in [((0.1, 0.2), "one per row"), (-0.1, ">= 0"), (float("nan"), ">= 0")]:
-        with pytest.raises(ValueError, match=match):
-            rule_prior.check_weight(bad, table)
-    with pytest.raises(ValueError, match="needs a prior_table"):
-        sac.SACAgent((3,), [-1, 0], [1, 2], _tiny_config("mlp", prior_weight=0.1))
 
 
 def test_only_the_critics_step_before_actor_starts():

@@ -252,12 +252,6 @@ def test_override_reaches_nested_configs():
     assert cfg.env.rover.mu == 0.7 and cfg.curriculum.n0 == 10
     again = train.config_from_dict(json.loads(json.dumps(train.config_to_dict(cfg))))
     assert again == cfg
-    # a field declared float | tuple takes either; a plain float field refuses a list
-    rows = train.make_config("tiny", ["sac.prior_weight=[0.01,0.01,1]"])
-    assert rows.sac.prior_weight == (0.01, 0.01, 1)
-    assert train.config_from_dict(json.loads(json.dumps(train.config_to_dict(rows)))) == rows
-    with pytest.raises(ValueError, match="expected a value like"):
-        train.make_config("tiny", ["sac.gamma=[0.9,0.99]"])
 
 
 def test_evaluation_writes_table_and_figures(uninterrupted, tmp_path):

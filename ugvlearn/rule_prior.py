@@ -21,12 +21,9 @@ way by a few hundredths, and an actor following its noise drifts from the rule e
 once. :func:`penalty` keeps a pull toward the rule in Eq. 4, as behaviour cloning's term keeps
 TD3+BC's actor near its data (Fujimoto and Gu 2021, arXiv:2106.06860), here on the residual:
 
-    J_pi <- J_pi + mean_w lambda_k(o) |actor(o)_mu|^2              (SACConfig.prior_weight)
+    J_pi <- J_pi + lambda mean_w |actor(o)_mu|^2                   (SACConfig.prior_weight)
 
 so RL leaves the rule only where the critic's gain outweighs lambda times the squared step.
-lambda is one number, or one per outcome (:func:`check_weight`): a stronger pull where no
-band reads +1 keeps the rule's caution there, and leaves the actor freer where the way is
-clear.
 """
 
 from __future__ import annotations
@@ -56,23 +53,6 @@ def check_table(table, obs_shape, action_dim: int, dtype=np.float64) -> np.ndarr
     return t.astype(dtype)
 
 
-def check_weight(weight, table: np.ndarray) -> np.ndarray:
-    """lambda as a (K + 1,) float64 array, one per row of ``table`` (a number: the same for
-    every row). Negative, NaN, or a tuple whose length is not the table's, raises
-    ``ValueError``; so does a nonzero lambda without a table (nothing to pull toward)."""
-    lam = np.asarray(weight, dtype=float).reshape(-1)
-    if lam.size == 1:
-        lam = np.full(max(len(table), 1), lam[0])
-    if not np.all(np.isfinite(lam)) or np.any(lam < 0):
-        raise ValueError(f"prior_weight must be finite and >= 0; received {weight}")
-    if len(table) == 0 and np.any(lam > 0):
-        raise ValueError(f"prior_weight {weight} needs a prior_table to pull toward")
-    if len(table) and len(lam) != len(table):
-        raise ValueError(f"prior_weight must be one number or one per row of prior_table "
-                         f"({len(table)}); received {len(lam)}")
-    return lam
-
-
 def first_safe_band(obs, K: int) -> np.ndarray:
     """k(o) of every observation: obs (..., C, S, S) -> (...) int in [0, K]."""
     S = obs.shape[-2]
@@ -89,11 +69,9 @@ def mean_offset(obs, table: np.ndarray):
     return np.arctanh(u)
 
 
-def penalty(residual, obs, weight: np.ndarray, mask):
-    """mean_w lambda_k(o) |r|^2 over the trained steps, and its gradient: residual r (T, B, A)
-    on observations obs (T, B, C, S, S), weight (K + 1,) (:func:`check_weight`), mask (T, B).
-    Returns (loss, dloss/dr (T, B, A))."""
+def penalty(residual, weight: float, mask):
+    """lambda mean_w |r|^2 over the trained steps, and its gradient: residual r (T, B, A),
+    mask (T, B). Returns (loss, dloss/dr (T, B, A))."""
     n = max(float(mask.sum()), 1.0)
-    lam = weight[first_safe_band(obs, len(weight) - 1)] if len(weight) > 1 else weight[0]
-    w = (lam * np.asarray(mask, dtype=float) / n)[..., None].astype(residual.dtype)
+    w = weight * np.asarray(mask, dtype=residual.dtype)[..., None] / n
     return float(np.sum(w * residual * residual)), 2.0 * w * residual

@@ -188,8 +188,8 @@ def compute_loss_pi(agent: "SACAgent", batch: dict, pi: PolicySample, alpha: flo
         heads.append(c_qpi)
     loss_pi, dlogp_pi, dq1_pi, dq2_pi = actor_loss(pi.logp[:T], q_pi[0], q_pi[1], alpha,
                                                    batch["mask"])
-    loss_prior, d_residual = rule_prior.penalty(pi.residual[:T], batch["obs"][:T],
-                                                agent.prior_weight, batch["mask"])
+    loss_prior, d_residual = rule_prior.penalty(pi.residual[:T], agent.config.prior_weight,
+                                                batch["mask"])
     return loss_pi + loss_prior, PiCache(q_pi, [dq1_pi, dq2_pi], dlogp_pi, d_residual, heads)
 
 
@@ -331,10 +331,9 @@ class SACConfig:
     """A rule as the policy's prior (``ugvlearn.rule_prior``; empty: none): (K + 1, A) actions,
     row k the rule's where the k-th band of the last channel is the first to read +1, row K
     where none does; the actor's mean is offset by their atanh."""
-    prior_weight: float | tuple = 0.0
+    prior_weight: float = 0.0
     """lambda of the prior's penalty on the residual, added to Eq. 4 (``rule_prior.penalty``;
-    0: the prior only sets where the policy starts); one number, or one per row of
-    ``prior_table``."""
+    0: the prior only sets where the policy starts)."""
     actor_starts: int = 0
     """Updates in which only the critics step before the actor and alpha join (a critic
     warm-up: an untrained critic would move a prior's policy at random)."""
@@ -379,7 +378,6 @@ class SACAgent:
         self.action_dim = A = self.low.size
         self.scale = (self.high - self.low) / 2
         self.prior_table = rule_prior.check_table(cfg.prior_table, self.obs_shape, A, self.dtype)
-        self.prior_weight = rule_prior.check_weight(cfg.prior_weight, self.prior_table)
         seeds = np.random.SeedSequence(cfg.seed).spawn(3)
         self.rng = np.random.default_rng(seeds[0])  # exploration and reparameterisation noise
         self.actor, self.critic1, self.critic2 = build_actor_critics(

@@ -2,8 +2,7 @@
 
 Read :func:`apply_override`: ``apply_override(cfg, "sac.batch_size=32")`` returns a copy of
 ``cfg`` with that field set; dotted keys reach nested dataclasses, and the value must fit the
-type of the field's current value (:func:`_coerce`), or be a list for a field declared to
-take a tuple too (``sac.prior_weight: float | tuple``). A key that goes through a field left
+type of the field's current value (:func:`_coerce`). A key that goes through a field left
 ``None`` whose type is a dataclass (``env.planner``: ``PlannerConfig | None``) starts from
 that dataclass's defaults: ``--set env.planner.extras=false`` is the plain EGO planner.
 """
@@ -43,9 +42,6 @@ def _set_path(obj, path: list, value, key: str):
         if current is None:
             current = _default_of(type(obj), path[0], key)
         new = _set_path(current, path[1:], value, key)
-    elif isinstance(value, list) and tuple in typing.get_args(typing.get_type_hints(
-            type(obj))[path[0]]):
-        new = tuple(value)
     else:
         new = _coerce(current, value, key)
     return dataclasses.replace(obj, **{path[0]: new})
