@@ -217,7 +217,10 @@ for name in ("trajectories.png", "profiles.png"):
 # tutorial 02), and three seeds of four meet the goal on `val`, but what RL learns is `replan`
 # with two of its speeds raised. Start it from the weaker rule `probe-2.5` with a lighter pull,
 # and RL beats the rule it started from (three seeds of four, by +0.037 to +0.058 on `val`), but
-# crashes on 5-11 % of the maps. A policy that generalises beyond the rule is still to be found.
+# crashes on 5-11 % of the maps; a pull between makes success a matter of the seed (86-99 %).
+# The crashes happen where no verdict is safe, and holding the rule's 1.5 m/s there does not
+# stop them: the rover comes in too fast from where only the slowest verdict was safe. A policy
+# that generalises beyond the rule is still to be found.
 #
 # Its observation has a third channel, the *probe* (`env.plan_horizon`): the plan the planner
 # would make at full speed from the current state, drawn −1 where it needs more lateral grip
