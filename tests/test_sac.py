@@ -367,7 +367,8 @@ def _tiny_config(kind, **kw):
     elif kind.startswith("conv"):
         base.update(conv=True, channels=(4, 4, 6), fc=(4,), gru_hidden=3, head=(3,))
     if kind == "conv-prior":                  # two bands, three rows (ugvlearn.rule_prior)
-        base.update(prior_table=((0.5, 0.2), (-0.3, 0.9), (0.0, -0.5)), prior_weight=0.7)
+        base.update(prior_table=((0.5, 0.2), (-0.3, 0.9), (0.0, -0.5)), prior_weight=0.7,
+                    ceiling_table=((0.2, 1.0), (-0.5, 0.1), (-0.9, 1.0)), ceiling_weight=0.9)
     base.update(kw)
     return sac.SACConfig(**base)
 
@@ -391,8 +392,8 @@ def _tiny_batch(kind, rng, W, B, obs_shape):
 def test_every_loss_gradient_matches_finite_differences(kind):
     """Critic loss w.r.t. both critics, actor loss w.r.t. the actor (through the critics'
     action input, the squash, the log-prob and, for recurrent agents, a GRU sequence with a
-    reset; with a rule's prior on the mean), temperature loss w.r.t. log alpha: float64,
-    relative error <= 1e-6."""
+    reset; with a rule's prior on the mean and a ceiling above it), temperature loss w.r.t.
+    log alpha: float64, relative error <= 1e-6."""
     rng = np.random.default_rng(9)
     obs_shape = (2, 36, 36) if kind.startswith("conv") else (3,)
     agent = sac.SACAgent(obs_shape, [-1.0, 0.0], [1.0, 2.0], _tiny_config(kind))
@@ -461,6 +462,26 @@ def test_the_prior_offsets_the_mean_by_the_first_band_that_reads_plus_one():
                      _tiny_config("conv", prior_table=((1.5, 0), (0, 0))))
     with pytest.raises(ValueError, match="bands of the last channel"):
         sac.SACAgent((3,), [-1, 0], [1, 2], _tiny_config("mlp", prior_table=table))
+
+
+def test_the_ceiling_prices_only_the_mean_above_it():
+    """``rule_prior.pull`` with no two-sided pull (lambda 0): a mean below its outcome's
+    ceiling costs nothing, one above costs lambda_c times the squared overshoot (atanh space),
+    and an entry of 1 is no ceiling at all."""
+    cfg = _tiny_config("conv", prior_table=((0.0, 0.0),) * 3, prior_weight=0.0,
+                       ceiling_table=((0.5, 1.0), (-0.5, 1.0), (-0.9, 1.0)), ceiling_weight=2.0)
+    agent = sac.SACAgent((2, 36, 36), [-1.0, 0.0], [1.0, 2.0], cfg)
+    obs = -np.ones((1, 3, 2, 36, 36))
+    obs[0, 0, -1, :18] = 1.0                           # band 0: ceiling atanh(0.5) = 0.549
+    obs[0, 1, -1, 18:] = 1.0                           # band 1: ceiling -0.549
+    r = np.array([[[0.3, 9.0], [0.0, 9.0], [-2.0, 9.0]]])   # below, above by 0.549, below
+    loss, d_mu = rule_prior.pull(r, obs, agent.prior_table, agent.ceiling_table, cfg,
+                                 np.ones((1, 3)))
+    over = np.arctanh(0.5)
+    assert loss == pytest.approx(2.0 * over ** 2 / 3, rel=1e-12)
+    assert np.allclose(d_mu, [[[0, 0], [2 * 2.0 * over / 3, 0], [0, 0]]], atol=1e-12)
+    with pytest.raises(ValueError, match="ceiling_table must be"):
+        sac.SACAgent((2, 36, 36), [-1, 0], [1, 2], _tiny_config("conv", ceiling_table=((1,),)))
 
 
 def test_only_the_critics_step_before_actor_starts():

@@ -24,6 +24,17 @@ TD3+BC's actor near its data (Fujimoto and Gu 2021, arXiv:2106.06860), here on t
     J_pi <- J_pi + lambda mean_w |actor(o)_mu|^2                   (SACConfig.prior_weight)
 
 so RL leaves the rule only where the critic's gain outweighs lambda times the squared step.
+
+A pull is two-sided: it holds the policy back from driving slower than the rule as much as
+from driving faster. :func:`ceiling_penalty` prices only the step up, past a second table of
+the same outcomes (``SACConfig.ceiling_table``, e.g. ``replan``'s: the fastest level that reads
+safe), an entry of 1 meaning no ceiling:
+
+    c(o)  = atanh(ceiling[k(o)])
+    J_pi <- J_pi + lambda_c mean_w |max(0, mu(o) - c(o))|^2         (SACConfig.ceiling_weight)
+
+so the policy may slow down wherever the critic asks, and speeds up past a verdict only where
+the critic's gain outweighs lambda_c times the squared overshoot.
 """
 
 from __future__ import annotations
@@ -35,18 +46,19 @@ LIMIT = 0.97
 of the box from its end."""
 
 
-def check_table(table, obs_shape, action_dim: int, dtype=np.float64) -> np.ndarray:
+def check_table(table, obs_shape, action_dim: int, dtype=np.float64,
+                name: str = "prior_table") -> np.ndarray:
     """The table as a (K + 1, A) array of ``dtype``, or (0, A) for no prior. A table that is not
     (K + 1, A), holds NaN or leaves [-1, 1], or an observation without bands to read (not
-    (C, S, S) with S >= K), raises ``ValueError``."""
+    (C, S, S) with S >= K), raises ``ValueError`` naming the field ``name``."""
     t = np.asarray(table, dtype=float)
     if t.size == 0:
         return np.zeros((0, action_dim), dtype)
     if t.ndim != 2 or t.shape[1] != action_dim or len(t) < 2:
-        raise ValueError(f"prior_table must be (K + 1, {action_dim}) with K >= 1; received "
+        raise ValueError(f"{name} must be (K + 1, {action_dim}) with K >= 1; received "
                          f"shape {t.shape}")
     if not np.all(np.isfinite(t)) or np.any(np.abs(t) > 1.0):
-        raise ValueError(f"prior_table entries must be finite actions in [-1, 1]; received {t}")
+        raise ValueError(f"{name} entries must be finite actions in [-1, 1]; received {t}")
     if len(obs_shape) != 3 or obs_shape[1] < len(t) - 1:
         raise ValueError(f"a prior reads {len(t) - 1} bands of the last channel of (C, S, S) "
                          f"observations; received observations of shape {tuple(obs_shape)}")
@@ -67,6 +79,27 @@ def mean_offset(obs, table: np.ndarray):
         return 0.0
     u = np.clip(table[first_safe_band(obs, len(table) - 1)], -LIMIT, LIMIT)
     return np.arctanh(u)
+
+
+def ceiling_offset(obs, ceiling: np.ndarray):
+    """c(o) = atanh(ceiling[k(o)]), +inf where the entry is 1: obs (..., C, S, S) -> (..., A)."""
+    u = ceiling[first_safe_band(obs, len(ceiling) - 1)]
+    with np.errstate(divide="ignore"):
+        return np.where(u >= 1.0, np.inf, np.arctanh(np.clip(u, -LIMIT, LIMIT)))
+
+
+def pull(residual, obs, table: np.ndarray, ceiling: np.ndarray, weights, mask):
+    """The prior's penalties in Eq. 4 and their gradient w.r.t. the mean mu: residual r
+    (T, B, A), obs (T, B, C, S, S), the two checked tables, ``weights.prior_weight`` lambda and
+    ``weights.ceiling_weight`` lambda_c (a ``SACConfig``), mask (T, B). Returns (loss,
+    dloss/dmu (T, B, A)); d mu / d r = 1, as the offset is a constant of o."""
+    loss, d_mu = penalty(residual, weights.prior_weight, mask)
+    if len(ceiling):
+        mu = residual + mean_offset(obs, table)
+        over = np.maximum(mu - ceiling_offset(obs, ceiling), 0.0)
+        loss_c, d_over = penalty(over, weights.ceiling_weight, mask)
+        loss, d_mu = loss + loss_c, d_mu + d_over   # d over / d mu = 1 where over > 0, else 0
+    return loss, d_mu
 
 
 def penalty(residual, weight: float, mask):

@@ -171,15 +171,15 @@ class PiCache(NamedTuple):
     q_pi: list  # per critic: Q_i(o, a_pi) (T, B)
     dq_pi: list  # per critic: dJ_pi / dQ_i(o, a_pi) (T, B)
     dlogp_pi: np.ndarray  # (T, B) dJ_pi / dlogp_pi
-    d_residual: np.ndarray  # (T, B, A) dJ_pi / d mu of a prior's penalty (rule_prior)
+    d_mu: np.ndarray  # (T, B, A) dJ_pi / d mu of a prior's pull (rule_prior.pull)
     head_caches: list  # per critic: the head's cache at the policy's action
 
 
 def compute_loss_pi(agent: "SACAgent", batch: dict, pi: PolicySample, alpha: float,
                     feats: list):
     """Eq. 4 (negated): the critics, on their features ``feats`` of o_<=t (from
-    ``compute_loss_q``), score the policy's action a_pi; plus a prior's penalty on the
-    residual (``rule_prior.penalty``, 0 without one). Returns (loss_pi, PiCache)."""
+    ``compute_loss_q``), score the policy's action a_pi; plus a prior's pull (``rule_prior.pull``,
+    0 without one). Returns (loss_pi, PiCache)."""
     T = batch["obs"].shape[0] - 1
     q_pi, heads = [], []
     for net, f in zip((agent.critic1, agent.critic2), feats):
@@ -188,15 +188,14 @@ def compute_loss_pi(agent: "SACAgent", batch: dict, pi: PolicySample, alpha: flo
         heads.append(c_qpi)
     loss_pi, dlogp_pi, dq1_pi, dq2_pi = actor_loss(pi.logp[:T], q_pi[0], q_pi[1], alpha,
                                                    batch["mask"])
-    loss_prior, d_residual = rule_prior.penalty(pi.residual[:T], agent.config.prior_weight,
-                                                batch["mask"])
-    return loss_pi + loss_prior, PiCache(q_pi, [dq1_pi, dq2_pi], dlogp_pi, d_residual, heads)
+    loss_prior, d_mu = rule_prior.pull(pi.residual[:T], batch["obs"][:T], agent.prior_table,
+                                       agent.ceiling_table, agent.config, batch["mask"])
+    return loss_pi + loss_prior, PiCache(q_pi, [dq1_pi, dq2_pi], dlogp_pi, d_mu, heads)
 
 
 def backward_pi(agent: "SACAgent", pi: PolicySample, cache: PiCache) -> None:
-    """The actor's backward pass of J_pi: through the critics' action input (their weights get
-    no gradient), the squash and the log-prob (and a prior's penalty on the mean), into
-    ``actor.grads``."""
+    """The actor's backward pass of J_pi, into ``actor.grads``: through the critics' action input
+    (their weights get no gradient), the squash, the log-prob and a prior's pull on the mean."""
     T = len(cache.dlogp_pi)
     d_action = np.zeros_like(pi.action)
     for net, c_qpi, dqpi in zip((agent.critic1, agent.critic2), cache.head_caches,
@@ -206,7 +205,7 @@ def backward_pi(agent: "SACAgent", pi: PolicySample, cache: PiCache) -> None:
     d_logp = np.zeros_like(pi.logp)
     d_logp[:T] = cache.dlogp_pi
     d_mu, d_raw = squashed_gaussian_backward(d_action, d_logp, pi.squash_cache)
-    d_mu[:T] += cache.d_residual
+    d_mu[:T] += cache.d_mu
     agent.actor.zero_grad()
     agent.actor.backward(np.concatenate([d_mu, d_raw], axis=-1), pi.actor_cache)
 
@@ -317,8 +316,7 @@ class SACConfig:
     buffer_size: int = 100_000
     """Replay capacity in steps."""
     obs_dtype: str | None = None
-    """Storage dtype of observations in replay ('int8' is exact for the rover's {-1, 0, 1});
-    None: the network ``dtype`` (a float64 agent stores float64 observations exactly)."""
+    """Replay's observation dtype ('int8' is exact for the rover's {-1, 0, 1}); None: ``dtype``."""
     learning_starts: int = 1000
     """Environment steps with uniform random actions before the first update."""
     updates_per_step: float = 1.0
@@ -332,8 +330,11 @@ class SACConfig:
     row k the rule's where the k-th band of the last channel is the first to read +1, row K
     where none does; the actor's mean is offset by their atanh."""
     prior_weight: float = 0.0
-    """lambda of the prior's penalty on the residual, added to Eq. 4 (``rule_prior.penalty``;
-    0: the prior only sets where the policy starts)."""
+    """lambda of the prior's pull on the residual in Eq. 4 (0: the prior only sets the start)."""
+    ceiling_table: tuple = ()
+    """(K + 1, A) ceilings of the mean per outcome, 1 for none (``rule_prior.ceiling_penalty``)."""
+    ceiling_weight: float = 0.0
+    """lambda_c of the ceiling's one-sided penalty, added to Eq. 4."""
     actor_starts: int = 0
     """Updates in which only the critics step before the actor and alpha join (a critic
     warm-up: an untrained critic would move a prior's policy at random)."""
@@ -378,6 +379,8 @@ class SACAgent:
         self.action_dim = A = self.low.size
         self.scale = (self.high - self.low) / 2
         self.prior_table = rule_prior.check_table(cfg.prior_table, self.obs_shape, A, self.dtype)
+        self.ceiling_table = rule_prior.check_table(cfg.ceiling_table, self.obs_shape, A,
+                                                    self.dtype, "ceiling_table")
         seeds = np.random.SeedSequence(cfg.seed).spawn(3)
         self.rng = np.random.default_rng(seeds[0])  # exploration and reparameterisation noise
         self.actor, self.critic1, self.critic2 = build_actor_critics(
