@@ -26,7 +26,7 @@ TD3+BC's actor near its data (Fujimoto and Gu 2021, arXiv:2106.06860), here on t
 so RL leaves the rule only where the critic's gain outweighs lambda times the squared step.
 
 A pull is two-sided: it holds the policy back from driving slower than the rule as much as
-from driving faster. :func:`ceiling_penalty` prices only the step up, past a second table of
+from driving faster. A ceiling (in :func:`pull`) prices only the step up, past a second table of
 the same outcomes (``SACConfig.ceiling_table``, e.g. ``replan``'s: the fastest level that reads
 safe), an entry of 1 meaning no ceiling:
 

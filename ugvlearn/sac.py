@@ -332,7 +332,7 @@ class SACConfig:
     prior_weight: float = 0.0
     """lambda of the prior's pull on the residual in Eq. 4 (0: the prior only sets the start)."""
     ceiling_table: tuple = ()
-    """(K + 1, A) ceilings of the mean per outcome, 1 for none (``rule_prior.ceiling_penalty``)."""
+    """(K + 1, A) ceilings of the mean per outcome, 1 for none (``rule_prior.pull``)."""
     ceiling_weight: float = 0.0
     """lambda_c of the ceiling's one-sided penalty, added to Eq. 4."""
     actor_starts: int = 0
