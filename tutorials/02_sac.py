@@ -36,6 +36,7 @@
 
 # %%
 import contextlib
+import dataclasses
 import math
 import os
 
@@ -555,6 +556,24 @@ print(f"penalty {loss:.4f}, its gradient {d_residual[0, 0]}")
 assert math.isclose(loss, 0.01 * 0.25 * 2) and np.allclose(d_residual, 2 * 0.01 * 0.5 / 6)
 
 # %% [markdown]
+# A pull is two-sided: it holds the actor back from going slower than the rule as much as
+# from going faster. A *ceiling* prices only the step up: a second table $C$ of the same
+# outcomes, and $\lambda_c\,\mathrm{mean}_w |\max(0, \mu(o) - \operatorname{atanh}
+# C_{k(o)})|^2$ in Eq. 4 (`SACConfig.ceiling_table`, `ceiling_weight`; an entry of 1 is no
+# ceiling). `rule_prior.pull` adds both. **Check**, with the first action capped at 0 where
+# band 0 passes and uncapped elsewhere: only the mean above its ceiling costs anything.
+
+# %%
+ceiling = rule_prior.check_table(
+    ((0.0, 1.0), (1.0, 1.0), (1.0, 1.0)), (2, 12, 12), 2, name="ceiling_table")
+mu_table = np.arctanh(np.array(table))[None]           # (1, 3, 2): each observation's mu at r = 0
+weights = dataclasses.replace(prior_agent.config, prior_weight=0.0, ceiling_weight=1.0)
+loss, d_mu = rule_prior.pull(np.zeros((1, 3, 2)), bands[None], prior_agent.prior_table, ceiling,
+                             weights, np.ones((1, 3)))
+print(f"mu {mu_table[0, :, 0].round(3)}: ceiling penalty {loss:.4f}, gradient {d_mu[0, :, 0]}")
+assert math.isclose(loss, np.arctanh(0.9) ** 2 / 3) and np.all(d_mu[0, 1:] == 0)
+
+# %% [markdown]
 # ## Summary
 #
 # * The policy is a tanh-squashed Gaussian rescaled to the action box; its log-density uses
@@ -567,8 +586,9 @@ assert math.isclose(loss, 0.01 * 0.25 * 2) and np.allclose(d_residual, 2 * 0.01 
 # * The recurrent agent trains on windows of `burn_in + seq_len + 1` observations: the GRUs
 #   start from zero, warm up over masked burn-in steps and reset at episode starts; every loss
 #   is a mask-weighted mean.
-# * A rule can be the policy's prior: its table offsets the mean before the squash, and a
-#   penalty on the residual keeps the actor near it (`rule_prior`).
+# * A rule can be the policy's prior: its table offsets the mean before the squash, a
+#   penalty on the residual keeps the actor near it, and a ceiling prices only the mean above
+#   a second table (`rule_prior.pull`).
 # * `pdb.runcall` with a breakpoint by absolute path stops inside any of these functions.
 #
 # ## What you should now be able to do

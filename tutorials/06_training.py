@@ -219,8 +219,11 @@ for name in ("trajectories.png", "profiles.png"):
 # and RL beats the rule it started from (three seeds of four, by +0.037 to +0.058 on `val`), but
 # crashes on 5-11 % of the maps; a pull between makes success a matter of the seed (86-99 %).
 # The crashes happen where no verdict is safe, and holding the rule's 1.5 m/s there does not
-# stop them: the rover comes in too fast from where only the slowest verdict was safe. A policy
-# that generalises beyond the rule is still to be found.
+# stop them: the rover comes in too fast from where only the slowest verdict was safe. Price
+# instead only speed above the fastest verdict that reads safe (`SACConfig.ceiling_table`, a
+# one-sided pull), and all four seeds meet the goal on `val` and beat `probe-2.5` there, but
+# on clutter they only tie the best fixed setting, and among gaps they drive as slowly as
+# `replan`. A policy that generalises beyond the rule is still to be found.
 #
 # Its observation has a third channel, the *probe* (`env.plan_horizon`): the plan the planner
 # would make at full speed from the current state, drawn −1 where it needs more lateral grip
