@@ -221,9 +221,10 @@ for name in ("trajectories.png", "profiles.png"):
 # The crashes happen where no verdict is safe, and holding the rule's 1.5 m/s there does not
 # stop them: the rover comes in too fast from where only the slowest verdict was safe. Price
 # instead only speed above the fastest verdict that reads safe (`SACConfig.ceiling_table`, a
-# one-sided pull), and all four seeds meet the goal on `val` and beat `probe-2.5` there, but
-# on clutter they only tie the best fixed setting, and among gaps they drive as slowly as
-# `replan`. A policy that generalises beyond the rule is still to be found.
+# one-sided pull), and all four seeds meet the goal on `val` and beat `probe-2.5` there; but
+# RL learns to drive at the ceiling, which is `replan`'s speeds, so on clutter they only tie
+# the best fixed setting, and among gaps they drive as slowly as `replan`. A policy that
+# generalises beyond the rule is still to be found.
 #
 # Its observation has a third channel, the *probe* (`env.plan_horizon`): the plan the planner
 # would make at full speed from the current state, drawn −1 where it needs more lateral grip
