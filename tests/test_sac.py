@@ -475,13 +475,18 @@ def test_the_ceiling_prices_only_the_mean_above_it():
     obs[0, 0, -1, :18] = 1.0                           # band 0: ceiling atanh(0.5) = 0.549
     obs[0, 1, -1, 18:] = 1.0                           # band 1: ceiling -0.549
     r = np.array([[[0.3, 9.0], [0.0, 9.0], [-2.0, 9.0]]])   # below, above by 0.549, below
-    loss, d_mu = rule_prior.pull(r, obs, agent.prior_table, agent.ceiling_table, cfg,
-                                 np.ones((1, 3)))
+    mu = r + rule_prior.mean_offset(obs, agent.prior_table)     # the zero table: mu = r
+    loss, d_mu = rule_prior.pull(r, mu, obs, agent.ceiling_table, 0.0, 2.0, np.ones((1, 3)))
     over = np.arctanh(0.5)
     assert loss == pytest.approx(2.0 * over ** 2 / 3, rel=1e-12)
     assert np.allclose(d_mu, [[[0, 0], [2 * 2.0 * over / 3, 0], [0, 0]]], atol=1e-12)
     with pytest.raises(ValueError, match="ceiling_table must be"):
         sac.SACAgent((2, 36, 36), [-1, 0], [1, 2], _tiny_config("conv", ceiling_table=((1,),)))
+    for bad, match in [(dict(ceiling_weight=-0.1), "ceiling_weight must be finite and >= 0"),
+                       (dict(prior_weight=float("nan")), "prior_weight must be finite"),
+                       (dict(ceiling_table=(), ceiling_weight=0.5), "no table to pull toward")]:
+        with pytest.raises(ValueError, match=match):
+            sac.SACAgent((2, 36, 36), [-1, 0], [1, 2], dataclasses.replace(cfg, **bad))
 
 
 def test_only_the_critics_step_before_actor_starts():

@@ -36,7 +36,6 @@
 
 # %%
 import contextlib
-import dataclasses
 import math
 import os
 
@@ -560,16 +559,16 @@ assert math.isclose(loss, 0.01 * 0.25 * 2) and np.allclose(d_residual, 2 * 0.01 
 # from going faster. A *ceiling* prices only the step up: a second table $C$ of the same
 # outcomes, and $\lambda_c\,\mathrm{mean}_w |\max(0, \mu(o) - \operatorname{atanh}
 # C_{k(o)})|^2$ in Eq. 4 (`SACConfig.ceiling_table`, `ceiling_weight`; an entry of 1 is no
-# ceiling). `rule_prior.pull` adds both. **Check**, with the first action capped at 0 where
-# band 0 passes and uncapped elsewhere: only the mean above its ceiling costs anything.
+# ceiling). `rule_prior.pull` adds both, here with $\lambda = 0$ and $\lambda_c = 1$.
+# **Check**, with the first action capped at 0 where band 0 passes and uncapped elsewhere:
+# only the mean above its ceiling costs anything.
 
 # %%
 ceiling = rule_prior.check_table(
     ((0.0, 1.0), (1.0, 1.0), (1.0, 1.0)), (2, 12, 12), 2, name="ceiling_table")
-mu_table = np.arctanh(np.array(table))[None]           # (1, 3, 2): each observation's mu at r = 0
-weights = dataclasses.replace(prior_agent.config, prior_weight=0.0, ceiling_weight=1.0)
-loss, d_mu = rule_prior.pull(np.zeros((1, 3, 2)), bands[None], prior_agent.prior_table, ceiling,
-                             weights, np.ones((1, 3)))
+mu_table = rule_prior.mean_offset(bands[None], prior_agent.prior_table)  # (1, 3, 2): mu at r = 0
+loss, d_mu = rule_prior.pull(np.zeros((1, 3, 2)), mu_table, bands[None], ceiling, 0.0, 1.0,
+                             np.ones((1, 3)))
 print(f"mu {mu_table[0, :, 0].round(3)}: ceiling penalty {loss:.4f}, gradient {d_mu[0, :, 0]}")
 assert math.isclose(loss, np.arctanh(0.9) ** 2 / 3) and np.all(d_mu[0, 1:] == 0)
 

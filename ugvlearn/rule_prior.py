@@ -65,6 +65,26 @@ def check_table(table, obs_shape, action_dim: int, dtype=np.float64,
     return t.astype(dtype)
 
 
+def check_prior(cfg, obs_shape, action_dim: int, dtype):
+    """A ``SACConfig``'s prior, checked (:func:`check_table`, :func:`check_weight`): (prior
+    table (K + 1, A), lambda, ceiling table (K' + 1, A), lambda_c), each table (0, A) if none."""
+    table = check_table(cfg.prior_table, obs_shape, action_dim, dtype)
+    ceiling = check_table(cfg.ceiling_table, obs_shape, action_dim, dtype, "ceiling_table")
+    return (table, check_weight(cfg.prior_weight, table, "prior_weight"), ceiling,
+            check_weight(cfg.ceiling_weight, ceiling, "ceiling_weight"))
+
+
+def check_weight(lam, table: np.ndarray, name: str) -> float:
+    """A penalty's lambda as a float: NaN, negative, or nonzero without its table to pull
+    toward (an empty ``table``) raises ``ValueError`` naming the field ``name``."""
+    lam = float(lam)
+    if not np.isfinite(lam) or lam < 0:
+        raise ValueError(f"{name} must be finite and >= 0; received {lam}")
+    if lam > 0 and len(table) == 0:
+        raise ValueError(f"{name} {lam} has no table to pull toward")
+    return lam
+
+
 def first_safe_band(obs, K: int) -> np.ndarray:
     """k(o) of every observation: obs (..., C, S, S) -> (...) int in [0, K]."""
     S = obs.shape[-2]
@@ -88,16 +108,15 @@ def ceiling_offset(obs, ceiling: np.ndarray):
         return np.where(u >= 1.0, np.inf, np.arctanh(np.clip(u, -LIMIT, LIMIT)))
 
 
-def pull(residual, obs, table: np.ndarray, ceiling: np.ndarray, weights, mask):
-    """The prior's penalties in Eq. 4 and their gradient w.r.t. the mean mu: residual r
-    (T, B, A), obs (T, B, C, S, S), the two checked tables, ``weights.prior_weight`` lambda and
-    ``weights.ceiling_weight`` lambda_c (a ``SACConfig``), mask (T, B). Returns (loss,
-    dloss/dmu (T, B, A)); d mu / d r = 1, as the offset is a constant of o."""
-    loss, d_mu = penalty(residual, weights.prior_weight, mask)
+def pull(residual, mu, obs, ceiling: np.ndarray, lam: float, lam_c: float, mask):
+    """The prior's penalties in Eq. 4, the pull on the residual r and the ceiling on the mean mu,
+    and their gradient w.r.t. mu: r and mu (T, B, A), obs (T, B, C, S, S), the checked ceiling
+    table, mask (T, B). Returns (loss, dloss/dmu (T, B, A)); d mu / d r = 1, as the offset is a
+    constant of o."""
+    loss, d_mu = penalty(residual, lam, mask)
     if len(ceiling):
-        mu = residual + mean_offset(obs, table)
         over = np.maximum(mu - ceiling_offset(obs, ceiling), 0.0)
-        loss_c, d_over = penalty(over, weights.ceiling_weight, mask)
+        loss_c, d_over = penalty(over, lam_c, mask)
         loss, d_mu = loss + loss_c, d_mu + d_over   # d over / d mu = 1 where over > 0, else 0
     return loss, d_mu
 

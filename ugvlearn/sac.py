@@ -101,6 +101,7 @@ class PolicySample(NamedTuple):
 
     action: np.ndarray  # (W, B, A) reparameterised sample, env units
     logp: np.ndarray  # (W, B) its log-density
+    mu: np.ndarray  # (W, B, A) the Gaussian's mean, a prior's offset included
     residual: np.ndarray  # (W, B, A) the actor's mean output: mu less a prior's offset
     actor_cache: object  # the actor's forward cache
     squash_cache: SquashCache
@@ -112,7 +113,7 @@ def policy_on_window(agent: "SACAgent", batch: dict, eps: np.ndarray, patches=No
     out, _, c_actor = agent.actor.forward(batch["obs"], None, batch["starts"], patches=patches)
     mu = out[..., :A] + rule_prior.mean_offset(batch["obs"], agent.prior_table)
     action, logp, c_sq = squashed_gaussian_forward(mu, out[..., A:], eps, agent.low, agent.high)
-    return PolicySample(action, logp, out[..., :A], c_actor, c_sq)
+    return PolicySample(action, logp, mu, out[..., :A], c_actor, c_sq)
 
 
 class QCache(NamedTuple):
@@ -177,9 +178,8 @@ class PiCache(NamedTuple):
 
 def compute_loss_pi(agent: "SACAgent", batch: dict, pi: PolicySample, alpha: float,
                     feats: list):
-    """Eq. 4 (negated): the critics, on their features ``feats`` of o_<=t (from
-    ``compute_loss_q``), score the policy's action a_pi; plus a prior's pull (``rule_prior.pull``,
-    0 without one). Returns (loss_pi, PiCache)."""
+    """Eq. 4 (negated), returned with its PiCache: the critics, on their features ``feats`` of
+    o_<=t (from ``compute_loss_q``), score a_pi; plus a prior's pull (``rule_prior.pull``)."""
     T = batch["obs"].shape[0] - 1
     q_pi, heads = [], []
     for net, f in zip((agent.critic1, agent.critic2), feats):
@@ -188,8 +188,9 @@ def compute_loss_pi(agent: "SACAgent", batch: dict, pi: PolicySample, alpha: flo
         heads.append(c_qpi)
     loss_pi, dlogp_pi, dq1_pi, dq2_pi = actor_loss(pi.logp[:T], q_pi[0], q_pi[1], alpha,
                                                    batch["mask"])
-    loss_prior, d_mu = rule_prior.pull(pi.residual[:T], batch["obs"][:T], agent.prior_table,
-                                       agent.ceiling_table, agent.config, batch["mask"])
+    loss_prior, d_mu = rule_prior.pull(pi.residual[:T], pi.mu[:T], batch["obs"][:T],
+                                       agent.ceiling_table, agent.prior_weight,
+                                       agent.ceiling_weight, batch["mask"])
     return loss_pi + loss_prior, PiCache(q_pi, [dq1_pi, dq2_pi], dlogp_pi, d_mu, heads)
 
 
@@ -378,9 +379,8 @@ class SACAgent:
             raise ValueError("the action box needs finite bounds with high > low")
         self.action_dim = A = self.low.size
         self.scale = (self.high - self.low) / 2
-        self.prior_table = rule_prior.check_table(cfg.prior_table, self.obs_shape, A, self.dtype)
-        self.ceiling_table = rule_prior.check_table(cfg.ceiling_table, self.obs_shape, A,
-                                                    self.dtype, "ceiling_table")
+        (self.prior_table, self.prior_weight, self.ceiling_table,
+         self.ceiling_weight) = rule_prior.check_prior(cfg, self.obs_shape, A, self.dtype)
         seeds = np.random.SeedSequence(cfg.seed).spawn(3)
         self.rng = np.random.default_rng(seeds[0])  # exploration and reparameterisation noise
         self.actor, self.critic1, self.critic2 = build_actor_critics(
