@@ -4,6 +4,7 @@ tables of the ArduPilot vehicle compare them:
     python benchmarks/eval_sets.py --set val --maps 100 RUN [RUN ...]
     python benchmarks/eval_sets.py --set gaps-val --maps 50            # the comparators alone
     python benchmarks/eval_sets.py --set gaps-val --maps 30 --override env.autopilot.ATC_ACCEL_MAX=5
+    python benchmarks/eval_sets.py --set val --maps 100 --grid 4.0 RUN  # one fixed setting only
 
 Each run is evaluated by ``ugvlearn.evaluate.evaluate`` with the fixed settings at a_max 6
 (a_max is capped at 2.25 m/s^2 on this vehicle, so every a_max of ``ugvlearn evaluate``'s grid
@@ -35,11 +36,15 @@ def main(argv=None) -> None:
                     help="without a run: the agent's v_max levels for probe-levels")
     ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                     help="without a run: a field of the preset's config (as train --set)")
+    ap.add_argument("--grid", default=",".join(map(str, GRID_V)),
+                    help="the fixed v_max settings to drive (m/s, comma-separated), each at a_max "
+                         "6, besides the baseline; fewer saves time when the rest are known")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default="runs/eval-sets")
     args = ap.parse_args(argv)
     cfg = evaluate.EvalConfig(maps=args.maps, eval_set=args.set, workers=args.workers,
-                              grid_v=GRID_V, grid_a=(6.0,))
+                              grid_v=tuple(float(v) for v in args.grid.split(",")),
+                              grid_a=(6.0,))
     jobs = [(run, train.load_run_config(run).env, os.path.join(run, "policy.npz"))
             for run in args.runs]
     if not jobs:
