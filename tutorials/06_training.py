@@ -220,11 +220,13 @@ for name in ("trajectories.png", "profiles.png"):
 # crashes on 5-11 % of the maps; a pull between makes success a matter of the seed (86-99 %).
 # The crashes happen where no verdict is safe, and holding the rule's 1.5 m/s there does not
 # stop them: the rover comes in too fast from where only the slowest verdict was safe. Price
-# instead only speed above the fastest verdict that reads safe (`SACConfig.ceiling_table`, a
-# one-sided pull), and all four seeds meet the goal on `val` and beat `probe-2.5` there; but
-# RL learns to drive at the ceiling, which is `replan`'s speeds, so on clutter they only tie
-# the best fixed setting, and among gaps they drive as slowly as `replan`. A policy that
-# generalises beyond the rule is still to be found.
+# instead only speed above a ceiling per verdict outcome (`SACConfig.ceiling_table`, a
+# one-sided pull). At `replan`'s speeds RL learns to drive at the ceiling, which is `replan`.
+# One band higher, RL has room, and it learns speeds of its own: slower than `replan` where
+# 3.5 m/s is the fastest safe verdict, faster where only 2.5 is or none is. All four seeds
+# then meet the goal on `val`, three of four beat the best fixed setting on clutter, and all
+# four beat `replan` among the gaps, but not fixed 4.5 m/s there. Whether it holds on maps
+# nobody tuned on (`final`, the held-out slalom) is still to be measured.
 #
 # Its observation has a third channel, the *probe* (`env.plan_horizon`): the plan the planner
 # would make at full speed from the current state, drawn −1 where it needs more lateral grip
