@@ -18,6 +18,7 @@ agent's speeds (what ``probe-levels`` probes between). The table of each goes to
 from __future__ import annotations
 
 import argparse
+import math
 import os
 
 from ugvlearn import evaluate, train
@@ -25,6 +26,17 @@ from ugvlearn.plumbing import cachedir
 
 GRID_V = (1.5, 2.5, 3.0, 3.5, 4.0, 4.5)
 """The fixed v_max settings (m/s), each at a_max 6 m/s^2."""
+
+
+def speeds(text: str) -> tuple[float, ...]:
+    """``--grid``'s "V,V,..." as a tuple of positive, finite speeds (m/s)."""
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not comma-separated numbers: {text!r}") from None
+    if not all(math.isfinite(x) and x > 0 for x in v):
+        raise argparse.ArgumentTypeError(f"every speed must be finite and > 0: {text!r}")
+    return v
 
 
 def main(argv=None) -> None:
@@ -36,15 +48,14 @@ def main(argv=None) -> None:
                     help="without a run: the agent's v_max levels for probe-levels")
     ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                     help="without a run: a field of the preset's config (as train --set)")
-    ap.add_argument("--grid", default=",".join(map(str, GRID_V)),
+    ap.add_argument("--grid", type=speeds, default=GRID_V,
                     help="the fixed v_max settings to drive (m/s, comma-separated), each at a_max "
                          "6, besides the baseline; fewer saves time when the rest are known")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default="runs/eval-sets")
     args = ap.parse_args(argv)
     cfg = evaluate.EvalConfig(maps=args.maps, eval_set=args.set, workers=args.workers,
-                              grid_v=tuple(float(v) for v in args.grid.split(",")),
-                              grid_a=(6.0,))
+                              grid_v=args.grid, grid_a=(6.0,))
     jobs = [(run, train.load_run_config(run).env, os.path.join(run, "policy.npz"))
             for run in args.runs]
     if not jobs:

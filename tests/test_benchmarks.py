@@ -2,7 +2,8 @@
 loaded as `python benchmarks/NAME.py` loads it (its folder first on the path) and must
 define `main`. Running them is what `benchmarks/RESULTS.md` records; this only catches a
 script left pointing at a name that moved (as `bench_probe_usage.py` was after the rules
-moved to `ugvlearn/rules.py`)."""
+moved to `ugvlearn/rules.py`). One script's argument parser is checked too: `eval_sets.py
+--grid`, whose figures RESULTS.md cites."""
 
 import importlib.util
 import pathlib
@@ -26,3 +27,16 @@ def test_a_benchmark_script_imports_and_has_a_main(script, monkeypatch):
     monkeypatch.setitem(sys.modules, spec.name, module)
     spec.loader.exec_module(module)
     assert callable(getattr(module, "main", None)), f"{script.name} has no main()"
+
+
+def test_eval_sets_grid_reads_speeds_and_names_bad_ones(monkeypatch):
+    monkeypatch.syspath_prepend(str(BENCHMARKS))
+    spec = importlib.util.spec_from_file_location("_bench_eval_sets_grid",
+                                                  BENCHMARKS / "eval_sets.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.speeds("3.5,4") == (3.5, 4.0)
+    for bad, what in (("4,abc", "not comma-separated numbers"), ("4,-1", "finite and > 0"),
+                      ("nan", "finite and > 0")):
+        with pytest.raises(module.argparse.ArgumentTypeError, match=what):
+            module.speeds(bad)
