@@ -19,22 +19,24 @@ def test_there_are_benchmark_scripts():
     assert len(SCRIPTS) >= 5
 
 
-@pytest.mark.parametrize("script", SCRIPTS, ids=[s.stem for s in SCRIPTS])
-def test_a_benchmark_script_imports_and_has_a_main(script, monkeypatch):
+def load_script(script, monkeypatch):
+    """``script`` imported as ``python benchmarks/NAME.py`` imports it (its folder on the path)."""
     monkeypatch.syspath_prepend(str(BENCHMARKS))
     spec = importlib.util.spec_from_file_location(f"_bench_{script.stem}", script)
     module = importlib.util.module_from_spec(spec)
     monkeypatch.setitem(sys.modules, spec.name, module)
     spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("script", SCRIPTS, ids=[s.stem for s in SCRIPTS])
+def test_a_benchmark_script_imports_and_has_a_main(script, monkeypatch):
+    module = load_script(script, monkeypatch)
     assert callable(getattr(module, "main", None)), f"{script.name} has no main()"
 
 
 def test_eval_sets_grid_reads_speeds_and_names_bad_ones(monkeypatch):
-    monkeypatch.syspath_prepend(str(BENCHMARKS))
-    spec = importlib.util.spec_from_file_location("_bench_eval_sets_grid",
-                                                  BENCHMARKS / "eval_sets.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script(BENCHMARKS / "eval_sets.py", monkeypatch)
     assert module.speeds("3.5,4") == (3.5, 4.0)
     for bad, what in (("4,abc", "not comma-separated numbers"), ("4,-1", "finite and > 0"),
                       ("nan", "finite and > 0")):
